@@ -1,0 +1,517 @@
+"""Compiled inner loops of the line extractor (numba, cached on disk).
+
+Every maths routine of the extractor that runs per point lives here exactly once and serves
+every caller: :func:`features.fit_line` fits one segment with :func:`fit_segments`,
+:func:`features.extract_lines` fits all segments of a scan with the same kernel. Segments are
+given as half-open index ranges ``[starts[j], ends[j])`` into flat per-point arrays.
+
+Why numba: a numpy pipeline that batches the Gauss-Newton fits and the split recursion across
+segments spends its time in the per-call overhead of a hundred or more small array operations
+per scan (issue 2 quotes ~800 scans/s for a plain numpy polar-fit pipeline on this kind of scan),
+far below the 3,000 scans/s target. These loops are short, read like the equations, and compile
+once (``cache=True`` keeps the machine code between processes).
+
+Status codes returned by the fit: ``features.polar_fit.FIT_*``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from features.polar_fit import FIT_DEGENERATE, FIT_INVISIBLE, FIT_NOT_CONVERGED, FIT_OK
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True)
+def _wrap(a):
+    return math.pi - ((math.pi - a) % _TWO_PI)
+
+
+@njit(cache=True)
+def _pca_line(phi, r, s, e):
+    """Total-least-squares line through the Cartesian points: the PCA initial guess of sec. 2.1.
+
+    Minimises sum (x_i cos a + y_i sin a - d)^2; the normal is the minor principal axis.
+    Returns (alpha, d, spread) with d >= 0; ``spread`` is the principal extent (m^2) that lets the
+    caller recognise points that all lie on one ray through the sensor.
+    """
+    n = e - s
+    mx = 0.0
+    my = 0.0
+    for i in range(s, e):
+        mx += r[i] * math.cos(phi[i])
+        my += r[i] * math.sin(phi[i])
+    mx /= n
+    my /= n
+    sxx = 0.0
+    syy = 0.0
+    sxy = 0.0
+    for i in range(s, e):
+        dx = r[i] * math.cos(phi[i]) - mx
+        dy = r[i] * math.sin(phi[i]) - my
+        sxx += dx * dx
+        syy += dy * dy
+        sxy += dx * dy
+    alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
+    d = mx * math.cos(alpha) + my * math.sin(alpha)
+    if d < 0.0:
+        alpha += math.pi
+        d = -d
+    return _wrap(alpha), d, sxx + syy
+
+
+@njit(cache=True)
+def _normal_equations(phi, r, s, e, alpha, d):
+    """Accumulate H^T H and H^T (r_m - r_j) of eqs. 7-9 at (alpha, d).
+
+    H rows (eq. 8): [d sin(alpha - phi_i) / cos^2(alpha - phi_i), 1 / cos(alpha - phi_i)].
+    Returns (A11, A12, A22, g1, g2, sum of squared residuals, min cos(alpha - phi_i)).
+    """
+    a11 = 0.0
+    a12 = 0.0
+    a22 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    sse = 0.0
+    cmin = 1.0
+    for i in range(s, e):
+        c = math.cos(alpha - phi[i])
+        if c < cmin:
+            cmin = c
+        if c <= 0.0:
+            continue
+        h2 = 1.0 / c
+        h1 = d * math.sin(alpha - phi[i]) * h2 * h2
+        res = r[i] - d * h2  # r_m - r_j, eq. 7
+        a11 += h1 * h1
+        a12 += h1 * h2
+        a22 += h2 * h2
+        g1 += h1 * res
+        g2 += h2 * res
+        sse += res * res
+    return a11, a12, a22, g1, g2, sse, cmin
+
+
+@njit(cache=True)
+def _fit_one(phi, r, s, e, sigma_r, tol, max_iter):
+    """Polar line fit of one segment: PCA start, Gauss-Newton (eqs. 7-10), covariance (eq. 11)."""
+    n = e - s
+    alpha, d, spread = _pca_line(phi, r, s, e)
+    # Points on a single ray through the sensor: d ~ 0 relative to the extent of the points.
+    if d * d <= 1e-18 * max(spread, 1e-300) or spread <= 0.0:
+        return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, 0
+    status = FIT_NOT_CONVERGED
+    iters = 0
+    for it in range(max_iter):
+        iters = it + 1
+        a11, a12, a22, g1, g2, sse, cmin = _normal_equations(phi, r, s, e, alpha, d)
+        if cmin <= 0.0:
+            return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_INVISIBLE, iters
+        det = a11 * a22 - a12 * a12
+        if not det > 1e-14 * a11 * a22:
+            return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, iters
+        # eq. 9: delta b = (H^T H)^-1 H^T (r_m - r_j), the 2x2 inverse written out
+        dalpha = (a22 * g1 - a12 * g2) / det
+        dd = (a11 * g2 - a12 * g1) / det
+        # eq. 10, with step halving if the step would put a beam behind the line
+        step = 1.0
+        for _ in range(30):
+            alpha_new = alpha + step * dalpha
+            d_new = d + step * dd
+            ok = True
+            for i in range(s, e):
+                if d_new * math.cos(alpha_new - phi[i]) <= 0.0:
+                    ok = False
+                    break
+            if ok:
+                break
+            step *= 0.5
+        if not ok:
+            return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_INVISIBLE, iters
+        alpha = alpha_new
+        d = d_new
+        if d < 0.0:  # the same line as (alpha + pi, -d): keep d >= 0
+            alpha += math.pi
+            d = -d
+        alpha = _wrap(alpha)
+        if abs(step * dalpha) < tol and abs(step * dd) < tol * (1.0 + d):
+            status = FIT_OK
+            break
+    # eq. 11 at the solution: cov = sigma_r^2 (H^T H)^-1
+    a11, a12, a22, g1, g2, sse, cmin = _normal_equations(phi, r, s, e, alpha, d)
+    det = a11 * a22 - a12 * a12
+    if not det > 1e-14 * a11 * a22:
+        return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, iters
+    if sigma_r < 0.0:  # estimate sigma_r from the residuals (n > 2 is checked by the caller)
+        sigma_r = math.sqrt(sse / (n - 2)) if n > 2 else 0.0
+    var = sigma_r * sigma_r
+    return alpha, d, var * a22 / det, -var * a12 / det, var * a11 / det, sigma_r, status, iters
+
+
+@njit(cache=True)
+def fit_segments(phi, r, starts, ends, sigma_r, tol, max_iter):
+    """Fit every segment; returns alpha, d, cov (m, 2, 2), sigma_r used, status, iterations.
+
+    ``sigma_r < 0`` asks for sigma_r to be estimated from each segment's residuals.
+    """
+    m = starts.size
+    alpha = np.empty(m)
+    d = np.empty(m)
+    cov = np.zeros((m, 2, 2))
+    sig = np.empty(m)
+    status = np.empty(m, dtype=np.int64)
+    iters = np.empty(m, dtype=np.int64)
+    for j in range(m):
+        a, dd, caa, cad, cdd, sg, st, it = _fit_one(
+            phi, r, starts[j], ends[j], sigma_r, tol, max_iter
+        )
+        alpha[j] = a
+        d[j] = dd
+        cov[j, 0, 0] = caa
+        cov[j, 0, 1] = cad
+        cov[j, 1, 0] = cad
+        cov[j, 1, 1] = cdd
+        sig[j] = sg
+        status[j] = st
+        iters[j] = it
+    return alpha, d, cov, sig, status, iters
+
+
+@njit(cache=True)
+def split_runs(x, y, run_starts, run_ends, threshold, min_points):
+    """Iterative end-point split of every run (depth-first with an explicit stack).
+
+    A piece ``[s, e)`` with at least ``min_points`` points is split at the point farthest from
+    the chord through its end points when that distance exceeds ``threshold``; the farthest
+    point starts the right-hand piece, so every point stays in exactly one piece. Pieces come out
+    in scan order. Returns (starts, ends).
+    """
+    n_max = x.size + run_starts.size
+    out_s = np.empty(n_max, dtype=np.int64)
+    out_e = np.empty(n_max, dtype=np.int64)
+    stack_s = np.empty(n_max, dtype=np.int64)
+    stack_e = np.empty(n_max, dtype=np.int64)
+    n_out = 0
+    for k in range(run_starts.size):
+        top = 0
+        stack_s[0] = run_starts[k]
+        stack_e[0] = run_ends[k]
+        top = 1
+        while top > 0:
+            top -= 1
+            s = stack_s[top]
+            e = stack_e[top]
+            best = -1
+            if e - s >= max(min_points, 3):
+                x0 = x[s]
+                y0 = y[s]
+                dx = x[e - 1] - x0
+                dy = y[e - 1] - y0
+                norm = math.sqrt(dx * dx + dy * dy)
+                best_dist = threshold
+                for i in range(s + 1, e - 1):
+                    if norm > 0.0:
+                        dist = abs(dx * (y[i] - y0) - dy * (x[i] - x0)) / norm
+                    else:
+                        dist = math.hypot(x[i] - x0, y[i] - y0)
+                    if dist > best_dist:
+                        best_dist = dist
+                        best = i
+            if best < 0:
+                out_s[n_out] = s
+                out_e[n_out] = e
+                n_out += 1
+            else:
+                # push the right piece first so the left one is emitted first (scan order)
+                stack_s[top] = best
+                stack_e[top] = e
+                stack_s[top + 1] = s
+                stack_e[top + 1] = best
+                top += 2
+    return out_s[:n_out].copy(), out_e[:n_out].copy()
+
+
+@njit(cache=True)
+def _merge_statistic(alpha1, d1, c1, alpha2, d2, c2):
+    """Mahalanobis distance^2 of the (alpha, d) difference of two fits (independent errors).
+
+    Near d = 0 the same line may come out as (alpha, d) and (alpha + pi, ~0); the second line is
+    flipped to the representation closest in angle, with the Jacobian diag(1, -1).
+    """
+    da = _wrap(alpha1 - alpha2)
+    sign = 1.0
+    if abs(da) > 0.5 * math.pi:
+        da = _wrap(alpha1 - alpha2 - math.pi)
+        sign = -1.0
+    dd = d1 - sign * d2
+    s11 = c1[0, 0] + c2[0, 0]
+    s12 = c1[0, 1] + sign * c2[0, 1]
+    s22 = c1[1, 1] + c2[1, 1]
+    det = s11 * s22 - s12 * s12
+    if not det > 0.0:
+        return np.inf
+    return (s22 * da * da - 2.0 * s12 * da * dd + s11 * dd * dd) / det
+
+
+@njit(cache=True)
+def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold, tol, max_iter):
+    """Greedily merge neighbouring collinear pieces of the same run.
+
+    Repeatedly merges the adjacent pair (same run, touching index ranges) with the smallest
+    chi^2 statistic of their (alpha, d) difference below ``chi2_threshold``, refitting the merged
+    piece, until no pair qualifies. Pieces that cannot be fitted (fewer than 2 points or a failed
+    fit) are never merged. Returns (starts, ends, alpha, d, cov, sigma, status).
+    """
+    m = starts.size
+    s_arr = starts.copy()
+    e_arr = ends.copy()
+    rid = run_id.copy()
+    alpha = np.zeros(m)
+    d = np.zeros(m)
+    cov = np.zeros((m, 2, 2))
+    sig = np.zeros(m)
+    status = np.full(m, FIT_DEGENERATE, dtype=np.int64)
+    for j in range(m):
+        if e_arr[j] - s_arr[j] >= 2:
+            a, dd, caa, cad, cdd, sg, st, it = _fit_one(
+                phi, r, s_arr[j], e_arr[j], sigma_r, tol, max_iter
+            )
+            alpha[j] = a
+            d[j] = dd
+            cov[j, 0, 0] = caa
+            cov[j, 0, 1] = cad
+            cov[j, 1, 0] = cad
+            cov[j, 1, 1] = cdd
+            sig[j] = sg
+            status[j] = st
+    # statistic of the pair (j, j + 1), inf if not mergeable
+    stat = np.full(max(m - 1, 0), np.inf)
+    for j in range(m - 1):
+        if rid[j] == rid[j + 1] and status[j] == FIT_OK and status[j + 1] == FIT_OK:
+            stat[j] = _merge_statistic(alpha[j], d[j], cov[j], alpha[j + 1], d[j + 1], cov[j + 1])
+    alive = m
+    while alive > 1:
+        best = -1
+        best_val = chi2_threshold
+        for j in range(alive - 1):
+            if stat[j] < best_val:
+                best_val = stat[j]
+                best = j
+        if best < 0:
+            break
+        a, dd, caa, cad, cdd, sg, st, it = _fit_one(
+            phi, r, s_arr[best], e_arr[best + 1], sigma_r, tol, max_iter
+        )
+        if st != FIT_OK:
+            stat[best] = np.inf
+            continue
+        e_arr[best] = e_arr[best + 1]
+        alpha[best] = a
+        d[best] = dd
+        cov[best, 0, 0] = caa
+        cov[best, 0, 1] = cad
+        cov[best, 1, 0] = cad
+        cov[best, 1, 1] = cdd
+        sig[best] = sg
+        # remove entry best + 1
+        for j in range(best + 1, alive - 1):
+            s_arr[j] = s_arr[j + 1]
+            e_arr[j] = e_arr[j + 1]
+            rid[j] = rid[j + 1]
+            alpha[j] = alpha[j + 1]
+            d[j] = d[j + 1]
+            cov[j] = cov[j + 1]
+            sig[j] = sig[j + 1]
+            status[j] = status[j + 1]
+        for j in range(best + 1, alive - 2):
+            stat[j] = stat[j + 1]
+        alive -= 1
+        # refresh the statistics of the merged piece's two neighbour pairs
+        for j in (best - 1, best):
+            if 0 <= j < alive - 1:
+                if rid[j] == rid[j + 1] and status[j] == FIT_OK and status[j + 1] == FIT_OK:
+                    stat[j] = _merge_statistic(
+                        alpha[j], d[j], cov[j], alpha[j + 1], d[j + 1], cov[j + 1]
+                    )
+                else:
+                    stat[j] = np.inf
+    return (
+        s_arr[:alive].copy(),
+        e_arr[:alive].copy(),
+        alpha[:alive].copy(),
+        d[:alive].copy(),
+        cov[:alive].copy(),
+        sig[:alive].copy(),
+        status[:alive].copy(),
+    )
+
+
+@njit(cache=True)
+def _one_step(dr_a, dr_b, saa, sab, sbb, det):
+    """Eqs. 15-16: (d alpha, d d) from sum(dr_i a_i), sum(dr_i b_i) and the normal sums."""
+    dalpha = (dr_a * sab - dr_b * saa) / det
+    dd = (dr_b * sab - dr_a * sbb) / det
+    return dalpha, dd
+
+
+@njit(cache=True)
+def systematic_sources(phi, alpha, d, starts, ends, r_b, k, w, b, q_r, tilt):
+    """Signed per-source line errors of sec. 2.2 for every segment.
+
+    Returns ``sources`` (m, 5, 2) with rows constant, range, incidence, quantization, tilt and
+    columns (d alpha, d d), and ``quant`` (m, 2, 2), the matrix Q with
+    (d alpha, d d)(eps) = Q @ (cos eps, sin eps) for the quantization source (eq. 30).
+    """
+    m = starts.size
+    out = np.zeros((m, 5, 2))
+    quant = np.zeros((m, 2, 2))
+    for j in range(m):
+        s = starts[j]
+        e = ends[j]
+        al = alpha[j]
+        dj = d[j]
+        # normalised bearings phi' = phi - alpha + pi/2 (the fitted line becomes horizontal)
+        saa = 0.0
+        sab = 0.0
+        sbb = 0.0
+        r_min = np.inf
+        for i in range(s, e):
+            p = phi[i] - al + 0.5 * math.pi
+            sp = math.sin(p)
+            ai = 1.0 / sp
+            bi = dj * math.cos(p) * ai * ai
+            saa += ai * ai
+            sab += ai * bi
+            sbb += bi * bi
+            rr = dj * ai
+            if rr < r_min:
+                r_min = rr
+        det = sab * sab - sbb * saa  # the common denominator of eqs. 15-16
+        if det == 0.0:
+            continue
+        # sums of dr_i a_i and dr_i b_i for each source (unit-free accumulators)
+        c_a = 0.0
+        c_b = 0.0
+        rg_a = 0.0
+        rg_b = 0.0
+        in_a = 0.0
+        in_b = 0.0
+        qs_a = 0.0  # sum a_i sin(delta_i)
+        qs_b = 0.0
+        qc_a = 0.0  # sum a_i cos(delta_i)
+        qc_b = 0.0
+        tl_a = 0.0
+        tl_b = 0.0
+        ct = math.cos(tilt)
+        for i in range(s, e):
+            p = phi[i] - al + 0.5 * math.pi
+            sp = math.sin(p)
+            cp = math.cos(p)
+            ai = 1.0 / sp
+            bi = dj * cp * ai * ai
+            r_fit = dj * ai  # the fitted line's range at this bearing (eq. 12 without bias)
+            c_a += r_b * ai
+            c_b += r_b * bi
+            dr = k * (r_fit - r_min)  # eq. 20
+            rg_a += dr * ai
+            rg_b += dr * bi
+            dr = w * abs(cp * ai)  # eqs. 23-24: w |tan beta| = w |cot phi'|
+            in_a += dr * ai
+            in_b += dr * bi
+            delta = (r_fit - q_r * math.floor(r_fit / q_r)) * _TWO_PI / q_r  # eq. 30
+            sd = math.sin(delta)
+            cd = math.cos(delta)
+            qs_a += ai * sd
+            qs_b += bi * sd
+            qc_a += ai * cd
+            qc_b += bi * cd
+            if tilt != 0.0:
+                # laser plane pitched by `tilt` about the sensor's y axis, walls vertical: the
+                # beam's horizontal direction is (cos(phi) cos(tilt), sin(phi)).
+                den = ct * math.cos(phi[i]) * math.cos(al) + math.sin(phi[i]) * math.sin(al)
+                dr = dj / den - r_fit
+                tl_a += dr * ai
+                tl_b += dr * bi
+        out[j, 0, 0], out[j, 0, 1] = _one_step(c_a, c_b, saa, sab, sbb, det)
+        out[j, 1, 0], out[j, 1, 1] = _one_step(rg_a, rg_b, saa, sab, sbb, det)
+        out[j, 2, 0], out[j, 2, 1] = _one_step(in_a, in_b, saa, sab, sbb, det)
+        out[j, 4, 0], out[j, 4, 1] = _one_step(tl_a, tl_b, saa, sab, sbb, det)
+        # Quantization, eqs. 30-31. With dr_i = b sin(delta_i + eps), eq. 15 is
+        # d alpha(eps) = b [P_a cos(eps) + R_a sin(eps)], P from sin(delta), R from cos(delta).
+        pa, pd = _one_step(qs_a, qs_b, saa, sab, sbb, det)
+        ra, rd = _one_step(qc_a, qc_b, saa, sab, sbb, det)
+        quant[j, 0, 0] = b * pa
+        quant[j, 0, 1] = b * ra
+        quant[j, 1, 0] = b * pd
+        quant[j, 1, 1] = b * rd
+        # eq. 31: the phase that makes d alpha extreme; the analogous phase for d d
+        eps_a = math.atan2(sab * qc_a - saa * qc_b, sab * qs_a - saa * qs_b)
+        eps_d = math.atan2(sab * qc_b - sbb * qc_a, sab * qs_b - sbb * qs_a)
+        out[j, 3, 0] = b * (pa * math.cos(eps_a) + ra * math.sin(eps_a))
+        out[j, 3, 1] = b * (pd * math.cos(eps_d) + rd * math.sin(eps_d))
+    return out, quant
+
+
+@njit(cache=True)
+def _line_distance(x, y, i, alpha, d):
+    return abs(x[i] * math.cos(alpha) + y[i] * math.sin(alpha) - d)
+
+
+@njit(cache=True)
+def refine_boundaries(phi, r, x, y, starts, ends, run_id, alpha, d, cov, sig, status, sigma_r,
+                      tol, max_iter, max_moves):
+    """Move each shared boundary point to the neighbouring line it is closer to, then refit.
+
+    The end-point split cuts at the point farthest from a chord, which near a corner can leave a
+    point of one wall at the end of its neighbour's piece. For every pair of touching, fitted
+    segments of the same run, the last point of the left one (and the first of the right one)
+    moves across while it lies closer (perpendicular distance) to the other line, at most
+    ``max_moves`` points per boundary. Segments that changed are refitted (eqs. 7-11).
+    Arrays are modified in place; returns the number of points moved.
+    """
+    m = starts.size
+    changed = np.zeros(m, dtype=np.bool_)
+    total = 0
+    for j in range(m - 1):
+        k = j + 1
+        if run_id[j] != run_id[k] or ends[j] != starts[k]:
+            continue
+        if status[j] != FIT_OK or status[k] != FIT_OK:
+            continue
+        for _ in range(max_moves):
+            i = ends[j] - 1  # last point of the left segment
+            if ends[j] - starts[j] > 3 and _line_distance(x, y, i, alpha[k], d[k]) < _line_distance(
+                x, y, i, alpha[j], d[j]
+            ):
+                ends[j] -= 1
+                starts[k] -= 1
+            else:
+                i = starts[k]  # first point of the right segment
+                if ends[k] - starts[k] > 3 and _line_distance(
+                    x, y, i, alpha[j], d[j]
+                ) < _line_distance(x, y, i, alpha[k], d[k]):
+                    ends[j] += 1
+                    starts[k] += 1
+                else:
+                    break
+            changed[j] = True
+            changed[k] = True
+            total += 1
+    for j in range(m):
+        if changed[j]:
+            a, dd, caa, cad, cdd, sg, st, it = _fit_one(
+                phi, r, starts[j], ends[j], sigma_r, tol, max_iter
+            )
+            alpha[j] = a
+            d[j] = dd
+            cov[j, 0, 0] = caa
+            cov[j, 0, 1] = cad
+            cov[j, 1, 0] = cad
+            cov[j, 1, 1] = cdd
+            sig[j] = sg
+            status[j] = st
+    return total

@@ -1,0 +1,234 @@
+"""Scans to lines with honest uncertainty: :func:`extract_lines`.
+
+The recipe, one step a call:
+valid beams -> runs (adaptive breakpoints) -> pieces (iterative end-point split) -> merged
+collinear neighbours, each fitted in polar coordinates (eqs. 7-11) -> filtered by size ->
+boundary points moved to the closer neighbour -> systematic bounds (sec. 2.2) -> covariance
+chosen by the noise policy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from features.errors import FeatureError
+from features.noise import NoisePolicy, line_covariances
+from features.polar_fit import FIT_OK
+from features.scan import Scan
+from features.segmentation import (
+    find_runs,
+    merge_pieces,
+    refine_boundaries,
+    run_ids,
+    split_runs,
+)
+from features.systematic import (
+    SystematicBound,
+    SystematicParams,
+    bounds_from_arrays,
+    systematic_sources_batch,
+)
+
+
+@dataclass(frozen=True, slots=True)
+class ExtractionConfig:
+    """Parameters of :func:`extract_lines`; defaults suit a SICK PLS (5 cm quanta, 0.5° beams).
+
+    Attributes
+    ----------
+    min_range, max_range : float
+        Returns outside ``(min_range, max_range)`` metres are "no return" (PLS: 50 m maximum).
+    sigma_r : float or None
+        Range noise (m) for eq. 11 and the breakpoint detector; 2.4 cm is the paper's value for
+        the PLS (quantizer output). ``None`` estimates it per segment from the fit residuals.
+    breakpoint_lambda : float
+        Adaptive breakpoint angle lambda (rad): the shallowest wall incidence (measured from the
+        wall) that still counts as continuous; 10° (Borges & Aldon).
+    split_threshold : float
+        Iterative end-point split distance (m). 8 cm is about three times the PLS's combined
+        noise and quantization spread; splits that noise causes are undone by the merge.
+    merge_probability : float
+        Two neighbouring pieces merge while the chi-square statistic (2 dof) of the difference of
+        their (alpha, d) is below this quantile (0.999 -> 13.8).
+    min_points : int
+        Minimum number of beams of a line (at least 3).
+    min_length : float
+        Minimum length (m) between the projected end points.
+    systematic : SystematicParams
+        Parameters of the systematic error model (the paper's by default).
+    policy : NoisePolicy
+        Which covariance ``LineFeature.cov`` carries (see :mod:`features.noise`).
+    """
+
+    min_range: float = 0.05
+    max_range: float = 50.0
+    sigma_r: float | None = 0.024
+    breakpoint_lambda: float = math.radians(10.0)
+    split_threshold: float = 0.08
+    merge_probability: float = 0.999
+    min_points: int = 8
+    min_length: float = 0.3
+    systematic: SystematicParams = field(default_factory=SystematicParams)
+    policy: NoisePolicy = NoisePolicy.INFLATED
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "policy", NoisePolicy.parse(self.policy))
+        if not (0.0 <= self.min_range < self.max_range):
+            raise FeatureError(
+                f"need 0 <= min_range < max_range, got {self.min_range} and {self.max_range}"
+            )
+        if self.sigma_r is not None and not (math.isfinite(self.sigma_r) and self.sigma_r > 0.0):
+            raise FeatureError(f"sigma_r must be positive or None, got {self.sigma_r}")
+        if not (0.0 < self.breakpoint_lambda < 0.5 * math.pi):
+            raise FeatureError(f"breakpoint_lambda must be in (0, pi/2), got {self.breakpoint_lambda}")
+        if not self.split_threshold > 0.0:
+            raise FeatureError(f"split_threshold must be positive, got {self.split_threshold}")
+        if not (0.0 < self.merge_probability < 1.0):
+            raise FeatureError(f"merge_probability must be in (0, 1), got {self.merge_probability}")
+        if int(self.min_points) != self.min_points or self.min_points < 3:
+            raise FeatureError(f"min_points must be an integer >= 3, got {self.min_points}")
+        if not self.min_length >= 0.0:
+            raise FeatureError(f"min_length must be non-negative, got {self.min_length}")
+
+    @property
+    def merge_chi2(self) -> float:
+        """The chi-square(2) quantile: -2 ln(1 - p)."""
+        return -2.0 * math.log1p(-self.merge_probability)
+
+
+@dataclass(frozen=True, slots=True)
+class LineFeature:
+    """One extracted line, in the sensor frame.
+
+    Attributes
+    ----------
+    alpha, d : float
+        Normal form (eq. 1): alpha in (-pi, pi] rad, d >= 0 m.
+    cov_random : (2, 2) ndarray
+        eq. 11 covariance of (alpha, d).
+    bound : SystematicBound
+        Worst-case systematic error (sec. 2.2) with its per-source parts.
+    cov : (2, 2) ndarray
+        The covariance the back end uses, chosen by ``policy``.
+    endpoints : (2, 2) ndarray
+        First and last beam's points projected on the line, rows (x, y), metres.
+    indices : (n,) int ndarray
+        Beam indices into the scan used by the fit, ascending.
+    n_points : int
+        ``len(indices)``.
+    sigma_r : float
+        Range noise used in eq. 11.
+    length : float
+        Distance between the end points, metres.
+    policy : NoisePolicy
+        The policy that produced ``cov``.
+    """
+
+    alpha: float
+    d: float
+    cov_random: np.ndarray
+    bound: SystematicBound
+    cov: np.ndarray
+    endpoints: np.ndarray
+    indices: np.ndarray
+    n_points: int
+    sigma_r: float
+    length: float
+    policy: NoisePolicy
+
+
+def extract_lines(
+    scan: Scan, config: ExtractionConfig | None = None, *, policy: NoisePolicy | str | None = None
+) -> list[LineFeature]:
+    """Extract straight lines with random and systematic uncertainty from one scan.
+
+    Parameters
+    ----------
+    scan : Scan
+        The scan (bearings in rad, ranges in m; non-finite or out-of-window ranges are ignored).
+    config : ExtractionConfig, optional
+        Segmentation and uncertainty parameters; defaults suit a PLS.
+    policy : NoisePolicy or str, optional
+        Overrides ``config.policy``: which covariance ``LineFeature.cov`` carries.
+
+    Returns
+    -------
+    list of LineFeature
+        In scan order. An empty list when the scan has no usable returns or no line passes the
+        filters.
+
+    Raises
+    ------
+    FeatureError (a ValueError)
+        If ``scan`` is not a :class:`Scan` (e.g. mismatched arrays are rejected when the Scan is
+        built) or the policy is unknown.
+    """
+    if not isinstance(scan, Scan):
+        raise FeatureError(f"extract_lines expects a features.Scan, got {type(scan).__name__}")
+    config = ExtractionConfig() if config is None else config
+    chosen = config.policy if policy is None else NoisePolicy.parse(policy)
+
+    # 1. the valid beams, in scan order
+    beam_index = np.flatnonzero(scan.valid_mask(config.min_range, config.max_range))
+    if beam_index.size < config.min_points:
+        return []
+    phi = np.ascontiguousarray(scan.angles[beam_index])
+    r = np.ascontiguousarray(scan.ranges[beam_index])
+    sigma_r = -1.0 if config.sigma_r is None else config.sigma_r
+    sigma_break = 0.024 if config.sigma_r is None else config.sigma_r
+
+    # 2. runs, pieces, merged and fitted segments
+    run_s, run_e = find_runs(phi, r, config.breakpoint_lambda, sigma_break)
+    x = r * np.cos(phi)
+    y = r * np.sin(phi)
+    piece_s, piece_e = split_runs(x, y, run_s, run_e, config.split_threshold, config.min_points)
+    merged = merge_pieces(
+        phi, r, piece_s, piece_e, run_ids(run_s, piece_s), sigma_r, config.merge_chi2
+    )
+    refine_boundaries(phi, r, x, y, merged, run_ids(run_s, merged[0]), sigma_r)
+    seg_s, seg_e, alpha, d, cov_random, sigma, status = merged
+
+    # 3. end points (first/last point projected on the line) and the size filters
+    cos_a, sin_a = np.cos(alpha), np.sin(alpha)
+    ends = np.stack((seg_s, seg_e - 1), axis=1)  # (m, 2) indices of the first/last point
+    offset = x[ends] * cos_a[:, None] + y[ends] * sin_a[:, None] - d[:, None]
+    end_x = x[ends] - offset * cos_a[:, None]
+    end_y = y[ends] - offset * sin_a[:, None]
+    length = np.hypot(end_x[:, 1] - end_x[:, 0], end_y[:, 1] - end_y[:, 0])
+    keep = (status == FIT_OK) & (seg_e - seg_s >= config.min_points) & (length >= config.min_length)
+    if not np.any(keep):
+        return []
+    seg_s, seg_e, alpha, d = seg_s[keep], seg_e[keep], alpha[keep], d[keep]
+    cov_random, sigma, length = cov_random[keep], sigma[keep], length[keep]
+    end_x, end_y = end_x[keep], end_y[keep]
+
+    # 4. systematic bounds and the covariance of the policy
+    sources, quant = systematic_sources_batch(phi, alpha, d, seg_s, seg_e, config.systematic)
+    with_tilt = config.systematic.tilt != 0.0
+    bounds = bounds_from_arrays(sources, quant, with_tilt)
+    worst = np.array([[b.alpha, b.d] for b in bounds])
+    deterministic = sources[:, [0, 1, 2, 4], :]
+    cov = line_covariances(cov_random, worst, deterministic, quant, chosen)
+
+    features = []
+    for j in range(alpha.size):
+        indices = beam_index[seg_s[j] : seg_e[j]]
+        features.append(
+            LineFeature(
+                alpha=float(alpha[j]),
+                d=float(d[j]),
+                cov_random=cov_random[j],
+                bound=bounds[j],
+                cov=cov[j],
+                endpoints=np.array([[end_x[j, 0], end_y[j, 0]], [end_x[j, 1], end_y[j, 1]]]),
+                indices=indices,
+                n_points=int(indices.size),
+                sigma_r=float(sigma[j]),
+                length=float(length[j]),
+                policy=chosen,
+            )
+        )
+    return features

@@ -1,0 +1,73 @@
+"""Noise policies: which covariance a back end gets for a line.
+
+The values of :class:`NoisePolicy` are the CLI's ``--noise`` choices.
+
+- ``naive``: ``cov = cov_random``, eq. 11 only; systematic errors are ignored.
+- ``inflated`` (the paper-faithful default): the worst-case bound of sec. 2.2 is read as a
+  one-sigma error and added as a diagonal,
+  ``cov = cov_random + diag(bound_alpha^2, bound_d^2)``.
+- ``inflated-sources``: each systematic source adds its own rank-one term,
+  ``cov = cov_random + sum_s v_s v_s^T`` with ``v_s = (d alpha_s, d d_s)`` for the constant,
+  range, incidence (and tilt) sources, and ``Q Q^T`` for quantization, whose error
+  ``Q (cos eps, sin eps)`` sweeps an ellipse as the unknown phase eps varies (eq. 30); ``Q Q^T``
+  has that ellipse as its one-sigma contour. This keeps the alpha-d correlation that each source
+  induces instead of discarding it.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+
+from features.errors import FeatureError
+
+
+class NoisePolicy(str, Enum):
+    NAIVE = "naive"
+    INFLATED = "inflated"
+    INFLATED_SOURCES = "inflated-sources"
+
+    @classmethod
+    def parse(cls, value) -> NoisePolicy:
+        """Accept a policy or its name; a clear error lists the choices otherwise."""
+        if isinstance(value, cls):
+            return value
+        try:
+            return cls(str(value))
+        except ValueError:
+            choices = ", ".join(p.value for p in cls)
+            raise FeatureError(f"unknown noise policy {value!r}; choose one of: {choices}") from None
+
+
+def line_covariances(
+    cov_random: np.ndarray,
+    worst: np.ndarray,
+    sources: np.ndarray,
+    quantization: np.ndarray,
+    policy: NoisePolicy,
+) -> np.ndarray:
+    """Covariances of many lines under ``policy``.
+
+    Parameters
+    ----------
+    cov_random : (m, 2, 2)
+        eq. 11 covariances.
+    worst : (m, 2)
+        worst-case bound ``(bound_alpha, bound_d)``.
+    sources : (m, S, 2)
+        signed deterministic per-source errors (quantization excluded).
+    quantization : (m, 2, 2)
+        quantization matrices Q.
+    """
+    policy = NoisePolicy.parse(policy)
+    if policy is NoisePolicy.NAIVE:
+        return cov_random.copy()
+    if policy is NoisePolicy.INFLATED:
+        out = cov_random.copy()
+        out[:, 0, 0] += worst[:, 0] ** 2
+        out[:, 1, 1] += worst[:, 1] ** 2
+        return out
+    # INFLATED_SOURCES
+    rank_one = np.einsum("msi,msj->mij", sources, sources)
+    return cov_random + rank_one + quantization @ np.swapaxes(quantization, 1, 2)

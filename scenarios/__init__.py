@@ -1,0 +1,1 @@
+"""Worlds, robot paths and the named scenario library (see issue 3)."""

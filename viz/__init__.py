@@ -1,0 +1,1 @@
+"""Visualisation: rerun logging and matplotlib figures (see issue 5)."""
