@@ -6,7 +6,14 @@ Pure numpy (plus compiled kernels, imported on first use); no I/O. Implements Di
 
 from features.errors import FeatureError, LineslamError
 from features.extraction import ExtractionConfig, LineFeature, extract_lines
-from features.geometry import Pose2, line_to_child, line_to_parent, normalize_line, wrap_angle
+from features.geometry import (
+    Pose2,
+    line_through_points,
+    line_to_child,
+    line_to_parent,
+    normalize_line,
+    wrap_angle,
+)
 from features.noise import NoisePolicy, line_covariances
 from features.polar_fit import LineFit, fit_line, line_ranges
 from features.scan import Scan
@@ -38,6 +45,7 @@ __all__ = [
     "incidence_bias_closed_form",
     "line_covariances",
     "line_ranges",
+    "line_through_points",
     "line_to_child",
     "line_to_parent",
     "normalize_line",

@@ -258,13 +258,70 @@ def _merge_statistic(alpha1, d1, c1, alpha2, d2, c2):
 
 
 @njit(cache=True)
+def _store_fit(j, fit, alpha, d, cov, sig, status):
+    a, dd, caa, cad, cdd, sg, st, it = fit
+    alpha[j] = a
+    d[j] = dd
+    cov[j, 0, 0] = caa
+    cov[j, 0, 1] = cad
+    cov[j, 1, 0] = cad
+    cov[j, 1, 1] = cdd
+    sig[j] = sg
+    status[j] = st
+
+
+@njit(cache=True)
+def _residual_statistic(phi, r, s, e, alpha, d, cov, sigma):
+    """Sum of squared normalised range residuals of the points [s, e) against a fitted line.
+
+    Used to decide whether a piece too small for a fit of its own (fewer than 3 points) belongs
+    to its neighbour's line: each residual r_i - d / cos(alpha - phi_i) (eq. 2) has variance
+    sigma^2 + h_i C h_i^T, with h_i the eq. 8 row and C the line's covariance.
+    """
+    total = 0.0
+    for i in range(s, e):
+        c = math.cos(alpha - phi[i])
+        if c <= 0.0:
+            return np.inf
+        h2 = 1.0 / c
+        h1 = d * math.sin(alpha - phi[i]) * h2 * h2
+        var = sigma * sigma + h1 * h1 * cov[0, 0] + 2.0 * h1 * h2 * cov[0, 1] + h2 * h2 * cov[1, 1]
+        if not var > 0.0:
+            return np.inf
+        res = r[i] - d * h2
+        total += res * res / var
+    return total
+
+
+@njit(cache=True)
+def _pair_statistic(phi, r, s_arr, e_arr, rid, alpha, d, cov, sig, status, j):
+    """Merge statistic of the neighbours j and j + 1 (inf when they may not merge).
+
+    Two fitted pieces (3+ points each): the chi^2 of the difference of their (alpha, d).
+    A piece of 1-2 points (or one whose fit failed) next to a fitted piece: the residual
+    statistic of its points against the fitted line. Two such small pieces: inf.
+    """
+    k = j + 1
+    if rid[j] != rid[k] or e_arr[j] != s_arr[k]:
+        return np.inf
+    fit_j = status[j] == FIT_OK and e_arr[j] - s_arr[j] >= 3
+    fit_k = status[k] == FIT_OK and e_arr[k] - s_arr[k] >= 3
+    if fit_j and fit_k:
+        return _merge_statistic(alpha[j], d[j], cov[j], alpha[k], d[k], cov[k])
+    if fit_j:
+        return _residual_statistic(phi, r, s_arr[k], e_arr[k], alpha[j], d[j], cov[j], sig[j])
+    if fit_k:
+        return _residual_statistic(phi, r, s_arr[j], e_arr[j], alpha[k], d[k], cov[k], sig[k])
+    return np.inf
+
+
+@njit(cache=True)
 def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold, tol, max_iter):
     """Greedily merge neighbouring collinear pieces of the same run.
 
-    Repeatedly merges the adjacent pair (same run, touching index ranges) with the smallest
-    chi^2 statistic of their (alpha, d) difference below ``chi2_threshold``, refitting the merged
-    piece, until no pair qualifies. Pieces that cannot be fitted (fewer than 2 points or a failed
-    fit) are never merged. Returns (starts, ends, alpha, d, cov, sigma, status).
+    Repeatedly merges the touching pair of one run with the smallest merge statistic below
+    ``chi2_threshold`` (see :func:`_pair_statistic`), refitting the merged piece, until no pair
+    qualifies. Returns (starts, ends, alpha, d, cov, sigma, status).
     """
     m = starts.size
     s_arr = starts.copy()
@@ -277,22 +334,11 @@ def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold, tol, m
     status = np.full(m, FIT_DEGENERATE, dtype=np.int64)
     for j in range(m):
         if e_arr[j] - s_arr[j] >= 2:
-            a, dd, caa, cad, cdd, sg, st, it = _fit_one(
-                phi, r, s_arr[j], e_arr[j], sigma_r, tol, max_iter
-            )
-            alpha[j] = a
-            d[j] = dd
-            cov[j, 0, 0] = caa
-            cov[j, 0, 1] = cad
-            cov[j, 1, 0] = cad
-            cov[j, 1, 1] = cdd
-            sig[j] = sg
-            status[j] = st
-    # statistic of the pair (j, j + 1), inf if not mergeable
+            _store_fit(j, _fit_one(phi, r, s_arr[j], e_arr[j], sigma_r, tol, max_iter),
+                       alpha, d, cov, sig, status)
     stat = np.full(max(m - 1, 0), np.inf)
     for j in range(m - 1):
-        if rid[j] == rid[j + 1] and status[j] == FIT_OK and status[j + 1] == FIT_OK:
-            stat[j] = _merge_statistic(alpha[j], d[j], cov[j], alpha[j + 1], d[j + 1], cov[j + 1])
+        stat[j] = _pair_statistic(phi, r, s_arr, e_arr, rid, alpha, d, cov, sig, status, j)
     alive = m
     while alive > 1:
         best = -1
@@ -303,20 +349,12 @@ def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold, tol, m
                 best = j
         if best < 0:
             break
-        a, dd, caa, cad, cdd, sg, st, it = _fit_one(
-            phi, r, s_arr[best], e_arr[best + 1], sigma_r, tol, max_iter
-        )
-        if st != FIT_OK:
+        fit = _fit_one(phi, r, s_arr[best], e_arr[best + 1], sigma_r, tol, max_iter)
+        if fit[6] != FIT_OK:
             stat[best] = np.inf
             continue
         e_arr[best] = e_arr[best + 1]
-        alpha[best] = a
-        d[best] = dd
-        cov[best, 0, 0] = caa
-        cov[best, 0, 1] = cad
-        cov[best, 1, 0] = cad
-        cov[best, 1, 1] = cdd
-        sig[best] = sg
+        _store_fit(best, fit, alpha, d, cov, sig, status)
         # remove entry best + 1
         for j in range(best + 1, alive - 1):
             s_arr[j] = s_arr[j + 1]
@@ -330,15 +368,10 @@ def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold, tol, m
         for j in range(best + 1, alive - 2):
             stat[j] = stat[j + 1]
         alive -= 1
-        # refresh the statistics of the merged piece's two neighbour pairs
+        # the merged piece's two neighbour pairs changed
         for j in (best - 1, best):
             if 0 <= j < alive - 1:
-                if rid[j] == rid[j + 1] and status[j] == FIT_OK and status[j + 1] == FIT_OK:
-                    stat[j] = _merge_statistic(
-                        alpha[j], d[j], cov[j], alpha[j + 1], d[j + 1], cov[j + 1]
-                    )
-                else:
-                    stat[j] = np.inf
+                stat[j] = _pair_statistic(phi, r, s_arr, e_arr, rid, alpha, d, cov, sig, status, j)
     return (
         s_arr[:alive].copy(),
         e_arr[:alive].copy(),
@@ -374,13 +407,14 @@ def systematic_sources(phi, alpha, d, starts, ends, r_b, k, w, b, q_r, tilt):
         e = ends[j]
         al = alpha[j]
         dj = d[j]
-        # normalised bearings phi' = phi - alpha + pi/2 (the fitted line becomes horizontal)
+        # normalised bearings phi' = phi - alpha + pi/2 (the fitted line becomes horizontal),
+        # with phi - alpha wrapped so bearings given on either side of +-pi work alike
         saa = 0.0
         sab = 0.0
         sbb = 0.0
         r_min = np.inf
         for i in range(s, e):
-            p = phi[i] - al + 0.5 * math.pi
+            p = _wrap(phi[i] - al) + 0.5 * math.pi
             sp = math.sin(p)
             ai = 1.0 / sp
             bi = dj * math.cos(p) * ai * ai
@@ -408,7 +442,7 @@ def systematic_sources(phi, alpha, d, starts, ends, r_b, k, w, b, q_r, tilt):
         tl_b = 0.0
         ct = math.cos(tilt)
         for i in range(s, e):
-            p = phi[i] - al + 0.5 * math.pi
+            p = _wrap(phi[i] - al) + 0.5 * math.pi
             sp = math.sin(p)
             cp = math.cos(p)
             ai = 1.0 / sp
@@ -463,55 +497,56 @@ def _line_distance(x, y, i, alpha, d):
 
 @njit(cache=True)
 def refine_boundaries(phi, r, x, y, starts, ends, run_id, alpha, d, cov, sig, status, sigma_r,
-                      tol, max_iter, max_moves):
-    """Move each shared boundary point to the neighbouring line it is closer to, then refit.
+                      tol, max_iter, window):
+    """Re-place the boundary between touching segments of a run, then refit them.
 
-    The end-point split cuts at the point farthest from a chord, which near a corner can leave a
-    point of one wall at the end of its neighbour's piece. For every pair of touching, fitted
-    segments of the same run, the last point of the left one (and the first of the right one)
-    moves across while it lies closer (perpendicular distance) to the other line, at most
-    ``max_moves`` points per boundary. Segments that changed are refitted (eqs. 7-11).
-    Arrays are modified in place; returns the number of points moved.
+    The end-point split cuts at the point farthest from a chord, which near an obtuse corner can
+    leave a few points of one wall at the end of its neighbour's piece, where they tilt that
+    piece's fit. For each touching pair of fitted segments of one run, both lines are refitted on
+    their *cores* (all points but the ``window`` nearest the boundary), and the boundary is moved
+    within the ``2 window`` points around it to the position that minimises the sum of squared
+    perpendicular distances to the two core lines. Changed segments are refitted (eqs. 7-11).
+    Arrays are modified in place; returns the number of boundaries moved.
     """
     m = starts.size
     changed = np.zeros(m, dtype=np.bool_)
-    total = 0
+    moved = 0
     for j in range(m - 1):
         k = j + 1
         if run_id[j] != run_id[k] or ends[j] != starts[k]:
             continue
         if status[j] != FIT_OK or status[k] != FIT_OK:
             continue
-        for _ in range(max_moves):
-            i = ends[j] - 1  # last point of the left segment
-            if ends[j] - starts[j] > 3 and _line_distance(x, y, i, alpha[k], d[k]) < _line_distance(
-                x, y, i, alpha[j], d[j]
-            ):
-                ends[j] -= 1
-                starts[k] -= 1
-            else:
-                i = starts[k]  # first point of the right segment
-                if ends[k] - starts[k] > 3 and _line_distance(
-                    x, y, i, alpha[j], d[j]
-                ) < _line_distance(x, y, i, alpha[k], d[k]):
-                    ends[j] += 1
-                    starts[k] += 1
+        w = min(window, (ends[j] - starts[j]) // 3, (ends[k] - starts[k]) // 3)
+        if w < 1:
+            continue
+        left = _fit_one(phi, r, starts[j], ends[j] - w, sigma_r, tol, max_iter)
+        right = _fit_one(phi, r, starts[k] + w, ends[k], sigma_r, tol, max_iter)
+        if left[6] != FIT_OK or right[6] != FIT_OK:
+            continue
+        lo = ends[j] - w
+        hi = starts[k] + w
+        best = ends[j]
+        best_cost = np.inf
+        for b in range(lo, hi + 1):  # points [lo, b) go left, [b, hi) go right
+            cost = 0.0
+            for i in range(lo, hi):
+                if i < b:
+                    dist = _line_distance(x, y, i, left[0], left[1])
                 else:
-                    break
+                    dist = _line_distance(x, y, i, right[0], right[1])
+                cost += dist * dist
+            if cost < best_cost - 1e-15:
+                best_cost = cost
+                best = b
+        if best != ends[j]:
+            ends[j] = best
+            starts[k] = best
             changed[j] = True
             changed[k] = True
-            total += 1
+            moved += 1
     for j in range(m):
         if changed[j]:
-            a, dd, caa, cad, cdd, sg, st, it = _fit_one(
-                phi, r, starts[j], ends[j], sigma_r, tol, max_iter
-            )
-            alpha[j] = a
-            d[j] = dd
-            cov[j, 0, 0] = caa
-            cov[j, 0, 1] = cad
-            cov[j, 1, 0] = cad
-            cov[j, 1, 1] = cdd
-            sig[j] = sg
-            status[j] = st
-    return total
+            _store_fit(j, _fit_one(phi, r, starts[j], ends[j], sigma_r, tol, max_iter),
+                       alpha, d, cov, sig, status)
+    return moved

@@ -188,7 +188,10 @@ def extract_lines(
     merged = merge_pieces(
         phi, r, piece_s, piece_e, run_ids(run_s, piece_s), sigma_r, config.merge_chi2
     )
-    refine_boundaries(phi, r, x, y, merged, run_ids(run_s, merged[0]), sigma_r)
+    if refine_boundaries(phi, r, x, y, merged, run_ids(run_s, merged[0]), sigma_r):
+        merged = merge_pieces(
+            phi, r, merged[0], merged[1], run_ids(run_s, merged[0]), sigma_r, config.merge_chi2
+        )
     seg_s, seg_e, alpha, d, cov_random, sigma, status = merged
 
     # 3. end points (first/last point projected on the line) and the size filters

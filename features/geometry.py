@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from features.errors import FeatureError
+
 TWO_PI = 2.0 * np.pi
 
 
@@ -81,3 +83,12 @@ def line_to_parent(alpha_child: float, d_child: float, T_parent_child: Pose2) ->
 def line_to_child(alpha_parent: float, d_parent: float, T_parent_child: Pose2) -> tuple[float, float]:
     """Inverse of :func:`line_to_parent`: express a parent-frame line in the child frame."""
     return line_to_parent(alpha_parent, d_parent, T_parent_child.inverse())
+
+
+def line_through_points(p0, p1) -> tuple[float, float]:
+    """Normal form (alpha, d >= 0) of the infinite line through two distinct points."""
+    (x0, y0), (x1, y1) = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
+    if x0 == x1 and y0 == y1:
+        raise FeatureError("a line needs two distinct points")
+    alpha = np.arctan2(x1 - x0, -(y1 - y0))  # a normal of the direction (dx, dy)
+    return normalize_line(float(alpha), float(x0 * np.cos(alpha) + y0 * np.sin(alpha)))

@@ -13,9 +13,9 @@ Three stages, each a pure function on the scan's valid points (in scan order):
 3. :func:`merge_pieces` — neighbouring pieces of the same run are merged while the chi-square
    statistic of the difference of their polar fits (alpha wrapped, d >= 0 flip handled) is below
    a threshold; the merged piece is refitted.
-4. :func:`refine_boundaries` — a point at the boundary of two touching segments moves to the
-   line it is closer to (the split can leave a corner point on the wrong side); changed
-   segments are refitted.
+4. :func:`refine_boundaries` — the boundary between two touching segments is re-placed where
+   the points around it fit the two lines' cores best (the split can leave corner points on the
+   wrong side, where they tilt the fit and block a merge), then merging runs once more.
 
 Index bookkeeping: every stage works on half-open ranges ``[start, end)`` into the arrays of valid
 points; the pieces of one scan are disjoint and in scan order.
@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from features.geometry import wrap_angle
 from features.polar_fit import FIT_MAX_ITER, FIT_TOL, kernels
 
 
@@ -43,7 +44,7 @@ def find_runs(
     x = r * np.cos(phi)
     y = r * np.sin(phi)
     jump = np.hypot(np.diff(x), np.diff(y))
-    dphi = np.abs(np.diff(phi))
+    dphi = np.abs(wrap_angle(np.diff(phi)))  # bearings may be given across the +-pi cut
     with np.errstate(divide="ignore", invalid="ignore"):
         d_max = r[:-1] * np.sin(dphi) / np.sin(lambda_rad - dphi) + 3.0 * sigma_r
     breaks = np.flatnonzero((jump > d_max) | (dphi >= lambda_rad)) + 1
@@ -95,10 +96,10 @@ def merge_pieces(
     )
 
 
-def refine_boundaries(phi, r, x, y, merged, run_id, sigma_r: float, max_moves: int = 3):
-    """Reassign boundary points between touching segments (in place on ``merged``' arrays).
+def refine_boundaries(phi, r, x, y, merged, run_id, sigma_r: float, window: int = 4):
+    """Re-place boundaries between touching segments (in place on ``merged``'s arrays).
 
-    ``merged`` is the tuple returned by :func:`merge_pieces`; returns how many points moved.
+    ``merged`` is the tuple returned by :func:`merge_pieces`; returns how many boundaries moved.
     """
     starts, ends, alpha, d, cov, sigma, status = merged
     return kernels().refine_boundaries(
@@ -117,5 +118,5 @@ def refine_boundaries(phi, r, x, y, merged, run_id, sigma_r: float, max_moves: i
         float(sigma_r),
         FIT_TOL,
         FIT_MAX_ITER,
-        int(max_moves),
+        int(window),
     )

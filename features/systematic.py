@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from features.errors import FeatureError
+from features.geometry import wrap_angle
 from features.polar_fit import check_polar_arrays, kernels
 
 SOURCES = ("constant", "range", "incidence", "quantization", "tilt")
@@ -156,7 +157,9 @@ def systematic_bound(phi, r, alpha: float, d: float, params: SystematicParams | 
 
 
 def _normalised_limits(phi_first: float, phi_last: float, alpha: float) -> tuple[float, float]:
-    p1, pn = sorted((phi_first - alpha + 0.5 * math.pi, phi_last - alpha + 0.5 * math.pi))
+    p1, pn = sorted(
+        (wrap_angle(phi_first - alpha) + 0.5 * math.pi, wrap_angle(phi_last - alpha) + 0.5 * math.pi)
+    )
     if not (0.0 < p1 < pn < math.pi):
         raise FeatureError(
             "closed forms need a visible segment: normalised bearings within (0, pi) and "
