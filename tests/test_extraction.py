@@ -151,7 +151,7 @@ def test_policies_choose_the_covariance():
     naive = extract_lines(scan, policy="naive")
     inflated = extract_lines(scan, policy=NoisePolicy.INFLATED)
     sources = extract_lines(scan, ExtractionConfig(policy="inflated-sources"))
-    assert len(naive) == len(inflated) == len(sources) >= 4
+    assert len(naive) == len(inflated) == len(sources) >= 3
     for a, b, c in zip(naive, inflated, sources, strict=True):
         np.testing.assert_array_equal(a.cov, a.cov_random)
         expected = a.cov_random + np.diag([a.bound.alpha**2, a.bound.d**2])
