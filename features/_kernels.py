@@ -98,13 +98,17 @@ def _normal_equations(phi, r, s, e, alpha, d):
 
 @njit(cache=True)
 def _fit_one(phi, r, s, e, sigma_r, tol, max_iter):
-    """Polar line fit of one segment: PCA start, Gauss-Newton (eqs. 7-10), covariance (eq. 11)."""
+    """Polar line fit of one segment: PCA start, Gauss-Newton (eqs. 7-10), covariance (eq. 11).
+
+    ``max_iter = 0`` is the *quick fit* used for segmentation decisions: the PCA line with the
+    eq. 11 covariance evaluated there (status OK if the geometry allows it).
+    """
     n = e - s
     alpha, d, spread = _pca_line(phi, r, s, e)
     # Points on a single ray through the sensor: d ~ 0 relative to the extent of the points.
     if d * d <= 1e-18 * max(spread, 1e-300) or spread <= 0.0:
         return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, 0
-    status = FIT_NOT_CONVERGED
+    status = FIT_OK if max_iter == 0 else FIT_NOT_CONVERGED
     iters = 0
     for it in range(max_iter):
         iters = it + 1
@@ -143,6 +147,8 @@ def _fit_one(phi, r, s, e, sigma_r, tol, max_iter):
             break
     # eq. 11 at the solution: cov = sigma_r^2 (H^T H)^-1
     a11, a12, a22, g1, g2, sse, cmin = _normal_equations(phi, r, s, e, alpha, d)
+    if cmin <= 0.0:
+        return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_INVISIBLE, iters
     det = a11 * a22 - a12 * a12
     if not det > 1e-14 * a11 * a22:
         return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, iters
@@ -166,18 +172,9 @@ def fit_segments(phi, r, starts, ends, sigma_r, tol, max_iter):
     status = np.empty(m, dtype=np.int64)
     iters = np.empty(m, dtype=np.int64)
     for j in range(m):
-        a, dd, caa, cad, cdd, sg, st, it = _fit_one(
-            phi, r, starts[j], ends[j], sigma_r, tol, max_iter
-        )
-        alpha[j] = a
-        d[j] = dd
-        cov[j, 0, 0] = caa
-        cov[j, 0, 1] = cad
-        cov[j, 1, 0] = cad
-        cov[j, 1, 1] = cdd
-        sig[j] = sg
-        status[j] = st
-        iters[j] = it
+        fit = _fit_one(phi, r, starts[j], ends[j], sigma_r, tol, max_iter)
+        _store_fit(j, fit, alpha, d, cov, sig, status)
+        iters[j] = fit[7]
     return alpha, d, cov, sig, status, iters
 
 
@@ -316,13 +313,16 @@ def _pair_statistic(phi, r, s_arr, e_arr, rid, alpha, d, cov, sig, status, j):
 
 
 @njit(cache=True)
-def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold, tol, max_iter):
+def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold):
     """Greedily merge neighbouring collinear pieces of the same run.
 
     Repeatedly merges the touching pair of one run with the smallest merge statistic below
     ``chi2_threshold`` (see :func:`_pair_statistic`), refitting the merged piece, until no pair
-    qualifies. Returns (starts, ends, alpha, d, cov, sigma, status).
+    qualifies. Decisions use quick fits (PCA line, eq. 11 covariance there). Returns
+    (starts, ends, alpha, d, cov, sigma, status) with the quick fits.
     """
+    tol = 0.0
+    max_iter = 0
     m = starts.size
     s_arr = starts.copy()
     e_arr = ends.copy()
@@ -334,8 +334,15 @@ def merge_adjacent(phi, r, starts, ends, run_id, sigma_r, chi2_threshold, tol, m
     status = np.full(m, FIT_DEGENERATE, dtype=np.int64)
     for j in range(m):
         if e_arr[j] - s_arr[j] >= 2:
-            _store_fit(j, _fit_one(phi, r, s_arr[j], e_arr[j], sigma_r, tol, max_iter),
-                       alpha, d, cov, sig, status)
+            _store_fit(
+                j,
+                _fit_one(phi, r, s_arr[j], e_arr[j], sigma_r, tol, max_iter),
+                alpha,
+                d,
+                cov,
+                sig,
+                status,
+            )
     stat = np.full(max(m - 1, 0), np.inf)
     for j in range(m - 1):
         stat[j] = _pair_statistic(phi, r, s_arr, e_arr, rid, alpha, d, cov, sig, status, j)
@@ -496,8 +503,9 @@ def _line_distance(x, y, i, alpha, d):
 
 
 @njit(cache=True)
-def refine_boundaries(phi, r, x, y, starts, ends, run_id, alpha, d, cov, sig, status, sigma_r,
-                      tol, max_iter, window):
+def refine_boundaries(
+    phi, r, x, y, starts, ends, run_id, alpha, d, cov, sig, status, sigma_r, window
+):
     """Re-place the boundary between touching segments of a run, then refit them.
 
     The end-point split cuts at the point farthest from a chord, which near an obtuse corner can
@@ -505,9 +513,12 @@ def refine_boundaries(phi, r, x, y, starts, ends, run_id, alpha, d, cov, sig, st
     piece's fit. For each touching pair of fitted segments of one run, both lines are refitted on
     their *cores* (all points but the ``window`` nearest the boundary), and the boundary is moved
     within the ``2 window`` points around it to the position that minimises the sum of squared
-    perpendicular distances to the two core lines. Changed segments are refitted (eqs. 7-11).
-    Arrays are modified in place; returns the number of boundaries moved.
+    perpendicular distances to the two core lines (their PCA lines: total least squares is the
+    right criterion here). Changed segments get new quick fits. Arrays are modified in place;
+    returns the number of boundaries moved.
     """
+    tol = 0.0
+    max_iter = 0
     m = starts.size
     changed = np.zeros(m, dtype=np.bool_)
     moved = 0
@@ -547,6 +558,134 @@ def refine_boundaries(phi, r, x, y, starts, ends, run_id, alpha, d, cov, sig, st
             moved += 1
     for j in range(m):
         if changed[j]:
-            _store_fit(j, _fit_one(phi, r, starts[j], ends[j], sigma_r, tol, max_iter),
-                       alpha, d, cov, sig, status)
+            _store_fit(
+                j,
+                _fit_one(phi, r, starts[j], ends[j], sigma_r, tol, max_iter),
+                alpha,
+                d,
+                cov,
+                sig,
+                status,
+            )
     return moved
+
+
+@njit(cache=True)
+def find_runs(phi, r, lambda_rad, sigma):
+    """Adaptive breakpoint detection (Borges & Aldon 2004) over the valid points, in order.
+
+    Points i - 1 and i are in one run unless their distance exceeds
+    ``r_{i-1} sin(dphi) / sin(lambda - dphi) + 3 sigma`` or the bearing gap dphi (wrapped, it may
+    span missing returns) reaches lambda. Returns (starts, ends) of the runs.
+    """
+    n = phi.size
+    starts = np.empty(n, dtype=np.int64)
+    ends = np.empty(n, dtype=np.int64)
+    if n == 0:
+        return starts[:0], ends[:0]
+    m = 0
+    starts[0] = 0
+    for i in range(1, n):
+        dphi = abs(_wrap(phi[i] - phi[i - 1]))
+        broken = dphi >= lambda_rad
+        if not broken:
+            dx = r[i] * math.cos(phi[i]) - r[i - 1] * math.cos(phi[i - 1])
+            dy = r[i] * math.sin(phi[i]) - r[i - 1] * math.sin(phi[i - 1])
+            d_max = r[i - 1] * math.sin(dphi) / math.sin(lambda_rad - dphi) + 3.0 * sigma
+            broken = dx * dx + dy * dy > d_max * d_max
+        if broken:
+            ends[m] = i
+            m += 1
+            starts[m] = i
+    ends[m] = n
+    return starts[: m + 1].copy(), ends[: m + 1].copy()
+
+
+@njit(cache=True)
+def run_ids(run_starts, piece_starts):
+    """The run each piece belongs to (both sorted)."""
+    return np.searchsorted(run_starts, piece_starts, side="right") - 1
+
+
+@njit(cache=True)
+def segment_scan(
+    phi,
+    r,
+    lambda_rad,
+    sigma_break,
+    split_threshold,
+    min_points,
+    min_length,
+    sigma_r,
+    chi2_threshold,
+    window,
+    tol,
+    max_iter,
+):
+    """The whole segmentation and fit of one scan's valid points, in one compiled call.
+
+    runs -> split -> merge -> boundary refinement (-> merge again) -> final Gauss-Newton fits of
+    the segments with at least ``min_points`` points -> end points and length -> filters.
+    Returns (starts, ends, alpha, d, cov, sigma, endpoints (m, 2, 2), length).
+    """
+    x = np.empty(phi.size)
+    y = np.empty(phi.size)
+    for i in range(phi.size):
+        x[i] = r[i] * math.cos(phi[i])
+        y[i] = r[i] * math.sin(phi[i])
+    run_s, run_e = find_runs(phi, r, lambda_rad, sigma_break)
+    piece_s, piece_e = split_runs(x, y, run_s, run_e, split_threshold, min_points)
+    seg_s, seg_e, alpha, d, cov, sig, status = merge_adjacent(
+        phi, r, piece_s, piece_e, run_ids(run_s, piece_s), sigma_r, chi2_threshold
+    )
+    if (
+        refine_boundaries(
+            phi,
+            r,
+            x,
+            y,
+            seg_s,
+            seg_e,
+            run_ids(run_s, seg_s),
+            alpha,
+            d,
+            cov,
+            sig,
+            status,
+            sigma_r,
+            window,
+        )
+        > 0
+    ):
+        seg_s, seg_e, alpha, d, cov, sig, status = merge_adjacent(
+            phi, r, seg_s, seg_e, run_ids(run_s, seg_s), sigma_r, chi2_threshold
+        )
+    big = np.flatnonzero(seg_e - seg_s >= min_points)
+    seg_s = seg_s[big]
+    seg_e = seg_e[big]
+    alpha, d, cov, sig, status, iters = fit_segments(phi, r, seg_s, seg_e, sigma_r, tol, max_iter)
+    m = seg_s.size
+    endpoints = np.empty((m, 2, 2))
+    length = np.empty(m)
+    for j in range(m):
+        ca = math.cos(alpha[j])
+        sa = math.sin(alpha[j])
+        for k in range(2):
+            i = seg_s[j] if k == 0 else seg_e[j] - 1
+            off = x[i] * ca + y[i] * sa - d[j]  # project the end beam's point on the line
+            endpoints[j, k, 0] = x[i] - off * ca
+            endpoints[j, k, 1] = y[i] - off * sa
+        length[j] = math.hypot(
+            endpoints[j, 1, 0] - endpoints[j, 0, 0], endpoints[j, 1, 1] - endpoints[j, 0, 1]
+        )
+    keep = np.flatnonzero((status == FIT_OK) & (length >= min_length))
+    return (
+        seg_s[keep],
+        seg_e[keep],
+        alpha[keep],
+        d[keep],
+        cov[keep],
+        sig[keep],
+        endpoints[keep],
+        length[keep],
+    )

@@ -16,15 +16,8 @@ import numpy as np
 
 from features.errors import FeatureError
 from features.noise import NoisePolicy, line_covariances
-from features.polar_fit import FIT_OK
 from features.scan import Scan
-from features.segmentation import (
-    find_runs,
-    merge_pieces,
-    refine_boundaries,
-    run_ids,
-    split_runs,
-)
+from features.segmentation import segment_scan
 from features.systematic import (
     SystematicBound,
     SystematicParams,
@@ -57,6 +50,9 @@ class ExtractionConfig:
         Minimum number of beams of a line (at least 3).
     min_length : float
         Minimum length (m) between the projected end points.
+    boundary_window : int
+        How many points on each side of a boundary between touching segments may move to the
+        other segment during boundary refinement.
     systematic : SystematicParams
         Parameters of the systematic error model (the paper's by default).
     policy : NoisePolicy
@@ -71,6 +67,7 @@ class ExtractionConfig:
     merge_probability: float = 0.999
     min_points: int = 8
     min_length: float = 0.3
+    boundary_window: int = 4
     systematic: SystematicParams = field(default_factory=SystematicParams)
     policy: NoisePolicy = NoisePolicy.INFLATED
 
@@ -83,13 +80,19 @@ class ExtractionConfig:
         if self.sigma_r is not None and not (math.isfinite(self.sigma_r) and self.sigma_r > 0.0):
             raise FeatureError(f"sigma_r must be positive or None, got {self.sigma_r}")
         if not (0.0 < self.breakpoint_lambda < 0.5 * math.pi):
-            raise FeatureError(f"breakpoint_lambda must be in (0, pi/2), got {self.breakpoint_lambda}")
+            raise FeatureError(
+                f"breakpoint_lambda must be in (0, pi/2), got {self.breakpoint_lambda}"
+            )
         if not self.split_threshold > 0.0:
             raise FeatureError(f"split_threshold must be positive, got {self.split_threshold}")
         if not (0.0 < self.merge_probability < 1.0):
             raise FeatureError(f"merge_probability must be in (0, 1), got {self.merge_probability}")
         if int(self.min_points) != self.min_points or self.min_points < 3:
             raise FeatureError(f"min_points must be an integer >= 3, got {self.min_points}")
+        if int(self.boundary_window) != self.boundary_window or self.boundary_window < 0:
+            raise FeatureError(
+                f"boundary_window must be a non-negative integer, got {self.boundary_window}"
+            )
         if not self.min_length >= 0.0:
             raise FeatureError(f"min_length must be non-negative, got {self.min_length}")
 
@@ -180,39 +183,16 @@ def extract_lines(
     sigma_r = -1.0 if config.sigma_r is None else config.sigma_r
     sigma_break = 0.024 if config.sigma_r is None else config.sigma_r
 
-    # 2. runs, pieces, merged and fitted segments
-    run_s, run_e = find_runs(phi, r, config.breakpoint_lambda, sigma_break)
-    x = r * np.cos(phi)
-    y = r * np.sin(phi)
-    piece_s, piece_e = split_runs(x, y, run_s, run_e, config.split_threshold, config.min_points)
-    merged = merge_pieces(
-        phi, r, piece_s, piece_e, run_ids(run_s, piece_s), sigma_r, config.merge_chi2
+    # 2. runs -> pieces -> merged, refined segments -> Gauss-Newton fits, end points, filters
+    seg_s, seg_e, alpha, d, cov_random, sigma, endpoints, length = segment_scan(
+        phi, r, config, sigma_r, sigma_break
     )
-    if refine_boundaries(phi, r, x, y, merged, run_ids(run_s, merged[0]), sigma_r):
-        merged = merge_pieces(
-            phi, r, merged[0], merged[1], run_ids(run_s, merged[0]), sigma_r, config.merge_chi2
-        )
-    seg_s, seg_e, alpha, d, cov_random, sigma, status = merged
-
-    # 3. end points (first/last point projected on the line) and the size filters
-    cos_a, sin_a = np.cos(alpha), np.sin(alpha)
-    ends = np.stack((seg_s, seg_e - 1), axis=1)  # (m, 2) indices of the first/last point
-    offset = x[ends] * cos_a[:, None] + y[ends] * sin_a[:, None] - d[:, None]
-    end_x = x[ends] - offset * cos_a[:, None]
-    end_y = y[ends] - offset * sin_a[:, None]
-    length = np.hypot(end_x[:, 1] - end_x[:, 0], end_y[:, 1] - end_y[:, 0])
-    keep = (status == FIT_OK) & (seg_e - seg_s >= config.min_points) & (length >= config.min_length)
-    if not np.any(keep):
+    if alpha.size == 0:
         return []
-    seg_s, seg_e, alpha, d = seg_s[keep], seg_e[keep], alpha[keep], d[keep]
-    cov_random, sigma, length = cov_random[keep], sigma[keep], length[keep]
-    end_x, end_y = end_x[keep], end_y[keep]
 
-    # 4. systematic bounds and the covariance of the policy
+    # 3. systematic bounds and the covariance of the policy
     sources, quant = systematic_sources_batch(phi, alpha, d, seg_s, seg_e, config.systematic)
-    with_tilt = config.systematic.tilt != 0.0
-    bounds = bounds_from_arrays(sources, quant, with_tilt)
-    worst = np.array([[b.alpha, b.d] for b in bounds])
+    bounds, worst = bounds_from_arrays(sources, quant, config.systematic.tilt != 0.0)
     deterministic = sources[:, [0, 1, 2, 4], :]
     cov = line_covariances(cov_random, worst, deterministic, quant, chosen)
 
@@ -226,7 +206,7 @@ def extract_lines(
                 cov_random=cov_random[j],
                 bound=bounds[j],
                 cov=cov[j],
-                endpoints=np.array([[end_x[j, 0], end_y[j, 0]], [end_x[j, 1], end_y[j, 1]]]),
+                endpoints=endpoints[j],
                 indices=indices,
                 n_points=int(indices.size),
                 sigma_r=float(sigma[j]),

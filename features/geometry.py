@@ -67,20 +67,24 @@ class Pose2:
         return np.array([self.x, self.y, self.theta])
 
 
-def line_to_parent(alpha_child: float, d_child: float, T_parent_child: Pose2) -> tuple[float, float]:
+def line_to_parent(
+    alpha_child: float, d_child: float, T_parent_child: Pose2
+) -> tuple[float, float]:
     """Express a line given in the child frame in the parent frame (normal form, d >= 0).
 
     A point p_child on the line maps to p_parent = R p_child + t, so the normal rotates by theta
     and the distance grows by the projection of the translation on the normal.
     """
     alpha_parent = alpha_child + T_parent_child.theta
-    d_parent = d_child + T_parent_child.x * np.cos(alpha_parent) + T_parent_child.y * np.sin(
-        alpha_parent
+    d_parent = (
+        d_child + T_parent_child.x * np.cos(alpha_parent) + T_parent_child.y * np.sin(alpha_parent)
     )
     return normalize_line(alpha_parent, d_parent)
 
 
-def line_to_child(alpha_parent: float, d_parent: float, T_parent_child: Pose2) -> tuple[float, float]:
+def line_to_child(
+    alpha_parent: float, d_parent: float, T_parent_child: Pose2
+) -> tuple[float, float]:
     """Inverse of :func:`line_to_parent`: express a parent-frame line in the child frame."""
     return line_to_parent(alpha_parent, d_parent, T_parent_child.inverse())
 

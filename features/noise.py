@@ -16,14 +16,14 @@ The values of :class:`NoisePolicy` are the CLI's ``--noise`` choices.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 from features.errors import FeatureError
 
 
-class NoisePolicy(str, Enum):
+class NoisePolicy(StrEnum):
     NAIVE = "naive"
     INFLATED = "inflated"
     INFLATED_SOURCES = "inflated-sources"
@@ -37,7 +37,9 @@ class NoisePolicy(str, Enum):
             return cls(str(value))
         except ValueError:
             choices = ", ".join(p.value for p in cls)
-            raise FeatureError(f"unknown noise policy {value!r}; choose one of: {choices}") from None
+            raise FeatureError(
+                f"unknown noise policy {value!r}; choose one of: {choices}"
+            ) from None
 
 
 def line_covariances(

@@ -57,4 +57,6 @@ class Scan:
 
     def points(self) -> np.ndarray:
         """(N, 2) Cartesian points in the sensor frame (``nan`` where there is no return)."""
-        return np.column_stack((self.ranges * np.cos(self.angles), self.ranges * np.sin(self.angles)))
+        return np.column_stack(
+            (self.ranges * np.cos(self.angles), self.ranges * np.sin(self.angles))
+        )

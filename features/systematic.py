@@ -54,11 +54,15 @@ class SystematicParams:
         for name in ("r_b", "k", "w", "b", "q_r", "tilt"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not math.isfinite(value):
-                raise FeatureError(f"SystematicParams.{name} must be a finite number, got {value!r}")
+                raise FeatureError(
+                    f"SystematicParams.{name} must be a finite number, got {value!r}"
+                )
         if self.q_r <= 0.0:
             raise FeatureError(f"SystematicParams.q_r must be positive, got {self.q_r}")
         if abs(self.tilt) >= 0.5 * math.pi:
-            raise FeatureError(f"SystematicParams.tilt must be within (-pi/2, pi/2), got {self.tilt}")
+            raise FeatureError(
+                f"SystematicParams.tilt must be within (-pi/2, pi/2), got {self.tilt}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,42 +71,44 @@ class SystematicBound:
 
     Attributes
     ----------
-    sources : dict[str, tuple[float, float]]
-        Signed ``(d alpha, d d)`` per source (rad, m). For ``quantization`` the extreme of each
-        component over the phase eps (eq. 31); ``tilt`` only when the tilt is non-zero.
+    names : tuple of str
+        The sources, in order: constant, range, incidence, quantization (and tilt when the tilt
+        is non-zero).
+    vectors : (S, 2) ndarray
+        Signed ``(d alpha, d d)`` per source (rad, m). For quantization the extreme of each
+        component over the phase eps (eq. 31).
     alpha, d : float
         The worst case, the sum over sources of ``|d alpha|`` and of ``|d d|``.
     quantization_matrix : (2, 2) ndarray
         ``Q`` with ``(d alpha, d d)(eps) = Q @ (cos eps, sin eps)`` for the quantization source.
     """
 
-    sources: dict
+    names: tuple
+    vectors: np.ndarray = field(repr=False)
     alpha: float
     d: float
     quantization_matrix: np.ndarray = field(repr=False)
 
+    @property
+    def sources(self) -> dict:
+        """``{source: (d alpha, d d)}``, signed, as design.md specifies."""
+        return dict(zip(self.names, map(tuple, self.vectors.tolist()), strict=True))
+
     def source_vectors(self) -> np.ndarray:
-        """(S, 2) signed per-source errors in the order of ``sources``."""
-        return np.array(list(self.sources.values()), dtype=float)
+        """(S, 2) signed per-source errors in the order of ``names``."""
+        return self.vectors
 
 
-def bounds_from_arrays(sources: np.ndarray, quant: np.ndarray, with_tilt: bool) -> list:
-    """Package kernel output ((m, 5, 2), (m, 2, 2)) as :class:`SystematicBound` objects."""
+def bounds_from_arrays(sources: np.ndarray, quant: np.ndarray, with_tilt: bool):
+    """Kernel output ((m, 5, 2), (m, 2, 2)) -> list of :class:`SystematicBound` and the
+    (m, 2) worst cases."""
     names = SOURCES if with_tilt else SOURCES[:4]
     used = sources[:, : len(names), :]
     worst = np.abs(used).sum(axis=1)
-    out = []
-    for j in range(used.shape[0]):
-        rows = used[j].tolist()
-        out.append(
-            SystematicBound(
-                dict(zip(names, map(tuple, rows), strict=True)),
-                float(worst[j, 0]),
-                float(worst[j, 1]),
-                quant[j],
-            )
-        )
-    return out
+    bounds = [
+        SystematicBound(names, used[j], a, d, quant[j]) for j, (a, d) in enumerate(worst.tolist())
+    ]
+    return bounds, worst
 
 
 def systematic_sources_batch(phi, alpha, d, starts, ends, params: SystematicParams):
@@ -150,7 +156,7 @@ def systematic_bound(phi, r, alpha: float, d: float, params: SystematicParams | 
     starts = np.zeros(1, dtype=np.int64)
     ends = np.full(1, phi.size, dtype=np.int64)
     sources, quant = systematic_sources_batch(phi, [alpha], [d], starts, ends, params)
-    return bounds_from_arrays(sources, quant, params.tilt != 0.0)[0]
+    return bounds_from_arrays(sources, quant, params.tilt != 0.0)[0][0]
 
 
 # --- closed forms (sums replaced by integrals, eq. 17) -------------------------------------------
@@ -158,7 +164,10 @@ def systematic_bound(phi, r, alpha: float, d: float, params: SystematicParams | 
 
 def _normalised_limits(phi_first: float, phi_last: float, alpha: float) -> tuple[float, float]:
     p1, pn = sorted(
-        (wrap_angle(phi_first - alpha) + 0.5 * math.pi, wrap_angle(phi_last - alpha) + 0.5 * math.pi)
+        (
+            wrap_angle(phi_first - alpha) + 0.5 * math.pi,
+            wrap_angle(phi_last - alpha) + 0.5 * math.pi,
+        )
     )
     if not (0.0 < p1 < pn < math.pi):
         raise FeatureError(
@@ -241,7 +250,11 @@ def incidence_bias_closed_form(p1: float, pn: float, d: float, w: float) -> tupl
 
 
 def closed_form_bound(
-    phi_first: float, phi_last: float, alpha: float, d: float, params: SystematicParams | None = None
+    phi_first: float,
+    phi_last: float,
+    alpha: float,
+    d: float,
+    params: SystematicParams | None = None,
 ) -> dict:
     """Closed-form per-source errors (eqs. 18-19, 21-22, 25-28) of a segment's line.
 

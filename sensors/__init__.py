@@ -1,1 +1,2 @@
-"""Sources of scans and odometry: the simulated PLS, (later) the telegram protocol, driver, emulator and log readers."""
+"""Sources of scans and odometry: the simulated PLS, and (later issues) the telegram protocol,
+the serial driver, the pty emulator and log readers."""

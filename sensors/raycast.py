@@ -53,8 +53,10 @@ def cast_rays(
     hit = (np.abs(denom) > 1e-12) & (t > 1e-9) & (s >= 0.0) & (s <= 1.0) & (t <= max_range)
     t = np.where(hit, t, np.inf)
     wall_ids = np.argmin(t, axis=1) if walls_world.shape[0] else np.zeros(bearings.size, int)
-    ranges = t[np.arange(bearings.size), wall_ids] if walls_world.shape[0] else np.full(
-        bearings.size, np.inf
+    ranges = (
+        t[np.arange(bearings.size), wall_ids]
+        if walls_world.shape[0]
+        else np.full(bearings.size, np.inf)
     )
     no_return = ~np.isfinite(ranges)
     ranges = np.where(no_return, np.nan, ranges)

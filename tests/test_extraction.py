@@ -115,7 +115,11 @@ def test_no_beam_is_lost_at_a_split_point():
     walls = polygon_walls([(-3, -3), (3, -3), (3, 3), (-3, 3)])
     bearings = np.linspace(-np.pi, np.pi, 721)[:-1]  # full circle, 0.5°
     scan, wall_ids, true_ranges, _ = simulated_scan(
-        walls, Pose2(0.0, 0.0, np.pi / 4 + np.deg2rad(0.1)), np.random.default_rng(0), sigma_n=0.0, q_r=0.0,
+        walls,
+        Pose2(0.0, 0.0, np.pi / 4 + np.deg2rad(0.1)),
+        np.random.default_rng(0),
+        sigma_n=0.0,
+        q_r=0.0,
         bearings=bearings,
     )
     lines = extract_lines(scan)
@@ -141,7 +145,9 @@ def test_merge_across_the_pi_cut():
     # and the whole pipeline finds one line there
     lines = extract_lines(Scan(phi, r))
     assert len(lines) == 1 and lines[0].n_points == phi.size
-    assert abs(wrap_angle(lines[0].alpha - np.pi)) < 0.01 and lines[0].d == pytest.approx(3, abs=0.01)
+    assert abs(wrap_angle(lines[0].alpha - np.pi)) < 0.01 and lines[0].d == pytest.approx(
+        3, abs=0.01
+    )
     assert alpha_pieces.size == 2  # threshold 0 keeps the pieces apart
 
 

@@ -25,9 +25,7 @@ def injected_errors(phi, r_true, alpha, params: SystematicParams, eps: float = 0
     beta = phi - alpha  # incidence angle of each beam on the true line
     delta = np.mod(r_true, params.q_r) * 2.0 * np.pi / params.q_r  # eq. 30
     d = r_true * np.cos(beta)
-    tilted = d / (
-        np.cos(params.tilt) * np.cos(phi) * np.cos(alpha) + np.sin(phi) * np.sin(alpha)
-    )
+    tilted = d / (np.cos(params.tilt) * np.cos(phi) * np.cos(alpha) + np.sin(phi) * np.sin(alpha))
     return {
         "constant": np.full(r_true.size, params.r_b),
         "range": params.k * (r_true - r_true.min()),  # eq. 20
@@ -127,7 +125,9 @@ def test_closed_forms_agree_with_the_sums():
         # Cartesian regression is linear too
         small = 1e-4
         cartesian = cartesian_regression_error(phi, alpha, d, small)
-        ours = constant_bias_closed_form(*sorted(wrap_angle(phi[[0, -1]] - alpha) + np.pi / 2), d, small)
+        ours = constant_bias_closed_form(
+            *sorted(wrap_angle(phi[[0, -1]] - alpha) + np.pi / 2), d, small
+        )
         assert np.all(_displacement_error(ours, cartesian, d) <= 0.05)
     assert min(cases.values()) >= 50, cases
 
