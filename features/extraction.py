@@ -26,6 +26,10 @@ from features.systematic import (
 )
 
 
+#: Range noise of the PLS quantizer output used by the paper for eq. 11 (metres).
+PLS_SIGMA_R = 0.024
+
+
 @dataclass(frozen=True, slots=True)
 class ExtractionConfig:
     """Parameters of :func:`extract_lines`; defaults suit a SICK PLS (5 cm quanta, 0.5° beams).
@@ -36,7 +40,8 @@ class ExtractionConfig:
         Returns outside ``(min_range, max_range)`` metres are "no return" (PLS: 50 m maximum).
     sigma_r : float or None
         Range noise (m) for eq. 11 and the breakpoint detector; 2.4 cm is the paper's value for
-        the PLS (quantizer output). ``None`` estimates it per segment from the fit residuals.
+        the PLS (quantizer output). ``None`` estimates it per segment from the fit residuals
+        (the breakpoint detector then uses 2.4 cm).
     breakpoint_lambda : float
         Adaptive breakpoint angle lambda (rad): the shallowest wall incidence (measured from the
         wall) that still counts as continuous; 10° (Borges & Aldon).
@@ -61,7 +66,7 @@ class ExtractionConfig:
 
     min_range: float = 0.05
     max_range: float = 50.0
-    sigma_r: float | None = 0.024
+    sigma_r: float | None = PLS_SIGMA_R
     breakpoint_lambda: float = math.radians(10.0)
     split_threshold: float = 0.08
     merge_probability: float = 0.999
@@ -181,7 +186,7 @@ def extract_lines(
     phi = np.ascontiguousarray(scan.angles[beam_index])
     r = np.ascontiguousarray(scan.ranges[beam_index])
     sigma_r = -1.0 if config.sigma_r is None else config.sigma_r
-    sigma_break = 0.024 if config.sigma_r is None else config.sigma_r
+    sigma_break = PLS_SIGMA_R if config.sigma_r is None else config.sigma_r
 
     # 2. runs -> pieces -> merged, refined segments -> Gauss-Newton fits, end points, filters
     seg_s, seg_e, alpha, d, cov_random, sigma, endpoints, length = segment_scan(
