@@ -108,16 +108,19 @@ def _fit_one(phi, r, s, e, sigma_r, tol, max_iter):
     # Points on a single ray through the sensor: d ~ 0 relative to the extent of the points.
     if d * d <= 1e-18 * max(spread, 1e-300) or spread <= 0.0:
         return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, 0
-    status = FIT_OK if max_iter == 0 else FIT_NOT_CONVERGED
+    converged = max_iter == 0
     iters = 0
-    for it in range(max_iter):
-        iters = it + 1
+    while True:
+        # eqs. 7-8 at the current estimate; once converged these give eq. 11 at the solution
         a11, a12, a22, g1, g2, sse, cmin = _normal_equations(phi, r, s, e, alpha, d)
         if cmin <= 0.0:
             return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_INVISIBLE, iters
         det = a11 * a22 - a12 * a12
         if not det > 1e-14 * a11 * a22:
             return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, iters
+        if converged or iters >= max_iter:
+            break
+        iters += 1
         # eq. 9: delta b = (H^T H)^-1 H^T (r_m - r_j), the 2x2 inverse written out
         dalpha = (a22 * g1 - a12 * g2) / det
         dd = (a11 * g2 - a12 * g1) / det
@@ -142,16 +145,9 @@ def _fit_one(phi, r, s, e, sigma_r, tol, max_iter):
             alpha += math.pi
             d = -d
         alpha = _wrap(alpha)
-        if abs(step * dalpha) < tol and abs(step * dd) < tol * (1.0 + d):
-            status = FIT_OK
-            break
+        converged = abs(step * dalpha) < tol and abs(step * dd) < tol * (1.0 + d)
+    status = FIT_OK if converged else FIT_NOT_CONVERGED
     # eq. 11 at the solution: cov = sigma_r^2 (H^T H)^-1
-    a11, a12, a22, g1, g2, sse, cmin = _normal_equations(phi, r, s, e, alpha, d)
-    if cmin <= 0.0:
-        return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_INVISIBLE, iters
-    det = a11 * a22 - a12 * a12
-    if not det > 1e-14 * a11 * a22:
-        return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_DEGENERATE, iters
     if sigma_r < 0.0:  # estimate sigma_r from the residuals (n > 2 is checked by the caller)
         sigma_r = math.sqrt(sse / (n - 2)) if n > 2 else 0.0
     var = sigma_r * sigma_r
