@@ -21,7 +21,13 @@ import math
 import numpy as np
 from numba import njit
 
-from features.polar_fit import FIT_DEGENERATE, FIT_INVISIBLE, FIT_NOT_CONVERGED, FIT_OK
+from features.polar_fit import (
+    FIT_DEGENERATE,
+    FIT_INVISIBLE,
+    FIT_NOT_CONVERGED,
+    FIT_OK,
+    MIN_COS_INCIDENCE,
+)
 
 _TWO_PI = 2.0 * math.pi
 
@@ -113,7 +119,7 @@ def _fit_one(phi, r, s, e, sigma_r, tol, max_iter):
     while True:
         # eqs. 7-8 at the current estimate; once converged these give eq. 11 at the solution
         a11, a12, a22, g1, g2, sse, cmin = _normal_equations(phi, r, s, e, alpha, d)
-        if cmin <= 0.0:
+        if cmin <= MIN_COS_INCIDENCE:
             return alpha, d, 0.0, 0.0, 0.0, 0.0, FIT_INVISIBLE, iters
         det = a11 * a22 - a12 * a12
         if not det > 1e-14 * a11 * a22:
@@ -428,7 +434,9 @@ def systematic_sources(phi, alpha, d, starts, ends, r_b, k, w, b, q_r, tilt):
             if rr < r_min:
                 r_min = rr
         det = sab * sab - sbb * saa  # the common denominator of eqs. 15-16
-        if det == 0.0:
+        if not abs(det) > 1e-12 * saa * sbb:  # duplicate bearings: no line error is defined
+            out[j, :, :] = np.nan
+            quant[j, :, :] = np.nan
             continue
         # sums of dr_i a_i and dr_i b_i for each source (unit-free accumulators)
         c_a = 0.0

@@ -16,15 +16,15 @@ import numpy as np
 
 from features.errors import FeatureError
 from features.noise import NoisePolicy, line_covariances
+from features.polar_fit import MAX_RANGE, as_real
 from features.scan import Scan
-from features.segmentation import segment_scan
+from features.segmentation import seam_start, segment_scan
 from features.systematic import (
     SystematicBound,
     SystematicParams,
     bounds_from_arrays,
     systematic_sources_batch,
 )
-
 
 #: Range noise of the PLS quantizer output used by the paper for eq. 11 (metres).
 PLS_SIGMA_R = 0.024
@@ -78,9 +78,25 @@ class ExtractionConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "policy", NoisePolicy.parse(self.policy))
-        if not (0.0 <= self.min_range < self.max_range):
+        if not isinstance(self.systematic, SystematicParams):
             raise FeatureError(
-                f"need 0 <= min_range < max_range, got {self.min_range} and {self.max_range}"
+                f"systematic must be a SystematicParams, got {type(self.systematic).__name__}"
+            )
+        for name in (
+            "min_range",
+            "max_range",
+            "breakpoint_lambda",
+            "split_threshold",
+            "merge_probability",
+            "min_length",
+        ):
+            object.__setattr__(self, name, as_real(getattr(self, name), name))
+        if self.sigma_r is not None:
+            object.__setattr__(self, "sigma_r", as_real(self.sigma_r, "sigma_r"))
+        if not (0.0 <= self.min_range < self.max_range <= MAX_RANGE):
+            raise FeatureError(
+                f"need 0 <= min_range < max_range <= {MAX_RANGE:g} m, got {self.min_range} "
+                f"and {self.max_range}"
             )
         if self.sigma_r is not None and not (math.isfinite(self.sigma_r) and self.sigma_r > 0.0):
             raise FeatureError(f"sigma_r must be positive or None, got {self.sigma_r}")
@@ -92,9 +108,11 @@ class ExtractionConfig:
             raise FeatureError(f"split_threshold must be positive, got {self.split_threshold}")
         if not (0.0 < self.merge_probability < 1.0):
             raise FeatureError(f"merge_probability must be in (0, 1), got {self.merge_probability}")
-        if int(self.min_points) != self.min_points or self.min_points < 3:
-            raise FeatureError(f"min_points must be an integer >= 3, got {self.min_points}")
-        if int(self.boundary_window) != self.boundary_window or self.boundary_window < 0:
+        if not (isinstance(self.min_points, int | np.integer) and 3 <= self.min_points <= 100000):
+            raise FeatureError(f"min_points must be an integer >= 3, got {self.min_points!r}")
+        if not (
+            isinstance(self.boundary_window, int | np.integer) and 0 <= self.boundary_window <= 1000
+        ):
             raise FeatureError(
                 f"boundary_window must be a non-negative integer, got {self.boundary_window}"
             )
@@ -124,7 +142,8 @@ class LineFeature:
     endpoints : (2, 2) ndarray
         First and last beam's points projected on the line, rows (x, y), metres.
     indices : (n,) int ndarray
-        Beam indices into the scan used by the fit, ascending.
+        Beam indices into the scan used by the fit, in scan order (ascending, except for a line
+        that crosses the seam of a full-circle scan, e.g. ``[718, 719, 0, 1]``).
     n_points : int
         ``len(indices)``.
     sigma_r : float
@@ -183,10 +202,15 @@ def extract_lines(
     beam_index = np.flatnonzero(scan.valid_mask(config.min_range, config.max_range))
     if beam_index.size < config.min_points:
         return []
-    phi = np.ascontiguousarray(scan.angles[beam_index])
-    r = np.ascontiguousarray(scan.ranges[beam_index])
+    phi = scan.angles[beam_index]
+    r = scan.ranges[beam_index]
     sigma_r = -1.0 if config.sigma_r is None else config.sigma_r
     sigma_break = PLS_SIGMA_R if config.sigma_r is None else config.sigma_r
+    start = seam_start(phi, r, config.breakpoint_lambda, sigma_break)
+    if start:  # a full-circle scan: start it at a breakpoint so no wall is cut at the seam
+        beam_index = np.roll(beam_index, -start)
+        phi, r = np.roll(phi, -start), np.roll(r, -start)
+    phi, r = np.ascontiguousarray(phi), np.ascontiguousarray(r)
 
     # 2. runs -> pieces -> merged, refined segments -> Gauss-Newton fits, end points, filters
     seg_s, seg_e, alpha, d, cov_random, sigma, endpoints, length = segment_scan(

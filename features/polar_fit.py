@@ -20,6 +20,12 @@ FIT_TOL = 1e-10
 #: Upper bound on Gauss-Newton iterations; from the PCA start 3-5 are typical.
 FIT_MAX_ITER = 50
 
+#: A fit is rejected when some beam meets its line at an incidence beyond acos(1e-4) ~ 89.994°
+#: (a line through, or nearly through, the sensor: eq. 2 is singular there).
+MIN_COS_INCIDENCE = 1e-4
+#: Ranges outside [MIN_RANGE, MAX_RANGE] metres are rejected as input errors.
+MIN_RANGE, MAX_RANGE = 1e-6, 1e6
+
 # Status codes of the compiled fit.
 FIT_OK = 0
 FIT_NOT_CONVERGED = 1
@@ -61,8 +67,11 @@ class LineFit:
 
 def check_polar_arrays(phi, r) -> tuple[np.ndarray, np.ndarray]:
     """Validate one segment's bearings and ranges; return them as contiguous float arrays."""
-    phi = np.ascontiguousarray(phi, dtype=float)
-    r = np.ascontiguousarray(r, dtype=float)
+    try:
+        phi = np.ascontiguousarray(phi, dtype=float)
+        r = np.ascontiguousarray(r, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise FeatureError(f"phi and r must be numeric arrays: {exc}") from None
     if phi.ndim != 1 or r.ndim != 1:
         raise FeatureError(f"phi and r must be 1-D arrays, got shapes {phi.shape} and {r.shape}")
     if phi.shape != r.shape:
@@ -73,13 +82,27 @@ def check_polar_arrays(phi, r) -> tuple[np.ndarray, np.ndarray]:
         raise FeatureError("phi and r must be finite (mask 'no return' beams before fitting)")
     if np.any(r <= 0.0):
         raise FeatureError("ranges must be positive")
+    if np.any(r < MIN_RANGE) or np.any(r > MAX_RANGE):
+        raise FeatureError(f"ranges must lie within [{MIN_RANGE:g}, {MAX_RANGE:g}] m")
     return phi, r
+
+
+def as_real(value, name: str) -> float:
+    """``value`` as a float, or a FeatureError naming the parameter."""
+    if isinstance(value, bool | np.bool_):
+        raise FeatureError(f"{name} must be a real number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise FeatureError(f"{name} must be a real number, got {value!r}") from None
 
 
 _FAILURES = {
     FIT_NOT_CONVERGED: "the Gauss-Newton iteration did not converge",
-    FIT_DEGENERATE: "degenerate geometry: the points lie on one ray through the sensor",
-    FIT_INVISIBLE: "no line in front of the sensor fits these points (a beam would miss it)",
+    FIT_DEGENERATE: "degenerate geometry: no line through these points can be fitted in polar "
+    "form (they lie on one ray through the sensor, or surround it)",
+    FIT_INVISIBLE: "no line in front of the sensor fits these points (a beam would meet it at "
+    "grazing incidence or miss it)",
 }
 
 
@@ -114,7 +137,7 @@ def fit_line(phi, r, sigma_r: float | None = 0.024) -> LineFit:
             raise FeatureError("estimating sigma_r from residuals needs at least 3 points")
         sigma = -1.0
     else:
-        sigma = float(sigma_r)
+        sigma = as_real(sigma_r, "sigma_r")
         if not (np.isfinite(sigma) and sigma >= 0.0):
             raise FeatureError(f"sigma_r must be a finite non-negative number, got {sigma_r!r}")
     starts = np.zeros(1, dtype=np.int64)

@@ -30,8 +30,12 @@ class Scan:
     stamp: float = 0.0
 
     def __post_init__(self) -> None:
-        angles = np.asarray(self.angles, dtype=float)
-        ranges = np.asarray(self.ranges, dtype=float)
+        try:
+            angles = np.asarray(self.angles, dtype=float)
+            ranges = np.asarray(self.ranges, dtype=float)
+            stamp = float(self.stamp)
+        except (TypeError, ValueError) as exc:
+            raise FeatureError(f"Scan needs numeric angles, ranges and stamp: {exc}") from None
         if angles.ndim != 1 or ranges.ndim != 1:
             raise FeatureError(
                 f"Scan angles and ranges must be 1-D, got shapes {angles.shape} and {ranges.shape}"
@@ -44,7 +48,7 @@ class Scan:
             raise FeatureError("Scan angles must all be finite")
         object.__setattr__(self, "angles", angles)
         object.__setattr__(self, "ranges", ranges)
-        object.__setattr__(self, "stamp", float(self.stamp))
+        object.__setattr__(self, "stamp", stamp)
 
     @property
     def n_beams(self) -> int:

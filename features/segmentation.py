@@ -19,6 +19,9 @@ The stages, each a compiled kernel working on the scan's valid points in scan or
    the points around it fit the two lines' cores best (the split can leave corner points on the
    wrong side, where they tilt the fit and block a merge); merging then runs once more.
 
+A full-circle scan is first rotated to start at a breakpoint (:func:`seam_start`), so that a
+wall seen across the seam between the last and the first beam stays one run.
+
 The final lines are fitted by Gauss-Newton (eqs. 7-11) in :func:`segment_scan`, which composes
 the stages in one compiled call per scan. Index bookkeeping: half-open ranges ``[start, end)``
 into the arrays of valid points; the segments of one scan are disjoint and in scan order.
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from features.geometry import wrap_angle
 from features.polar_fit import FIT_MAX_ITER, FIT_TOL, kernels
 
 
@@ -38,6 +42,26 @@ def find_runs(
     phi = np.ascontiguousarray(phi, dtype=float)
     r = np.ascontiguousarray(r, dtype=float)
     return kernels().find_runs(phi, r, float(lambda_rad), float(sigma_r))
+
+
+def seam_start(phi: np.ndarray, r: np.ndarray, lambda_rad: float, sigma_r: float) -> int:
+    """Where to start a full-circle scan so that its seam (last beam -> first beam) is judged
+    like any other pair of neighbours.
+
+    A scan is full-circle when its bearings cover 2 pi and the seam's bearing gap is below
+    ``lambda_rad`` (otherwise this returns 0). It then starts at its first breakpoint, so a wall
+    seen across the seam is one run. Without any breakpoint (a closed room) it starts at the
+    longest range: along a straight wall r = d / cos(alpha - phi) has no interior maximum, so
+    that beam is the end of a wall.
+    """
+    if phi.size < 3:
+        return 0
+    gap = abs(wrap_angle(phi[0] - phi[-1]))
+    cover = float(np.sum(np.abs(wrap_angle(np.diff(phi))))) + gap
+    if gap >= lambda_rad or cover < 2.0 * np.pi - 1e-9:
+        return 0
+    starts, _ = find_runs(phi, r, lambda_rad, sigma_r)
+    return int(starts[1]) if starts.size > 1 else int(np.argmax(r))
 
 
 def split_runs(x, y, run_starts, run_ends, threshold: float, min_points: int):

@@ -29,7 +29,7 @@ import numpy as np
 
 from features.errors import FeatureError
 from features.geometry import wrap_angle
-from features.polar_fit import check_polar_arrays, kernels
+from features.polar_fit import MIN_COS_INCIDENCE, as_real, check_polar_arrays, kernels
 
 SOURCES = ("constant", "range", "incidence", "quantization", "tilt")
 
@@ -52,11 +52,10 @@ class SystematicParams:
 
     def __post_init__(self) -> None:
         for name in ("r_b", "k", "w", "b", "q_r", "tilt"):
-            value = getattr(self, name)
-            if not isinstance(value, int | float) or not math.isfinite(value):
-                raise FeatureError(
-                    f"SystematicParams.{name} must be a finite number, got {value!r}"
-                )
+            value = as_real(getattr(self, name), f"SystematicParams.{name}")
+            if not math.isfinite(value):
+                raise FeatureError(f"SystematicParams.{name} must be a finite number, got {value}")
+            object.__setattr__(self, name, value)
         if self.q_r <= 0.0:
             raise FeatureError(f"SystematicParams.q_r must be positive, got {self.q_r}")
         if abs(self.tilt) >= 0.5 * math.pi:
@@ -148,15 +147,31 @@ def systematic_bound(phi, r, alpha: float, d: float, params: SystematicParams | 
         Signed per-source errors (eqs. 15-16, 31) and the worst case (sum of absolute values).
     """
     phi, _ = check_polar_arrays(phi, r)
-    params = SystematicParams() if params is None else params
+    params = _check_params(params)
+    alpha, d = as_real(alpha, "alpha"), as_real(d, "d")
     if not (math.isfinite(alpha) and math.isfinite(d) and d > 0.0):
         raise FeatureError(f"the line must have finite alpha and d > 0, got ({alpha}, {d})")
-    if np.any(np.cos(alpha - phi) <= 0.0):
-        raise FeatureError("the line is not in front of every beam of the segment")
+    if np.any(np.cos(alpha - phi) <= MIN_COS_INCIDENCE):
+        raise FeatureError(
+            "the line is not in front of every beam of the segment (or is met at grazing incidence)"
+        )
     starts = np.zeros(1, dtype=np.int64)
     ends = np.full(1, phi.size, dtype=np.int64)
     sources, quant = systematic_sources_batch(phi, [alpha], [d], starts, ends, params)
+    if not (np.all(np.isfinite(sources)) and np.all(np.isfinite(quant))):
+        raise FeatureError(
+            "no systematic bound for this segment: its bearings do not determine a line "
+            "(duplicate bearings) or the values overflow"
+        )
     return bounds_from_arrays(sources, quant, params.tilt != 0.0)[0][0]
+
+
+def _check_params(params) -> SystematicParams:
+    if params is None:
+        return SystematicParams()
+    if not isinstance(params, SystematicParams):
+        raise FeatureError(f"params must be a SystematicParams, got {type(params).__name__}")
+    return params
 
 
 # --- closed forms (sums replaced by integrals, eq. 17) -------------------------------------------
@@ -174,6 +189,8 @@ def _normalised_limits(phi_first: float, phi_last: float, alpha: float) -> tuple
             "closed forms need a visible segment: normalised bearings within (0, pi) and "
             f"phi_1 < phi_n, got ({p1:.4f}, {pn:.4f})"
         )
+    if pn - p1 < 1e-6:
+        raise FeatureError("closed forms need a segment spanning more than 1e-6 rad")
     return p1, pn
 
 
@@ -202,7 +219,7 @@ def constant_bias_closed_form(p1: float, pn: float, d: float, r_b: float) -> tup
         * (dphi * G + L * (math.cos(pn) - math.cos(p1)))
         / (dphi**2 + dphi * (cotn - cot1) + L**2)
     )
-    dd = (r_b / dphi) * (math.cos(p1) - math.cos(pn) - dalpha * G - d * dalpha / r_b * L)
+    dd = (r_b * (math.cos(p1) - math.cos(pn) - dalpha * G) - d * dalpha * L) / dphi
     return dalpha, dd
 
 
@@ -262,8 +279,13 @@ def closed_form_bound(
     fitted line. Returns ``{"constant": (dα, dd), "range": ..., "incidence": ...}``; there is no
     closed form for quantization (the paper notes Q makes the integral intractable).
     """
-    params = SystematicParams() if params is None else params
-    p1, pn = _normalised_limits(phi_first, phi_last, alpha)
+    params = _check_params(params)
+    d = as_real(d, "d")
+    if not (math.isfinite(d) and d > 0.0):
+        raise FeatureError(f"closed forms need a line with d > 0, got d = {d}")
+    p1, pn = _normalised_limits(
+        as_real(phi_first, "phi_first"), as_real(phi_last, "phi_last"), as_real(alpha, "alpha")
+    )
     p_min = min(max(0.5 * math.pi, p1), pn)  # closest range: bearing nearest the normal
     return {
         "constant": constant_bias_closed_form(p1, pn, d, params.r_b),

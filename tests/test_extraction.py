@@ -14,7 +14,8 @@ from features import (
     extract_lines,
     wrap_angle,
 )
-from features.segmentation import merge_pieces, run_ids
+from features.polar_fit import kernels
+from features.segmentation import find_runs, merge_pieces
 from scenarios.worlds import corridor_walls, polygon_walls
 from tests.helpers import segment, simulated_scan
 
@@ -93,7 +94,7 @@ def test_no_segment_spans_a_corner_and_indices_partition_the_used_beams(world, p
         assert np.all(np.isfinite(scan.ranges[used]))
         for line in lines:
             assert line.n_points == line.indices.size
-            assert np.all(np.diff(line.indices) > 0)
+            assert np.all(np.diff(line.indices) > 0)  # a 180° scan has no seam
             w = majority_wall(line, wall_ids)
             alpha, d = truth[w]
             # Beams of another wall are allowed only where they are indistinguishable from
@@ -130,25 +131,122 @@ def test_no_beam_is_lost_at_a_split_point():
         assert np.unique(wall_ids[line.indices]).size == 1
 
 
+def test_a_wall_across_the_seam_of_a_full_circle_scan_is_one_line():
+    """Heading 0 in a square room: the wall behind the sensor spans the seam between the last
+    beam (+179.5°) and the first (-180°); it must come out as one line, not two."""
+    walls = polygon_walls([(-3, -2), (3, -2), (3, 2), (-3, 2)])
+    bearings = np.linspace(-np.pi, np.pi, 721)[:-1] + np.deg2rad(0.1)
+    scan, wall_ids, _, truth = simulated_scan(
+        walls, Pose2(0.5, 0.3, 0.0), np.random.default_rng(1), bearings=bearings
+    )
+    lines = extract_lines(scan)
+    assert len(lines) == 4
+    assert sorted(majority_wall(line, wall_ids) for line in lines) == [0, 1, 2, 3]
+    behind = [line for line in lines if abs(wrap_angle(line.alpha - np.pi)) < 0.1]
+    assert len(behind) == 1 and 0 in behind[0].indices and scan.n_beams - 1 in behind[0].indices
+    used = np.concatenate([line.indices for line in lines])
+    assert np.unique(used).size == used.size
+
+
 def test_merge_across_the_pi_cut():
-    """Two pieces of one wall whose fits straddle alpha = ±pi merge into one line."""
-    rng = np.random.default_rng(4)
-    phi, r = segment(np.pi, 3.0, -30.0, 30.0)  # the wall x = -3, seen around bearing pi
-    phi = wrap_angle(phi)  # bearings given across the cut: ..., 179.5°, 180°, -179.5°, ...
-    r = r + rng.normal(0.0, 0.01, r.size)
-    half = phi.size // 2
-    starts, ends = np.array([0, half]), np.array([half, phi.size])
-    _, _, alpha_pieces, _, _, _, _ = merge_pieces(phi, r, starts, ends, np.array([0, 1]), 0.01, 0.0)
-    merged = merge_pieces(phi, r, starts, ends, run_ids(np.array([0]), starts), 0.01, 13.8)
+    """Two pieces of one wall whose fits lie on either side of alpha = ±pi merge into one line.
+
+    The pieces are two slightly different lines, alpha = pi - 1e-3 and -pi + 1e-3: 2 mrad
+    apart, but 2 pi apart without wrapping.
+    """
+    phi_a, r_a = segment(np.pi - 1e-3, 3.0, -30.0, -0.5)
+    phi_b, r_b = segment(-np.pi + 1e-3, 3.0, 0.0, 30.0)
+    phi = wrap_angle(np.concatenate((phi_a, phi_b)))  # bearings given across the cut
+    r = np.concatenate((r_a, r_b))
+    starts, ends = np.array([0, phi_a.size]), np.array([phi_a.size, phi.size])
+    apart = merge_pieces(phi, r, starts, ends, np.array([0, 1]), 0.024, 13.8)  # two runs
+    assert apart[2][0] > 3.1 and apart[2][1] < -3.1  # the fits straddle the cut
+    merged = merge_pieces(phi, r, starts, ends, np.zeros(2, dtype=int), 0.024, 13.8)
     assert merged[0].size == 1 and merged[1][0] == phi.size
-    assert abs(wrap_angle(merged[2][0] - np.pi)) < 0.01
+    assert abs(wrap_angle(merged[2][0] - np.pi)) < 2e-3
     # and the whole pipeline finds one line there
     lines = extract_lines(Scan(phi, r))
     assert len(lines) == 1 and lines[0].n_points == phi.size
-    assert abs(wrap_angle(lines[0].alpha - np.pi)) < 0.01 and lines[0].d == pytest.approx(
-        3, abs=0.01
-    )
-    assert alpha_pieces.size == 2  # threshold 0 keeps the pieces apart
+    assert abs(wrap_angle(lines[0].alpha - np.pi)) < 2e-3
+    assert lines[0].d == pytest.approx(3.0, abs=0.01)
+
+
+def test_merge_statistic_handles_the_d_sign_flip():
+    """Near d = 0 one line can be fitted as (alpha, d) and as (alpha + pi, d'); the statistic
+    compares (alpha1, d1) with (alpha2 - pi, -d2) and flips the covariance's off-diagonal."""
+    merge_statistic = kernels()._merge_statistic
+    c1 = np.array([[1e-4, 2e-5], [2e-5, 4e-4]])
+    c2 = np.array([[2e-4, -1e-5], [-1e-5, 3e-4]])
+    got = merge_statistic(0.1, 0.01, c1, 0.1 + np.pi + 0.002, 0.005, c2)
+    diff = np.array([-0.002, 0.01 + 0.005])  # (alpha1 - (alpha2 - pi), d1 - (-d2))
+    flip = np.diag([1.0, -1.0])
+    expected = diff @ np.linalg.solve(c1 + flip @ c2 @ flip, diff)
+    assert got == pytest.approx(expected, rel=1e-12)
+    # without a flip the plain difference is used
+    same = merge_statistic(0.1, 1.0, c1, 0.12, 1.01, c2)
+    diff = np.array([-0.02, -0.01])
+    assert same == pytest.approx(diff @ np.linalg.solve(c1 + c2, diff), rel=1e-12)
+
+
+def test_merge_recomputes_the_statistics_next_to_a_merged_pair():
+    """Pieces A | B | C: B and C are one line, A is tilted by 15 mrad. Against the short B alone
+    A looks compatible (chi2 3.9 < 13.8), against the merged BC it does not (27.8): once B and C
+    merge, the A-BC statistic must be recomputed and A stays apart."""
+    phi_a, r_a = segment(0.2 + 0.015, 3.0, -40.0, -30.0)
+    phi_b, r_b = segment(0.2, 3.0, -29.5, -20.0)
+    phi_c, r_c = segment(0.2, 3.0, -19.5, 40.0)
+    phi = np.concatenate((phi_a, phi_b, phi_c))
+    r = np.concatenate((r_a, r_b, r_c))
+    na, nb = phi_a.size, phi_b.size
+    starts, ends = np.array([0, na, na + nb]), np.array([na, na + nb, phi.size])
+    merged = merge_pieces(phi, r, starts, ends, np.zeros(3, dtype=int), 0.024, 13.8)
+    np.testing.assert_array_equal(merged[0], [0, na])
+    np.testing.assert_array_equal(merged[1], [na, phi.size])
+
+
+def test_small_pieces_join_the_neighbour_they_fit():
+    """A 1-point piece between two pieces of one wall is judged by its range residual against
+    the neighbouring line (variance sigma^2 + h C h^T): on the wall it joins and lets the whole
+    wall merge; 30 cm off the wall it stays apart."""
+    phi, r = segment(0.3, 2.0, -30.0, 30.0)
+    mid = phi.size // 2
+    starts, ends = np.array([0, mid, mid + 1]), np.array([mid, mid + 1, phi.size])
+    merged = merge_pieces(phi, r, starts, ends, np.zeros(3, dtype=int), 0.024, 13.8)
+    assert merged[0].size == 1
+    r_out = r.copy()
+    r_out[mid] += 0.3
+    apart = merge_pieces(phi, r_out, starts, ends, np.zeros(3, dtype=int), 0.024, 13.8)
+    assert apart[0].size == 3
+
+
+def test_residual_statistic_matches_its_formula():
+    rng = np.random.default_rng(21)
+    phi, r = segment(-0.4, 2.5, -20.0, 25.0)
+    r = r + rng.normal(0.0, 0.02, r.size)
+    cov = np.array([[3e-4, -5e-5], [-5e-5, 2e-4]])
+    alpha, d, sigma = -0.41, 2.49, 0.02
+    got = kernels()._residual_statistic(phi, r, 3, 7, alpha, d, cov, sigma)
+    c = np.cos(alpha - phi[3:7])
+    h = np.column_stack((d * np.sin(alpha - phi[3:7]) / c**2, 1.0 / c))
+    var = sigma**2 + np.einsum("ij,jk,ik->i", h, cov, h)
+    assert got == pytest.approx(np.sum((r[3:7] - d / c) ** 2 / var), rel=1e-12)
+
+
+def test_breakpoint_threshold_includes_the_noise_term():
+    """Two beams 0.5° apart at 4 m: the adaptive limit is r sin(dphi) / sin(lambda - dphi)
+    (0.211 m at lambda = 10°) plus 3 sigma. A jump of 0.25 m breaks without noise allowance
+    (sigma = 0) and does not with sigma = 2.4 cm (limit 0.283 m)."""
+    dphi = np.deg2rad(0.5)
+    limit = 4.0 * np.sin(dphi) / np.sin(np.deg2rad(10.0) - dphi)
+    assert 0.21 < limit < 0.212
+    phi = np.array([0.0, dphi])
+    # choose r2 so that the Cartesian jump is 0.25 m
+    r2 = np.cos(dphi) * 4.0 + np.sqrt(0.25**2 - (4.0 * np.sin(dphi)) ** 2)
+    r = np.array([4.0, r2])
+    assert find_runs(phi, r, np.deg2rad(10.0), 0.0)[0].size == 2
+    assert find_runs(phi, r, np.deg2rad(10.0), 0.024)[0].size == 1
+    # a bearing gap of lambda or more always breaks
+    assert find_runs(np.array([0.0, 0.2]), np.array([4.0, 4.0]), np.deg2rad(10.0), 1.0)[0].size == 2
 
 
 def test_policies_choose_the_covariance():
@@ -215,6 +313,16 @@ def test_bad_input_gives_clear_errors():
         ExtractionConfig(min_range=5.0, max_range=1.0)
     with pytest.raises(FeatureError, match="merge_probability"):
         ExtractionConfig(merge_probability=1.0)
+    with pytest.raises(FeatureError, match="systematic"):
+        ExtractionConfig(systematic=None)
+    with pytest.raises(FeatureError, match="boundary_window"):
+        ExtractionConfig(boundary_window=2**70)
+    with pytest.raises(FeatureError, match="sigma_r"):
+        ExtractionConfig(sigma_r="x")
+    with pytest.raises(FeatureError, match="numeric"):
+        Scan(np.zeros(3), np.zeros(3), stamp="noon")
+    with pytest.raises(FeatureError, match="numeric"):
+        Scan(["a", "b"], [1.0, 2.0])
 
 
 def test_sigma_r_estimated_per_line_when_not_given():

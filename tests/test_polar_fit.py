@@ -63,8 +63,10 @@ def test_covariance_is_eq11_at_the_solution(alpha, d, b1, b2):
     # central differences with h = 1e-6 are accurate to ~1e-9 relative; 1e-6 is generous
     np.testing.assert_allclose(fit.cov, expected, rtol=1e-6)
     assert fit.cov[0, 1] == fit.cov[1, 0]
-    # the full matrix, not conditional variances: the off-diagonal is not dropped
-    assert abs(fit.cov[0, 1]) > 0.0 or b1 == -b2
+    # the full matrix, not conditional variances: an asymmetric segment has a clear alpha-d
+    # correlation, and it is kept
+    if abs(b1 + b2) > 10.0:
+        assert abs(fit.cov[0, 1]) / np.sqrt(fit.cov[0, 0] * fit.cov[1, 1]) > 0.1
 
 
 def test_fit_is_a_least_squares_stationary_point():
@@ -155,6 +157,10 @@ def test_monte_carlo_covariance_matches_eq11(name, alpha, d, b1, b2):
         ([0.1, 0.2, 0.3], [1.0, -1.0, 1.0], "positive"),
         ([[0.1, 0.2]], [[1.0, 1.0]], "1-D"),
         ([0.3, 0.3, 0.3], [1.0, 2.0, 3.0], "ray through the sensor"),
+        (["a", "b"], [1.0, 2.0], "numeric"),
+        ([0.1, 0.2], [1.0, 1e7], "within"),
+        # a 3 m wall seen from -90° to +90°: the end beams graze it, no polar line exists
+        (np.deg2rad([-90.0, 0.0, 90.0]), [1e3, 3.0, 1e3], "grazing"),
     ],
 )
 def test_bad_input_raises_clear_value_error(phi, r, message):
@@ -168,3 +174,5 @@ def test_sigma_none_needs_three_points_and_sigma_must_be_valid():
         fit_line(phi, r, sigma_r=None)
     with pytest.raises(FeatureError, match="sigma_r"):
         fit_line(phi, r, sigma_r=-0.1)
+    with pytest.raises(FeatureError, match="sigma_r"):
+        fit_line(phi, r, sigma_r="x")

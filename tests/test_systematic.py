@@ -128,7 +128,8 @@ def test_closed_forms_agree_with_the_sums():
         ours = constant_bias_closed_form(
             *sorted(wrap_angle(phi[[0, -1]] - alpha) + np.pi / 2), d, small
         )
-        assert np.all(_displacement_error(ours, cartesian, d) <= 0.05)
+        # linearisation is the only difference here: measured worst 0.2 %, allow 1 %
+        assert np.all(_displacement_error(ours, cartesian, d) <= 0.01)
     assert min(cases.values()) >= 50, cases
 
 
@@ -236,6 +237,24 @@ def test_bound_contains_the_true_error(record_property):
     assert np.all((median > 0.05) & (median < 0.9)), median
 
 
+def test_bound_depends_on_the_fitted_line_not_on_the_measured_ranges():
+    """Sec. 2.2 evaluates every source on the fitted line's ranges: noise on r changes nothing."""
+    rng = np.random.default_rng(6)
+    phi, r = segment(0.9, 3.0, -25.0, 30.0)
+    clean = systematic_bound(phi, r, 0.9, 3.0)
+    noisy = systematic_bound(phi, r + rng.normal(0.0, 0.05, r.size), 0.9, 3.0)
+    np.testing.assert_array_equal(clean.vectors, noisy.vectors)
+
+
+def test_bound_is_the_same_for_bearings_given_across_the_pi_cut():
+    phi, r = segment(np.pi, 3.0, -20.0, 20.0)
+    params = SystematicParams(tilt=0.01)
+    reference = systematic_bound(phi, r, np.pi, 3.0, params)
+    for shifted, alpha in ((wrap_angle(phi), np.pi), (phi - 2 * np.pi, -np.pi)):
+        other = systematic_bound(shifted, r, alpha, 3.0, params)
+        np.testing.assert_allclose(other.vectors, reference.vectors, rtol=1e-9, atol=1e-15)
+
+
 def test_bad_input():
     phi, r = segment(0.0, 2.0, -10.0, 10.0)
     with pytest.raises(FeatureError, match="d > 0"):
@@ -250,3 +269,21 @@ def test_bad_input():
         SystematicParams(r_b=float("nan"))
     with pytest.raises(FeatureError, match="visible segment"):
         closed_form_bound(-1.0, 2.0, 0.0, 1.0)
+    with pytest.raises(FeatureError, match="d > 0"):
+        closed_form_bound(-0.2, 0.2, 0.0, 0.0)
+    with pytest.raises(FeatureError, match="spanning"):
+        closed_form_bound(0.1, 0.1 + 1e-12, 0.0, 1.0)
+    with pytest.raises(FeatureError, match="grazing"):
+        systematic_bound([-np.pi / 2, 0.0, 0.1], [1.0, 1.0, 1.0], 0.0, 1.0)
+    with pytest.raises(FeatureError, match="duplicate bearings"):
+        systematic_bound([0.2, 0.2, 0.2], [1.0, 1.0, 1.0], 0.0, 1.0)
+    with pytest.raises(FeatureError, match="SystematicParams"):
+        systematic_bound(phi, r, 0.0, 2.0, {"r_b": 0.05})
+    with pytest.raises(FeatureError, match="real number"):
+        SystematicParams(k=True)
+    with pytest.raises(FeatureError, match="alpha"):
+        systematic_bound(phi, r, np.array([0.0, 1.0]), 2.0)
+    # numpy scalars are fine, and a zero bias is a zero error, not a division by zero
+    assert SystematicParams(r_b=np.float32(0.05)).r_b == pytest.approx(0.05)
+    zero = closed_form_bound(-0.2, 0.2, 0.0, 2.0, SystematicParams(r_b=0.0))
+    assert zero["constant"] == (0.0, 0.0)
