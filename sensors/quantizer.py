@@ -38,3 +38,27 @@ def quantize_ranges(
         return noisy
     out = q_r * np.floor(noisy / q_r)
     return out + 0.5 * q_r if compensate else out
+
+
+def quantizer_error_moments(
+    true_ranges: np.ndarray, sigma_n: float = 0.017, q_r: float = 0.05, n_terms: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of the truncating quantizer's error ``r_q - r'`` (eqs. 33-35).
+
+    ``P(r_i | r') = F((i + 1) q_r - r') - F(i q_r - r')`` (eq. 33) with F the N(0, sigma_n^2)
+    CDF; the mean is ``sum (i q_r - r') P`` (eq. 34) and the variance
+    ``sum (i q_r - r')^2 P - mean^2`` (eq. 35). This is the quantizer *without* the q_r/2
+    compensation, as the paper's Fig. 2 plots it. The sums run over the ``n_terms`` quanta on
+    either side of ``r'`` (8 quanta are 23 sigma at the PLS's 1.7 cm / 5 cm).
+    """
+    from math import erf, sqrt
+
+    r = np.atleast_1d(np.asarray(true_ranges, dtype=float))
+    base = np.floor(r / q_r)
+    i = base[:, None] + np.arange(-n_terms, n_terms + 1)[None, :]  # quanta around r'
+    cdf = np.vectorize(lambda z: 0.5 * (1.0 + erf(z / (sigma_n * sqrt(2.0)))), otypes=[float])
+    p = cdf((i + 1) * q_r - r[:, None]) - cdf(i * q_r - r[:, None])  # eq. 33
+    err = i * q_r - r[:, None]
+    mean = np.sum(err * p, axis=1)  # eq. 34
+    var = np.sum(err**2 * p, axis=1) - mean**2  # eq. 35
+    return mean, np.sqrt(np.maximum(var, 0.0))

@@ -1,0 +1,132 @@
+"""Differential-drive odometry: noise growing with motion (alpha_1..alpha_4) and wheel errors.
+
+An increment between two poses is decomposed into a rotation, a translation and a rotation
+(``rot1, trans, rot2``; Thrun, Burgard & Fox, *Probabilistic Robotics*, sec. 5.4). The measured
+increment has
+
+- **systematic** errors from wrong wheel radii (left and right, relative errors ``e_l, e_r``)
+  and a wrong wheel base (relative error ``e_b``): the wheels' travel is misread, so rotations
+  scale by ``(1 + (e_l + e_r) / 2) / (1 + e_b)``, translations by ``1 + (e_l + e_r) / 2``, and
+  driving straight turns the robot by ``trans (e_r - e_l) / (b (1 + e_b))``;
+- **random** errors, zero-mean Gaussian with variances
+  ``alpha1 rot^2 + alpha2 trans^2`` for each rotation and
+  ``alpha3 trans^2 + alpha4 (rot1^2 + rot2^2)`` for the translation.
+
+Increments are ``(dx, dy, dtheta)`` of ``T_prev_next`` in the robot frame of the earlier pose.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from features import FeatureError, Pose2, wrap_angle
+from features.polar_fit import as_real
+
+
+@dataclass(frozen=True, slots=True)
+class Odometry:
+    """One odometry increment: ``delta`` = (dx, dy, dtheta) of ``T_prev_next`` in the earlier
+    robot frame (m, m, rad), its covariance ``cov`` (3, 3) from the noise model, at ``stamp``."""
+
+    stamp: float
+    delta: np.ndarray
+    cov: np.ndarray
+
+
+def delta_to_rtr(delta) -> tuple[float, float, float]:
+    """(dx, dy, dtheta) -> (rot1, trans, rot2); a pure rotation has rot1 = 0."""
+    dx, dy, dth = (float(v) for v in delta)
+    trans = math.hypot(dx, dy)
+    rot1 = math.atan2(dy, dx) if trans > 1e-9 else 0.0
+    return rot1, trans, float(wrap_angle(dth - rot1))
+
+
+def rtr_to_delta(rot1: float, trans: float, rot2: float) -> np.ndarray:
+    return np.array([trans * math.cos(rot1), trans * math.sin(rot1), wrap_angle(rot1 + rot2)])
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryModel:
+    """Odometry noise (alpha_1..alpha_4, dimensionless variance ratios) and wheel errors.
+
+    Defaults: a few percent of motion, typical of a small indoor robot.
+    """
+
+    alpha1: float = 0.002  # rotation variance per rotation^2
+    alpha2: float = 0.0005  # rotation variance (rad^2) per translation^2 (m^2)
+    alpha3: float = 0.002  # translation variance per translation^2
+    alpha4: float = 0.0001  # translation variance (m^2) per rotation^2 (rad^2)
+    wheel_radius_error_left: float = 0.0
+    wheel_radius_error_right: float = 0.0
+    wheel_base_error: float = 0.0
+    wheel_base: float = 0.5  # nominal wheel base, m
+
+    def __post_init__(self) -> None:
+        for name in ("alpha1", "alpha2", "alpha3", "alpha4"):
+            if not as_real(getattr(self, name), name) >= 0.0:
+                raise FeatureError(f"OdometryModel.{name} must be non-negative")
+        if not as_real(self.wheel_base, "wheel_base") > 0.0:
+            raise FeatureError("OdometryModel.wheel_base must be positive")
+        if not as_real(self.wheel_base_error, "wheel_base_error") > -1.0:
+            raise FeatureError("OdometryModel.wheel_base_error must be > -1")
+
+    def rtr_variances(self, rot1: float, trans: float, rot2: float) -> np.ndarray:
+        """Variances of the noise on (rot1, trans, rot2)."""
+        return np.array(
+            [
+                self.alpha1 * rot1**2 + self.alpha2 * trans**2,
+                self.alpha3 * trans**2 + self.alpha4 * (rot1**2 + rot2**2),
+                self.alpha1 * rot2**2 + self.alpha2 * trans**2,
+            ]
+        )
+
+    def systematic(self, rot1: float, trans: float, rot2: float) -> tuple[float, float, float]:
+        """(rot1, trans, rot2) as the wheel encoders with wrong radii and base report them."""
+        mean = 0.5 * (self.wheel_radius_error_left + self.wheel_radius_error_right)
+        rot_scale = (1.0 + mean) / (1.0 + self.wheel_base_error)
+        drift = (
+            trans
+            * (self.wheel_radius_error_right - self.wheel_radius_error_left)
+            / (self.wheel_base * (1.0 + self.wheel_base_error))
+        )
+        return rot1 * rot_scale, trans * (1.0 + mean), rot2 * rot_scale + drift
+
+    def increment_covariance(self, delta) -> np.ndarray:
+        """Covariance (3, 3) of a measured increment (dx, dy, dtheta): the (rot1, trans, rot2)
+        variances pushed through the Jacobian of :func:`rtr_to_delta`."""
+        rot1, trans, rot2 = delta_to_rtr(delta)
+        J = np.array(
+            [
+                [-trans * math.sin(rot1), math.cos(rot1), 0.0],
+                [trans * math.cos(rot1), math.sin(rot1), 0.0],
+                [1.0, 0.0, 1.0],
+            ]
+        )
+        return J @ np.diag(self.rtr_variances(rot1, trans, rot2)) @ J.T
+
+    def sample(self, true_delta, rng: np.random.Generator) -> np.ndarray:
+        """A measured increment for the true one: systematic errors, then random noise."""
+        rot1, trans, rot2 = self.systematic(*delta_to_rtr(true_delta))
+        noise = rng.normal(0.0, np.sqrt(self.rtr_variances(rot1, trans, rot2)))
+        return rtr_to_delta(rot1 + noise[0], trans + noise[1], rot2 + noise[2])
+
+
+def relative_pose(T_world_a: Pose2, T_world_b: Pose2) -> np.ndarray:
+    """(dx, dy, dtheta) of ``T_a_b`` = inverse(T_world_a) * T_world_b."""
+    return T_world_a.inverse().compose(T_world_b).as_array()
+
+
+def simulate_odometry(
+    poses_world: list[Pose2], stamps, model: OdometryModel, rng: np.random.Generator
+) -> list[Odometry]:
+    """Noisy odometry between consecutive true poses, with each increment's model covariance."""
+    if len(poses_world) != len(stamps):
+        raise FeatureError("simulate_odometry needs one stamp per pose")
+    out = []
+    for k in range(1, len(poses_world)):
+        measured = model.sample(relative_pose(poses_world[k - 1], poses_world[k]), rng)
+        out.append(Odometry(float(stamps[k]), measured, model.increment_covariance(measured)))
+    return out
