@@ -15,7 +15,7 @@ from features.geometry import (
     wrap_angle,
 )
 from features.noise import NoisePolicy, line_covariances
-from features.polar_fit import LineFit, fit_line, line_ranges
+from features.polar_fit import LineFit, fit_line, fit_lines, line_ranges
 from features.scan import Scan
 from features.systematic import (
     SystematicBound,
@@ -42,6 +42,7 @@ __all__ = [
     "constant_bias_closed_form",
     "extract_lines",
     "fit_line",
+    "fit_lines",
     "incidence_bias_closed_form",
     "line_covariances",
     "line_ranges",

@@ -150,6 +150,42 @@ def fit_line(phi, r, sigma_r: float | None = 0.024) -> LineFit:
     return LineFit(float(alpha[0]), float(d[0]), cov[0], float(sig[0]), int(iters[0]))
 
 
+def fit_lines(phi, r, starts, ends, sigma_r: float = 0.024):
+    """Fit many segments at once (the same fit as :func:`fit_line`, compiled and batched).
+
+    Parameters
+    ----------
+    phi, r : (N,) array_like
+        Bearings (rad) and ranges (m) of all segments, concatenated.
+    starts, ends : (m,) int array_like
+        Segment j is ``phi[starts[j]:ends[j]]``; at least 2 points each.
+    sigma_r : float
+        Range noise for eq. 11 (m).
+
+    Returns
+    -------
+    alpha, d : (m,) arrays
+    cov : (m, 2, 2) array
+    ok : (m,) bool array
+        False where the fit failed (degenerate, grazing or not converged); the other outputs are
+        meaningless there.
+    """
+    phi, r = check_polar_arrays(phi, r)
+    starts = np.ascontiguousarray(starts, dtype=np.int64)
+    ends = np.ascontiguousarray(ends, dtype=np.int64)
+    if starts.shape != ends.shape or starts.ndim != 1:
+        raise FeatureError("starts and ends must be 1-D arrays of the same length")
+    if np.any(ends - starts < 2) or np.any(starts < 0) or np.any(ends > phi.size):
+        raise FeatureError("every segment needs at least 2 points inside the arrays")
+    sigma = as_real(sigma_r, "sigma_r")
+    if not (np.isfinite(sigma) and sigma >= 0.0):
+        raise FeatureError(f"sigma_r must be a finite non-negative number, got {sigma_r!r}")
+    alpha, d, cov, _, status, _ = kernels().fit_segments(
+        phi, r, starts, ends, sigma, FIT_TOL, FIT_MAX_ITER
+    )
+    return alpha, d, cov, status == FIT_OK
+
+
 def line_ranges(phi, alpha: float, d: float) -> np.ndarray:
     """Ranges of the line (alpha, d) at bearings ``phi`` (eq. 2); ``nan`` where not visible."""
     c = np.cos(alpha - np.asarray(phi, dtype=float))

@@ -33,6 +33,56 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from scenarios.library import list_scenarios
+
+    rows = list_scenarios()
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    width = max(len(r["name"]) for r in rows)
+    for r in rows:
+        mark = " (default)" if r["default"] else ""
+        print(
+            f"{r['name']:<{width}}  {r['description']}{mark}\n{'':<{width}}  "
+            f"path {r['length_m']:.1f} m, {r['duration_s']:.0f} s, {r['walls']} walls"
+        )
+    return 0
+
+
+def _cmd_paper(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from scenarios.paper import paper_markdown, run_paper
+    from viz.paper_figures import write_paper_figures
+
+    if args.scans < 10:
+        raise LineslamError(f"--scans must be at least 10, got {args.scans}")
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LineslamError(f"cannot create output folder {out}: {exc.strerror}") from None
+    result = run_paper(n_scans=args.scans, seed=args.seed)
+    result["version"] = package_version()
+    (out / "paper.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / "paper.md").write_text(paper_markdown(result))
+    figures = write_paper_figures(result, out)
+    summary = {
+        "out": str(out),
+        "files": ["paper.json", "paper.md"] + [f.name for f in figures],
+        "fraction_inside": {e["name"]: e["fraction_inside"] for e in result["experiments"]},
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"lineslam paper: {args.scans} scans per position, seed {args.seed}")
+        for name, frac in summary["fraction_inside"].items():
+            print(f"  {name}: opening angle within the worst-case bound at {frac:.0%} of positions")
+        print(f"  wrote {len(summary['files'])} files to {out}/ (paper.md has the tables)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lineslam",
@@ -57,6 +107,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--json", action="store_true", help="print the result as JSON")
     demo.set_defaults(func=_cmd_demo)
+
+    scen = sub.add_parser("scenarios", help="list the named scenarios")
+    scen.add_argument("--json", action="store_true", help="print the list as JSON")
+    scen.set_defaults(func=_cmd_scenarios)
+
+    paper = sub.add_parser(
+        "paper",
+        help="reproduce the paper's experiments (Figs. 2, 5-7, 10-13)",
+        description="Simulate the paper's quantizer, bias and corner experiments and write "
+        "paper.json, paper.md and PNG figures.",
+    )
+    paper.add_argument("--out", default="out/paper", help="output folder (default out/paper)")
+    paper.add_argument("--scans", type=int, default=3000, help="scans per position (3000)")
+    paper.add_argument("--seed", type=int, default=2003, help="random seed (2003)")
+    paper.add_argument("--json", action="store_true", help="print the summary as JSON")
+    paper.set_defaults(func=_cmd_paper)
     return parser
 
 
