@@ -1,0 +1,115 @@
+"""The scenario library and the reproduction of the paper's experiments."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from scenarios.library import DEFAULT_SCENARIO, SCENARIOS, build_scenario, list_scenarios
+from scenarios.world import ScenarioError, WaypointPath
+from sensors.simulated_pls import SimulatedPLS
+from slam.cli import main
+
+
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_every_scenario_builds_stays_clear_and_sees_two_non_parallel_walls(name):
+    scenario = build_scenario(name)
+    stamps, poses = scenario.timeline()
+    if name == "paper-corner":
+        poses = poses[:: scenario.path.scans_per_stop]  # one pose per stop
+    assert len(poses) >= 5
+    points = np.array([[p.x, p.y] for p in poses])
+    assert scenario.world.distance_to_walls(points).min() >= 0.3
+    pls = SimulatedPLS(scenario.scanner)
+    directions = scenario.world.wall_directions()
+    for T in scenario.laser_poses(poses):
+        _, ids, _ = pls.true_scan(scenario.world.walls, T)
+        walls, counts = np.unique(ids[ids >= 0], return_counts=True)
+        seen = directions[walls[counts >= 5]]  # a wall is seen when 5+ beams hit it
+        gap = np.abs((seen[:, None] - seen[None, :] + np.pi / 2) % np.pi - np.pi / 2)
+        assert gap.size and gap.max() > np.deg2rad(20.0), (name, T)
+
+
+def test_paths_are_continuous_at_the_set_speed_and_face_forward():
+    path = WaypointPath([(0, 0), (5, 0), (5, 4), (1, 4)], speed=0.5, turn_radius=0.6)
+    stamps, poses = path.sample(0.2)
+    xy = np.array([[p.x, p.y] for p in poses])
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    assert np.all(steps <= 0.5 * 0.2 + 1e-9) and np.all(steps[:-1] > 0.095)
+    heading = np.array([p.theta for p in poses])
+    motion = np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0]))
+    assert np.all(np.abs(np.angle(np.exp(1j * (motion - heading[:-1])))) < 0.2)
+    assert path.length == pytest.approx(5 + 4 + 4 - 2 * 2 * 0.6 + 2 * np.pi / 2 * 0.6, rel=1e-9)
+    np.testing.assert_allclose(xy[-1], [1, 4], atol=1e-9)
+
+
+def test_corridor_loop_is_the_default_and_closes():
+    scenario = build_scenario(DEFAULT_SCENARIO)
+    assert scenario.name == "corridor-loop"
+    _, poses = scenario.timeline()
+    assert np.hypot(poses[0].x - poses[-1].x, poses[0].y - poses[-1].y) < 1e-6
+    assert 150 < scenario.length_m < 175  # twice round the 28 m x 13 m centre line
+
+
+def test_unknown_scenario_is_a_clear_error(capsys):
+    with pytest.raises(ScenarioError, match="choose one of"):
+        build_scenario("moon-base")
+    assert {row["name"] for row in list_scenarios()} == set(SCENARIOS)
+    assert main(["scenarios", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["name"] for r in rows] == list(SCENARIOS) and all(r["length_m"] > 0 for r in rows)
+
+
+def test_paper_command_writes_every_file(tmp_path, capsys):
+    out = tmp_path / "paper"
+    assert main(["paper", "--out", str(out), "--scans", "60", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    expected = {
+        "paper.json",
+        "paper.md",
+        "fig2_quantizer.png",
+        "fig5_bias_vs_distance.png",
+        "fig6_7_bias_vs_incidence.png",
+        "fig10_line_space.png",
+        "fig11_opening_angle_exp1.png",
+        "fig12_opening_angle_exp2.png",
+        "fig13_opening_angle_exp3.png",
+    }
+    assert set(summary["files"]) == expected
+    assert all((out / f).stat().st_size > 0 for f in expected)
+    data = json.loads((out / "paper.json").read_text())
+    fig2 = data["fig2"]
+    assert len(fig2["true_range_m"]) == len(fig2["mean_error_m"]) == len(fig2["std_m"]) > 20
+    names = [e["name"] for e in data["experiments"]]
+    assert names == ["exp1", "exp2", "exp3"]
+    for e in data["experiments"]:
+        assert {"R_m", "step_deg", "positions", "fraction_inside"} <= set(e)
+        inside = np.mean([abs(p["opening_error_deg"]) <= p["bound_deg"] for p in e["positions"]])
+        assert e["fraction_inside"] == pytest.approx(inside)
+        for p in e["positions"]:
+            assert len(p["std_alpha_deg"]) == len(p["predicted_std_alpha_deg"]) == 2
+            # eq. 11 predicts the scatter of the arm angles (60 scans: sd of a std ~ 9 %;
+            # the quantizer is not white noise, hence the wide band)
+            ratio = np.array(p["std_alpha_deg"]) / np.array(p["predicted_std_alpha_deg"])
+            assert np.all((ratio > 0.5) & (ratio < 2.0)), (e["name"], p["index"], ratio)
+    assert "exp2" in (out / "paper.md").read_text()
+
+
+def test_paper_reproduces_fig5_slope_and_the_band_jump():
+    from scenarios.paper import fig5_bias_vs_distance, fig6_7_bias_vs_incidence
+    from sensors.pls_model import ScannerErrorModel
+
+    rng = np.random.default_rng(5)
+    model = ScannerErrorModel(warmup_drift=0.0)
+    fig5 = fig5_bias_vs_distance(rng, model, 4000)
+    # 73 distances x 4000 draws: the fitted slope's standard error is ~0.003
+    assert fig5["fitted_slope"] == pytest.approx(0.03, abs=0.01)
+    fig67 = fig6_7_bias_vs_incidence(rng, model, 4000)
+    angle = np.array(fig67["angle_deg"])
+    without = np.array(fig67["without_jump_m"])
+    np.testing.assert_allclose(without, fig67["predicted_m"], atol=3e-3)  # 2|tan b| cm
+    with_bands = np.array(fig67["with_jump_m"])
+    drop = with_bands[angle > 45][:6].min() - with_bands[(angle > 40) & (angle < 46)].max()
+    assert drop < -0.01  # the Fig. 7 jump near +50°
