@@ -25,6 +25,7 @@ demo: venv
 
 bench: venv
 	$(BIN)/python benchmarks/bench_features.py
+	$(BIN)/python benchmarks/bench_sensors.py
 
 lint: venv
 	$(BIN)/ruff check .
