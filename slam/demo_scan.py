@@ -1,7 +1,8 @@
-"""The interim main job: lines with honest uncertainty from a built-in simulated corridor scan.
+"""The interim main job: lines with honest uncertainty from one simulated PLS scan.
 
 Until the SLAM back ends exist (issues 4-5) ``lineslam demo`` runs the line extractor on one
-simulated PLS scan of the built-in corridor and reports every line with its eq. 11 standard
+scan of the default scenario (``corridor-loop``) from the simulated PLS — systematic range
+errors, noise and 5 cm quantization — and reports every line with its eq. 11 standard
 deviations, its worst-case systematic bound and how far it is from the true wall.
 """
 
@@ -12,34 +13,34 @@ import numpy as np
 from features import (
     ExtractionConfig,
     NoisePolicy,
-    Pose2,
-    Scan,
     extract_lines,
     line_through_points,
     line_to_child,
     wrap_angle,
 )
-from scenarios.worlds import corridor_walls
-from sensors.quantizer import quantize_ranges
-from sensors.raycast import cast_rays, pls_bearings
+from scenarios.library import DEFAULT_SCENARIO, build_scenario
+from sensors.simulated_pls import SimulatedPLS
 
-#: Where the demo's scanner stands in the corridor (world frame: x along the corridor).
-DEMO_POSE = Pose2(6.3, -0.2, np.deg2rad(20.0))
+#: Which step of the default scenario's path the demo scans from (a corner of the loop).
+DEMO_STEP = 150
 
 
 def extract_demo_scan(seed: int = 7, policy: str = "inflated") -> dict:
     """Simulate one scan (seeded), extract lines, and compare them with the true walls."""
     rng = np.random.default_rng(seed)
-    walls = corridor_walls()
-    bearings = pls_bearings()
-    true_ranges, wall_ids = cast_rays(DEMO_POSE, bearings, walls)
-    scan = Scan(bearings, quantize_ranges(true_ranges, rng))
+    scenario = build_scenario(DEFAULT_SCENARIO)
+    stamps, poses = scenario.timeline()
+    T_world_laser = scenario.laser_poses([poses[DEMO_STEP]])[0]
+    walls = scenario.world.walls
+    pls = SimulatedPLS(scenario.scanner)
+    sim = pls.measure(walls, T_world_laser, rng, stamp=float(stamps[DEMO_STEP]))
+    scan, wall_ids = sim.scan, sim.wall_ids
     lines = extract_lines(scan, ExtractionConfig(policy=NoisePolicy.parse(policy)))
     rows = []
     for line in lines:
         hit, counts = np.unique(wall_ids[line.indices], return_counts=True)
         wall = int(hit[np.argmax(counts)])
-        alpha_true, d_true = line_to_child(*line_through_points(*walls[wall]), DEMO_POSE)
+        alpha_true, d_true = line_to_child(*line_through_points(*walls[wall]), T_world_laser)
         rows.append(
             {
                 "alpha_deg": float(np.rad2deg(line.alpha)),
@@ -56,11 +57,11 @@ def extract_demo_scan(seed: int = 7, policy: str = "inflated") -> dict:
             }
         )
     return {
-        "source": "built-in simulated PLS scan of a 40 m corridor (random noise and 5 cm "
-        "quantization only; systematic range errors are simulated from issue 3 on)",
+        "source": f"one simulated PLS scan of the {DEFAULT_SCENARIO} scenario (systematic "
+        "range errors, noise and 5 cm quantization)",
         "seed": seed,
         "policy": NoisePolicy.parse(policy).value,
-        "pose_world": [DEMO_POSE.x, DEMO_POSE.y, DEMO_POSE.theta],
+        "pose_world": [T_world_laser.x, T_world_laser.y, T_world_laser.theta],
         "n_beams": scan.n_beams,
         "lines": rows,
     }

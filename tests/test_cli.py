@@ -22,17 +22,25 @@ def test_version_and_help(capsys):
 
 
 def test_demo_json_reports_lines_consistent_with_their_uncertainty(capsys):
+    """The demo scan has systematic range errors: the random covariance alone (naive) misses
+    them, the random covariance plus the worst-case bound (inflated) covers them."""
     assert main(["demo", "--json", "--seed", "3"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["seed"] == 3 and result["policy"] == "inflated"
     lines = result["lines"]
     assert len(lines) >= 4
+    naive_ok = inflated_ok = 0
     for line in lines:
-        # the demo simulates noise and quantization only: errors are within 5 sigma (random)
-        # plus the bound, which the inflated policy adds
-        assert abs(line["error_alpha_deg"]) <= 5 * line["sigma_alpha_deg"] + line["bound_alpha_deg"]
-        assert abs(line["error_d_m"]) <= 5 * line["sigma_d_m"] + line["bound_d_m"]
+        naive_ok += abs(line["error_d_m"]) <= 3 * line["sigma_d_m"]
+        inflated_ok += (
+            abs(line["error_d_m"]) <= 3 * line["sigma_d_m"] + line["bound_d_m"]
+            and abs(line["error_alpha_deg"])
+            <= 3 * line["sigma_alpha_deg"] + line["bound_alpha_deg"]
+        )
         assert line["n_points"] >= 8 and line["length_m"] >= 0.3
+    # signal-band steps inside a segment are not in the bound: allow one line in five outside
+    assert inflated_ok >= 0.8 * len(lines)
+    assert naive_ok < len(lines)
 
 
 def test_demo_human_summary_is_deterministic(capsys):
