@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from features import ExtractionConfig, Pose2, Scan, extract_lines
-from scenarios.worlds import corridor_walls
+from scenarios.library import corridor_world
 from sensors.quantizer import quantize_ranges
 from sensors.raycast import cast_rays, pls_bearings
 
@@ -34,7 +34,7 @@ RESULTS = Path(__file__).with_name("results.json")
 
 def corridor_scans(n_scans: int = 60, seed: int = 2003) -> list[Scan]:
     rng = np.random.default_rng(seed)
-    walls = corridor_walls(length=40.0, width=2.4, recess_depth=0.4, recess_spacing=2.5)
+    walls = corridor_world(length=40.0, width=2.4, recess_depth=0.4, recess_spacing=2.5).walls
     bearings = pls_bearings()
     scans = []
     for _ in range(n_scans):

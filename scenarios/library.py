@@ -7,7 +7,7 @@ default scanner and odometry models. ``corridor-loop`` is the default for demos 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -80,21 +80,37 @@ class Scenario:
 # --- worlds ------------------------------------------------------------------------------------
 
 
-def _corridor() -> Scenario:
-    south = wall_with_recesses((0, -1), (40, -1), 0.3, 1.0, 5.0, 2.0, side=-1.0)
-    north = wall_with_recesses((0, 1), (40, 1), 0.3, 1.0, 5.0, 4.5, side=1.0)
-    walls = np.concatenate(
-        (
-            polyline(south),
-            polyline(north),
-            polyline([(0, -1), (0, 1)]),
-            polyline([(40, -1), (40, 1)]),
-        )
+def corridor_world(
+    length: float = 40.0,
+    width: float = 2.0,
+    recess_depth: float = 0.3,
+    recess_width: float = 1.0,
+    recess_spacing: float = 5.0,
+) -> World:
+    """A straight corridor along +x from x = 0 to ``length`` with door recesses on both sides
+    (staggered by half a spacing) and closed ends."""
+    half = 0.5 * width
+    south = wall_with_recesses(
+        (0, -half), (length, -half), recess_depth, recess_width, recess_spacing, 2.0, side=-1.0
     )
+    north = wall_with_recesses(
+        (0, half),
+        (length, half),
+        recess_depth,
+        recess_width,
+        recess_spacing,
+        2.0 + 0.5 * recess_spacing,
+        side=1.0,
+    )
+    ends = [polyline([(0, -half), (0, half)]), polyline([(length, -half), (length, half)])]
+    return World(np.concatenate((polyline(south), polyline(north), *ends)))
+
+
+def _corridor() -> Scenario:
     return Scenario(
         "corridor",
         "straight 40 m corridor, 2 m wide, with door recesses on both sides",
-        World(walls),
+        corridor_world(),
         WaypointPath([(1.0, 0.0), (39.0, 0.0)]),
     )
 
@@ -207,11 +223,16 @@ def corner_world() -> World:
     return World(np.array([[(0.0, 0.0), a], [(0.0, 0.0), b]]))
 
 
+#: Half the arc the robot drives around the corner: at +-45° it looks along one arm, which the
+#: paper's Fig. 10 reflects (its lines 10 and 20 "did not have sufficient number of points").
+CORNER_ARC_HALF_DEG = 45.0
+
+
 def corner_stops(radius: float, step_deg: float) -> tuple:
-    """Robot poses on an arc of ``radius`` around the corner, every ``step_deg`` from -35° to
-    +35° off the bisector (both arms in view), each turned to face the vertex."""
+    """Robot poses on an arc of ``radius`` around the corner, every ``step_deg`` from -45° to
+    +45° off the bisector (10 stops for exp. 2), each turned to face the vertex."""
     poses = []
-    for off in np.arange(-35.0, 35.0 + 1e-9, step_deg):
+    for off in np.arange(-CORNER_ARC_HALF_DEG, CORNER_ARC_HALF_DEG + 1e-9, step_deg):
         ang = math.pi + math.radians(off)
         laser = np.array([radius * math.cos(ang), radius * math.sin(ang)])
         heading = math.atan2(-laser[1], -laser[0])
@@ -243,14 +264,33 @@ SCENARIOS = {
 }
 
 
+def anchored(scenario: Scenario) -> Scenario:
+    """The scenario moved so that its path starts at the world origin.
+
+    SLAM's world frame is the start pose's position, and a wall through the origin would have
+    d = 0, where the (alpha, d) form is singular (alpha jumps by pi as d changes sign). The
+    builders draw in building coordinates; this shift gives every wall d > 0.
+    """
+    if not isinstance(scenario.path, WaypointPath):
+        return scenario
+    shift = scenario.path.waypoints[0].copy()
+    world = World(scenario.world.walls - shift, scenario.world.reflectivity)
+    path = WaypointPath(
+        scenario.path.waypoints - shift, scenario.path.speed, scenario.path.turn_radius
+    )
+    return replace(scenario, world=world, path=path)
+
+
 def build_scenario(name: str) -> Scenario:
-    """The named scenario; a :class:`ScenarioError` lists the names otherwise."""
+    """The named scenario (its path starts at the origin); a :class:`ScenarioError` lists the
+    names otherwise."""
     try:
-        return SCENARIOS[name]()
+        builder = SCENARIOS[name]
     except KeyError:
         raise ScenarioError(
             f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}"
         ) from None
+    return anchored(builder())
 
 
 def list_scenarios() -> list[dict]:

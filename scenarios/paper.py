@@ -93,13 +93,26 @@ def fig6_7_bias_vs_incidence(
         avg = 0.5 * (means[0] + means[1])
         return avg - avg[np.argmin(np.abs(angle))]
 
+    without = curve(replace(model, band_width=math.inf))
+    with_bands = curve(model)
+    # the jump: the bands' extra error just before 45° minus just after 52° (both distances have
+    # crossed into the next band by then; their edges lie 1.5° apart)
+    extra = with_bands - without
+    side = np.sign(angle)
+    before = extra[(np.abs(angle) >= 38) & (np.abs(angle) <= 45)]
+    after = extra[(np.abs(angle) >= 52) & (np.abs(angle) <= 58)]
     return {
         "angle_deg": angle.tolist(),
         "distance_m": distance,
-        "without_jump_m": curve(replace(model, band_width=math.inf)).tolist(),
-        "with_jump_m": curve(model).tolist(),
+        "without_jump_m": without.tolist(),
+        "with_jump_m": with_bands.tolist(),
         "predicted_m": (0.02 * np.abs(np.tan(beta))).tolist(),
+        "band_jump_m": float(np.mean(after) - np.mean(before)) if side.size else 0.0,
     }
+
+
+#: Fewer beams on an arm and the position has no value for it (the paper's lines 10 and 20).
+MIN_ARM_BEAMS = 5
 
 
 def _arm_beams(wall_ids: np.ndarray, arm: int, skip: int = 2) -> np.ndarray:
@@ -132,22 +145,28 @@ def corner_experiment(
         arms = []
         for arm in (0, 1):
             beams = _arm_beams(ids, arm)
+            beams = beams[beta[beams] <= model.max_incidence]  # grazing beams never return
+            if beams.size < MIN_ARM_BEAMS:
+                arms.append(None)  # seen edge-on from this stop: too few points to fit
+                continue
             phi = pls.bearings[beams]
             r_true = np.repeat(true_ranges[beams][None, :], n_scans, axis=0)
             r = model.measure(r_true, beta[beams][None, :], rng)  # (n_scans, n_beams)
+            keep = np.all(np.isfinite(r), axis=1)  # scans where a beam gave no return
+            r = r[keep]
             n = beams.size
-            starts = np.arange(n_scans) * n
+            starts = np.arange(r.shape[0]) * n
             alpha, d, cov, ok = fit_lines(
-                np.tile(phi, n_scans), r.ravel(), starts, starts + n, PAPER_SIGMA_R
+                np.tile(phi, r.shape[0]), r.ravel(), starts, starts + n, PAPER_SIGMA_R
             )
-            if not np.all(ok):
-                raise RuntimeError(f"{name}: a corner-arm fit failed at position {index}")
+            alpha, d, cov = alpha[ok], d[ok], cov[ok]
             mean_alpha = float(np.arctan2(np.mean(np.sin(alpha)), np.mean(np.cos(alpha))))
             err = np.column_stack((wrap_angle(alpha - mean_alpha), d - d.mean()))
             bound = systematic_bound(phi, r[0], float(alpha[0]), float(d[0]), bound_params)
             arms.append(
                 {
                     "n_beams": int(n),
+                    "scans_fitted": int(alpha.size),
                     "mean_alpha": mean_alpha,
                     "mean_d": float(d.mean()),
                     "measured_cov": np.cov(err.T).tolist(),
@@ -155,23 +174,34 @@ def corner_experiment(
                     "bound_alpha": bound.alpha,
                 }
             )
-        # interior angle of an inside corner: pi minus the angle between the outward normals
-        opening = math.degrees(
-            math.pi - abs(wrap_angle(arms[0]["mean_alpha"] - arms[1]["mean_alpha"]))
-        )
+        std = [
+            None if a is None else math.degrees(math.sqrt(a["measured_cov"][0][0])) for a in arms
+        ]
+        pred = [
+            None if a is None else math.degrees(math.sqrt(a["predicted_cov"][0][0])) for a in arms
+        ]
+        if None in arms:
+            opening_error = bound_deg = None
+        else:
+            # interior angle of an inside corner: pi minus the angle between the outward normals
+            between = abs(wrap_angle(arms[0]["mean_alpha"] - arms[1]["mean_alpha"]))
+            opening_error = math.degrees(math.pi - between) - truth_opening
+            bound_deg = math.degrees(arms[0]["bound_alpha"] + arms[1]["bound_alpha"])
         positions.append(
             {
                 "index": index,
-                "std_alpha_deg": [math.degrees(math.sqrt(a["measured_cov"][0][0])) for a in arms],
-                "predicted_std_alpha_deg": [
-                    math.degrees(math.sqrt(a["predicted_cov"][0][0])) for a in arms
-                ],
-                "opening_error_deg": opening - truth_opening,
-                "bound_deg": math.degrees(arms[0]["bound_alpha"] + arms[1]["bound_alpha"]),
+                "std_alpha_deg": std,
+                "predicted_std_alpha_deg": pred,
+                "opening_error_deg": opening_error,
+                "bound_deg": bound_deg,
                 "arms": arms,
             }
         )
-    inside = [abs(p["opening_error_deg"]) <= p["bound_deg"] for p in positions]
+    inside = [
+        abs(p["opening_error_deg"]) <= p["bound_deg"]
+        for p in positions
+        if p["opening_error_deg"] is not None
+    ]
     return {
         "name": name,
         "R_m": radius,
@@ -251,17 +281,12 @@ def paper_markdown(result: dict) -> str:
         f"(model k = {result['fig5']['model_k']}).",
     ]
     f67 = result["fig6_7"]
-    with_bands = np.asarray(f67["with_jump_m"])
-    steps = np.diff(with_bands)
-    jump_at = np.asarray(f67["angle_deg"])[1:][
-        np.argmin(steps[len(steps) // 2 :]) + len(steps) // 2
-    ]
     follow = np.max(np.abs(np.subtract(f67["without_jump_m"], f67["predicted_m"])))
     lines += [
         f"Figs. 6-7 (at {f67['distance_m']} m): with one signal band the range change follows "
         f"2|tan β| cm within {follow * 100:.2f} cm; with bands it drops by "
-        f"{-np.min(steps[len(steps) // 2 :]) * 100:.1f} cm near {jump_at:.0f}° where the weaker "
-        "return enters the next band, as in Fig. 7.",
+        f"{-f67['band_jump_m'] * 100:.1f} cm between 45° and 52°, where the weaker return "
+        "enters the next band (Fig. 7: about 2.5 cm near ±50°).",
         "",
     ]
     for e in result["experiments"]:
@@ -273,20 +298,28 @@ def paper_markdown(result: dict) -> str:
             "|---|---|---|---|---|---|",
         ]
         for p in e["positions"]:
-            inside = abs(p["opening_error_deg"]) <= p["bound_deg"]
             std, pred = p["std_alpha_deg"], p["predicted_std_alpha_deg"]
-            lines.append(
-                f"| {p['index']} | {std[0]:.2f} / {pred[0]:.2f} | {std[1]:.2f} / {pred[1]:.2f} "
-                f"| {p['opening_error_deg']:+.2f} | {p['bound_deg']:.2f} "
-                f"| {'yes' if inside else 'no'} |"
-            )
+            cells = [
+                "—" if m is None else f"{m:.2f} / {q:.2f}" for m, q in zip(std, pred, strict=True)
+            ]
+            if p["opening_error_deg"] is None:
+                tail = "— | — | arm edge-on |"
+            else:
+                inside = abs(p["opening_error_deg"]) <= p["bound_deg"]
+                tail = (
+                    f"{p['opening_error_deg']:+.2f} | {p['bound_deg']:.2f} | "
+                    f"{'yes' if inside else 'no'} |"
+                )
+            lines.append(f"| {p['index']} | {cells[0]} | {cells[1]} | {tail}")
         ratios = [
             m / q
             for p in e["positions"]
             for m, q in zip(p["std_alpha_deg"], p["predicted_std_alpha_deg"], strict=True)
+            if m is not None
         ]
-        worst = max(e["positions"], key=lambda p: abs(p["opening_error_deg"]))
-        random_std = np.mean([np.mean(p["std_alpha_deg"]) for p in e["positions"]])
+        valid = [p for p in e["positions"] if p["opening_error_deg"] is not None]
+        worst = max(valid, key=lambda p: abs(p["opening_error_deg"]))
+        random_std = np.mean([m for p in valid for m in p["std_alpha_deg"]])
         lines += [
             "",
             f"Reading: the measured angle std is {np.median(ratios):.2f}× the eq. 11 prediction "

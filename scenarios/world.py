@@ -112,7 +112,9 @@ class WaypointPath:
     """Waypoints followed at constant ``speed`` (m/s) with circular turns of ``turn_radius``.
 
     Each interior waypoint is rounded by an arc tangent to both legs (its radius shrinks where
-    the legs are too short). The robot faces along the path.
+    the legs are too short: an arc may use the whole of a first or last leg, half of a leg it
+    shares with another turn). Turns sharper than 170° are made on the spot at the waypoint.
+    The robot faces along the path.
     """
 
     waypoints: np.ndarray
@@ -138,11 +140,13 @@ class WaypointPath:
             u1 = (w[i] - w[i - 1]) / np.linalg.norm(w[i] - w[i - 1])
             u2 = (w[i + 1] - w[i]) / np.linalg.norm(w[i + 1] - w[i])
             turn = wrap_angle(math.atan2(u2[1], u2[0]) - math.atan2(u1[1], u1[0]))
-            if abs(turn) < 1e-9 or abs(abs(turn) - math.pi) < 1e-9 or self.turn_radius == 0:
-                pieces.append(("line", cursor, w[i]))
+            if abs(turn) < 1e-9 or abs(turn) > math.radians(170.0) or self.turn_radius == 0:
+                pieces.append(("line", cursor, w[i]))  # straight on, or a turn on the spot
                 cursor = w[i]
                 continue
-            room = 0.5 * min(np.linalg.norm(w[i] - w[i - 1]), np.linalg.norm(w[i + 1] - w[i]))
+            before = np.linalg.norm(w[i] - cursor)
+            after = np.linalg.norm(w[i + 1] - w[i]) * (1.0 if i + 1 == len(w) - 1 else 0.5)
+            room = min(before, after)
             radius = min(self.turn_radius, room / math.tan(0.5 * abs(turn)))
             cut = radius * math.tan(0.5 * abs(turn))
             a, b = w[i] - cut * u1, w[i] + cut * u2
@@ -204,6 +208,12 @@ class StopsPath:
     scans_per_stop: int = 3000
     scan_period: float = 0.04
 
+    def __post_init__(self) -> None:
+        if len(self.poses) == 0 or not all(isinstance(p, Pose2) for p in self.poses):
+            raise ScenarioError("a StopsPath needs at least one Pose2")
+        if not (int(self.scans_per_stop) == self.scans_per_stop >= 1 and self.scan_period > 0):
+            raise ScenarioError("scans_per_stop must be a positive integer, scan_period > 0")
+
     @property
     def length(self) -> float:
         p = np.array([[q.x, q.y] for q in self.poses])
@@ -214,6 +224,8 @@ class StopsPath:
         return len(self.poses) * self.scans_per_stop * self.scan_period
 
     def sample(self, period: float | None = None) -> tuple[np.ndarray, list[Pose2]]:
-        """One pose per scan: every stop's pose repeated ``scans_per_stop`` times."""
+        """One pose per scan: every stop's pose repeated ``scans_per_stop`` times, stamps every
+        ``scan_period`` (``period`` is accepted for the common interface and ignored: a robot
+        at a stop records every scan)."""
         poses = [p for p in self.poses for _ in range(self.scans_per_stop)]
         return np.arange(len(poses)) * self.scan_period, poses

@@ -5,12 +5,14 @@ An increment between two poses is decomposed into a rotation, a translation and 
 increment has
 
 - **systematic** errors from wrong wheel radii (left and right, relative errors ``e_l, e_r``)
-  and a wrong wheel base (relative error ``e_b``): the wheels' travel is misread, so rotations
-  scale by ``(1 + (e_l + e_r) / 2) / (1 + e_b)``, translations by ``1 + (e_l + e_r) / 2``, and
-  driving straight turns the robot by ``trans (e_r - e_l) / (b (1 + e_b))``;
+  and a wrong wheel base (the assumed base ``wheel_base`` is ``1 + e_b`` times the true one):
+  each of the three motions is driven by the two wheels on the true base, each wheel's travel
+  is misread by its radius error, and the odometry turns the misread travels back into an arc
+  with the assumed base. Driving straight with unequal wheels so turns *and* drifts sideways;
 - **random** errors, zero-mean Gaussian with variances
   ``alpha1 rot^2 + alpha2 trans^2`` for each rotation and
-  ``alpha3 trans^2 + alpha4 (rot1^2 + rot2^2)`` for the translation.
+  ``alpha3 trans^2 + alpha4 (rot1^2 + rot2^2)`` for the translation (the increment covariance
+  gets a 1e-12 floor so that a standing robot's is still regular).
 
 Increments are ``(dx, dy, dtheta)`` of ``T_prev_next`` in the robot frame of the earlier pose.
 """
@@ -83,16 +85,33 @@ class OdometryModel:
             ]
         )
 
-    def systematic(self, rot1: float, trans: float, rot2: float) -> tuple[float, float, float]:
-        """(rot1, trans, rot2) as the wheel encoders with wrong radii and base report them."""
-        mean = 0.5 * (self.wheel_radius_error_left + self.wheel_radius_error_right)
-        rot_scale = (1.0 + mean) / (1.0 + self.wheel_base_error)
-        drift = (
-            trans
-            * (self.wheel_radius_error_right - self.wheel_radius_error_left)
-            / (self.wheel_base * (1.0 + self.wheel_base_error))
-        )
-        return rot1 * rot_scale, trans * (1.0 + mean), rot2 * rot_scale + drift
+    def _misread_arc(self, left: float, right: float) -> np.ndarray:
+        """Wheel travels (true) -> the increment the encoders report (an arc, robot frame)."""
+        left *= 1.0 + self.wheel_radius_error_left
+        right *= 1.0 + self.wheel_radius_error_right
+        dth = (right - left) / self.wheel_base
+        s = 0.5 * (right + left)
+        chord = s if abs(dth) < 1e-12 else s * math.sin(0.5 * dth) / (0.5 * dth)
+        return np.array([chord * math.cos(0.5 * dth), chord * math.sin(0.5 * dth), dth])
+
+    def systematic(self, rot1: float, trans: float, rot2: float) -> np.ndarray:
+        """The increment (dx, dy, dtheta) that wheel encoders with wrong radii and base report
+        for the true motion rot1, trans, rot2."""
+        if (self.wheel_radius_error_left, self.wheel_radius_error_right, self.wheel_base_error) == (
+            0.0,
+            0.0,
+            0.0,
+        ):
+            return rtr_to_delta(rot1, trans, rot2)
+        true_base = self.wheel_base / (1.0 + self.wheel_base_error)
+        pose = Pose2(0.0, 0.0, 0.0)
+        for left, right in (
+            (-0.5 * true_base * rot1, 0.5 * true_base * rot1),
+            (trans, trans),
+            (-0.5 * true_base * rot2, 0.5 * true_base * rot2),
+        ):
+            pose = pose.compose(Pose2(*self._misread_arc(left, right)))
+        return pose.as_array()
 
     def increment_covariance(self, delta) -> np.ndarray:
         """Covariance (3, 3) of a measured increment (dx, dy, dtheta): the (rot1, trans, rot2)
@@ -105,11 +124,12 @@ class OdometryModel:
                 [1.0, 0.0, 1.0],
             ]
         )
-        return J @ np.diag(self.rtr_variances(rot1, trans, rot2)) @ J.T
+        # the floor keeps a standing robot's covariance regular (J loses rank at trans = 0)
+        return J @ np.diag(self.rtr_variances(rot1, trans, rot2)) @ J.T + 1e-12 * np.eye(3)
 
     def sample(self, true_delta, rng: np.random.Generator) -> np.ndarray:
         """A measured increment for the true one: systematic errors, then random noise."""
-        rot1, trans, rot2 = self.systematic(*delta_to_rtr(true_delta))
+        rot1, trans, rot2 = delta_to_rtr(self.systematic(*delta_to_rtr(true_delta)))
         noise = rng.normal(0.0, np.sqrt(self.rtr_variances(rot1, trans, rot2)))
         return rtr_to_delta(rot1 + noise[0], trans + noise[1], rot2 + noise[2])
 

@@ -50,6 +50,8 @@ class ScannerErrorModel:
     q_r : quantization step, m (5 cm for the PLS); 0 disables quantization.
     compensate_quantizer : add ``q_r / 2`` (the manufacturer's compensation, sec. 3.2).
     max_range : no return beyond this range, m.
+    max_incidence : no return where a beam meets the surface beyond this incidence angle (rad;
+        80°): too little light comes back (and ``w |tan β|`` would grow without limit).
     """
 
     r_b: float = 0.02
@@ -62,6 +64,7 @@ class ScannerErrorModel:
     q_r: float = 0.05
     compensate_quantizer: bool = True
     max_range: float = 50.0
+    max_incidence: float = math.radians(80.0)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -75,6 +78,8 @@ class ScannerErrorModel:
             raise FeatureError(
                 "ScannerErrorModel needs sigma_n >= 0, q_r >= 0, warmup_tau > 0, max_range > 0"
             )
+        if not 0.0 < self.max_incidence <= 0.5 * math.pi:
+            raise FeatureError("max_incidence must be in (0, pi/2]")
         if not self.band_width > 0:
             raise FeatureError(
                 f"band_width must be positive (inf: one band), got {self.band_width}"
@@ -136,7 +141,8 @@ class ScannerErrorModel:
     ) -> np.ndarray:
         """Ranges as the PLS reports them: systematic error, noise, quantization, no-return.
 
-        ``nan`` in ``r_true`` (no hit) and results beyond ``max_range`` are ``nan``.
+        ``nan`` in ``r_true`` (no hit), beams beyond ``max_incidence`` and results outside
+        ``(0, max_range)`` are ``nan``.
         """
         r_true = np.asarray(r_true, dtype=float)
         biased = r_true + self.systematic_error(r_true, beta, reflectivity, t)
@@ -144,4 +150,6 @@ class ScannerErrorModel:
             biased, rng, self.sigma_n, self.q_r, compensate=self.compensate_quantizer
         )
         with np.errstate(invalid="ignore"):
-            return np.where(measured < self.max_range, measured, np.nan)
+            valid = (measured > 0.0) & (measured < self.max_range)
+            valid &= np.abs(np.asarray(beta, dtype=float)) <= self.max_incidence
+            return np.where(valid, measured, np.nan)

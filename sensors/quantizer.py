@@ -53,6 +53,10 @@ def quantizer_error_moments(
     """
     from math import erf, sqrt
 
+    from features import FeatureError
+
+    if not (sigma_n > 0.0 and q_r > 0.0):
+        raise FeatureError("quantizer_error_moments needs sigma_n > 0 and q_r > 0")
     r = np.atleast_1d(np.asarray(true_ranges, dtype=float))
     base = np.floor(r / q_r)
     i = base[:, None] + np.arange(-n_terms, n_terms + 1)[None, :]  # quanta around r'

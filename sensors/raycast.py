@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from features.errors import FeatureError
 from features.geometry import Pose2, wrap_angle
 
 
@@ -55,6 +56,10 @@ def cast_rays(
     """
     bearings = np.asarray(bearings, dtype=float)
     walls_world = np.asarray(walls_world, dtype=float).reshape(-1, 2, 2)
+    if bearings.ndim != 1 or np.any(np.diff(bearings) <= 0.0):
+        raise FeatureError("cast_rays needs strictly ascending 1-D bearings")
+    if bearings.size and bearings[-1] - bearings[0] >= 2.0 * np.pi:
+        raise FeatureError("cast_rays needs bearings spanning less than 2 pi")
     n = bearings.size
     ranges = np.full(n, np.inf)
     wall_ids = np.full(n, -1)

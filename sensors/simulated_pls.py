@@ -83,7 +83,13 @@ class SimulatedPLS:
         the signal-band edges (see :mod:`sensors.pls_model`).
         """
         true_ranges, ids, beta = self.true_scan(walls_world, T_world_sensor)
-        rho = 1.0 if reflectivity is None else np.asarray(reflectivity, float)[np.maximum(ids, 0)]
+        if reflectivity is None:
+            rho = 1.0
+        else:
+            reflectivity = np.asarray(reflectivity, dtype=float)
+            if reflectivity.shape != (np.asarray(walls_world).reshape(-1, 2, 2).shape[0],):
+                raise FeatureError("reflectivity needs one value per wall")
+            rho = reflectivity[np.maximum(ids, 0)]
         measured = self.errors.measure(
             true_ranges, np.nan_to_num(beta), rng, rho, t=stamp - self.power_on_stamp
         )

@@ -33,6 +33,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def writable_folder(out):
+    """Create ``out`` if needed and prove it is writable before any work is done."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".lineslam-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise LineslamError(f"cannot write to output folder {out}: {exc.strerror}") from None
+    return out
+
+
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     from scenarios.library import list_scenarios
 
@@ -56,18 +68,19 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     from scenarios.paper import paper_markdown, run_paper
     from viz.paper_figures import write_paper_figures
 
-    if args.scans < 10:
-        raise LineslamError(f"--scans must be at least 10, got {args.scans}")
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise LineslamError(f"cannot create output folder {out}: {exc.strerror}") from None
+    if not 10 <= args.scans <= 100_000:
+        raise LineslamError(f"--scans must be between 10 and 100000, got {args.scans}")
+    if args.seed < 0:
+        raise LineslamError(f"--seed must be non-negative, got {args.seed}")
+    out = writable_folder(Path(args.out))
     result = run_paper(n_scans=args.scans, seed=args.seed)
     result["version"] = package_version()
-    (out / "paper.json").write_text(json.dumps(result, indent=1) + "\n")
-    (out / "paper.md").write_text(paper_markdown(result))
-    figures = write_paper_figures(result, out)
+    try:
+        (out / "paper.json").write_text(json.dumps(result, indent=1) + "\n")
+        (out / "paper.md").write_text(paper_markdown(result))
+        figures = write_paper_figures(result, out)
+    except OSError as exc:
+        raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
     summary = {
         "out": str(out),
         "files": ["paper.json", "paper.md"] + [f.name for f in figures],

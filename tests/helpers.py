@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from features import Pose2, Scan, line_through_points, line_to_child
-from scenarios.worlds import polygon_walls  # noqa: F401  (re-exported for tests)
 from sensors.quantizer import quantize_ranges
 from sensors.raycast import cast_rays, pls_bearings
 

@@ -16,14 +16,20 @@ from features import (
 )
 from features.polar_fit import kernels
 from features.segmentation import find_runs, merge_pieces
-from scenarios.worlds import corridor_walls, polygon_walls
+from scenarios.library import corridor_world
+from scenarios.world import polyline
 from tests.helpers import segment, simulated_scan
 
+
+def polygon(vertices):
+    return polyline(vertices, closed=True)
+
+
 WORLDS = {
-    "rectangle": polygon_walls([(0, 0), (8, 0), (8, 5), (0, 5)]),
-    "l-room": polygon_walls([(0, 0), (10, 0), (10, 3), (4, 3), (4, 8), (0, 8)]),
-    "irregular": polygon_walls([(0, 0), (7, -1), (9, 3), (5, 6), (1, 5)]),
-    "corridor": corridor_walls(length=20.0),
+    "rectangle": polygon([(0, 0), (8, 0), (8, 5), (0, 5)]),
+    "l-room": polygon([(0, 0), (10, 0), (10, 3), (4, 3), (4, 8), (0, 8)]),
+    "irregular": polygon([(0, 0), (7, -1), (9, 3), (5, 6), (1, 5)]),
+    "corridor": corridor_world(length=20.0).walls,
 }
 POSES = {
     "rectangle": [Pose2(2, 1.5, 0.3), Pose2(4, 2.5, 2.0), Pose2(6.5, 4, -2.5)],
@@ -113,7 +119,7 @@ def test_no_beam_is_lost_at_a_split_point():
     """A noise-free square room seen over a full circle: the four lines together use every
     beam, the first and the last included; no split point is dropped. (The heading is off the
     diagonal by 0.1° so that no beam hits a corner exactly.)"""
-    walls = polygon_walls([(-3, -3), (3, -3), (3, 3), (-3, 3)])
+    walls = polygon([(-3, -3), (3, -3), (3, 3), (-3, 3)])
     bearings = np.linspace(-np.pi, np.pi, 721)[:-1]  # full circle, 0.5°
     scan, wall_ids, true_ranges, _ = simulated_scan(
         walls,
@@ -134,7 +140,7 @@ def test_no_beam_is_lost_at_a_split_point():
 def test_a_wall_across_the_seam_of_a_full_circle_scan_is_one_line():
     """Heading 0 in a square room: the wall behind the sensor spans the seam between the last
     beam (+179.5°) and the first (-180°); it must come out as one line, not two."""
-    walls = polygon_walls([(-3, -2), (3, -2), (3, 2), (-3, 2)])
+    walls = polygon([(-3, -2), (3, -2), (3, 2), (-3, 2)])
     bearings = np.linspace(-np.pi, np.pi, 721)[:-1] + np.deg2rad(0.1)
     scan, wall_ids, _, truth = simulated_scan(
         walls, Pose2(0.5, 0.3, 0.0), np.random.default_rng(1), bearings=bearings

@@ -18,7 +18,9 @@ def test_every_scenario_builds_stays_clear_and_sees_two_non_parallel_walls(name)
     scenario = build_scenario(name)
     stamps, poses = scenario.timeline()
     if name == "paper-corner":
-        poses = poses[:: scenario.path.scans_per_stop]  # one pose per stop
+        # one pose per stop, without the arc's two ends: there the robot looks along one arm,
+        # as in the paper (its Fig. 10 has no lines 10 and 20 for want of points)
+        poses = poses[:: scenario.path.scans_per_stop][1:-1]
     assert len(poses) >= 5
     points = np.array([[p.x, p.y] for p in poses])
     assert scenario.world.distance_to_walls(points).min() >= 0.3
@@ -86,14 +88,23 @@ def test_paper_command_writes_every_file(tmp_path, capsys):
     assert names == ["exp1", "exp2", "exp3"]
     for e in data["experiments"]:
         assert {"R_m", "step_deg", "positions", "fraction_inside"} <= set(e)
-        inside = np.mean([abs(p["opening_error_deg"]) <= p["bound_deg"] for p in e["positions"]])
-        assert e["fraction_inside"] == pytest.approx(inside)
         for p in e["positions"]:
             assert len(p["std_alpha_deg"]) == len(p["predicted_std_alpha_deg"]) == 2
-            # eq. 11 predicts the scatter of the arm angles (60 scans: sd of a std ~ 9 %;
-            # the quantizer is not white noise, hence the wide band)
-            ratio = np.array(p["std_alpha_deg"]) / np.array(p["predicted_std_alpha_deg"])
-            assert np.all((ratio > 0.5) & (ratio < 2.0)), (e["name"], p["index"], ratio)
+            for m, q in zip(p["std_alpha_deg"], p["predicted_std_alpha_deg"], strict=True):
+                if m is None:  # an arm seen (nearly) edge-on near an end of the arc
+                    ends = min(p["index"] - 1, len(e["positions"]) - p["index"])
+                    assert ends * e["step_deg"] <= 10.0, (e["name"], p["index"])
+                    continue
+                # eq. 11 predicts the scatter of the arm angles (60 scans: the sd of a std is
+                # ~9 %; the quantizer is not white noise, hence the wide band)
+                assert 0.5 < m / q < 2.0, (e["name"], p["index"], m, q)
+            if p["opening_error_deg"] is not None:
+                arms = p["arms"]
+                assert p["bound_deg"] == pytest.approx(
+                    np.degrees(arms[0]["bound_alpha"] + arms[1]["bound_alpha"])
+                )
+    exp2 = data["experiments"][1]
+    assert len(exp2["positions"]) == 10  # R = 2 m every 10° over 90°, as in the paper
     assert "exp2" in (out / "paper.md").read_text()
 
 
@@ -107,9 +118,39 @@ def test_paper_reproduces_fig5_slope_and_the_band_jump():
     # 73 distances x 4000 draws: the fitted slope's standard error is ~0.003
     assert fig5["fitted_slope"] == pytest.approx(0.03, abs=0.01)
     fig67 = fig6_7_bias_vs_incidence(rng, model, 4000)
-    angle = np.array(fig67["angle_deg"])
     without = np.array(fig67["without_jump_m"])
     np.testing.assert_allclose(without, fig67["predicted_m"], atol=3e-3)  # 2|tan b| cm
-    with_bands = np.array(fig67["with_jump_m"])
-    drop = with_bands[angle > 45][:6].min() - with_bands[(angle > 40) & (angle < 46)].max()
-    assert drop < -0.01  # the Fig. 7 jump near +50°
+    # the Fig. 7 jump near ±50°: k sqrt(cos 50°) x 1 m = 2.4 cm, less the extra error the
+    # band start's sqrt(cos beta) scaling adds between 45° and 52° (~0.5 cm)
+    assert -0.025 < fig67["band_jump_m"] < -0.015
+
+
+def test_an_ideal_scanner_measures_the_corner_exactly():
+    """No systematic error, no noise, no quantization: every opening error is 0 and every
+    predicted std is 0 (eq. 11 with the ranges exact still uses sigma_r, so only the measured
+    scatter vanishes)."""
+    from scenarios.paper import corner_experiment
+    from sensors.pls_model import ScannerErrorModel
+
+    ideal = ScannerErrorModel(warmup_drift=0.0).ideal().noiseless()
+    e = corner_experiment("exp2", 2.0, 10.0, np.random.default_rng(0), ideal, n_scans=10)
+    for p in e["positions"]:
+        if p["opening_error_deg"] is not None:
+            assert abs(p["opening_error_deg"]) < 1e-6
+            assert all(m < 1e-6 for m in p["std_alpha_deg"])
+    assert e["fraction_inside"] == 1.0
+
+
+def test_stops_paths_and_sharp_turns():
+    from features import Pose2
+    from scenarios.world import StopsPath
+
+    stops = StopsPath((Pose2(0, 0, 0), Pose2(1, 0, 0.5)), scans_per_stop=3, scan_period=0.04)
+    stamps, poses = stops.sample()
+    assert len(poses) == 6 and poses[3] == Pose2(1, 0, 0.5)
+    np.testing.assert_allclose(np.diff(stamps), 0.04)
+    with pytest.raises(ScenarioError, match="at least one"):
+        StopsPath(())
+    # a turn sharper than 170° is made on the spot: the path reaches the waypoint
+    path = WaypointPath([(0, 0), (2, 0), (0, 0.001)])
+    assert path.length == pytest.approx(4.0, abs=1e-3)

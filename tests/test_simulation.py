@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from features import FeatureError, Pose2, SystematicParams
+from features import FeatureError, Pose2, SystematicParams, wrap_angle
 from scenarios.world import World, polyline
 from sensors.odometry import OdometryModel, delta_to_rtr, relative_pose, simulate_odometry
 from sensors.pls_model import ScannerErrorModel
@@ -72,9 +72,12 @@ def test_simulated_pls_reports_like_a_pls():
     assert sim.scan.n_beams == 361 and sim.scan.stamp == 1.5
     np.testing.assert_allclose(np.diff(sim.scan.angles), np.deg2rad(0.5))
     front = np.abs(sim.scan.angles) < np.arctan2(20, 3)
-    np.testing.assert_allclose(sim.scan.ranges[front], 3.0 / np.cos(sim.scan.angles[front]))
     np.testing.assert_allclose(sim.incidence[front], np.abs(sim.scan.angles[front]), atol=1e-9)
-    assert np.all(np.isnan(sim.scan.ranges[~front]))  # no wall there: no return
+    seen = front & (sim.incidence <= np.deg2rad(80.0))
+    np.testing.assert_allclose(sim.scan.ranges[seen], 3.0 / np.cos(sim.scan.angles[seen]))
+    # no wall there, or met beyond 80° incidence: no return
+    assert np.all(np.isnan(sim.scan.ranges[~seen]))
+    assert np.sum(front & ~seen) > 0
     # beyond 50 m: no return either
     far = SimulatedPLS().measure(
         polyline([(60, -5), (60, 5)]), Pose2(0, 0, 0), np.random.default_rng(0)
@@ -153,17 +156,40 @@ def test_odometry_systematic_errors():
     rot1, trans, rot2 = delta_to_rtr(
         model.sample(np.array([0.0, 0.0, 1.0]), np.random.default_rng(0))
     )
-    assert rot1 + rot2 == pytest.approx(1.0 / 1.02)
-    # a right wheel 1 % larger than assumed turns a straight 1 m run left by 0.01 / b rad
+    assert wrap_angle(rot1 + rot2) == pytest.approx(1.0 / 1.02)
+    # a right wheel 1 % larger than assumed: a straight 1 m run is read as an arc turning left
+    # by 0.01 / b rad over 1.005 m, so it also drifts sideways by half that angle
     model = OdometryModel(0, 0, 0, 0, wheel_radius_error_right=0.01, wheel_base=0.5)
     measured = model.sample(np.array([1.0, 0.0, 0.0]), np.random.default_rng(0))
-    assert measured[2] == pytest.approx(0.01 / 0.5)
-    assert measured[0] == pytest.approx(1.005)
+    assert measured[2] == pytest.approx(0.02, rel=1e-9)
+    assert measured[1] == pytest.approx(1.005 * np.sin(0.01), rel=1e-3)
+    assert np.hypot(measured[0], measured[1]) == pytest.approx(1.005, rel=1e-4)
+    # and turning on the spot with unequal wheels moves the robot a little
+    turned = model.sample(np.array([0.0, 0.0, 1.0]), np.random.default_rng(0))
+    assert np.hypot(turned[0], turned[1]) > 1e-4
     # and the simulated sequence has one increment per step, with covariances
     poses = [Pose2(0.1 * k, 0.0, 0.0) for k in range(5)]
     odo = simulate_odometry(poses, np.arange(5) * 0.4, OdometryModel(), np.random.default_rng(1))
     assert len(odo) == 4 and odo[0].cov.shape == (3, 3)
     np.testing.assert_allclose(relative_pose(poses[0], poses[1]), [0.1, 0.0, 0.0])
+
+
+def test_bad_inputs_to_the_simulator():
+    with pytest.raises(FeatureError, match="ascending"):
+        cast_rays(Pose2(0, 0, 0), np.array([0.2, 0.1]), polyline([(3, -1), (3, 1)]))
+    with pytest.raises(FeatureError, match="2 pi"):
+        cast_rays(Pose2(0, 0, 0), np.linspace(-4, 4, 50), polyline([(3, -1), (3, 1)]))
+    with pytest.raises(FeatureError, match="sigma_n"):
+        quantizer_error_moments(np.array([1.0]), sigma_n=0.0)
+    with pytest.raises(FeatureError, match="one value per wall"):
+        SimulatedPLS().measure(
+            polyline([(3, -1), (3, 1)]),
+            Pose2(0, 0, 0),
+            np.random.default_rng(0),
+            reflectivity=[1.0, 1.0],
+        )
+    # a standing robot still has a regular increment covariance
+    assert np.linalg.det(OdometryModel().increment_covariance(np.zeros(3))) > 0
 
 
 def test_world_validation():

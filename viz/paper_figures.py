@@ -59,16 +59,20 @@ def _ellipse(mean, cov, n_sigma=1.0, n=60):
 
 
 def plot_line_space(ax, experiment: dict) -> None:
-    """Fig. 10: measured (solid) and eq. 11 (dotted) 1-sigma ellipses in (alpha, d) space."""
+    """Fig. 10: measured (solid) and eq. 11 (dotted) 1-sigma ellipses in (alpha, d) space.
+    Arm 1 of position i is labelled i, arm 2 is labelled n + i, as in the paper."""
+    n = len(experiment["positions"])
+    scale = np.diag([np.degrees(1.0), 1.0])
     for p in experiment["positions"]:
-        for arm in p["arms"]:
+        for k, arm in enumerate(p["arms"]):
+            if arm is None:
+                continue
             mean = np.array([np.degrees(arm["mean_alpha"]), arm["mean_d"]])
-            scale = np.diag([np.degrees(1.0), 1.0])
-            for key, style in (("measured_cov", "-"), ("predicted_cov", ":")):
+            for key, style, color in (("measured_cov", "-", "C0"), ("predicted_cov", ":", "C3")):
                 cov = scale @ np.asarray(arm[key]) @ scale
                 x, y = _ellipse(mean, cov)
-                ax.plot(x, y, style, lw=0.8, color="C0" if key == "measured_cov" else "C3")
-            ax.annotate(str(p["index"]), mean, fontsize=6)
+                ax.plot(x, y, style, lw=0.8, color=color)
+            ax.annotate(str(p["index"] + k * n), mean, fontsize=6)
     ax.set_xlabel("alpha [deg]")
     ax.set_ylabel("d [m]")
     ax.set_title(f"Fig. 10: {experiment['name']} — measured (solid) vs eq. 11 (dotted)")
@@ -77,9 +81,10 @@ def plot_line_space(ax, experiment: dict) -> None:
 
 def plot_opening_angle(ax, experiment: dict, true_deg: float = 89.85) -> None:
     """Figs. 11-13: measured opening angle per position with the predicted error bounds."""
-    idx = np.array([p["index"] for p in experiment["positions"]])
-    measured = true_deg + np.array([p["opening_error_deg"] for p in experiment["positions"]])
-    bound = np.array([p["bound_deg"] for p in experiment["positions"]])
+    valid = [p for p in experiment["positions"] if p["opening_error_deg"] is not None]
+    idx = np.array([p["index"] for p in valid])
+    measured = true_deg + np.array([p["opening_error_deg"] for p in valid])
+    bound = np.array([p["bound_deg"] for p in valid])
     ax.errorbar(idx, measured, yerr=bound, fmt="o", ms=3, capsize=3, label="measured ± bound")
     ax.axhline(true_deg, color="k", lw=1, ls="--", label=f"true {true_deg}°")
     ax.set_xlabel("position")

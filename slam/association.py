@@ -1,0 +1,247 @@
+"""Data association of extracted lines with line landmarks, and the map's segment extents.
+
+Individual compatibility of a line i and a landmark j needs both
+
+1. the chi-square gate: ``nu^T S^-1 nu <= chi2_2(gate_probability)`` for the (alpha, d)
+   innovation ``nu`` with ``S = H P H^T + R``;
+2. the overlap rule: projected on the landmark's line, the observed segment (its end points
+   carried into the world with the current pose estimate) must overlap the landmark's extent or
+   lie within ``max_gap`` of it. Two collinear walls across a doorway (gap <= max_gap, 1.5 m by
+   default) are one landmark; walls far apart along the same infinite line are not;
+3. the offset rule: both end points must lie within ``max_offset + 3 sigma`` of the landmark's
+   line, sigma combining the pose's position and heading uncertainty (at the end point's range)
+   and the landmark's d variance. The (alpha, d) gate alone lets a short segment of a parallel
+   wall a door recess (30 cm) behind pass, because a short segment's angle is uncertain; in
+   Cartesian terms its end points are plainly off the line.
+
+``nn`` picks, for each line, the compatible landmark with the smallest distance, and skips a line
+whose best two candidates are both compatible and within ``ambiguity_margin`` of each other.
+``jcbb`` (Neira & Tardós 2001) finds the largest jointly compatible set of pairings for the whole
+scan (joint chi-square test on the stacked innovation, which accounts for the shared pose),
+smallest joint distance among equals.
+
+A line that matches nothing becomes a new landmark only if it is long and dense enough and no
+landmark is even loosely compatible with it (``novelty_probability`` gate); otherwise it is
+skipped, not forced.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from features import FeatureError, Pose2
+from slam.models import line_residual, observe_lines
+
+NEW = -1  # a new landmark
+SKIP = -2  # ambiguous or too weak: not used
+
+
+@lru_cache(maxsize=256)
+def chi2_quantile(p: float, dof: int) -> float:
+    """The chi-square(dof) quantile of probability p (cached: gates are asked for per scan)."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(p, dof))
+
+
+@dataclass(frozen=True)
+class AssociationConfig:
+    method: str = "nn"
+    gate_probability: float = 0.999
+    novelty_probability: float = 0.999999
+    max_gap: float = 1.5
+    max_offset: float = 0.1
+    ambiguity_margin: float = 2.0
+    min_new_length: float = 0.8
+    min_new_points: int = 12
+
+    def __post_init__(self) -> None:
+        if self.method not in ("nn", "jcbb"):
+            raise FeatureError(f"unknown association method {self.method!r}; choose nn or jcbb")
+        for p in (self.gate_probability, self.novelty_probability):
+            if not 0.0 < p < 1.0:
+                raise FeatureError("association probabilities must be in (0, 1)")
+
+    @property
+    def gate(self) -> float:
+        return chi2_quantile(self.gate_probability, 2)
+
+    @property
+    def novelty_gate(self) -> float:
+        return chi2_quantile(self.novelty_probability, 2)
+
+
+class Extents:
+    """World-frame extent of each landmark's wall: an interval of the coordinate along the
+    line's direction ``(-sin alpha, cos alpha)``, grown as more of the wall is seen."""
+
+    def __init__(self) -> None:
+        self.lo: list[float] = []
+        self.hi: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self.lo)
+
+    def add(self, interval) -> None:
+        self.lo.append(float(interval[0]))
+        self.hi.append(float(interval[1]))
+
+    def extend(self, j: int, interval) -> None:
+        self.lo[j] = min(self.lo[j], float(interval[0]))
+        self.hi[j] = max(self.hi[j], float(interval[1]))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.array(self.lo), np.array(self.hi)
+
+    def segment(self, j: int, line_world) -> np.ndarray:
+        """(2, 2) world end points of landmark j's extent on its current line estimate."""
+        alpha, d = line_world
+        n = np.array([math.cos(alpha), math.sin(alpha)])
+        u = np.array([-n[1], n[0]])
+        return np.array([d * n + self.lo[j] * u, d * n + self.hi[j] * u])
+
+
+def project_on_lines(endpoints_world: np.ndarray, lines_world: np.ndarray) -> np.ndarray:
+    """Intervals (m, L, 2) of m segments' end points (m, 2, 2) projected on L lines' directions."""
+    u = np.column_stack((-np.sin(lines_world[:, 0]), np.cos(lines_world[:, 0])))  # (L, 2)
+    t = np.einsum("mkc,lc->mlk", endpoints_world, u)  # (m, L, 2)
+    return np.sort(t, axis=2)
+
+
+def endpoints_to_world(endpoints_sensor, pose, T_robot_laser: Pose2) -> np.ndarray:
+    """(m, 2, 2) sensor-frame end points -> world frame with the estimated robot pose."""
+    T_world_laser = Pose2(*pose).compose(T_robot_laser)
+    pts = np.asarray(endpoints_sensor, dtype=float).reshape(-1, 2)
+    return T_world_laser.transform_points(pts).reshape(-1, 2, 2)
+
+
+@dataclass
+class Association:
+    """Per line: the landmark index, NEW or SKIP; and the individual distances used."""
+
+    assignment: np.ndarray
+    d2: np.ndarray  # (m, L) individual Mahalanobis distances (inf where not compatible)
+
+
+def individual_compatibility(ekf, z, R, endpoints_world, extents: Extents, config):
+    """(m, L) Mahalanobis distances, inf where the overlap rule fails; and the raw distances."""
+    m, L = z.shape[0], ekf.n_landmarks
+    if L == 0:
+        return np.full((m, 0), np.inf), np.full((m, 0), np.inf)
+    lines = ekf.landmarks()
+    z_hat, H_pose, H_line = observe_lines(ekf.x[:3], lines, ekf.T_robot_laser)
+    P = ekf.P
+    P_rr = P[:3, :3]
+    idx = 3 + 2 * np.arange(L)
+    P_rl = np.stack((P[:3, idx], P[:3, idx + 1]), axis=2)  # (3, L, 2)
+    P_ll = np.stack(
+        (
+            np.stack((P[idx, idx], P[idx, idx + 1]), 1),
+            np.stack((P[idx + 1, idx], P[idx + 1, idx + 1]), 1),
+        ),
+        axis=1,
+    )  # (L, 2, 2)
+    HPH = (
+        np.einsum("lai,ij,lbj->lab", H_pose, P_rr, H_pose)
+        + np.einsum("lai,ilk,lbk->lab", H_pose, P_rl, H_line)
+        + np.einsum("lak,ilk,lbi->lab", H_line, P_rl, H_pose)
+        + np.einsum("lak,lkn,lbn->lab", H_line, P_ll, H_line)
+    )  # (L, 2, 2), the part of S shared by every line
+    S = HPH[None, :, :, :] + R[:, None, :, :]  # (m, L, 2, 2)
+    nu = line_residual(z[:, None, :], z_hat[None, :, :])  # (m, L, 2)
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    d2 = (
+        S[..., 1, 1] * nu[..., 0] ** 2
+        - 2.0 * S[..., 0, 1] * nu[..., 0] * nu[..., 1]
+        + S[..., 0, 0] * nu[..., 1] ** 2
+    ) / det
+    lo, hi = extents.arrays()
+    t = project_on_lines(endpoints_world, lines)  # (m, L, 2)
+    gap = np.maximum(lo[None, :] - t[..., 1], t[..., 0] - hi[None, :])
+    normals = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))  # (L, 2)
+    offset = np.abs(np.einsum("mkc,lc->mlk", endpoints_world, normals) - lines[None, :, 1, None])
+    reach = np.linalg.norm(endpoints_world - ekf.x[None, None, :2], axis=2).max(axis=1)  # (m,)
+    var = (
+        np.einsum("lc,cd,ld->l", normals, P[:2, :2], normals)[None, :]
+        + P_ll[None, :, 1, 1]
+        + (reach**2)[:, None] * P[2, 2]
+    )
+    offset_ok = offset.max(axis=2) <= config.max_offset + 3.0 * np.sqrt(var)
+    compatible = (gap <= config.max_gap) & offset_ok
+    return np.where(compatible, d2, np.inf), d2
+
+
+def associate(ekf, lines, endpoints_world, extents: Extents, config: AssociationConfig):
+    """Assign each extracted line (``LineFeature``) to a landmark, NEW or SKIP."""
+    m = len(lines)
+    if m == 0:
+        return Association(np.zeros(0, dtype=int), np.zeros((0, ekf.n_landmarks)))
+    z = np.array([[ln.alpha, ln.d] for ln in lines])
+    R = np.array([ln.cov for ln in lines])
+    d2, raw = individual_compatibility(ekf, z, R, endpoints_world, extents, config)
+    gate = config.gate
+    if config.method == "jcbb" and ekf.n_landmarks:
+        assignment = _jcbb(ekf, z, R, d2, gate, config)
+    else:
+        assignment = np.full(m, SKIP)
+        for i in range(m):
+            row = d2[i]
+            if row.size == 0 or not np.any(row <= gate):
+                continue
+            order = np.argsort(row)
+            best = order[0]
+            if (
+                row.size > 1
+                and row[order[1]] <= gate
+                and row[order[1]] - row[best] < config.ambiguity_margin
+            ):
+                continue  # two landmarks fit about equally well: ambiguous, skip
+            assignment[i] = best
+    for i in range(m):
+        if assignment[i] != SKIP:
+            continue
+        matched_loosely = raw[i].size and np.any(d2[i] <= config.novelty_gate)
+        strong = (
+            lines[i].length >= config.min_new_length and lines[i].n_points >= config.min_new_points
+        )
+        if strong and not matched_loosely:
+            assignment[i] = NEW
+    return Association(assignment, d2)
+
+
+def _jcbb(ekf, z, R, d2, gate, config) -> np.ndarray:
+    """Joint compatibility branch and bound over the individually compatible candidates."""
+    m = z.shape[0]
+    candidates = [list(np.argsort(d2[i])[: int(np.sum(d2[i] <= gate))]) for i in range(m)]
+    best = {"pairs": [], "d2": np.inf}
+
+    def joint_d2(pairs):
+        nu, S = ekf.innovation([(j, z[i], R[i]) for i, j in pairs])
+        return float(nu @ np.linalg.solve(S, nu))
+
+    def recurse(i, pairs, d2_pairs):
+        if i == m:
+            if len(pairs) > len(best["pairs"]) or (
+                len(pairs) == len(best["pairs"]) and d2_pairs < best["d2"]
+            ):
+                best["pairs"], best["d2"] = list(pairs), d2_pairs
+            return
+        if len(pairs) + (m - i) < len(best["pairs"]):
+            return  # cannot beat the best set any more
+        for j in candidates[i]:
+            trial = pairs + [(i, int(j))]
+            value = joint_d2(trial)
+            if value <= chi2_quantile(config.gate_probability, 2 * len(trial)):
+                recurse(i + 1, trial, value)
+        if len(pairs) + (m - i - 1) >= len(best["pairs"]):
+            recurse(i + 1, pairs, d2_pairs)  # line i unpaired
+
+    recurse(0, [], 0.0)
+    assignment = np.full(m, SKIP)
+    for i, j in best["pairs"]:
+        assignment[i] = j
+    return assignment

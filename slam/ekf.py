@@ -1,0 +1,248 @@
+"""EKF-SLAM with line landmarks.
+
+The state is ``[x, y, theta, alpha_1, d_1, ..., alpha_L, d_L]`` (world frame). Prediction is
+block-sparse (only the robot rows and columns change); an update touches only the robot and the
+observed landmarks through a sparse H; landmark augmentation adds the full cross-covariances
+``P_new = [[P, P Gx^T], [Gx P, Gx Pxx Gx^T + Gz R Gz^T]]`` in one place (:meth:`add_landmark`).
+
+Why the default update is our own and not filterpy's ``ExtendedKalmanFilter.update``: filterpy
+forms the dense n x n Joseph product ``(I - K H) P (I - K H)^T + K R K^T`` (O(n^3), ~3 ms at
+100 landmarks) and keeps a private identity ``_I`` that must be resized by hand when the state
+grows (if stale, ``update()`` raises after modifying ``x``). The sparse update here evaluates
+the same Joseph form expanded, ``P - K H P - (K H P)^T + K S K^T`` with ``S = H P H^T + R``, in
+O(n^2). ``engine="filterpy"`` runs filterpy's class on the same linearisation instead; the tests
+check that both agree to round-off.
+
+Every update is computed into temporaries and validated (finite, S positive definite, the new
+covariance symmetric positive semi-definite) before it is committed, so a failed update leaves
+the filter exactly as it was.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from features import LineslamError, Pose2, wrap_angle
+from slam.models import line_residual, line_to_world, motion, observe_line
+
+
+class FilterError(LineslamError):
+    """The filter could not perform an operation (the state is left unchanged)."""
+
+
+class LineEKF:
+    """EKF over the robot pose and line landmarks.
+
+    Parameters
+    ----------
+    pose0 : (3,) array_like
+        Initial robot pose (x, y, theta), world frame.
+    P0 : (3, 3) array_like
+        Its covariance.
+    T_robot_laser : Pose2
+        The laser's mounting pose on the robot.
+    engine : {"sparse", "filterpy"}
+        Update implementation (see the module docstring).
+    psd_check : {"cheap", "full", "off"}
+        After each update: "cheap" checks symmetry, finite values and non-negative variances;
+        "full" also runs a Cholesky factorisation of P (O(n^3)); "off" checks nothing.
+    """
+
+    def __init__(self, pose0, P0, T_robot_laser: Pose2, engine="sparse", psd_check="cheap"):
+        self.x = np.array(pose0, dtype=float).reshape(3)
+        self.P = np.array(P0, dtype=float).reshape(3, 3)
+        self.T_robot_laser = T_robot_laser
+        if engine not in ("sparse", "filterpy"):
+            raise FilterError(f"unknown EKF engine {engine!r}; choose sparse or filterpy")
+        if psd_check not in ("cheap", "full", "off"):
+            raise FilterError(f"unknown psd_check {psd_check!r}; choose cheap, full or off")
+        self.engine = engine
+        self.psd_check = psd_check
+        self.last_nis: float = float("nan")
+        self.last_dof: int = 0
+
+    # --- state access --------------------------------------------------------------------------
+
+    @property
+    def n_landmarks(self) -> int:
+        return (self.x.size - 3) // 2
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.x[:3].copy()
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        return self.P[:3, :3].copy()
+
+    def landmark(self, j: int) -> np.ndarray:
+        return self.x[3 + 2 * j : 5 + 2 * j].copy()
+
+    def landmarks(self) -> np.ndarray:
+        return self.x[3:].reshape(-1, 2).copy()
+
+    def landmark_cov(self, j: int) -> np.ndarray:
+        k = 3 + 2 * j
+        return self.P[k : k + 2, k : k + 2].copy()
+
+    # --- prediction ----------------------------------------------------------------------------
+
+    def predict(self, delta, cov_delta) -> None:
+        """Move the robot by an odometry increment ``delta`` (robot frame) with covariance
+        ``cov_delta``; block-sparse: P_rr <- F P_rr F^T + F_u Q F_u^T, P_rm <- F P_rm."""
+        delta = np.asarray(delta, dtype=float)
+        cov_delta = np.asarray(cov_delta, dtype=float)
+        if delta.shape != (3,) or cov_delta.shape != (3, 3):
+            raise FilterError("predict needs a (3,) increment and a (3, 3) covariance")
+        if not (np.all(np.isfinite(delta)) and np.all(np.isfinite(cov_delta))):
+            raise FilterError("predict got a non-finite increment or covariance")
+        new_pose, F, Fu = motion(self.x[:3], delta)
+        P_rr = F @ self.P[:3, :3] @ F.T + Fu @ cov_delta @ Fu.T
+        P_rm = F @ self.P[:3, 3:]
+        self.x[:3] = new_pose
+        self.P[:3, :3] = 0.5 * (P_rr + P_rr.T)
+        self.P[:3, 3:] = P_rm
+        self.P[3:, :3] = P_rm.T
+
+    # --- update --------------------------------------------------------------------------------
+
+    def _linearise(self, pairs):
+        """Stacked innovation, the non-zero columns of H and H restricted to them."""
+        k = len(pairs)
+        landmarks = sorted({int(j) for j, _, _ in pairs})
+        if any(j < 0 or j >= self.n_landmarks for j in landmarks):
+            raise FilterError("update refers to a landmark that does not exist")
+        cols = np.array([0, 1, 2] + [c for j in landmarks for c in (3 + 2 * j, 4 + 2 * j)])
+        where = {j: 3 + 2 * i for i, j in enumerate(landmarks)}
+        H = np.zeros((2 * k, cols.size))
+        nu = np.empty(2 * k)
+        R = np.zeros((2 * k, 2 * k))
+        z_hat = np.empty(2 * k)
+        for i, (j, z, R_i) in enumerate(pairs):
+            zh, H_pose, H_line = observe_line(self.x[:3], self.landmark(j), self.T_robot_laser)
+            H[2 * i : 2 * i + 2, :3] = H_pose
+            H[2 * i : 2 * i + 2, where[j] : where[j] + 2] = H_line
+            nu[2 * i : 2 * i + 2] = line_residual(z, zh)
+            z_hat[2 * i : 2 * i + 2] = zh
+            R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_i
+        return nu, cols, H, R, z_hat
+
+    def innovation(self, pairs):
+        """``(nu, S)`` of a stacked update, without changing anything (used for gating)."""
+        nu, cols, H, R, _ = self._linearise(pairs)
+        S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
+        return nu, S
+
+    def update(self, pairs) -> float:
+        """One stacked EKF update with ``pairs = [(landmark j, z (2,), R (2, 2)), ...]``.
+
+        Returns the normalised innovation squared (NIS, with ``2 len(pairs)`` dof). Raises
+        :class:`FilterError` and leaves the state untouched if the update is not possible.
+        """
+        if not pairs:
+            return 0.0
+        for _, z, R_i in pairs:
+            if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R_i))):
+                raise FilterError("update got a non-finite measurement or covariance")
+        nu, cols, H, R, z_hat = self._linearise(pairs)
+        if self.engine == "filterpy":
+            x_new, P_new, S = self._filterpy_update(nu, cols, H, R, z_hat)
+        else:
+            x_new, P_new, S = self._sparse_update(nu, cols, H, R)
+        x_new[2] = wrap_angle(x_new[2])
+        x_new[3::2] = wrap_angle(x_new[3::2])
+        self._check(x_new, P_new)
+        nis = float(nu @ np.linalg.solve(S, nu))
+        self.x, self.P = x_new, P_new
+        self.last_nis, self.last_dof = nis, nu.size
+        return nis
+
+    def _sparse_update(self, nu, cols, H, R):
+        PHt = self.P[:, cols] @ H.T  # (n, 2k)
+        S = H @ PHt[cols] + R
+        S = 0.5 * (S + S.T)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            raise FilterError("innovation covariance is not positive definite") from None
+        # K = P H^T S^-1 via the Cholesky factor
+        K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T
+        x_new = self.x + K @ nu
+        KHP = K @ PHt.T  # K (H P)
+        P_new = self.P - KHP - KHP.T + K @ S @ K.T  # Joseph form, expanded
+        return x_new, 0.5 * (P_new + P_new.T), S
+
+    def _filterpy_update(self, nu, cols, H_small, R, z_hat):
+        from filterpy.kalman import ExtendedKalmanFilter
+
+        n = self.x.size
+        H = np.zeros((H_small.shape[0], n))
+        H[:, cols] = H_small
+        ekf = ExtendedKalmanFilter(dim_x=n, dim_z=H.shape[0])
+        ekf.x = self.x.copy()
+        ekf.P = self.P.copy()
+        z = z_hat + nu  # the measurement as filterpy sees it; residual() wraps the angles
+
+        def residual(a, b):
+            r = a - b
+            r[0::2] = wrap_angle(r[0::2])
+            return r
+
+        try:
+            ekf.update(z, lambda _x: H, lambda _x: z_hat, R=R, residual=residual)
+        except np.linalg.LinAlgError:
+            raise FilterError("innovation covariance is singular") from None
+        P_new = 0.5 * (ekf.P + ekf.P.T)
+        return ekf.x.copy(), P_new, ekf.S.copy()
+
+    def _check(self, x_new, P_new) -> None:
+        if self.psd_check == "off":
+            return
+        if not (np.all(np.isfinite(x_new)) and np.all(np.isfinite(P_new))):
+            raise FilterError("update produced non-finite values; state left unchanged")
+        diag = np.diag(P_new)
+        if np.any(diag < -1e-12 * max(1.0, float(np.max(np.abs(diag))))):
+            raise FilterError(
+                "covariance lost positive semi-definiteness (negative variance); "
+                "state left unchanged"
+            )
+        if self.psd_check == "full":
+            try:
+                np.linalg.cholesky(P_new + 1e-12 * np.eye(P_new.shape[0]) * max(1.0, diag.max()))
+            except np.linalg.LinAlgError:
+                raise FilterError(
+                    "covariance lost positive semi-definiteness; state left unchanged"
+                ) from None
+
+    # --- augmentation --------------------------------------------------------------------------
+
+    def add_landmark(self, z, R) -> int:
+        """Add the landmark seen as sensor line ``z`` with covariance ``R``; returns its index.
+
+        ``P_new = [[P, P Gx^T], [Gx P, Gx Pxx Gx^T + Gz R Gz^T]]`` where Gx touches only the
+        robot pose (the new line depends on the pose and the measurement only).
+        """
+        z = np.asarray(z, dtype=float)
+        R = np.asarray(R, dtype=float)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+            raise FilterError("add_landmark got a non-finite measurement or covariance")
+        line_w, G_pose, G_z = line_to_world(self.x[:3], z, self.T_robot_laser)
+        n = self.x.size
+        cross = G_pose @ self.P[:3, :]  # Gx P, (2, n)
+        P_ll = G_pose @ self.P[:3, :3] @ G_pose.T + G_z @ R @ G_z.T
+        P_new = np.empty((n + 2, n + 2))
+        P_new[:n, :n] = self.P
+        P_new[n:, :n] = cross
+        P_new[:n, n:] = cross.T
+        P_new[n:, n:] = 0.5 * (P_ll + P_ll.T)
+        self.x = np.concatenate((self.x, line_w))
+        self.P = P_new
+        return self.n_landmarks - 1
+
+    # --- metrics -------------------------------------------------------------------------------
+
+    def pose_nees(self, true_pose) -> float:
+        """World-frame pose NEES with the heading error wrapped, against the filter's P_rr."""
+        e = np.asarray(self.x[:3] - np.asarray(true_pose, dtype=float))
+        e[2] = wrap_angle(e[2])
+        return float(e @ np.linalg.solve(self.P[:3, :3], e))

@@ -1,0 +1,54 @@
+"""Consistency and accuracy metrics: NEES, NIS, chi-square bands, ATE; TUM trajectories."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from features import wrap_angle
+
+
+def chi2_band(dof: int, runs: int = 1, probability: float = 0.95) -> tuple[float, float]:
+    """Two-sided ``probability`` interval of the mean of ``runs`` chi-square(dof) values
+    (``runs * mean ~ chi2(runs * dof)``)."""
+    from scipy.stats import chi2
+
+    tail = 0.5 * (1.0 - probability)
+    low, high = chi2.ppf([tail, 1.0 - tail], runs * dof) / runs
+    return float(low), float(high)
+
+
+def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(N, 3) world-frame pose errors with the heading wrapped."""
+    e = np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float)
+    e[:, 2] = wrap_angle(e[:, 2])
+    return e
+
+
+def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
+    """(N,) normalised estimation error squared of (N, k) errors with (N, k, k) covariances."""
+    return np.einsum("ni,ni->n", errors, np.linalg.solve(covariances, errors[..., None])[..., 0])
+
+
+def ate_rmse(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """RMS position error without alignment (both start at the same pose)."""
+    d = np.asarray(estimate)[:, :2] - np.asarray(truth)[:, :2]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """TUM trajectory file: ``t x y z qx qy qz qw`` per line, 2-D poses (z = 0, yaw only)."""
+    with open(path, "w") as fh:
+        for t, (x, y, th) in zip(stamps, poses, strict=True):
+            fh.write(
+                f"{t:.6f} {x:.6f} {y:.6f} 0 0 0 {math.sin(0.5 * th):.9f} {math.cos(0.5 * th):.9f}\n"
+            )
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a (2-D) TUM trajectory: stamps (N,) and poses (N, 3)."""
+    data = np.loadtxt(path, ndmin=2)
+    yaw = 2.0 * np.arctan2(data[:, 6], data[:, 7])
+    return data[:, 0], np.column_stack((data[:, 1], data[:, 2], wrap_angle(yaw)))

@@ -1,0 +1,116 @@
+"""Motion and measurement models of line-landmark SLAM, with their Jacobians.
+
+State: the robot pose ``(x, y, theta)`` in the world and one ``(alpha, d)`` per line landmark in
+the world frame (eq. 1 form, d >= 0). The laser sits at ``T_robot_laser`` on the robot, so the
+sensor pose is ``T_world_laser = T_world_robot * T_robot_laser``.
+
+Measurement model (world line -> sensor line)::
+
+    alpha_s = alpha_w - theta_s,   d_s = d_w - (x_s cos alpha_w + y_s sin alpha_w)
+
+and where ``d_s < 0`` the same line is reported as ``(alpha_s + pi, -d_s)``: the d-row of the
+Jacobians changes sign. Its inverse initialises landmarks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from features import Pose2, wrap_angle
+
+
+def sensor_pose(pose, T_robot_laser: Pose2) -> tuple[np.ndarray, np.ndarray]:
+    """``(x_s, y_s, theta_s)`` of the laser for robot pose ``(x, y, theta)``, and the
+    derivatives ``d(x_s, y_s)/d theta``."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    lx, ly = T_robot_laser.x, T_robot_laser.y
+    xs = np.array([x + c * lx - s * ly, y + s * lx + c * ly, th + T_robot_laser.theta])
+    dxy_dth = np.array([-s * lx - c * ly, c * lx - s * ly])
+    return xs, dxy_dth
+
+
+def observe_line(pose, line_world, T_robot_laser: Pose2):
+    """Predicted sensor-frame line of a world landmark.
+
+    Returns ``(z, H_pose (2, 3), H_line (2, 2))`` with ``z = (alpha_s, d_s)``, alpha wrapped
+    to (-pi, pi] and d_s >= 0.
+    """
+    alpha_w, d_w = line_world
+    (xs, ys, ths), dxy = sensor_pose(pose, T_robot_laser)
+    ca, sa = math.cos(alpha_w), math.sin(alpha_w)
+    alpha_s = alpha_w - ths
+    d_s = d_w - (xs * ca + ys * sa)
+    H_pose = np.array([[0.0, 0.0, -1.0], [-ca, -sa, -(dxy[0] * ca + dxy[1] * sa)]])
+    H_line = np.array([[1.0, 0.0], [xs * sa - ys * ca, 1.0]])
+    if d_s < 0.0:  # report (alpha + pi, -d): the d-row flips sign
+        alpha_s += math.pi
+        d_s = -d_s
+        H_pose[1] *= -1.0
+        H_line[1] *= -1.0
+    return np.array([wrap_angle(alpha_s), d_s]), H_pose, H_line
+
+
+def observe_lines(pose, lines_world: np.ndarray, T_robot_laser: Pose2):
+    """Vectorised :func:`observe_line` for (m, 2) landmarks: z (m, 2), H_pose (m, 2, 3),
+    H_line (m, 2, 2)."""
+    lines_world = np.asarray(lines_world, dtype=float).reshape(-1, 2)
+    (xs, ys, ths), dxy = sensor_pose(pose, T_robot_laser)
+    ca, sa = np.cos(lines_world[:, 0]), np.sin(lines_world[:, 0])
+    alpha_s = lines_world[:, 0] - ths
+    d_s = lines_world[:, 1] - (xs * ca + ys * sa)
+    m = lines_world.shape[0]
+    H_pose = np.zeros((m, 2, 3))
+    H_pose[:, 0, 2] = -1.0
+    H_pose[:, 1, 0] = -ca
+    H_pose[:, 1, 1] = -sa
+    H_pose[:, 1, 2] = -(dxy[0] * ca + dxy[1] * sa)
+    H_line = np.zeros((m, 2, 2))
+    H_line[:, 0, 0] = 1.0
+    H_line[:, 1, 0] = xs * sa - ys * ca
+    H_line[:, 1, 1] = 1.0
+    flip = d_s < 0.0
+    alpha_s = np.where(flip, alpha_s + np.pi, alpha_s)
+    d_s = np.abs(d_s)
+    H_pose[flip, 1] *= -1.0
+    H_line[flip, 1] *= -1.0
+    return np.column_stack((wrap_angle(alpha_s), d_s)), H_pose, H_line
+
+
+def line_to_world(pose, z, T_robot_laser: Pose2):
+    """Inverse model: a sensor-frame line ``z = (alpha_s, d_s)`` seen from ``pose`` as a world
+    landmark. Returns ``(line_world, G_pose (2, 3), G_z (2, 2))`` with d_w >= 0."""
+    alpha_s, d_s = z
+    (xs, ys, ths), dxy = sensor_pose(pose, T_robot_laser)
+    alpha_w = alpha_s + ths
+    ca, sa = math.cos(alpha_w), math.sin(alpha_w)
+    d_w = d_s + xs * ca + ys * sa
+    lever = -xs * sa + ys * ca  # d(x_s cos a + y_s sin a)/d a
+    G_pose = np.array([[0.0, 0.0, 1.0], [ca, sa, dxy[0] * ca + dxy[1] * sa + lever]])
+    G_z = np.array([[1.0, 0.0], [lever, 1.0]])
+    if d_w < 0.0:
+        alpha_w += math.pi
+        d_w = -d_w
+        G_pose[1] *= -1.0
+        G_z[1] *= -1.0
+    return np.array([wrap_angle(alpha_w), d_w]), G_pose, G_z
+
+
+def line_residual(z, z_hat) -> np.ndarray:
+    """Innovation ``z - z_hat`` with the angle wrapped (works on (2,) or (m, 2))."""
+    r = np.asarray(z, dtype=float) - np.asarray(z_hat, dtype=float)
+    r[..., 0] = wrap_angle(r[..., 0])
+    return r
+
+
+def motion(pose, delta):
+    """Compose an odometry increment: returns ``(pose', F_pose (3, 3), F_delta (3, 3))``."""
+    x, y, th = pose
+    dx, dy, dth = delta
+    c, s = math.cos(th), math.sin(th)
+    new = np.array([x + c * dx - s * dy, y + s * dx + c * dy, wrap_angle(th + dth)])
+    F_pose = np.array([[1.0, 0.0, -s * dx - c * dy], [0.0, 1.0, c * dx - s * dy], [0.0, 0.0, 1.0]])
+    F_delta = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return new, F_pose, F_delta

@@ -1,0 +1,290 @@
+"""The SLAM run loop: a source of steps, a back end, and the recorder.
+
+A step is ``StepInput`` (odometry since the last step, a scan, and — in simulation — the truth).
+The loop per step reads like a recipe::
+
+    predict(odometry) -> extract lines -> associate -> update -> add landmarks -> record
+
+Sources (simulation now; logs and a live scanner later) and back ends (the EKF now; gtsam later)
+stay behind these small interfaces.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from features import ExtractionConfig, LineFeature, NoisePolicy, Pose2, Scan, extract_lines
+from scenarios.library import Scenario
+from sensors.odometry import Odometry, simulate_odometry
+from sensors.simulated_pls import SimulatedPLS
+from slam.association import (
+    NEW,
+    SKIP,
+    AssociationConfig,
+    Extents,
+    associate,
+    endpoints_to_world,
+    project_on_lines,
+)
+from slam.ekf import LineEKF
+
+
+@dataclass(frozen=True)
+class StepInput:
+    """One step of data. ``odometry`` is None at the first step; ``truth_pose`` and
+    ``line_labels`` exist only in simulation (the true infinite line of every wall hit)."""
+
+    stamp: float
+    odometry: Odometry | None
+    scan: Scan
+    truth_pose: np.ndarray | None = None
+    wall_ids: np.ndarray | None = None
+
+
+class SimulatedSource:
+    """Steps of a scenario: true poses, noisy odometry and simulated PLS scans (seeded)."""
+
+    def __init__(self, scenario: Scenario, seed: int, steps: int | None = None, scanner=None):
+        self.scenario = scenario
+        self.rng = np.random.default_rng(seed)
+        stamps, poses = scenario.timeline()
+        if steps is not None:
+            stamps, poses = stamps[:steps], poses[:steps]
+        self.stamps, self.poses = stamps, poses
+        self.odometry = simulate_odometry(poses, stamps, scenario.odometry, self.rng)
+        self.pls = SimulatedPLS(scenario.scanner if scanner is None else scanner)
+        self.T_robot_laser = scenario.T_robot_laser
+        self.wall_line_ids = true_line_ids(scenario.world.lines_world())
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def __iter__(self) -> Iterator[StepInput]:
+        walls = self.scenario.world.walls
+        for k, pose in enumerate(self.poses):
+            T_world_laser = pose.compose(self.T_robot_laser)
+            sim = self.pls.measure(
+                walls,
+                T_world_laser,
+                self.rng,
+                float(self.stamps[k]),
+                self.scenario.world.reflectivity,
+            )
+            yield StepInput(
+                float(self.stamps[k]),
+                self.odometry[k - 1] if k else None,
+                sim.scan,
+                pose.as_array(),
+                sim.wall_ids,
+            )
+
+
+def true_line_ids(lines_world: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Label walls that lie on the same infinite line with the same id."""
+    ids = np.full(lines_world.shape[0], -1)
+    reps: list[np.ndarray] = []
+    for w, line in enumerate(lines_world):
+        for k, rep in enumerate(reps):
+            if abs(np.angle(np.exp(1j * (line[0] - rep[0])))) < tol and abs(line[1] - rep[1]) < tol:
+                ids[w] = k
+                break
+        else:
+            ids[w] = len(reps)
+            reps.append(line)
+    return ids
+
+
+@dataclass
+class StepRecord:
+    pose: np.ndarray
+    pose_cov: np.ndarray
+    n_lines: int
+    n_matched: int
+    n_new: int
+    nis: float
+    nis_dof: int
+    assignment: np.ndarray
+
+
+@dataclass
+class EKFBackend:
+    """The EKF back end: block-sparse predict, gated association, stacked or sequential update,
+    landmark creation, and the landmarks' extents."""
+
+    pose0: np.ndarray
+    T_robot_laser: Pose2
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    update_mode: str = "stacked"
+    engine: str = "sparse"
+    P0: np.ndarray = field(default_factory=lambda: np.diag([1e-6, 1e-6, 1e-8]))
+
+    def __post_init__(self) -> None:
+        self.ekf = LineEKF(self.pose0, self.P0, self.T_robot_laser, engine=self.engine)
+        self.extents = Extents()
+
+    def step(self, odometry: Odometry | None, lines: list[LineFeature]) -> StepRecord:
+        ekf = self.ekf
+        if odometry is not None:
+            ekf.predict(odometry.delta, odometry.cov)
+        ends_world = endpoints_to_world(
+            [ln.endpoints for ln in lines], ekf.x[:3], self.T_robot_laser
+        )
+        assoc = associate(ekf, lines, ends_world, self.extents, self.association)
+        pairs = [
+            (int(j), np.array([ln.alpha, ln.d]), ln.cov)
+            for ln, j in zip(lines, assoc.assignment, strict=True)
+            if j >= 0
+        ]
+        nis, dof = 0.0, 0
+        if pairs:
+            if self.update_mode == "stacked":
+                nis, dof = ekf.update(pairs), 2 * len(pairs)
+            else:
+                for pair in pairs:
+                    nis += ekf.update([pair])
+                    dof += 2
+        # extents grow with what was matched; new lines become landmarks
+        for i, j in enumerate(assoc.assignment):
+            if j >= 0:
+                self.extents.extend(j, self._interval(j, ends_world[i]))
+        n_new = 0
+        for i, j in enumerate(assoc.assignment):
+            if j == NEW:
+                new = ekf.add_landmark([lines[i].alpha, lines[i].d], lines[i].cov)
+                self.extents.add(self._interval(new, ends_world[i]))
+                assoc.assignment[i] = -(10 + new)  # remember which landmark it created
+                n_new += 1
+        return StepRecord(
+            ekf.pose, ekf.pose_cov, len(lines), len(pairs), n_new, nis, dof, assoc.assignment
+        )
+
+    def _interval(self, j: int, ends_world: np.ndarray) -> np.ndarray:
+        return project_on_lines(ends_world[None], self.ekf.landmark(j)[None])[0, 0]
+
+
+def created_landmark(code: int) -> int | None:
+    """Decode the landmark index a NEW line created (see EKFBackend.step)."""
+    return -code - 10 if code <= -10 else None
+
+
+@dataclass
+class RunResult:
+    stamps: np.ndarray
+    estimate: np.ndarray
+    estimate_cov: np.ndarray
+    truth: np.ndarray | None
+    odometry_poses: np.ndarray
+    nis: np.ndarray
+    nis_dof: np.ndarray
+    landmarks: np.ndarray
+    landmark_covs: np.ndarray
+    extents: np.ndarray
+    landmark_labels: np.ndarray
+    association_correct: int
+    association_total: int
+    association_possible: int
+    runtime_s: float
+    lines_per_step: float
+
+
+def dead_reckoning(pose0: np.ndarray, odometry: list[Odometry]) -> np.ndarray:
+    """Odometry integrated from the start pose."""
+    from slam.models import motion
+
+    poses = [np.asarray(pose0, dtype=float)]
+    for o in odometry:
+        poses.append(motion(poses[-1], o.delta)[0])
+    return np.array(poses)
+
+
+def run_slam(
+    source: SimulatedSource, backend: EKFBackend, extraction: ExtractionConfig
+) -> RunResult:
+    """Run the loop over every step of ``source``; scores association against the truth."""
+    stamps, est, cov, nis, dof, truth = [], [], [], [], [], []
+    labels: dict[int, int] = {}
+    correct = total = possible = 0
+    n_lines = 0
+    start = time.perf_counter()
+    for step in source:
+        lines = extract_lines(step.scan, extraction)  # extract
+        record = backend.step(step.odometry, lines)  # predict, associate, update, add
+        stamps.append(step.stamp)  # record
+        est.append(record.pose)
+        cov.append(record.pose_cov)
+        nis.append(record.nis)
+        dof.append(record.nis_dof)
+        n_lines += len(lines)
+        if step.truth_pose is not None:
+            truth.append(step.truth_pose)
+            c, t, p = score_association(
+                lines, record.assignment, step.wall_ids, source.wall_line_ids, labels
+            )
+            correct, total, possible = correct + c, total + t, possible + p
+    runtime = time.perf_counter() - start
+    ekf = backend.ekf
+    L = ekf.n_landmarks
+    lo, hi = backend.extents.arrays()
+    return RunResult(
+        stamps=np.array(stamps),
+        estimate=np.array(est),
+        estimate_cov=np.array(cov),
+        truth=np.array(truth) if truth else None,
+        odometry_poses=dead_reckoning(est[0], source.odometry),
+        nis=np.array(nis),
+        nis_dof=np.array(dof),
+        landmarks=ekf.landmarks(),
+        landmark_covs=np.array([ekf.landmark_cov(j) for j in range(L)]).reshape(L, 2, 2),
+        extents=np.column_stack((lo, hi)) if L else np.zeros((0, 2)),
+        landmark_labels=np.array([labels.get(j, -1) for j in range(L)]),
+        association_correct=correct,
+        association_total=total,
+        association_possible=possible,
+        runtime_s=runtime,
+        lines_per_step=n_lines / max(1, len(stamps)),
+    )
+
+
+def score_association(
+    lines, assignment, wall_ids, wall_line_ids, labels: dict
+) -> tuple[int, int, int]:
+    """(correct, made, possible) for one step; ``labels`` maps landmark -> true line id and is
+    filled when a landmark is created. A pairing is correct when the line and the landmark lie on
+    the same true infinite line; it was possible when some landmark already had that label."""
+    correct = made = possible = 0
+    known = set(labels.values())
+    for line, code in zip(lines, assignment, strict=True):
+        hits = wall_ids[line.indices]
+        hits = hits[hits >= 0]
+        if hits.size == 0:
+            continue
+        values, counts = np.unique(hits, return_counts=True)
+        true_line = int(wall_line_ids[values[np.argmax(counts)]])
+        created = created_landmark(int(code))
+        if created is not None:
+            labels[created] = true_line
+        if true_line in known:
+            possible += 1
+        if code >= 0:
+            made += 1
+            correct += labels.get(int(code), -2) == true_line
+    return correct, made, possible
+
+
+def default_extraction(policy: str | NoisePolicy) -> ExtractionConfig:
+    return ExtractionConfig(policy=NoisePolicy.parse(policy))
+
+
+__all__ = [
+    "EKFBackend",
+    "RunResult",
+    "SKIP",
+    "SimulatedSource",
+    "StepInput",
+    "default_extraction",
+    "run_slam",
+]
