@@ -8,7 +8,7 @@ Individual compatibility of a line i and a landmark j needs both
    carried into the world with the current pose estimate) must overlap the landmark's extent or
    lie within ``max_gap`` of it. Two collinear walls across a doorway (gap <= max_gap, 1.5 m by
    default) are one landmark; walls far apart along the same infinite line are not;
-3. the offset rule: both end points must lie within ``max_offset + 3 sigma`` of the landmark's
+3. the offset rule: both end points must lie within ``max_offset + 2 sigma`` of the landmark's
    line, sigma combining the pose's position and heading uncertainty (at the end point's range)
    and the landmark's d variance. The (alpha, d) gate alone lets a short segment of a parallel
    wall a door recess (30 cm) behind pass, because a short segment's angle is uncertain; in
@@ -19,6 +19,9 @@ whose best two candidates are both compatible and within ``ambiguity_margin`` of
 ``jcbb`` (Neira & Tardós 2001) finds the largest jointly compatible set of pairings for the whole
 scan (joint chi-square test on the stacked innovation, which accounts for the shared pose),
 smallest joint distance among equals.
+
+Lines shorter than ``min_match_length`` (0.6 m) are not used at all: their angle is too
+uncertain to tell a wall from the parallel back of a door recess 30 cm behind it.
 
 A line that matches nothing becomes a new landmark only if it is long and dense enough and no
 landmark is even loosely compatible with it (``novelty_probability`` gate); otherwise it is
@@ -50,14 +53,16 @@ def chi2_quantile(p: float, dof: int) -> float:
 
 @dataclass(frozen=True)
 class AssociationConfig:
-    method: str = "nn"
+    method: str = "jcbb"
     gate_probability: float = 0.999
     novelty_probability: float = 0.999999
     max_gap: float = 1.5
     max_offset: float = 0.1
+    offset_sigmas: float = 2.0
     ambiguity_margin: float = 2.0
     min_new_length: float = 0.8
     min_new_points: int = 12
+    min_match_length: float = 0.6
 
     def __post_init__(self) -> None:
         if self.method not in ("nn", "jcbb"):
@@ -164,13 +169,13 @@ def individual_compatibility(ekf, z, R, endpoints_world, extents: Extents, confi
     gap = np.maximum(lo[None, :] - t[..., 1], t[..., 0] - hi[None, :])
     normals = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))  # (L, 2)
     offset = np.abs(np.einsum("mkc,lc->mlk", endpoints_world, normals) - lines[None, :, 1, None])
-    reach = np.linalg.norm(endpoints_world - ekf.x[None, None, :2], axis=2).max(axis=1)  # (m,)
+    reach = np.linalg.norm(endpoints_world - ekf.x[None, None, :2], axis=2)  # (m, 2)
     var = (
-        np.einsum("lc,cd,ld->l", normals, P[:2, :2], normals)[None, :]
-        + P_ll[None, :, 1, 1]
-        + (reach**2)[:, None] * P[2, 2]
-    )
-    offset_ok = offset.max(axis=2) <= config.max_offset + 3.0 * np.sqrt(var)
+        np.einsum("lc,cd,ld->l", normals, P[:2, :2], normals)[None, :, None]
+        + P_ll[None, :, 1, 1, None]
+        + (reach**2)[:, None, :] * P[2, 2]
+    )  # (m, L, 2): each end point's offset variance
+    offset_ok = np.all(offset <= config.max_offset + config.offset_sigmas * np.sqrt(var), axis=2)
     compatible = (gap <= config.max_gap) & offset_ok
     return np.where(compatible, d2, np.inf), d2
 
@@ -183,6 +188,8 @@ def associate(ekf, lines, endpoints_world, extents: Extents, config: Association
     z = np.array([[ln.alpha, ln.d] for ln in lines])
     R = np.array([ln.cov for ln in lines])
     d2, raw = individual_compatibility(ekf, z, R, endpoints_world, extents, config)
+    short = np.array([ln.length < config.min_match_length for ln in lines])
+    d2[short] = np.inf  # too short to tell a wall from a parallel one a recess behind it
     gate = config.gate
     if config.method == "jcbb" and ekf.n_landmarks:
         assignment = _jcbb(ekf, z, R, d2, gate, config)

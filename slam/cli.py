@@ -96,6 +96,69 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from scenarios.library import build_scenario
+    from slam.association import AssociationConfig
+    from slam.run import (
+        EKFBackend,
+        SimulatedSource,
+        default_extraction,
+        run_slam,
+        summarize,
+        write_run_outputs,
+    )
+
+    if args.seed < 0:
+        raise LineslamError(f"--seed must be non-negative, got {args.seed}")
+    if args.steps is not None and args.steps < 2:
+        raise LineslamError(f"--steps must be at least 2, got {args.steps}")
+    out = writable_folder(Path(args.out)) if args.out else None
+    scenario = build_scenario(args.scenario)
+    source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
+    backend = EKFBackend(
+        source.poses[0].as_array(),
+        scenario.T_robot_laser,
+        AssociationConfig(method=args.association),
+        update_mode=args.update,
+    )
+    result = run_slam(source, backend, default_extraction(args.noise))
+    meta = {
+        "scenario": scenario.name,
+        "backend": args.backend,
+        "noise": args.noise,
+        "association": args.association,
+        "update": args.update,
+        "seed": args.seed,
+        "version": package_version(),
+    }
+    summary = summarize(result, meta, source.true_lines)
+    if out is not None:
+        try:
+            summary["files"] = write_run_outputs(result, summary, out)
+        except OSError as exc:
+            raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(
+            f"lineslam run: {summary['scenario']}, {summary['backend']}, noise {summary['noise']},"
+            f" seed {summary['seed']}: {summary['steps']} steps, {summary['landmarks']} landmarks"
+            f" in {summary['runtime_s']:.1f} s ({summary['steps_per_s']:.0f} steps/s)\n"
+            f"  final position error {summary['final_position_error_m']:.3f} m, heading "
+            f"{summary['final_heading_error_deg']:+.2f}°, ATE {summary['ate_rmse_m']:.3f} m "
+            f"(odometry alone {summary['odometry_ate_rmse_m']:.2f} m)\n"
+            f"  association precision {summary['association_precision']:.1%}, recall "
+            f"{summary['association_recall']:.1%}\n"
+            f"  pose NEES mean {summary['nees_pose_mean']:.2f} (3 if consistent), "
+            f"{summary['nees_pose_in_band_fraction']:.0%} of steps in the 95% band; "
+            f"NIS/dof {summary['nis_per_dof_mean']:.2f}"
+            + (f"\n  wrote {', '.join(summary['files'])} to {out}/" if out is not None else "")
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lineslam",
@@ -120,6 +183,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--json", action="store_true", help="print the result as JSON")
     demo.set_defaults(func=_cmd_demo)
+
+    run = sub.add_parser(
+        "run",
+        help="run SLAM on a simulated scenario",
+        description="Simulate a scenario (seeded), run the SLAM back end on it, and report "
+        "accuracy and consistency; with --out, write summary.json, TUM trajectories and the map.",
+    )
+    run.add_argument(
+        "--scenario", default="corridor-loop", help="scenario name (lineslam scenarios)"
+    )
+    run.add_argument("--backend", default="ekf", choices=["ekf"], help="SLAM back end")
+    run.add_argument(
+        "--noise",
+        default="inflated",
+        choices=["naive", "inflated", "inflated-sources"],
+        help="line noise policy (default inflated)",
+    )
+    run.add_argument(
+        "--association",
+        default="jcbb",
+        choices=["nn", "jcbb"],
+        help="data association (default jcbb)",
+    )
+    run.add_argument(
+        "--update",
+        default="stacked",
+        choices=["stacked", "sequential"],
+        help="one stacked update per scan, or one update per line",
+    )
+    run.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    run.add_argument("--steps", type=int, default=None, help="only the first K steps")
+    run.add_argument("--out", default=None, help="output folder for summary.json and files")
+    run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.set_defaults(func=_cmd_run)
 
     scen = sub.add_parser("scenarios", help="list the named scenarios")
     scen.add_argument("--json", action="store_true", help="print the list as JSON")

@@ -58,7 +58,15 @@ class SimulatedSource:
         self.odometry = simulate_odometry(poses, stamps, scenario.odometry, self.rng)
         self.pls = SimulatedPLS(scenario.scanner if scanner is None else scanner)
         self.T_robot_laser = scenario.T_robot_laser
-        self.wall_line_ids = true_line_ids(scenario.world.lines_world())
+        lines = scenario.world.lines_world()
+        self.wall_line_ids = true_line_ids(lines)
+        #: (K, 2) the true (alpha, d) of each true-line id (landmark labels are these ids)
+        self.true_lines = np.array(
+            [
+                lines[np.flatnonzero(self.wall_line_ids == k)[0]]
+                for k in range(self.wall_line_ids.max() + 1)
+            ]
+        )
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -222,7 +230,12 @@ def run_slam(
         if step.truth_pose is not None:
             truth.append(step.truth_pose)
             c, t, p = score_association(
-                lines, record.assignment, step.wall_ids, source.wall_line_ids, labels
+                lines,
+                record.assignment,
+                step.wall_ids,
+                source.wall_line_ids,
+                labels,
+                backend.association.min_match_length,
             )
             correct, total, possible = correct + c, total + t, possible + p
     runtime = time.perf_counter() - start
@@ -250,11 +263,12 @@ def run_slam(
 
 
 def score_association(
-    lines, assignment, wall_ids, wall_line_ids, labels: dict
+    lines, assignment, wall_ids, wall_line_ids, labels: dict, min_length: float = 0.0
 ) -> tuple[int, int, int]:
     """(correct, made, possible) for one step; ``labels`` maps landmark -> true line id and is
     filled when a landmark is created. A pairing is correct when the line and the landmark lie on
-    the same true infinite line; it was possible when some landmark already had that label."""
+    the same true infinite line; it was possible when the line is long enough to be used
+    (``min_length``) and some landmark already had its label."""
     correct = made = possible = 0
     known = set(labels.values())
     for line, code in zip(lines, assignment, strict=True):
@@ -267,7 +281,7 @@ def score_association(
         created = created_landmark(int(code))
         if created is not None:
             labels[created] = true_line
-        if true_line in known:
+        if true_line in known and line.length >= min_length:
             possible += 1
         if code >= 0:
             made += 1
@@ -288,3 +302,84 @@ __all__ = [
     "default_extraction",
     "run_slam",
 ]
+
+
+def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = None) -> dict:
+    """The numbers of ``summary.json`` (issue 4's keys), from a finished run; ``true_lines``
+    (K, 2) are the true lines that landmark labels index."""
+    from slam.metrics import ate_rmse, chi2_band, nees, pose_errors
+
+    out = dict(meta)
+    steps = len(result.stamps)
+    out.update(
+        steps=steps,
+        landmarks=int(result.landmarks.shape[0]),
+        runtime_s=result.runtime_s,
+        steps_per_s=steps / result.runtime_s if result.runtime_s > 0 else float("inf"),
+        lines_per_step=result.lines_per_step,
+    )
+    used = result.nis_dof > 0
+    out["nis_per_dof_mean"] = (
+        float(np.mean(result.nis[used] / result.nis_dof[used])) if used.any() else None
+    )
+    if result.truth is not None:
+        e = pose_errors(result.estimate, result.truth)
+        n = nees(e[1:], result.estimate_cov[1:])  # step 0 is the known start
+        low, high = chi2_band(3)
+        out.update(
+            association_precision=result.association_correct / max(1, result.association_total),
+            association_recall=result.association_total / max(1, result.association_possible),
+            associations=result.association_total,
+            ate_rmse_m=ate_rmse(result.estimate, result.truth),
+            odometry_ate_rmse_m=ate_rmse(result.odometry_poses, result.truth),
+            final_position_error_m=float(np.hypot(*e[-1, :2])),
+            final_heading_error_deg=float(np.degrees(e[-1, 2])),
+            nees_pose_mean=float(np.mean(n)),
+            nees_pose_in_band_fraction=float(np.mean((n >= low) & (n <= high))),
+            nees_band=[low, high],
+        )
+        out.update(map_errors(result, true_lines))
+    return out
+
+
+def map_errors(result: RunResult, world_lines) -> dict:
+    """RMS errors of the landmarks against the true line each was created from."""
+    if world_lines is None or result.landmarks.shape[0] == 0:
+        return {"map_alpha_rmse_deg": None, "map_d_rmse_m": None}
+    labelled = result.landmark_labels >= 0
+    est = result.landmarks[labelled]
+    true = np.asarray(world_lines)[result.landmark_labels[labelled]]
+    da = np.angle(np.exp(1j * (est[:, 0] - true[:, 0])))
+    return {
+        "map_alpha_rmse_deg": float(np.degrees(np.sqrt(np.mean(da**2)))),
+        "map_d_rmse_m": float(np.sqrt(np.mean((est[:, 1] - true[:, 1]) ** 2))),
+    }
+
+
+def write_run_outputs(result: RunResult, summary: dict, out) -> list[str]:
+    """summary.json, trajectory.tum, truth.tum, odometry.tum and map.json under ``out``."""
+    import json
+    from pathlib import Path
+
+    from slam.metrics import write_tum
+
+    out = Path(out)
+    files = ["summary.json", "trajectory.tum", "odometry.tum", "map.json"]
+    write_tum(out / "trajectory.tum", result.stamps, result.estimate)
+    write_tum(out / "odometry.tum", result.stamps, result.odometry_poses)
+    if result.truth is not None:
+        write_tum(out / "truth.tum", result.stamps, result.truth)
+        files.insert(2, "truth.tum")
+    landmarks = [
+        {
+            "id": j,
+            "alpha": float(result.landmarks[j, 0]),
+            "d": float(result.landmarks[j, 1]),
+            "cov": result.landmark_covs[j].tolist(),
+            "extent": result.extents[j].tolist(),
+        }
+        for j in range(result.landmarks.shape[0])
+    ]
+    (out / "map.json").write_text(json.dumps({"frame": "world", "landmarks": landmarks}, indent=1))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return files
