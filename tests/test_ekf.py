@@ -1,0 +1,148 @@
+"""The line EKF: sparse vs filterpy updates, failure atomicity, augmentation, consistency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from features import Pose2, wrap_angle
+from slam.ekf import FilterError, LineEKF
+from slam.models import line_to_world, motion, observe_line
+
+MOUNT = Pose2(0.2, 0.0, 0.0)
+LANDMARKS = np.array([[0.0, 4.0], [np.pi / 2, 2.0], [-np.pi / 2, 1.5], [2.5, 3.0]])
+
+
+def filter_with_landmarks(engine="sparse", seed=0):
+    rng = np.random.default_rng(seed)
+    ekf = LineEKF(
+        [0.3, 0.1, 0.2], np.diag([0.02, 0.03, 0.01]), MOUNT, engine=engine, psd_check="full"
+    )
+    for line in LANDMARKS:
+        z, _, _ = observe_line(ekf.x[:3], line + rng.normal(0, [0.02, 0.05]), MOUNT)
+        ekf.add_landmark(z, np.diag([0.01, 0.02]) ** 2 * 10)
+        ekf.predict(np.array([0.1, 0.0, 0.05]), np.diag([1e-3, 1e-3, 1e-4]))
+    return ekf
+
+
+def pairs_for(ekf, rng, which=(0, 2, 3)):
+    out = []
+    for j in which:
+        z, _, _ = observe_line(ekf.x[:3], LANDMARKS[j], MOUNT)
+        R = np.array([[4e-4, 1e-4], [1e-4, 9e-4]])
+        out.append((j, z + rng.multivariate_normal([0, 0], R), R))
+    return out
+
+
+def test_sparse_update_equals_filterpy():
+    """The O(n^2) expanded Joseph update and filterpy's dense one agree to round-off."""
+    a, b = filter_with_landmarks("sparse"), filter_with_landmarks("filterpy")
+    pairs = pairs_for(a, np.random.default_rng(3))
+    nis_a, nis_b = a.update(pairs), b.update(pairs)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, atol=1e-12)
+    assert nis_a == pytest.approx(nis_b, rel=1e-9)
+
+
+def test_stacked_and_sequential_updates_agree_for_small_innovations():
+    """With exact measurements (zero innovation) the information gained is the same whether
+    the lines are stacked or applied one by one (linear algebra of the Kalman update)."""
+    stacked, sequential = filter_with_landmarks(), filter_with_landmarks()
+    pairs = []
+    for j in (0, 1, 3):
+        z, _, _ = observe_line(stacked.x[:3], stacked.landmark(j), MOUNT)
+        pairs.append((j, z, np.diag([4e-4, 9e-4])))
+    stacked.update(pairs)
+    for p in pairs:
+        sequential.update([p])
+    np.testing.assert_allclose(stacked.P, sequential.P, atol=1e-10)
+    np.testing.assert_allclose(stacked.x, sequential.x, atol=1e-10)
+
+
+def test_block_sparse_prediction_equals_the_dense_one():
+    ekf = filter_with_landmarks()
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    delta, Q = np.array([0.4, -0.1, 0.3]), np.diag([2e-3, 1e-3, 5e-4])
+    ekf.predict(delta, Q)
+    _, F_pose, F_delta = motion(x0[:3], delta)
+    n = x0.size
+    F = np.eye(n)
+    F[:3, :3] = F_pose
+    G = np.zeros((n, 3))
+    G[:3] = F_delta
+    np.testing.assert_allclose(ekf.P, F @ P0 @ F.T + G @ Q @ G.T, atol=1e-14)
+    np.testing.assert_allclose(ekf.x[3:], x0[3:])
+
+
+def test_augmentation_has_the_full_cross_covariances():
+    """P_new = J blkdiag(P, R) J^T with J the Jacobian of (state, z) -> (state, new line)."""
+    ekf = filter_with_landmarks()
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    z, R = np.array([0.7, 3.0]), np.array([[3e-4, 5e-5], [5e-5, 2e-3]])
+    j = ekf.add_landmark(z, R)
+    assert j == 4 and ekf.x.size == x0.size + 2
+    line, G_pose, G_z = line_to_world(x0[:3], z, MOUNT)
+    n = x0.size
+    J = np.zeros((n + 2, n + 2))
+    J[:n, :n] = np.eye(n)
+    J[n:, :3] = G_pose
+    J[n:, n:] = G_z
+    big = np.zeros((n + 2, n + 2))
+    big[:n, :n], big[n:, n:] = P0, R
+    np.testing.assert_allclose(ekf.P, J @ big @ J.T, atol=1e-14)
+    np.testing.assert_allclose(ekf.landmark(j), line)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    ["nan-measurement", "indefinite-R", "unknown-landmark", "nan-odometry"],
+)
+def test_a_failed_operation_leaves_the_filter_untouched(bad):
+    ekf = filter_with_landmarks()
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    good = pairs_for(ekf, np.random.default_rng(1))[0]
+    with pytest.raises(FilterError):
+        if bad == "nan-measurement":
+            ekf.update([good, (1, np.array([np.nan, 1.0]), good[2])])
+        elif bad == "indefinite-R":
+            ekf.update([(good[0], good[1], -100.0 * np.eye(2))])
+        elif bad == "unknown-landmark":
+            ekf.update([good, (17, good[1], good[2])])
+        else:
+            ekf.predict(np.array([np.nan, 0.0, 0.0]), np.eye(3))
+    np.testing.assert_array_equal(ekf.x, x0)
+    np.testing.assert_array_equal(ekf.P, P0)
+
+
+@pytest.mark.slow
+def test_filter_is_consistent_on_data_from_its_own_model():
+    """Monte Carlo: a robot drives with odometry noise past four walls observed with Gaussian
+    (alpha, d) noise of the assumed covariance. Over 200 runs the final pose NEES averages to
+    the chi2(3) mean: the 95 % band of the mean of 200 draws."""
+    runs, steps = 200, 25
+    Q = np.diag([4e-4, 4e-4, 1e-4])
+    R = np.array([[2.5e-5, 1e-5], [1e-5, 4e-4]])
+    nees = []
+    for run in range(runs):
+        rng = np.random.default_rng(1000 + run)
+        truth = np.array([0.0, 0.0, 0.0])
+        ekf = LineEKF(truth, np.diag([1e-8, 1e-8, 1e-10]), MOUNT)
+        for line in LANDMARKS:
+            z, _, _ = observe_line(truth, line, MOUNT)
+            ekf.add_landmark(z + rng.multivariate_normal([0, 0], R), R)
+        for _ in range(steps):
+            delta = np.array([0.1, 0.0, 0.03])
+            truth = motion(truth, delta)[0]
+            ekf.predict(delta + rng.multivariate_normal(np.zeros(3), Q), Q)
+            pairs = []
+            for j, line in enumerate(LANDMARKS):
+                z, _, _ = observe_line(truth, line, MOUNT)
+                pairs.append((j, z + rng.multivariate_normal([0, 0], R), R))
+            ekf.update(pairs)
+        e = ekf.x[:3] - truth
+        e[2] = wrap_angle(e[2])
+        nees.append(e @ np.linalg.solve(ekf.P[:3, :3], e))
+    low, high = stats.chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    assert low <= np.mean(nees) <= high, (np.mean(nees), low, high)
+    assert np.all(np.linalg.eigvalsh(ekf.P) > 0)

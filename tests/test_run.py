@@ -1,0 +1,95 @@
+"""The run loop and ``lineslam run`` on simulated scenarios."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from slam.cli import main
+from slam.metrics import read_tum
+
+SUMMARY_KEYS = {
+    "scenario",
+    "backend",
+    "noise",
+    "seed",
+    "steps",
+    "landmarks",
+    "association_precision",
+    "association_recall",
+    "ate_rmse_m",
+    "final_position_error_m",
+    "final_heading_error_deg",
+    "nees_pose_mean",
+    "nees_pose_in_band_fraction",
+    "nis_per_dof_mean",
+    "map_alpha_rmse_deg",
+    "map_d_rmse_m",
+    "runtime_s",
+    "steps_per_s",
+}
+
+
+def test_run_writes_summary_trajectories_and_map(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert (
+        main(
+            [
+                "run",
+                "--scenario",
+                "corridor",
+                "--steps",
+                "60",
+                "--seed",
+                "2",
+                "--out",
+                str(out),
+                "--json",
+            ]
+        )
+        == 0
+    )
+    summary = json.loads(capsys.readouterr().out)
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["steps"] == 60 and summary["scenario"] == "corridor"
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["ate_rmse_m"] == summary["ate_rmse_m"]
+    t_est, est = read_tum(out / "trajectory.tum")
+    t_true, true = read_tum(out / "truth.tum")
+    t_odo, _ = read_tum(out / "odometry.tum")
+    np.testing.assert_array_equal(t_est, t_true)
+    np.testing.assert_array_equal(t_est, t_odo)
+    # ATE recomputed from the files matches the summary (TUM keeps 6 decimals)
+    ate = np.sqrt(np.mean(np.sum((est[:, :2] - true[:, :2]) ** 2, axis=1)))
+    assert ate == pytest.approx(summary["ate_rmse_m"], abs=1e-5)
+    landmarks = json.loads((out / "map.json").read_text())["landmarks"]
+    assert len(landmarks) == summary["landmarks"] > 3
+    assert all(
+        np.shape(lm["cov"]) == (2, 2) and lm["extent"][0] < lm["extent"][1] for lm in landmarks
+    )
+
+
+def test_bad_run_arguments_are_one_line_errors(capsys):
+    assert main(["run", "--scenario", "moon-base"]) == 1
+    err = capsys.readouterr().err
+    assert "unknown scenario" in err and err.count("\n") == 1
+    assert main(["run", "--steps", "1"]) == 1
+    assert "--steps" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_corridor_loop_targets_and_naive_vs_inflated(capsys):
+    """Issue 4's targets on the default scenario: after two laps the inflated filter is within
+    0.3 m of the truth with >= 99 % correct associations; and it is far more consistent than
+    the naive one, which ignores the scanner's systematic errors (NEES reported honestly)."""
+    results = {}
+    for noise in ("inflated", "naive"):
+        assert main(["run", "--noise", noise, "--seed", "0", "--json"]) == 0
+        results[noise] = json.loads(capsys.readouterr().out)
+    inflated, naive = results["inflated"], results["naive"]
+    assert inflated["final_position_error_m"] <= 0.3
+    assert inflated["association_precision"] >= 0.99
+    assert inflated["ate_rmse_m"] < 0.1 * inflated["odometry_ate_rmse_m"]
+    assert naive["nees_pose_mean"] > 5 * inflated["nees_pose_mean"]
