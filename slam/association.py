@@ -37,7 +37,6 @@ from functools import lru_cache
 import numpy as np
 
 from features import FeatureError, Pose2
-from slam.models import line_residual, observe_lines
 
 NEW = -1  # a new landmark
 SKIP = -2  # ambiguous or too weak: not used
@@ -133,51 +132,29 @@ class Association:
 
 
 def individual_compatibility(ekf, z, R, endpoints_world, extents: Extents, config):
-    """(m, L) Mahalanobis distances, inf where the overlap rule fails; and the raw distances."""
+    """(m, L) Mahalanobis distances, inf where the overlap or offset rule fails; and the raw
+    distances (compiled: :func:`slam._kernels.compatibility`)."""
+    from slam import _kernels
+
     m, L = z.shape[0], ekf.n_landmarks
     if L == 0:
         return np.full((m, 0), np.inf), np.full((m, 0), np.inf)
-    lines = ekf.landmarks()
-    z_hat, H_pose, H_line = observe_lines(ekf.x[:3], lines, ekf.T_robot_laser)
-    P = ekf.P
-    P_rr = P[:3, :3]
-    idx = 3 + 2 * np.arange(L)
-    P_rl = np.stack((P[:3, idx], P[:3, idx + 1]), axis=2)  # (3, L, 2)
-    P_ll = np.stack(
-        (
-            np.stack((P[idx, idx], P[idx, idx + 1]), 1),
-            np.stack((P[idx + 1, idx], P[idx + 1, idx + 1]), 1),
-        ),
-        axis=1,
-    )  # (L, 2, 2)
-    HPH = (
-        np.einsum("lai,ij,lbj->lab", H_pose, P_rr, H_pose)
-        + np.einsum("lai,ilk,lbk->lab", H_pose, P_rl, H_line)
-        + np.einsum("lak,ilk,lbi->lab", H_line, P_rl, H_pose)
-        + np.einsum("lak,lkn,lbn->lab", H_line, P_ll, H_line)
-    )  # (L, 2, 2), the part of S shared by every line
-    S = HPH[None, :, :, :] + R[:, None, :, :]  # (m, L, 2, 2)
-    nu = line_residual(z[:, None, :], z_hat[None, :, :])  # (m, L, 2)
-    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
-    d2 = (
-        S[..., 1, 1] * nu[..., 0] ** 2
-        - 2.0 * S[..., 0, 1] * nu[..., 0] * nu[..., 1]
-        + S[..., 0, 0] * nu[..., 1] ** 2
-    ) / det
     lo, hi = extents.arrays()
-    t = project_on_lines(endpoints_world, lines)  # (m, L, 2)
-    gap = np.maximum(lo[None, :] - t[..., 1], t[..., 0] - hi[None, :])
-    normals = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))  # (L, 2)
-    offset = np.abs(np.einsum("mkc,lc->mlk", endpoints_world, normals) - lines[None, :, 1, None])
-    reach = np.linalg.norm(endpoints_world - ekf.x[None, None, :2], axis=2)  # (m, 2)
-    var = (
-        np.einsum("lc,cd,ld->l", normals, P[:2, :2], normals)[None, :, None]
-        + P_ll[None, :, 1, 1, None]
-        + (reach**2)[:, None, :] * P[2, 2]
-    )  # (m, L, 2): each end point's offset variance
-    offset_ok = np.all(offset <= config.max_offset + config.offset_sigmas * np.sqrt(var), axis=2)
-    compatible = (gap <= config.max_gap) & offset_ok
-    return np.where(compatible, d2, np.inf), d2
+    mount = ekf.T_robot_laser
+    return _kernels.compatibility(
+        np.ascontiguousarray(ekf.x[:3]),
+        ekf.P,
+        np.ascontiguousarray(z, dtype=float),
+        np.ascontiguousarray(R, dtype=float),
+        np.ascontiguousarray(endpoints_world, dtype=float),
+        ekf.landmarks(),
+        lo,
+        hi,
+        np.array([mount.x, mount.y, mount.theta]),
+        float(config.max_gap),
+        float(config.max_offset),
+        float(config.offset_sigmas),
+    )
 
 
 def associate(ekf, lines, endpoints_world, extents: Extents, config: AssociationConfig):

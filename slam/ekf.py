@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from features import LineslamError, Pose2, wrap_angle
-from slam.models import line_residual, line_to_world, motion, observe_line
+from slam.models import line_residual, line_to_world, motion, observe_lines
 
 
 class FilterError(LineslamError):
@@ -109,23 +109,23 @@ class LineEKF:
     def _linearise(self, pairs):
         """Stacked innovation, the non-zero columns of H and H restricted to them."""
         k = len(pairs)
-        landmarks = sorted({int(j) for j, _, _ in pairs})
-        if any(j < 0 or j >= self.n_landmarks for j in landmarks):
+        ids = np.array([int(j) for j, _, _ in pairs])
+        if np.any(ids < 0) or np.any(ids >= self.n_landmarks):
             raise FilterError("update refers to a landmark that does not exist")
-        cols = np.array([0, 1, 2] + [c for j in landmarks for c in (3 + 2 * j, 4 + 2 * j)])
-        where = {j: 3 + 2 * i for i, j in enumerate(landmarks)}
-        H = np.zeros((2 * k, cols.size))
-        nu = np.empty(2 * k)
+        landmarks, slot = np.unique(ids, return_inverse=True)
+        cols = np.concatenate(([0, 1, 2], (3 + 2 * landmarks[:, None] + np.arange(2)).ravel()))
+        z_hat, H_pose, H_line = observe_lines(self.x[:3], self.landmarks()[ids], self.T_robot_laser)
+        H = np.zeros((k, 2, cols.size))
+        H[:, :, :3] = H_pose
+        rows = np.arange(k)
+        H[rows, :, 3 + 2 * slot] = H_line[:, :, 0]
+        H[rows, :, 4 + 2 * slot] = H_line[:, :, 1]
+        z = np.array([z for _, z, _ in pairs], dtype=float)
+        nu = line_residual(z, z_hat).ravel()
         R = np.zeros((2 * k, 2 * k))
-        z_hat = np.empty(2 * k)
-        for i, (j, z, R_i) in enumerate(pairs):
-            zh, H_pose, H_line = observe_line(self.x[:3], self.landmark(j), self.T_robot_laser)
-            H[2 * i : 2 * i + 2, :3] = H_pose
-            H[2 * i : 2 * i + 2, where[j] : where[j] + 2] = H_line
-            nu[2 * i : 2 * i + 2] = line_residual(z, zh)
-            z_hat[2 * i : 2 * i + 2] = zh
+        for i, (_, _, R_i) in enumerate(pairs):
             R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_i
-        return nu, cols, H, R, z_hat
+        return nu, cols, H.reshape(2 * k, cols.size), R, z_hat.ravel()
 
     def innovation(self, pairs):
         """``(nu, S)`` of a stacked update, without changing anything (used for gating)."""
@@ -165,12 +165,15 @@ class LineEKF:
             L = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
             raise FilterError("innovation covariance is not positive definite") from None
-        # K = P H^T S^-1 via the Cholesky factor
-        K = np.linalg.solve(L.T, np.linalg.solve(L, PHt.T)).T
+        del L  # S is positive definite: its (small) inverse is well defined
+        K = PHt @ np.linalg.inv(S)
         x_new = self.x + K @ nu
-        KHP = K @ PHt.T  # K (H P)
-        P_new = self.P - KHP - KHP.T + K @ S @ K.T  # Joseph form, expanded
-        return x_new, 0.5 * (P_new + P_new.T), S
+        # Joseph form, expanded: P - K H P - (K H P)^T + K S K^T. With A = K (H P - S K^T / 2)
+        # this is P - A - A^T: one n x 2k x n product, and exactly symmetric.
+        A = K @ (PHt.T - 0.5 * (S @ K.T))
+        P_new = self.P - A
+        P_new -= A.T
+        return x_new, P_new, S
 
     def _filterpy_update(self, nu, cols, H_small, R, z_hat):
         from filterpy.kalman import ExtendedKalmanFilter

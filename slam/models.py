@@ -32,51 +32,25 @@ def sensor_pose(pose, T_robot_laser: Pose2) -> tuple[np.ndarray, np.ndarray]:
     return xs, dxy_dth
 
 
+def _mount(T_robot_laser: Pose2) -> np.ndarray:
+    return np.array([T_robot_laser.x, T_robot_laser.y, T_robot_laser.theta])
+
+
+def observe_lines(pose, lines_world, T_robot_laser: Pose2):
+    """Predicted sensor-frame lines of (m, 2) world landmarks: z (m, 2) with alpha wrapped to
+    (-pi, pi] and d_s >= 0, H_pose (m, 2, 3), H_line (m, 2, 2) (compiled:
+    :func:`slam._kernels.observe`)."""
+    from slam import _kernels
+
+    lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
+    pose = np.ascontiguousarray(pose, dtype=float)
+    return _kernels.observe_many(pose, lines_world, _mount(T_robot_laser))
+
+
 def observe_line(pose, line_world, T_robot_laser: Pose2):
-    """Predicted sensor-frame line of a world landmark.
-
-    Returns ``(z, H_pose (2, 3), H_line (2, 2))`` with ``z = (alpha_s, d_s)``, alpha wrapped
-    to (-pi, pi] and d_s >= 0.
-    """
-    alpha_w, d_w = line_world
-    (xs, ys, ths), dxy = sensor_pose(pose, T_robot_laser)
-    ca, sa = math.cos(alpha_w), math.sin(alpha_w)
-    alpha_s = alpha_w - ths
-    d_s = d_w - (xs * ca + ys * sa)
-    H_pose = np.array([[0.0, 0.0, -1.0], [-ca, -sa, -(dxy[0] * ca + dxy[1] * sa)]])
-    H_line = np.array([[1.0, 0.0], [xs * sa - ys * ca, 1.0]])
-    if d_s < 0.0:  # report (alpha + pi, -d): the d-row flips sign
-        alpha_s += math.pi
-        d_s = -d_s
-        H_pose[1] *= -1.0
-        H_line[1] *= -1.0
-    return np.array([wrap_angle(alpha_s), d_s]), H_pose, H_line
-
-
-def observe_lines(pose, lines_world: np.ndarray, T_robot_laser: Pose2):
-    """Vectorised :func:`observe_line` for (m, 2) landmarks: z (m, 2), H_pose (m, 2, 3),
-    H_line (m, 2, 2)."""
-    lines_world = np.asarray(lines_world, dtype=float).reshape(-1, 2)
-    (xs, ys, ths), dxy = sensor_pose(pose, T_robot_laser)
-    ca, sa = np.cos(lines_world[:, 0]), np.sin(lines_world[:, 0])
-    alpha_s = lines_world[:, 0] - ths
-    d_s = lines_world[:, 1] - (xs * ca + ys * sa)
-    m = lines_world.shape[0]
-    H_pose = np.zeros((m, 2, 3))
-    H_pose[:, 0, 2] = -1.0
-    H_pose[:, 1, 0] = -ca
-    H_pose[:, 1, 1] = -sa
-    H_pose[:, 1, 2] = -(dxy[0] * ca + dxy[1] * sa)
-    H_line = np.zeros((m, 2, 2))
-    H_line[:, 0, 0] = 1.0
-    H_line[:, 1, 0] = xs * sa - ys * ca
-    H_line[:, 1, 1] = 1.0
-    flip = d_s < 0.0
-    alpha_s = np.where(flip, alpha_s + np.pi, alpha_s)
-    d_s = np.abs(d_s)
-    H_pose[flip, 1] *= -1.0
-    H_line[flip, 1] *= -1.0
-    return np.column_stack((wrap_angle(alpha_s), d_s)), H_pose, H_line
+    """Predicted sensor-frame line of one world landmark: ``(z, H_pose (2, 3), H_line (2, 2))``."""
+    z, H_pose, H_line = observe_lines(pose, line_world, T_robot_laser)
+    return z[0], H_pose[0], H_line[0]
 
 
 def line_to_world(pose, z, T_robot_laser: Pose2):

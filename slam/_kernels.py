@@ -1,0 +1,166 @@
+"""Compiled inner loops of the SLAM back end (numba, cached on disk).
+
+The measurement model lives here once (:func:`observe`): :func:`slam.models.observe_line` and
+``observe_lines`` call it, and so does the association's gating loop, which evaluates every
+(line, landmark) pair of a scan — a few hundred small 2x2 problems that cost far more in numpy
+call overhead than in arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True)
+def _wrap(a):
+    return math.pi - ((math.pi - a) % _TWO_PI)
+
+
+@njit(cache=True)
+def observe(x, y, th, lx, ly, lth, alpha_w, d_w, H_pose, H_line):
+    """World line -> sensor line for the robot pose (x, y, th) and the mount (lx, ly, lth).
+
+    ``alpha_s = alpha_w - theta_s``, ``d_s = d_w - (x_s cos alpha_w + y_s sin alpha_w)``; where
+    ``d_s < 0`` the line is reported as ``(alpha_s + pi, -d_s)`` and the d-rows of the
+    Jacobians flip sign. Fills ``H_pose`` (2, 3) and ``H_line`` (2, 2); returns (alpha_s, d_s).
+    """
+    c = math.cos(th)
+    s = math.sin(th)
+    xs = x + c * lx - s * ly
+    ys = y + s * lx + c * ly
+    dxs = -s * lx - c * ly  # d x_s / d theta
+    dys = c * lx - s * ly  # d y_s / d theta
+    ca = math.cos(alpha_w)
+    sa = math.sin(alpha_w)
+    alpha_s = alpha_w - th - lth
+    d_s = d_w - (xs * ca + ys * sa)
+    sign = 1.0
+    if d_s < 0.0:
+        alpha_s += math.pi
+        d_s = -d_s
+        sign = -1.0
+    H_pose[0, 0] = 0.0
+    H_pose[0, 1] = 0.0
+    H_pose[0, 2] = -1.0
+    H_pose[1, 0] = -ca * sign
+    H_pose[1, 1] = -sa * sign
+    H_pose[1, 2] = -(dxs * ca + dys * sa) * sign
+    H_line[0, 0] = 1.0
+    H_line[0, 1] = 0.0
+    H_line[1, 0] = (xs * sa - ys * ca) * sign
+    H_line[1, 1] = sign
+    return _wrap(alpha_s), d_s
+
+
+@njit(cache=True)
+def observe_many(pose, lines, mount):
+    """:func:`observe` for (L, 2) landmarks: z (L, 2), H_pose (L, 2, 3), H_line (L, 2, 2)."""
+    m = lines.shape[0]
+    z = np.empty((m, 2))
+    H_pose = np.empty((m, 2, 3))
+    H_line = np.empty((m, 2, 2))
+    for j in range(m):
+        a, d = observe(
+            pose[0],
+            pose[1],
+            pose[2],
+            mount[0],
+            mount[1],
+            mount[2],
+            lines[j, 0],
+            lines[j, 1],
+            H_pose[j],
+            H_line[j],
+        )
+        z[j, 0] = a
+        z[j, 1] = d
+    return z, H_pose, H_line
+
+
+@njit(cache=True)
+def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset, sigmas):
+    """Individual compatibility of m observed lines with L landmarks.
+
+    Returns (gated (m, L), raw (m, L)): the Mahalanobis distance of the (alpha, d) innovation
+    with ``S = J Sigma J^T + R`` (J = [H_pose | H_line], Sigma the pose-and-landmark block of P),
+    and the same with inf where the overlap or offset rule fails (see slam.association).
+    """
+    m = z.shape[0]
+    L = lines.shape[0]
+    gated = np.full((m, L), np.inf)
+    raw = np.full((m, L), np.inf)
+    H_pose = np.empty((2, 3))
+    H_line = np.empty((2, 2))
+    J = np.zeros((2, 5))
+    idx = np.empty(5, dtype=np.int64)
+    idx[0] = 0
+    idx[1] = 1
+    idx[2] = 2
+    for j in range(L):
+        a_hat, d_hat = observe(
+            pose[0],
+            pose[1],
+            pose[2],
+            mount[0],
+            mount[1],
+            mount[2],
+            lines[j, 0],
+            lines[j, 1],
+            H_pose,
+            H_line,
+        )
+        idx[3] = 3 + 2 * j
+        idx[4] = 4 + 2 * j
+        for r in range(2):
+            for c in range(3):
+                J[r, c] = H_pose[r, c]
+            J[r, 3] = H_line[r, 0]
+            J[r, 4] = H_line[r, 1]
+        # HPH = J Sigma J^T, shared by every line
+        h00 = 0.0
+        h01 = 0.0
+        h11 = 0.0
+        for a in range(5):
+            for b in range(5):
+                p = P[idx[a], idx[b]]
+                h00 += J[0, a] * p * J[0, b]
+                h01 += J[0, a] * p * J[1, b]
+                h11 += J[1, a] * p * J[1, b]
+        ca = math.cos(lines[j, 0])
+        sa = math.sin(lines[j, 0])
+        var_line = (
+            ca * ca * P[0, 0] + 2.0 * ca * sa * P[0, 1] + sa * sa * P[1, 1] + P[idx[4], idx[4]]
+        )
+        for i in range(m):
+            s00 = h00 + R[i, 0, 0]
+            s01 = h01 + R[i, 0, 1]
+            s11 = h11 + R[i, 1, 1]
+            det = s00 * s11 - s01 * s01
+            if not det > 0.0:
+                continue
+            na = _wrap(z[i, 0] - a_hat)
+            nd = z[i, 1] - d_hat
+            d2 = (s11 * na * na - 2.0 * s01 * na * nd + s00 * nd * nd) / det
+            raw[i, j] = d2
+            # overlap rule: the segment's interval along the landmark's direction (-sin, cos)
+            t0 = -sa * ends[i, 0, 0] + ca * ends[i, 0, 1]
+            t1 = -sa * ends[i, 1, 0] + ca * ends[i, 1, 1]
+            if t0 > t1:
+                t0, t1 = t1, t0
+            if max(lo[j] - t1, t0 - hi[j]) > max_gap:
+                continue
+            # offset rule: both end points near the line, within max_offset + sigmas * sd
+            ok = True
+            for k in range(2):
+                off = abs(ends[i, k, 0] * ca + ends[i, k, 1] * sa - lines[j, 1])
+                reach2 = (ends[i, k, 0] - pose[0]) ** 2 + (ends[i, k, 1] - pose[1]) ** 2
+                if off > max_offset + sigmas * math.sqrt(var_line + reach2 * P[2, 2]):
+                    ok = False
+            if ok:
+                gated[i, j] = d2
+    return gated, raw
