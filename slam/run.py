@@ -349,10 +349,16 @@ def map_errors(result: RunResult, world_lines) -> dict:
     labelled = result.landmark_labels >= 0
     est = result.landmarks[labelled]
     true = np.asarray(world_lines)[result.landmark_labels[labelled]]
-    da = np.angle(np.exp(1j * (est[:, 0] - true[:, 0])))
+    da = np.abs(np.angle(np.exp(1j * (est[:, 0] - true[:, 0]))))
+    dd = np.abs(est[:, 1] - true[:, 1])
+    # RMS errors are dominated by the odd phantom line (a segment across recess corners seen at
+    # grazing incidence): the medians and the count of such outliers are reported beside them
     return {
         "map_alpha_rmse_deg": float(np.degrees(np.sqrt(np.mean(da**2)))),
-        "map_d_rmse_m": float(np.sqrt(np.mean((est[:, 1] - true[:, 1]) ** 2))),
+        "map_d_rmse_m": float(np.sqrt(np.mean(dd**2))),
+        "map_alpha_median_deg": float(np.degrees(np.median(da))),
+        "map_d_median_m": float(np.median(dd)),
+        "map_outliers": int(np.sum((dd > 0.5) | (da > np.radians(5.0)))),
     }
 
 
