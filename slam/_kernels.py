@@ -154,12 +154,16 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
                 t0, t1 = t1, t0
             if max(lo[j] - t1, t0 - hi[j]) > max_gap:
                 continue
-            # offset rule: both end points near the line, within max_offset + sigmas * sd
+            # offset rule: both end points near the line, within max_offset + sigmas * sd, sd
+            # from the pose (position, and heading at the point's range) and the landmark (d, and
+            # alpha at the point's distance t along the line)
             ok = True
             for k in range(2):
                 off = abs(ends[i, k, 0] * ca + ends[i, k, 1] * sa - lines[j, 1])
                 reach2 = (ends[i, k, 0] - pose[0]) ** 2 + (ends[i, k, 1] - pose[1]) ** 2
-                if off > max_offset + sigmas * math.sqrt(var_line + reach2 * P[2, 2]):
+                t = t0 if k == 0 else t1
+                var = var_line + reach2 * P[2, 2] + t * t * P[idx[3], idx[3]]
+                if off > max_offset + sigmas * math.sqrt(var):
                     ok = False
             if ok:
                 gated[i, j] = d2

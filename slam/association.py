@@ -164,7 +164,8 @@ def associate(ekf, lines, endpoints_world, extents: Extents, config: Association
         return Association(np.zeros(0, dtype=int), np.zeros((0, ekf.n_landmarks)))
     z = np.array([[ln.alpha, ln.d] for ln in lines])
     R = np.array([ln.cov for ln in lines])
-    d2, raw = individual_compatibility(ekf, z, R, endpoints_world, extents, config)
+    d2, _ = individual_compatibility(ekf, z, R, endpoints_world, extents, config)
+    compatible = d2.copy()  # for the novelty test, short lines included
     short = np.array([ln.length < config.min_match_length for ln in lines])
     d2[short] = np.inf  # too short to tell a wall from a parallel one a recess behind it
     gate = config.gate
@@ -188,7 +189,7 @@ def associate(ekf, lines, endpoints_world, extents: Extents, config: Association
     for i in range(m):
         if assignment[i] != SKIP:
             continue
-        matched_loosely = raw[i].size and np.any(d2[i] <= config.novelty_gate)
+        matched_loosely = bool(np.any(compatible[i] <= config.novelty_gate))
         strong = (
             lines[i].length >= config.min_new_length and lines[i].n_points >= config.min_new_points
         )
@@ -214,8 +215,9 @@ def _jcbb(ekf, z, R, d2, gate, config) -> np.ndarray:
             ):
                 best["pairs"], best["d2"] = list(pairs), d2_pairs
             return
-        if len(pairs) + (m - i) < len(best["pairs"]):
-            return  # cannot beat the best set any more
+        bound = len(pairs) + (m - i)
+        if bound < len(best["pairs"]) or (bound == len(best["pairs"]) and d2_pairs >= best["d2"]):
+            return  # cannot beat the best set (the joint distance only grows with more pairs)
         for j in candidates[i]:
             trial = pairs + [(i, int(j))]
             value = joint_d2(trial)

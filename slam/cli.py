@@ -142,21 +142,33 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(
-            f"lineslam run: {summary['scenario']}, {summary['backend']}, noise {summary['noise']},"
-            f" seed {summary['seed']}: {summary['steps']} steps, {summary['landmarks']} landmarks"
-            f" in {summary['runtime_s']:.1f} s ({summary['steps_per_s']:.0f} steps/s)\n"
-            f"  final position error {summary['final_position_error_m']:.3f} m, heading "
-            f"{summary['final_heading_error_deg']:+.2f}°, ATE {summary['ate_rmse_m']:.3f} m "
-            f"(odometry alone {summary['odometry_ate_rmse_m']:.2f} m)\n"
-            f"  association precision {summary['association_precision']:.1%}, recall "
-            f"{summary['association_recall']:.1%}\n"
-            f"  pose NEES mean {summary['nees_pose_mean']:.2f} (3 if consistent), "
-            f"{summary['nees_pose_in_band_fraction']:.0%} of steps in the 95% band; "
-            f"NIS/dof {summary['nis_per_dof_mean']:.2f}"
-            + (f"\n  wrote {', '.join(summary['files'])} to {out}/" if out is not None else "")
-        )
+        print(describe_run(summary, out))
     return 0
+
+
+def _fmt(value, spec: str, scale: float = 1.0) -> str:
+    return "n/a" if value is None else format(value * scale, spec)
+
+
+def describe_run(summary: dict, out) -> str:
+    """The human summary of ``lineslam run`` (n/a where a number is undefined)."""
+    s = summary
+    text = (
+        f"lineslam run: {s['scenario']}, {s['backend']}, noise {s['noise']}, seed {s['seed']}: "
+        f"{s['steps']} steps, {s['landmarks']} landmarks in {s['runtime_s']:.1f} s "
+        f"({s['steps_per_s']:.0f} steps/s)\n"
+        f"  final position error {_fmt(s.get('final_position_error_m'), '.3f')} m, heading "
+        f"{_fmt(s.get('final_heading_error_deg'), '+.2f')}°, ATE {_fmt(s.get('ate_rmse_m'), '.3f')}"
+        f" m (odometry alone {_fmt(s.get('odometry_ate_rmse_m'), '.2f')} m)\n"
+        f"  association precision {_fmt(s.get('association_precision'), '.1f', 100)} %, recall "
+        f"{_fmt(s.get('association_recall'), '.1f', 100)} %\n"
+        f"  pose NEES mean {_fmt(s.get('nees_pose_mean'), '.2f')} (3 if consistent), "
+        f"{_fmt(s.get('nees_pose_in_band_fraction'), '.0f', 100)} % of steps in the 95 % band; "
+        f"NIS/dof {_fmt(s.get('nis_per_dof_mean'), '.2f')}"
+    )
+    if out is not None:
+        text += f"\n  wrote {', '.join(s['files'])} to {out}/"
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:

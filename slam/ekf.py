@@ -44,13 +44,19 @@ class LineEKF:
     engine : {"sparse", "filterpy"}
         Update implementation (see the module docstring).
     psd_check : {"cheap", "full", "off"}
-        After each update: "cheap" checks symmetry, finite values and non-negative variances;
-        "full" also runs a Cholesky factorisation of P (O(n^3)); "off" checks nothing.
+        After each update: "cheap" checks finite values and non-negative variances (the sparse
+        update is exactly symmetric by construction); "full" also runs a Cholesky factorisation
+        of P (O(n^3)); "off" checks nothing.
     """
 
     def __init__(self, pose0, P0, T_robot_laser: Pose2, engine="sparse", psd_check="cheap"):
-        self.x = np.array(pose0, dtype=float).reshape(3)
-        self.P = np.array(P0, dtype=float).reshape(3, 3)
+        pose0 = np.asarray(pose0, dtype=float)
+        P0 = np.asarray(P0, dtype=float)
+        if pose0.shape != (3,) or P0.shape != (3, 3):
+            raise FilterError("LineEKF needs a (3,) start pose and a (3, 3) covariance")
+        _check_covariance(P0, "P0")
+        self.x = pose0.copy()
+        self.P = P0.copy()
         self.T_robot_laser = T_robot_laser
         if engine not in ("sparse", "filterpy"):
             raise FilterError(f"unknown EKF engine {engine!r}; choose sparse or filterpy")
@@ -94,8 +100,9 @@ class LineEKF:
         cov_delta = np.asarray(cov_delta, dtype=float)
         if delta.shape != (3,) or cov_delta.shape != (3, 3):
             raise FilterError("predict needs a (3,) increment and a (3, 3) covariance")
-        if not (np.all(np.isfinite(delta)) and np.all(np.isfinite(cov_delta))):
-            raise FilterError("predict got a non-finite increment or covariance")
+        if not np.all(np.isfinite(delta)):
+            raise FilterError("predict got a non-finite increment")
+        _check_covariance(cov_delta, "the odometry covariance")
         new_pose, F, Fu = motion(self.x[:3], delta)
         P_rr = F @ self.P[:3, :3] @ F.T + Fu @ cov_delta @ Fu.T
         P_rm = F @ self.P[:3, 3:]
@@ -141,10 +148,19 @@ class LineEKF:
         """
         if not pairs:
             return 0.0
-        for _, z, R_i in pairs:
+        for j, z, R_i in pairs:
+            if not isinstance(j, int | np.integer):
+                raise FilterError(f"landmark ids must be integers, got {j!r}")
+            if np.shape(z) != (2,) or np.shape(R_i) != (2, 2):
+                raise FilterError("each update pair needs a (2,) line and a (2, 2) covariance")
             if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R_i))):
                 raise FilterError("update got a non-finite measurement or covariance")
         nu, cols, H, R, z_hat = self._linearise(pairs)
+        S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
+        try:  # both engines: the innovation covariance must be positive definite
+            np.linalg.cholesky(0.5 * (S + S.T))
+        except np.linalg.LinAlgError:
+            raise FilterError("innovation covariance is not positive definite") from None
         if self.engine == "filterpy":
             x_new, P_new, S = self._filterpy_update(nu, cols, H, R, z_hat)
         else:
@@ -227,8 +243,11 @@ class LineEKF:
         """
         z = np.asarray(z, dtype=float)
         R = np.asarray(R, dtype=float)
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
-            raise FilterError("add_landmark got a non-finite measurement or covariance")
+        if z.shape != (2,) or R.shape != (2, 2):
+            raise FilterError("add_landmark needs a (2,) line and a (2, 2) covariance")
+        if not np.all(np.isfinite(z)):
+            raise FilterError("add_landmark got a non-finite measurement")
+        _check_covariance(R, "the line covariance")
         line_w, G_pose, G_z = line_to_world(self.x[:3], z, self.T_robot_laser)
         n = self.x.size
         cross = G_pose @ self.P[:3, :]  # Gx P, (2, n)
@@ -249,3 +268,13 @@ class LineEKF:
         e = np.asarray(self.x[:3] - np.asarray(true_pose, dtype=float))
         e[2] = wrap_angle(e[2])
         return float(e @ np.linalg.solve(self.P[:3, :3], e))
+
+
+def _check_covariance(C: np.ndarray, what: str) -> None:
+    """A small covariance must be finite, symmetric and positive semi-definite."""
+    if not np.all(np.isfinite(C)):
+        raise FilterError(f"{what} is not finite")
+    if not np.allclose(C, C.T, rtol=1e-9, atol=1e-15):
+        raise FilterError(f"{what} is not symmetric")
+    if np.min(np.linalg.eigvalsh(0.5 * (C + C.T))) < -1e-12 * max(1.0, float(np.max(np.abs(C)))):
+        raise FilterError(f"{what} is not positive semi-definite")

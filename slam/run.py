@@ -268,7 +268,8 @@ def score_association(
     """(correct, made, possible) for one step; ``labels`` maps landmark -> true line id and is
     filled when a landmark is created. A pairing is correct when the line and the landmark lie on
     the same true infinite line; it was possible when the line is long enough to be used
-    (``min_length``) and some landmark already had its label."""
+    (``min_length``) and some landmark already had its label. Precision = correct / made,
+    recall = correct / possible."""
     correct = made = possible = 0
     known = set(labels.values())
     for line, code in zip(lines, assignment, strict=True):
@@ -327,8 +328,16 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
         n = nees(e[1:], result.estimate_cov[1:])  # step 0 is the known start
         low, high = chi2_band(3)
         out.update(
-            association_precision=result.association_correct / max(1, result.association_total),
-            association_recall=result.association_total / max(1, result.association_possible),
+            association_precision=(
+                result.association_correct / result.association_total
+                if result.association_total
+                else None
+            ),
+            association_recall=(
+                result.association_correct / result.association_possible
+                if result.association_possible
+                else None
+            ),
             associations=result.association_total,
             ate_rmse_m=ate_rmse(result.estimate, result.truth),
             odometry_ate_rmse_m=ate_rmse(result.odometry_poses, result.truth),

@@ -79,3 +79,69 @@ def test_ambiguous_lines_are_skipped_not_forced():
     )
     line = feature(pose, np.array([0.0, 3.02]), -1.0, 1.0, cov=np.diag([1e-3, 1e-3]))
     assert run(ekf, extents, [line], "nn")[0] == SKIP
+
+
+def test_jcbb_rejects_a_set_that_is_only_individually_compatible():
+    """The pose is uncertain by 0.2 m in x and y, with a 0.99 correlation. One line says the
+    robot is 0.3 m further in +y, the other 0.3 m further in -x: each alone is a 1.5-sigma
+    innovation, together they contradict the correlation. NN takes both, JCBB only one."""
+    pose = np.array([0.0, 0.0, 0.0])
+    walls = [np.array([np.pi / 2, 2.0]), np.array([0.0, 3.0])]
+    # a map known beforehand: landmarks independent of the (uncertain) pose
+    ekf = LineEKF(pose, np.eye(3), MOUNT)
+    ekf.x = np.concatenate((pose, *walls))
+    ekf.P = np.zeros((7, 7))
+    ekf.P[:3, :3] = 0.04 * np.array([[1.0, 0.99, 0], [0.99, 1.0, 0], [0, 0, 1e-6]])
+    ekf.P[3:, 3:] = 1e-6 * np.eye(4)
+    extents = Extents()
+    for _ in walls:
+        extents.add((-3.0, 3.0))
+    moved = [np.array([0.0, 0.3, 0.0]), np.array([-0.3, 0.0, 0.0])]
+    lines = [feature(moved[k], walls[k], -2, 2, cov=np.diag([1e-5, 1e-4])) for k in range(2)]
+    cfg = AssociationConfig(max_offset=1.0)  # the offset rule is not what is tested here
+    ends = endpoints_to_world([ln.endpoints for ln in lines], ekf.x[:3], MOUNT)
+    nn = associate(ekf, lines, ends, extents, AssociationConfig(method="nn", max_offset=1.0))
+    jc = associate(ekf, lines, ends, extents, AssociationConfig(method="jcbb", max_offset=1.0))
+    assert list(nn.assignment) == [0, 1]
+    assert sum(a >= 0 for a in jc.assignment) == 1
+    assert cfg.gate > 2.25  # each innovation alone (1.5 sigma) passes the gate
+
+
+def test_association_scoring_counts_correct_made_and_possible():
+    from slam.run import score_association
+
+    wall_ids = np.array([0] * 30 + [1] * 30 + [2] * 30)
+    wall_line_ids = np.array([0, 1, 0])  # walls 0 and 2 lie on one infinite line
+
+    def line(first, length=1.0):
+        return LineFeature(
+            0,
+            1,
+            SHARP,
+            None,
+            SHARP,
+            np.zeros((2, 2)),
+            np.arange(first, first + 30),
+            30,
+            0.02,
+            length,
+            "naive",
+        )
+
+    labels = {}
+    # step 1: wall 0 creates landmark 0 (code -10), wall 1 creates landmark 1 (code -11)
+    assert score_association(
+        [line(0), line(30)], np.array([-10, -11]), wall_ids, wall_line_ids, labels, 0.6
+    ) == (0, 0, 0)
+    assert labels == {0: 0, 1: 1}
+    # step 2: wall 2 (same infinite line as wall 0) -> landmark 0: correct; wall 1 -> landmark 0:
+    # wrong; a short line of wall 1, skipped: not possible (too short to be used)
+    got = score_association(
+        [line(60), line(30), line(30, 0.3)],
+        np.array([0, 0, -2]),
+        wall_ids,
+        wall_line_ids,
+        labels,
+        0.6,
+    )
+    assert got == (1, 2, 2)

@@ -71,6 +71,16 @@ def test_run_writes_summary_trajectories_and_map(tmp_path, capsys):
     )
 
 
+def test_a_run_without_landmarks_reports_undefined_numbers_as_such(capsys):
+    """The corner tool never yields a line long enough for a landmark: nothing to associate."""
+    assert main(["run", "--scenario", "paper-corner", "--steps", "20"]) == 0
+    text = capsys.readouterr().out
+    assert "precision n/a" in text and "NIS/dof n/a" in text
+    assert main(["run", "--scenario", "paper-corner", "--steps", "20", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["association_precision"] is None and summary["landmarks"] == 0
+
+
 def test_bad_run_arguments_are_one_line_errors(capsys):
     assert main(["run", "--scenario", "moon-base"]) == 1
     err = capsys.readouterr().err
