@@ -8,11 +8,12 @@ Individual compatibility of a line i and a landmark j needs both
    carried into the world with the current pose estimate) must overlap the landmark's extent or
    lie within ``max_gap`` of it. Two collinear walls across a doorway (gap <= max_gap, 1.5 m by
    default) are one landmark; walls far apart along the same infinite line are not;
-3. the offset rule: both end points must lie within ``max_offset + 2 sigma`` of the landmark's
+3. the offset rule: both end points must lie within ``max_offset + 1.5 sigma`` of the landmark's
    line, sigma combining the pose's position and heading uncertainty (at the end point's range)
-   and the landmark's d variance. The (alpha, d) gate alone lets a short segment of a parallel
-   wall a door recess (30 cm) behind pass, because a short segment's angle is uncertain; in
-   Cartesian terms its end points are plainly off the line.
+   and the landmark's d and alpha variances (alpha at the point's distance along the line).
+   The (alpha, d) gate alone lets a short segment of a parallel wall a door recess (30 cm)
+   behind pass, because a short segment's angle is uncertain; in Cartesian terms its end points
+   are plainly off the line.
 
 ``nn`` picks, for each line, the compatible landmark with the smallest distance, and skips a line
 whose best two candidates are both compatible and within ``ambiguity_margin`` of each other.
@@ -57,7 +58,7 @@ class AssociationConfig:
     novelty_probability: float = 0.999999
     max_gap: float = 1.5
     max_offset: float = 0.1
-    offset_sigmas: float = 2.0
+    offset_sigmas: float = 1.5
     ambiguity_margin: float = 2.0
     min_new_length: float = 0.8
     min_new_points: int = 12
