@@ -46,7 +46,7 @@ def corridor_scans(n_scans: int = 60, seed: int = 2003) -> list[Scan]:
 
 def pin_to_one_core() -> str:
     if hasattr(os, "sched_setaffinity"):
-        cpu = min(os.sched_getaffinity(0))
+        cpu = max(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cpu})
         return f"pinned to CPU {cpu}"
     return "not pinned (no sched_setaffinity)"

@@ -46,22 +46,28 @@ def _pca_line(phi, r, s, e):
     caller recognise points that all lie on one ray through the sensor.
     """
     n = e - s
-    mx = 0.0
-    my = 0.0
-    for i in range(s, e):
-        mx += r[i] * math.cos(phi[i])
-        my += r[i] * math.sin(phi[i])
-    mx /= n
-    my /= n
+    # one pass of raw moments; centring them afterwards loses at most ~5 of 16 digits for a
+    # short segment far away, ample for a starting point that Gauss-Newton then refines
+    sx = 0.0
+    sy = 0.0
     sxx = 0.0
     syy = 0.0
     sxy = 0.0
     for i in range(s, e):
-        dx = r[i] * math.cos(phi[i]) - mx
-        dy = r[i] * math.sin(phi[i]) - my
-        sxx += dx * dx
-        syy += dy * dy
-        sxy += dx * dy
+        xi = r[i] * math.cos(phi[i])
+        yi = r[i] * math.sin(phi[i])
+        sx += xi
+        sy += yi
+        sxx += xi * xi
+        syy += yi * yi
+        sxy += xi * yi
+    mx = sx / n
+    my = sy / n
+    sxx -= n * mx * mx
+    syy -= n * my * my
+    sxy -= n * mx * my
+    sxx = max(sxx, 0.0)
+    syy = max(syy, 0.0)
     alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
     d = mx * math.cos(alpha) + my * math.sin(alpha)
     if d < 0.0:
