@@ -94,33 +94,22 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
     L = lines.shape[0]
     gated = np.full((m, L), np.inf)
     raw = np.full((m, L), np.inf)
-    H_pose = np.empty((2, 3))
-    H_line = np.empty((2, 2))
+    z_hat, H_pose, H_line = observe_many(pose, lines, mount)
     J = np.zeros((2, 5))
     idx = np.empty(5, dtype=np.int64)
     idx[0] = 0
     idx[1] = 1
     idx[2] = 2
     for j in range(L):
-        a_hat, d_hat = observe(
-            pose[0],
-            pose[1],
-            pose[2],
-            mount[0],
-            mount[1],
-            mount[2],
-            lines[j, 0],
-            lines[j, 1],
-            H_pose,
-            H_line,
-        )
+        a_hat = z_hat[j, 0]
+        d_hat = z_hat[j, 1]
         idx[3] = 3 + 2 * j
         idx[4] = 4 + 2 * j
         for r in range(2):
             for c in range(3):
-                J[r, c] = H_pose[r, c]
-            J[r, 3] = H_line[r, 0]
-            J[r, 4] = H_line[r, 1]
+                J[r, c] = H_pose[j, r, c]
+            J[r, 3] = H_line[j, r, 0]
+            J[r, 4] = H_line[j, r, 1]
         # HPH = J Sigma J^T, shared by every line
         h00 = 0.0
         h01 = 0.0

@@ -96,13 +96,7 @@ class LineEKF:
     def predict(self, delta, cov_delta) -> None:
         """Move the robot by an odometry increment ``delta`` (robot frame) with covariance
         ``cov_delta``; block-sparse: P_rr <- F P_rr F^T + F_u Q F_u^T, P_rm <- F P_rm."""
-        delta = np.asarray(delta, dtype=float)
-        cov_delta = np.asarray(cov_delta, dtype=float)
-        if delta.shape != (3,) or cov_delta.shape != (3, 3):
-            raise FilterError("predict needs a (3,) increment and a (3, 3) covariance")
-        if not np.all(np.isfinite(delta)):
-            raise FilterError("predict got a non-finite increment")
-        _check_covariance(cov_delta, "the odometry covariance")
+        delta, cov_delta = _checked(delta, cov_delta, 3, "predict: the odometry increment")
         new_pose, F, Fu = motion(self.x[:3], delta)
         P_rr = F @ self.P[:3, :3] @ F.T + Fu @ cov_delta @ Fu.T
         P_rm = F @ self.P[:3, 3:]
@@ -241,13 +235,7 @@ class LineEKF:
         ``P_new = [[P, P Gx^T], [Gx P, Gx Pxx Gx^T + Gz R Gz^T]]`` where Gx touches only the
         robot pose (the new line depends on the pose and the measurement only).
         """
-        z = np.asarray(z, dtype=float)
-        R = np.asarray(R, dtype=float)
-        if z.shape != (2,) or R.shape != (2, 2):
-            raise FilterError("add_landmark needs a (2,) line and a (2, 2) covariance")
-        if not np.all(np.isfinite(z)):
-            raise FilterError("add_landmark got a non-finite measurement")
-        _check_covariance(R, "the line covariance")
+        z, R = _checked(z, R, 2, "add_landmark: the line")
         line_w, G_pose, G_z = line_to_world(self.x[:3], z, self.T_robot_laser)
         n = self.x.size
         cross = G_pose @ self.P[:3, :]  # Gx P, (2, n)
@@ -278,3 +266,15 @@ def _check_covariance(C: np.ndarray, what: str) -> None:
         raise FilterError(f"{what} is not symmetric")
     if np.min(np.linalg.eigvalsh(0.5 * (C + C.T))) < -1e-12 * max(1.0, float(np.max(np.abs(C)))):
         raise FilterError(f"{what} is not positive semi-definite")
+
+
+def _checked(v, C, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """``v`` (n,) finite and ``C`` (n, n) a covariance, as float arrays; else FilterError."""
+    v = np.asarray(v, dtype=float)
+    C = np.asarray(C, dtype=float)
+    if v.shape != (n,) or C.shape != (n, n):
+        raise FilterError(f"{what} needs a ({n},) vector and a ({n}, {n}) covariance")
+    if not np.all(np.isfinite(v)):
+        raise FilterError(f"{what} is not finite")
+    _check_covariance(C, f"{what}'s covariance")
+    return v, C
