@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from importlib.metadata import PackageNotFoundError, version
 
 from features.errors import LineslamError
@@ -23,13 +24,35 @@ def package_version() -> str:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from slam.demo_scan import describe_lines, extract_demo_scan
+    from pathlib import Path
 
-    result = extract_demo_scan(seed=args.seed, policy=args.noise)
+    from slam.demo import run_demo
+
+    if args.seed < 0:
+        raise LineslamError(f"--seed must be non-negative, got {args.seed}")
+    if args.steps is not None and args.steps < 2:
+        raise LineslamError(f"--steps must be at least 2, got {args.steps}")
+    out = writable_folder(Path(args.out))
+    try:
+        result = run_demo(
+            out,
+            seed=args.seed,
+            steps=args.steps,
+            quiet=args.quiet or args.json,
+            version=package_version(),
+        )
+    except OSError as exc:
+        raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps({k: v for k, v in result.items() if k != "table"}, indent=2))
     else:
-        print(describe_lines(result))
+        print(f"lineslam demo: EKF, naive vs inflated, on corridor-loop (seed {args.seed})\n")
+        print(result["table"])
+        print(
+            f"wrote {', '.join(result['files'])} to {out}/ "
+            f"(logging took {result['viz_overhead_fraction']:.0%} of the runs' time)"
+        )
+        print(f"open the recording with:  rerun {out}/demo.rrd")
     return 0
 
 
@@ -104,6 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from slam.run import (
         EKFBackend,
         SimulatedSource,
+        TraceObserver,
         default_extraction,
         run_slam,
         summarize,
@@ -123,7 +147,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         AssociationConfig(method=args.association),
         update_mode=args.update,
     )
-    result = run_slam(source, backend, default_extraction(args.noise))
+    watch = args.rrd is not None or args.spawn
+    trace = TraceObserver() if watch else None
+    result = run_slam(source, backend, default_extraction(args.noise), trace)
     meta = {
         "scenario": scenario.name,
         "backend": args.backend,
@@ -134,6 +160,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "version": package_version(),
     }
     summary = summarize(result, meta, source.true_lines)
+    if watch:
+        from viz.rerun_log import Recording, blueprint
+
+        start = time.perf_counter()
+        recording = Recording(
+            rrd_path=args.rrd, spawn=args.spawn, blueprint=blueprint([args.noise])
+        )
+        recording.log_walls(args.noise, scenario.world.walls)
+        recording.log_run(args.noise, trace.trace(result))
+        recording.close()
+        logging = time.perf_counter() - start
+        summary["viz_overhead_fraction"] = (logging + trace.seconds) / (
+            result.runtime_s - trace.seconds
+        )
     if out is not None:
         try:
             summary["files"] = write_run_outputs(result, summary, out)
@@ -182,17 +222,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="the main job on the built-in default",
-        description="Extract lines with random covariance and systematic bounds from a built-in "
-        "simulated corridor scan (the SLAM demo replaces this once the back ends exist).",
+        help="the main job: naive vs inflated EKF-SLAM on the default scenario",
+        description="Run the EKF with the naive and the inflated noise policy on the same "
+        "simulated corridor-loop data; print a table and write demo.rrd, summary.json, "
+        "report.md and PNG figures.",
     )
-    demo.add_argument("--seed", type=int, default=7, help="seed of the simulated scan (default 7)")
-    demo.add_argument(
-        "--noise",
-        default="inflated",
-        choices=["naive", "inflated", "inflated-sources"],
-        help="noise policy for the reported covariance (default inflated)",
-    )
+    demo.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
+    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    demo.add_argument("--steps", type=int, default=None, help="only the first K steps")
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.add_argument("--json", action="store_true", help="print the result as JSON")
     demo.set_defaults(func=_cmd_demo)
 
@@ -227,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     run.add_argument("--steps", type=int, default=None, help="only the first K steps")
     run.add_argument("--out", default=None, help="output folder for summary.json and files")
+    run.add_argument("--rrd", default=None, help="write a rerun recording to this .rrd file")
+    run.add_argument("--spawn", action="store_true", help="open the rerun viewer live")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.set_defaults(func=_cmd_run)
 

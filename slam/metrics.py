@@ -52,3 +52,22 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     data = np.loadtxt(path, ndmin=2)
     yaw = 2.0 * np.arctan2(data[:, 6], data[:, 7])
     return data[:, 0], np.column_stack((data[:, 1], data[:, 2], wrap_angle(yaw)))
+
+
+def per_step_metrics(result) -> dict:
+    """Per-step pose NEES (nan at the known start), NIS per dof (nan without an update) and
+    position error of a run, with the 95 % chi2(3) band."""
+    n_steps = len(result.stamps)
+    out = {"nees_band": list(chi2_band(3))}
+    if result.truth is not None:
+        e = pose_errors(result.estimate, result.truth)
+        nees_all = np.full(n_steps, np.nan)
+        nees_all[1:] = nees(e[1:], result.estimate_cov[1:])
+        out["nees_pose"] = nees_all
+        out["position_error_m"] = np.hypot(e[:, 0], e[:, 1])
+    else:
+        out["nees_pose"] = np.full(n_steps, np.nan)
+        out["position_error_m"] = np.full(n_steps, np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out["nis_per_dof"] = np.where(result.nis_dof > 0, result.nis / result.nis_dof, np.nan)
+    return out

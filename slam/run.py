@@ -209,18 +209,142 @@ def dead_reckoning(pose0: np.ndarray, odometry: list[Odometry]) -> np.ndarray:
     return np.array(poses)
 
 
+class NullObserver:
+    """Watches nothing: the loop always calls an observer, so it never asks "is viz on"."""
+
+    def on_step(self, k, step, lines, record, backend) -> None:
+        pass
+
+    def finish(self, backend) -> None:
+        pass
+
+
+class Observers:
+    """Several observers watched as one."""
+
+    def __init__(self, *observers):
+        self.observers = observers
+
+    def on_step(self, k, step, lines, record, backend) -> None:
+        for o in self.observers:
+            o.on_step(k, step, lines, record, backend)
+
+    def finish(self, backend) -> None:
+        for o in self.observers:
+            o.finish(backend)
+
+
+class ProgressObserver:
+    """A tqdm progress bar over the steps of a run (silent with ``quiet``)."""
+
+    def __init__(self, total: int, label: str, quiet: bool = False):
+        import sys
+
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            total=total, desc=label, unit="step", disable=quiet, file=sys.stderr, leave=False
+        )
+
+    def on_step(self, k, step, lines, record, backend) -> None:
+        self.bar.update(1)
+
+    def finish(self, backend) -> None:
+        self.bar.close()
+
+
+class TraceObserver:
+    """Keeps, per step, the finished values a visualisation needs — the scan points and the
+    extracted segments carried into the world with the *estimated* pose, their association
+    class, the observations as world lines with covariances — and every ``map_every`` steps
+    (and at the end) a snapshot of the landmarks, their marginal covariances and extents."""
+
+    def __init__(self, map_every: int = 10):
+        self.map_every = map_every
+        self.seconds = 0.0
+        self.data = {
+            k: []
+            for k in (
+                "step",
+                "scan_points",
+                "line_segments",
+                "line_classes",
+                "obs_world",
+                "obs_covs",
+                "map_step",
+                "map_lines",
+                "map_covs",
+                "map_extents",
+            )
+        }
+
+    def on_step(self, k, step, lines, record, backend) -> None:
+        from slam.models import line_to_world
+
+        start = time.perf_counter()
+        ekf = backend.ekf
+        T_world_laser = Pose2(*ekf.x[:3]).compose(backend.T_robot_laser)
+        points = step.scan.points()
+        points = points[np.all(np.isfinite(points), axis=1)]
+        d = self.data
+        d["step"].append(k)
+        d["scan_points"].append(T_world_laser.transform_points(points))
+        d["line_segments"].append([T_world_laser.transform_points(ln.endpoints) for ln in lines])
+        d["line_classes"].append(
+            np.array([0 if c >= 0 else (1 if c <= -10 else 2) for c in record.assignment], int)
+        )
+        obs, covs = [], []
+        for ln in lines:
+            line_w, _, G_z = line_to_world(ekf.x[:3], [ln.alpha, ln.d], backend.T_robot_laser)
+            obs.append(line_w)
+            covs.append(G_z @ ln.cov @ G_z.T)
+        d["obs_world"].append(obs)
+        d["obs_covs"].append(covs)
+        if k % self.map_every == 0:
+            self._snapshot(k, backend)
+        self.seconds += time.perf_counter() - start
+
+    def _snapshot(self, k, backend) -> None:
+        ekf = backend.ekf
+        lo, hi = backend.extents.arrays()
+        self.data["map_step"].append(k)
+        self.data["map_lines"].append(ekf.landmarks())
+        self.data["map_covs"].append([ekf.landmark_cov(j) for j in range(ekf.n_landmarks)])
+        self.data["map_extents"].append(np.column_stack((lo, hi)) if len(lo) else np.zeros((0, 2)))
+
+    def finish(self, backend) -> None:
+        last = self.data["step"][-1] if self.data["step"] else 0
+        if not self.data["map_step"] or self.data["map_step"][-1] != last:
+            self._snapshot(last, backend)
+
+    def trace(self, result: RunResult) -> dict:
+        """Everything :meth:`viz.rerun_log.Recording.log_run` logs, as plain values."""
+        from slam.metrics import per_step_metrics
+
+        out = dict(self.data)
+        out.update(per_step_metrics(result))
+        out["pose"], out["pose_cov"] = result.estimate, result.estimate_cov
+        out["trajectory_estimate"] = result.estimate
+        out["trajectory_truth"] = result.truth
+        out["trajectory_odometry"] = result.odometry_poses
+        return out
+
+
 def run_slam(
-    source: SimulatedSource, backend: EKFBackend, extraction: ExtractionConfig
+    source: SimulatedSource, backend: EKFBackend, extraction: ExtractionConfig, observer=None
 ) -> RunResult:
-    """Run the loop over every step of ``source``; scores association against the truth."""
+    """Run the loop over every step of ``source``; scores association against the truth.
+    ``observer`` (e.g. a :class:`TraceObserver`) sees every step's finished values."""
+    observer = NullObserver() if observer is None else observer
     stamps, est, cov, nis, dof, truth = [], [], [], [], [], []
     labels: dict[int, int] = {}
     correct = total = possible = 0
     n_lines = 0
     start = time.perf_counter()
-    for step in source:
+    for k, step in enumerate(source):
         lines = extract_lines(step.scan, extraction)  # extract
         record = backend.step(step.odometry, lines)  # predict, associate, update, add
+        observer.on_step(k, step, lines, record, backend)  # show
         stamps.append(step.stamp)  # record
         est.append(record.pose)
         cov.append(record.pose_cov)
@@ -238,6 +362,7 @@ def run_slam(
                 backend.association.min_match_length,
             )
             correct, total, possible = correct + c, total + t, possible + p
+    observer.finish(backend)
     runtime = time.perf_counter() - start
     ekf = backend.ekf
     L = ekf.n_landmarks
@@ -296,6 +421,12 @@ def default_extraction(policy: str | NoisePolicy) -> ExtractionConfig:
 
 __all__ = [
     "EKFBackend",
+    "NullObserver",
+    "Observers",
+    "ProgressObserver",
+    "TraceObserver",
+    "summarize",
+    "write_run_outputs",
     "RunResult",
     "SKIP",
     "SimulatedSource",

@@ -1,0 +1,129 @@
+"""Rerun recordings and figures: read back, verified, matching the summaries."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam.cli import main
+from viz.rerun_log import band_polylines, ellipse_polylines
+
+
+def read_chunks(path):
+    from rerun.chunk import RrdReader
+
+    return RrdReader(str(path)).stream().to_chunks()
+
+
+def scalars(chunks, entity):
+    values, steps = [], []
+    for c in chunks:
+        if c.entity_path == entity:
+            rb = c.to_record_batch()
+            values += [v[0] for v in rb.column("Scalars:scalars").to_pylist()]
+            steps += rb.column("step").to_pylist()
+    order = np.argsort(steps)
+    return np.array(steps)[order], np.array(values)[order]
+
+
+def rows(chunks, entity):
+    return sum(c.num_rows for c in chunks if c.entity_path == entity)
+
+
+def verify(path):
+    rerun = Path(sys.executable).with_name("rerun")
+    return subprocess.run(
+        [str(rerun), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--out", str(out), "--steps", "60", "--quiet", "--json"]) == 0
+    return out
+
+
+def test_demo_writes_every_file(demo):
+    for name in ("demo.rrd", "summary.json", "report.md", "maps.png", "nees.png"):
+        assert (demo / name).stat().st_size > 0, name
+    summaries = json.loads((demo / "summary.json").read_text())
+    assert [s["noise"] for s in summaries] == ["naive", "inflated"]
+    assert all(s["steps"] == 60 and "nees_pose_mean" in s for s in summaries)
+    report = (demo / "report.md").read_text()
+    assert "maps.png" in report and "| ekf | inflated |" in report
+
+
+def test_demo_figures_are_images_of_the_expected_size(demo):
+    import matplotlib.image as mpimg
+
+    maps, nees = mpimg.imread(demo / "maps.png"), mpimg.imread(demo / "nees.png")
+    assert maps.shape[:2] == (495, 1540) and nees.shape[:2] == (440, 880)
+    # not blank: many distinct colours were drawn
+    assert np.unique(maps.reshape(-1, maps.shape[2]), axis=0).shape[0] > 50
+
+
+def test_demo_recording_has_the_entities_and_the_summary_numbers(demo):
+    assert verify(demo / "demo.rrd").returncode == 0
+    chunks = read_chunks(demo / "demo.rrd")
+    entities = {c.entity_path for c in chunks}
+    for run in ("naive", "inflated"):
+        for e in (
+            "world/truth/walls",
+            "world/scan",
+            "world/lines",
+            "world/map/lines",
+            "world/map/uncertainty",
+            "world/robot/pose",
+            "world/robot/uncertainty",
+            "world/trajectory/estimate",
+            "world/trajectory/truth",
+            "world/trajectory/odometry",
+            "line_space/landmarks",
+            "line_space/observations",
+            "metrics/nees_pose",
+            "metrics/nis_per_dof",
+            "metrics/position_error_m",
+            "metrics/nees_band/low",
+            "metrics/nees_band/high",
+        ):
+            assert f"/{run}/{e}" in entities, (run, e)
+        assert rows(chunks, f"/{run}/world/scan") == 60  # one scan per step
+    summaries = {s["noise"]: s for s in json.loads((demo / "summary.json").read_text())}
+    for run, s in summaries.items():
+        steps, nees = scalars(chunks, f"/{run}/metrics/nees_pose")
+        np.testing.assert_array_equal(steps, np.arange(1, 60))  # step 0 is the known start
+        assert nees.mean() == pytest.approx(s["nees_pose_mean"], rel=1e-12)
+        _, low = scalars(chunks, f"/{run}/metrics/nees_band/low")
+        assert low[0] == pytest.approx(s["nees_band"][0])
+
+
+def test_run_writes_a_recording(tmp_path, capsys):
+    rrd = tmp_path / "run.rrd"
+    assert (
+        main(["run", "--scenario", "corridor", "--steps", "30", "--rrd", str(rrd), "--json"]) == 0
+    )
+    summary = json.loads(capsys.readouterr().out)
+    assert verify(rrd).returncode == 0
+    chunks = read_chunks(rrd)
+    assert rows(chunks, "/inflated/world/scan") == 30
+    _, err = scalars(chunks, "/inflated/metrics/position_error_m")
+    assert err[-1] == pytest.approx(summary["final_position_error_m"], rel=1e-12)
+    assert 0 < summary["viz_overhead_fraction"] < 5
+
+
+def test_ellipses_and_bands_are_drawn_at_two_sigma():
+    cov = np.array([[0.04, 0.01], [0.01, 0.09]])
+    pts = ellipse_polylines([[1.0, 2.0]], [cov])[0] - [1.0, 2.0]
+    np.testing.assert_allclose(np.einsum("ni,ij,nj->n", pts, np.linalg.inv(cov), pts), 4.0)
+    line, lcov = np.array([0.3, 2.0]), np.array([[1e-4, 2e-5], [2e-5, 4e-4]])
+    upper, lower = band_polylines([line], [lcov], [[-1.0, 2.0]], n=4)
+    normal = np.array([np.cos(0.3), np.sin(0.3)])
+    half = 0.5 * (upper - lower) @ normal
+    t = np.linspace(-1.0, 2.0, 4)
+    np.testing.assert_allclose(half, 2 * np.sqrt(4e-4 + t**2 * 1e-4 - 2 * t * 2e-5))

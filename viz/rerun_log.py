@@ -1,0 +1,280 @@
+"""Rerun logging of SLAM runs: the one module that makes ``rr.*`` calls.
+
+It receives finished values — per-step scans and lines already in the world frame, estimates,
+covariances, metrics — and turns them into entities; it computes no estimate (the only
+geometry here is drawing: covariance ellipses and uncertainty bands as polylines). Everything
+is sent as columns (``send_columns``) once a run is over, so logging costs a small fraction of
+the run. Entity hierarchy under a per-run prefix (``naive/``, ``inflated/``)::
+
+    world/truth/walls            static wall segments (simulation)
+    world/scan                   points of the current scan
+    world/lines                  extracted segments, coloured matched / new / unused
+    world/map/lines              landmark segments (their extents)
+    world/map/uncertainty        ±2σ band of every landmark (d ± 2σ_d, flaring with σ_α)
+    world/robot/pose             heading arrow
+    world/robot/uncertainty      2σ position ellipse
+    world/trajectory/{estimate,truth,odometry}
+    line_space/landmarks, line_space/observations   (α [deg], d [m]) with 2σ ellipses
+    metrics/nees_pose, metrics/nees_band/{low,high}, metrics/nis_per_dof,
+    metrics/position_error_m
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+MATCHED, NEW, UNUSED = 0, 1, 2
+LINE_COLOURS = np.array([[40, 200, 60], [250, 170, 20], [150, 150, 150]], dtype=np.uint8)
+RUN_COLOURS = {
+    "naive": [230, 60, 60],
+    "inflated": [60, 120, 230],
+    "inflated-sources": [140, 60, 200],
+}
+
+
+_UNIT_CIRCLE = np.vstack(
+    (np.cos(np.linspace(0, 2 * np.pi, 33)), np.sin(np.linspace(0, 2 * np.pi, 33)))
+)
+
+
+def ellipse_polylines(centers, covs, n_sigma: float = 2.0) -> np.ndarray:
+    """(K, 33, 2) polylines of the n_sigma ellipses of K 2x2 covariances around K centres."""
+    centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+    covs = np.asarray(covs, dtype=float).reshape(-1, 2, 2)
+    if centers.shape[0] == 0:
+        return np.zeros((0, _UNIT_CIRCLE.shape[1], 2))
+    vals, vecs = np.linalg.eigh(0.5 * (covs + np.swapaxes(covs, 1, 2)))
+    scaled = vecs * (n_sigma * np.sqrt(np.maximum(vals, 0.0)))[:, None, :]
+    return centers[:, None, :] + np.swapaxes(scaled @ _UNIT_CIRCLE, 1, 2)
+
+
+def band_polylines(lines, covs, extents, n_sigma: float = 2.0, n: int = 12) -> np.ndarray:
+    """(2K, n, 2): the two ±n_sigma lines of K landmarks (alpha, d) over their extents.
+
+    A point at parameter t along the line moves by ``dd - t dalpha`` along the normal, so the
+    band half-width is ``n_sigma sqrt(var_d + t^2 var_alpha - 2 t cov_alpha_d)``: d ± 2σ_d at the
+    foot of the normal, flaring towards the ends with the angular uncertainty.
+    """
+    lines = np.asarray(lines, dtype=float).reshape(-1, 2)
+    covs = np.asarray(covs, dtype=float).reshape(-1, 2, 2)
+    extents = np.asarray(extents, dtype=float).reshape(-1, 2)
+    normal = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))  # (K, 2)
+    along = np.column_stack((-normal[:, 1], normal[:, 0]))
+    t = extents[:, :1] + (extents[:, 1:] - extents[:, :1]) * np.linspace(0, 1, n)[None, :]
+    var = covs[:, None, 1, 1] + t * t * covs[:, None, 0, 0] - 2 * t * covs[:, None, 0, 1]
+    half = n_sigma * np.sqrt(np.maximum(var, 0.0))  # (K, n)
+    base = lines[:, 1, None, None] * normal[:, None, :] + t[..., None] * along[:, None, :]
+    upper = base + half[..., None] * normal[:, None, :]
+    lower = base - half[..., None] * normal[:, None, :]
+    return np.stack((upper, lower), axis=1).reshape(-1, n, 2)
+
+
+def segments(lines, extents) -> np.ndarray:
+    """(K, 2, 2) end points of K lines (alpha, d) over their extents [t0, t1]."""
+    lines = np.asarray(lines, dtype=float).reshape(-1, 2)
+    extents = np.asarray(extents, dtype=float).reshape(-1, 2)
+    normal = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))
+    along = np.column_stack((-normal[:, 1], normal[:, 0]))
+    foot = lines[:, 1, None] * normal
+    return np.stack((foot + extents[:, :1] * along, foot + extents[:, 1:] * along), axis=1)
+
+
+class Recording:
+    """A rerun recording written to ``rrd_path`` and/or streamed to a spawned viewer."""
+
+    def __init__(
+        self,
+        app_id: str = "lineslam",
+        rrd_path: str | Path | None = None,
+        spawn: bool = False,
+        blueprint=None,
+    ):
+        import rerun as rr
+
+        self.rr = rr
+        self.stream = rr.RecordingStream(app_id)
+        if rrd_path is not None:
+            self.stream.save(str(rrd_path), default_blueprint=blueprint)
+        if spawn:
+            self.stream.spawn(default_blueprint=blueprint)
+
+    def close(self) -> None:
+        """Flush and close (writes the .rrd footer)."""
+        self.stream.flush()
+        self.stream.disconnect()
+
+    def _steps(self, k):
+        return [self.rr.TimeColumn("step", sequence=np.asarray(k, dtype=np.int64))]
+
+    def _columns(self, entity, k, archetype, lengths=None, **components):
+        cols = archetype.columns(**components)
+        if lengths is not None:
+            cols = cols.partition(np.asarray(lengths, dtype=np.int64))
+        self.stream.send_columns(entity, indexes=self._steps(k), columns=cols)
+
+    def log_walls(self, prefix: str, walls: np.ndarray) -> None:
+        rr = self.rr
+        self.stream.log(
+            f"{prefix}/world/truth/walls",
+            rr.LineStrips2D(np.asarray(walls), colors=[[90, 90, 90]], radii=0.02),
+            static=True,
+        )
+
+    def log_run(self, prefix: str, trace: dict) -> None:
+        """Log one finished run (see :meth:`slam.run.TraceObserver.trace` for the keys)."""
+        rr = self.rr
+        steps = np.asarray(trace["step"])
+        colour = RUN_COLOURS.get(prefix.split("/")[-1], [60, 120, 230])
+        to_deg = np.diag([np.degrees(1.0), 1.0])
+        # the current scan and lines, one partition per step
+        scan = trace["scan_points"]
+        self._columns(
+            f"{prefix}/world/scan",
+            steps,
+            rr.Points2D,
+            [len(p) for p in scan],
+            positions=np.concatenate(scan).reshape(-1, 2),
+            radii=np.full(sum(len(p) for p in scan), 0.015),
+        )
+        segs = trace["line_segments"]
+        flat = np.array([seg for step in segs for seg in step]).reshape(-1, 2, 2)
+        classes = np.concatenate(trace["line_classes"]).astype(int)
+        self._columns(
+            f"{prefix}/world/lines",
+            steps,
+            rr.LineStrips2D,
+            [len(x) for x in segs],
+            strips=flat,
+            colors=LINE_COLOURS[classes],
+            radii=np.full(len(flat), 0.03),
+        )
+        # robot: heading arrow and 2σ position ellipse
+        pose, cov = np.asarray(trace["pose"]), np.asarray(trace["pose_cov"])
+        heading = 0.6 * np.column_stack((np.cos(pose[:, 2]), np.sin(pose[:, 2])))
+        ones = np.ones(len(steps))
+        self._columns(
+            f"{prefix}/world/robot/pose",
+            steps,
+            rr.Arrows2D,
+            ones,
+            vectors=heading,
+            origins=pose[:, :2],
+        )
+        self._columns(
+            f"{prefix}/world/robot/uncertainty",
+            steps,
+            rr.LineStrips2D,
+            ones,
+            strips=ellipse_polylines(pose[:, :2], cov[:, :2, :2]),
+        )
+        # map snapshots: segments, ±2σ bands, and the landmarks in line space
+        map_steps = np.asarray(trace["map_step"])
+        lens = [len(lines) for lines in trace["map_lines"]]
+        lines = np.concatenate([np.reshape(x, (-1, 2)) for x in trace["map_lines"]])
+        covs = np.concatenate([np.reshape(x, (-1, 2, 2)) for x in trace["map_covs"]])
+        ext = np.concatenate([np.reshape(x, (-1, 2)) for x in trace["map_extents"]])
+        self._columns(
+            f"{prefix}/world/map/lines",
+            map_steps,
+            rr.LineStrips2D,
+            lens,
+            strips=segments(lines, ext),
+            colors=np.tile(colour, (len(lines), 1)),
+            radii=np.full(len(lines), 0.04),
+        )
+        self._columns(
+            f"{prefix}/world/map/uncertainty",
+            map_steps,
+            rr.LineStrips2D,
+            2 * np.asarray(lens),
+            strips=band_polylines(lines, covs, ext),
+            colors=np.tile([*colour, 110], (2 * len(lines), 1)),
+        )
+        in_deg = lines @ to_deg
+        self._columns(
+            f"{prefix}/line_space/landmarks",
+            map_steps,
+            rr.Points2D,
+            lens,
+            positions=in_deg,
+            radii=np.full(len(lines), 0.3),
+            colors=np.tile(colour, (len(lines), 1)),
+        )
+        self._columns(
+            f"{prefix}/line_space/landmarks_2sigma",
+            map_steps,
+            rr.LineStrips2D,
+            lens,
+            strips=ellipse_polylines(in_deg, to_deg @ covs @ to_deg),
+        )
+        # the observations of each step in line space
+        obs_lens = [len(o) for o in trace["obs_world"]]
+        obs = np.array([o for step in trace["obs_world"] for o in step]).reshape(-1, 2) @ to_deg
+        obs_cov = np.array([c for step in trace["obs_covs"] for c in step]).reshape(-1, 2, 2)
+        self._columns(
+            f"{prefix}/line_space/observations",
+            steps,
+            rr.Points2D,
+            obs_lens,
+            positions=obs,
+            colors=np.tile([250, 170, 20], (len(obs), 1)),
+        )
+        self._columns(
+            f"{prefix}/line_space/observations_2sigma",
+            steps,
+            rr.LineStrips2D,
+            obs_lens,
+            strips=ellipse_polylines(obs, to_deg @ obs_cov @ to_deg),
+        )
+        # trajectories (static, whole run)
+        shades = {"estimate": colour, "truth": [40, 40, 40], "odometry": [160, 160, 160]}
+        for name, shade in shades.items():
+            path = trace.get(f"trajectory_{name}")
+            if path is not None:
+                self.stream.log(
+                    f"{prefix}/world/trajectory/{name}",
+                    rr.LineStrips2D([np.asarray(path)[:, :2]], colors=[shade]),
+                    static=True,
+                )
+        # metrics, and the 95 % band of the pose NEES as two more series
+        for name in ("nees_pose", "nis_per_dof", "position_error_m"):
+            values = np.asarray(trace[name], dtype=float)
+            keep = np.isfinite(values)
+            self._columns(f"{prefix}/metrics/{name}", steps[keep], rr.Scalars, scalars=values[keep])
+        for label, value in zip(("low", "high"), trace["nees_band"], strict=True):
+            self._columns(
+                f"{prefix}/metrics/nees_band/{label}",
+                steps,
+                rr.Scalars,
+                scalars=np.full(len(steps), value),
+            )
+
+
+def blueprint(prefixes: list[str]):
+    """One blueprint: the maps side by side, the line space, NEES of every run overlaid, NIS,
+    and position errors."""
+    import rerun.blueprint as rrb
+
+    maps = rrb.Horizontal(
+        *[rrb.Spatial2DView(origin=f"/{p}/world", name=f"{p} map") for p in prefixes]
+    )
+    series = rrb.Horizontal(
+        rrb.Spatial2DView(origin=f"/{prefixes[-1]}/line_space", name="line space (α°, d)"),
+        rrb.TimeSeriesView(
+            origin="/",
+            name="pose NEES with the 95 % band",
+            contents=[f"/{p}/metrics/nees_pose" for p in prefixes]
+            + [f"/{p}/metrics/nees_band/**" for p in prefixes[:1]],
+        ),
+        rrb.TimeSeriesView(
+            origin="/", name="NIS per dof", contents=[f"/{p}/metrics/nis_per_dof" for p in prefixes]
+        ),
+        rrb.TimeSeriesView(
+            origin="/",
+            name="position error [m]",
+            contents=[f"/{p}/metrics/position_error_m" for p in prefixes],
+        ),
+    )
+    return rrb.Blueprint(rrb.Vertical(maps, series, row_shares=[3, 2]), collapse_panels=True)

@@ -1,0 +1,80 @@
+"""Matplotlib figures of SLAM runs: maps with 2σ bands and trajectories, NEES over time.
+
+Plot functions draw finished values into an ``Axes`` they are given.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from viz.rerun_log import RUN_COLOURS, band_polylines, segments
+
+
+def _rgb(name: str):
+    return np.array(RUN_COLOURS.get(name, [60, 120, 230])) / 255.0
+
+
+def plot_map(ax, name: str, walls, trace: dict) -> None:
+    """Walls, the final landmark segments with their ±2σ bands, and the three trajectories."""
+    for wall in np.asarray(walls):
+        ax.plot(wall[:, 0], wall[:, 1], color="0.75", lw=1.0, zorder=1)
+    lines = np.reshape(trace["map_lines"][-1], (-1, 2))
+    covs = np.reshape(trace["map_covs"][-1], (-1, 2, 2))
+    ext = np.reshape(trace["map_extents"][-1], (-1, 2))
+    colour = _rgb(name)
+    for band in band_polylines(lines, covs, ext):
+        ax.plot(band[:, 0], band[:, 1], color=colour, lw=0.6, alpha=0.6, zorder=2)
+    for seg in segments(lines, ext):
+        ax.plot(seg[:, 0], seg[:, 1], color=colour, lw=1.8, zorder=3)
+    styles = {
+        "truth": ("k", "--", "truth"),
+        "odometry": ("0.5", ":", "odometry"),
+        "estimate": (colour, "-", f"{name} estimate"),
+    }
+    for key, (c, ls, label) in styles.items():
+        path = trace.get(f"trajectory_{key}")
+        if path is not None:
+            path = np.asarray(path)
+            ax.plot(path[:, 0], path[:, 1], color=c, ls=ls, lw=1.0, label=label, zorder=4)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{name}: map (±2σ bands) and trajectories")
+    ax.legend(fontsize=7, loc="upper right")
+
+
+def plot_nees(ax, traces: dict) -> None:
+    """Pose NEES over the steps for every run, with the 95 % chi2(3) band."""
+    for name, trace in traces.items():
+        ax.semilogy(trace["step"], trace["nees_pose"], color=_rgb(name), lw=0.8, label=name)
+    low, high = next(iter(traces.values()))["nees_band"]
+    ax.axhspan(low, high, color="0.85", zorder=0, label="95 % χ²(3) band")
+    ax.set_xlabel("step")
+    ax.set_ylabel("pose NEES")
+    ax.set_title("pose NEES (3 when consistent)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+
+
+def write_demo_figures(walls, traces: dict, out_dir) -> list:
+    """maps.png (the runs side by side) and nees.png; returns the paths."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    fig, axes = plt.subplots(1, len(traces), figsize=(7 * len(traces), 4.5), squeeze=False)
+    for ax, (name, trace) in zip(axes[0], traces.items(), strict=True):
+        plot_map(ax, name, walls, trace)
+    fig.tight_layout()
+    fig.savefig(out_dir / "maps.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    plot_nees(ax, traces)
+    fig.tight_layout()
+    fig.savefig(out_dir / "nees.png", dpi=110)
+    plt.close(fig)
+    return [out_dir / "maps.png", out_dir / "nees.png"]
