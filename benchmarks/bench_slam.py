@@ -4,7 +4,9 @@
   landmarks (individual compatibility), and one stacked update of the 8 pairs. Median over
   repeats of 200 steps, one core. Target: <= 1 ms.
 - The same with a sequential update (one update per line).
-- A whole ``corridor-loop`` run (811 steps: simulation, extraction, association, EKF): steps/s.
+- A whole ``corridor-loop`` run (811 steps: simulation, extraction, association, EKF): steps/s,
+  and the cost of recording it for rerun (per-step trace plus writing the .rrd) as a fraction
+  of the run's time (target < 20 %).
 Writes the ``slam.ekf`` section of ``benchmarks/results.json``.
 """
 
@@ -80,6 +82,31 @@ def main() -> None:
         result = run_slam(source, backend, default_extraction("inflated"))
         runs.append(len(result.stamps) / result.runtime_s)
     section["corridor_loop_steps_per_s_median"] = statistics.median(runs)
+    # rerun logging overhead: tracing every step plus writing the recording, against the run
+    import tempfile
+
+    from slam.run import TraceObserver
+    from viz.rerun_log import Recording, blueprint
+
+    overheads = []
+    for _ in range(3):
+        source = SimulatedSource(scenario, seed=0)
+        backend = EKFBackend(source.poses[0].as_array(), scenario.T_robot_laser)
+        trace = TraceObserver()
+        result = run_slam(source, backend, default_extraction("inflated"), trace)
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            recording = Recording(rrd_path=f"{tmp}/run.rrd", blueprint=blueprint(["inflated"]))
+            recording.log_walls("inflated", scenario.world.walls)
+            recording.log_run("inflated", trace.trace(result))
+            recording.close()
+            logging = time.perf_counter() - start
+        overheads.append((logging + trace.seconds) / (result.runtime_s - trace.seconds))
+    section["rerun_overhead_fraction_median"] = statistics.median(overheads)
+    print(
+        f"rerun logging overhead: {section['rerun_overhead_fraction_median']:.0%} of the run "
+        "(median of 3; target < 20 %)"
+    )
     section["meets_target"] = section["step_ms_100_landmarks_stacked"] <= 1.0
     print(
         f"corridor-loop full run (simulation + extraction + JCBB + EKF): "
