@@ -186,8 +186,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fmt(value, spec: str, scale: float = 1.0) -> str:
-    return "n/a" if value is None else format(value * scale, spec)
+def _fmt(value, spec: str, scale: float = 1.0, unit: str = "") -> str:
+    return "n/a" if value is None else format(value * scale, spec) + unit
 
 
 def describe_run(summary: dict, out) -> str:
@@ -197,13 +197,14 @@ def describe_run(summary: dict, out) -> str:
         f"lineslam run: {s['scenario']}, {s['backend']}, noise {s['noise']}, seed {s['seed']}: "
         f"{s['steps']} steps, {s['landmarks']} landmarks in {s['runtime_s']:.1f} s "
         f"({s['steps_per_s']:.0f} steps/s)\n"
-        f"  final position error {_fmt(s.get('final_position_error_m'), '.3f')} m, heading "
-        f"{_fmt(s.get('final_heading_error_deg'), '+.2f')}°, ATE {_fmt(s.get('ate_rmse_m'), '.3f')}"
-        f" m (odometry alone {_fmt(s.get('odometry_ate_rmse_m'), '.2f')} m)\n"
-        f"  association precision {_fmt(s.get('association_precision'), '.1f', 100)} %, recall "
-        f"{_fmt(s.get('association_recall'), '.1f', 100)} %\n"
+        f"  final position error {_fmt(s.get('final_position_error_m'), '.3f', 1, ' m')}, heading "
+        f"{_fmt(s.get('final_heading_error_deg'), '+.2f', 1, '°')}, ATE "
+        f"{_fmt(s.get('ate_rmse_m'), '.3f', 1, ' m')} (odometry alone "
+        f"{_fmt(s.get('odometry_ate_rmse_m'), '.2f', 1, ' m')})\n"
+        f"  association precision {_fmt(s.get('association_precision'), '.1f', 100, ' %')}, "
+        f"recall {_fmt(s.get('association_recall'), '.1f', 100, ' %')}\n"
         f"  pose NEES mean {_fmt(s.get('nees_pose_mean'), '.2f')} (3 if consistent), "
-        f"{_fmt(s.get('nees_pose_in_band_fraction'), '.0f', 100)} % of steps in the 95 % band; "
+        f"{_fmt(s.get('nees_pose_in_band_fraction'), '.0f', 100, ' %')} of steps in the 95 % band; "
         f"NIS/dof {_fmt(s.get('nis_per_dof_mean'), '.2f')}"
     )
     if out is not None:
