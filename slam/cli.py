@@ -12,6 +12,7 @@ import json
 import sys
 import time
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 
 from features.errors import LineslamError
 
@@ -46,7 +47,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({k: v for k, v in result.items() if k != "table"}, indent=2))
     else:
-        print(f"lineslam demo: EKF, naive vs inflated, on corridor-loop (seed {args.seed})\n")
+        scenario = result["runs"][0]["scenario"]
+        print(f"lineslam demo: EKF, naive vs inflated, on {scenario} (seed {args.seed})\n")
         print(result["table"])
         print(
             f"wrote {', '.join(result['files'])} to {out}/ "
@@ -66,6 +68,14 @@ def writable_folder(out):
     except OSError as exc:
         raise LineslamError(f"cannot write to output folder {out}: {exc.strerror}") from None
     return out
+
+
+def writable_file(path):
+    """Prove before any work that ``path`` can be written (its folder exists, it is no folder)."""
+    if path.is_dir():
+        raise LineslamError(f"{path} is a folder; give a file name such as {path / 'run.rrd'}")
+    writable_folder(path.parent if str(path.parent) else Path("."))
+    return path
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
@@ -139,6 +149,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 2:
         raise LineslamError(f"--steps must be at least 2, got {args.steps}")
     out = writable_folder(Path(args.out)) if args.out else None
+    if args.rrd is not None:
+        writable_file(Path(args.rrd))
     scenario = build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
     backend = EKFBackend(

@@ -36,6 +36,13 @@ def run_policies(
 ):
     """Run every policy on the same data; returns {policy: (summary, trace)}."""
     scenario = build_scenario(scenario_name)
+    # load the compiled kernels before anything is timed
+    warm = SimulatedSource(scenario, seed=seed, steps=3)
+    run_slam(
+        warm,
+        EKFBackend(warm.poses[0].as_array(), scenario.T_robot_laser),
+        default_extraction(policies[0]),
+    )
     out = {}
     for noise in policies:
         source = SimulatedSource(scenario, seed=seed, steps=steps)

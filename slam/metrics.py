@@ -68,6 +68,17 @@ def per_step_metrics(result) -> dict:
     else:
         out["nees_pose"] = np.full(n_steps, np.nan)
         out["position_error_m"] = np.full(n_steps, np.nan)
+    from scipy.stats import chi2
+
+    dof = np.asarray(result.nis_dof)
+    used = dof > 0
     with np.errstate(invalid="ignore", divide="ignore"):
-        out["nis_per_dof"] = np.where(result.nis_dof > 0, result.nis / result.nis_dof, np.nan)
+        out["nis_per_dof"] = np.where(used, result.nis / np.maximum(dof, 1), np.nan)
+    # the 95 % band of NIS / dof for each step's own number of dof
+    out["nis_band_low"] = np.where(
+        used, chi2.ppf(0.025, np.maximum(dof, 1)) / np.maximum(dof, 1), np.nan
+    )
+    out["nis_band_high"] = np.where(
+        used, chi2.ppf(0.975, np.maximum(dof, 1)) / np.maximum(dof, 1), np.nan
+    )
     return out

@@ -114,7 +114,8 @@ def test_run_writes_a_recording(tmp_path, capsys):
     assert rows(chunks, "/inflated/world/scan") == 30
     _, err = scalars(chunks, "/inflated/metrics/position_error_m")
     assert err[-1] == pytest.approx(summary["final_position_error_m"], rel=1e-12)
-    assert 0 < summary["viz_overhead_fraction"] < 5
+    # its cost is measured by the benchmark (timing does not belong in tests); here: reported
+    assert summary["viz_overhead_fraction"] > 0
 
 
 def test_ellipses_and_bands_are_drawn_at_two_sigma():
@@ -127,3 +128,48 @@ def test_ellipses_and_bands_are_drawn_at_two_sigma():
     half = 0.5 * (upper - lower) @ normal
     t = np.linspace(-1.0, 2.0, 4)
     np.testing.assert_allclose(half, 2 * np.sqrt(4e-4 + t**2 * 1e-4 - 2 * t * 2e-5))
+
+
+def test_lines_are_coloured_by_their_association_class(tmp_path):
+    """The colour of every logged segment is the colour of its class in the trace."""
+    from rerun.chunk import RrdReader  # noqa: F401  (read_chunks uses it)
+
+    from scenarios.library import build_scenario
+    from slam.run import EKFBackend, SimulatedSource, TraceObserver, default_extraction, run_slam
+    from viz.rerun_log import LINE_COLOURS, Recording, blueprint
+
+    scenario = build_scenario("corridor")
+    source = SimulatedSource(scenario, seed=3, steps=25)
+    trace = TraceObserver()
+    result = run_slam(
+        source,
+        EKFBackend(source.poses[0].as_array(), scenario.T_robot_laser),
+        default_extraction("inflated"),
+        trace,
+    )
+    recording = Recording(rrd_path=tmp_path / "c.rrd", blueprint=blueprint(["inflated"]))
+    recording.log_run("inflated", trace.trace(result))
+    recording.close()
+    colours = []
+    for c in read_chunks(tmp_path / "c.rrd"):
+        if c.entity_path == "/inflated/world/lines":
+            rb = c.to_record_batch()
+            name = next(n for n in rb.schema.names if n.endswith(":colors"))
+            colours += [v for step in rb.column(name).to_pylist() for v in step]
+    classes = np.concatenate(trace.data["line_classes"])
+    packed = [int.from_bytes(bytes([*rgb, 255]), "big") for rgb in LINE_COLOURS[classes]]
+    assert colours == packed
+    assert set(classes) >= {0, 1}  # matched and new lines both occur
+
+
+def test_a_run_without_landmarks_still_records(tmp_path, capsys):
+    rrd = tmp_path / "empty.rrd"
+    assert main(["run", "--scenario", "paper-corner", "--steps", "10", "--rrd", str(rrd)]) == 0
+    assert verify(rrd).returncode == 0
+    assert rows(read_chunks(rrd), "/inflated/world/scan") == 10
+
+
+def test_a_recording_path_that_cannot_be_written_is_a_one_line_error(tmp_path, capsys):
+    assert main(["run", "--scenario", "corridor", "--steps", "5", "--rrd", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "is a folder" in err and "Traceback" not in err

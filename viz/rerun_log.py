@@ -16,7 +16,7 @@ the run. Entity hierarchy under a per-run prefix (``naive/``, ``inflated/``)::
     world/trajectory/{estimate,truth,odometry}
     line_space/landmarks, line_space/observations   (α [deg], d [m]) with 2σ ellipses
     metrics/nees_pose, metrics/nees_band/{low,high}, metrics/nis_per_dof,
-    metrics/position_error_m
+    metrics/nis_band/{low,high}, metrics/position_error_m
 """
 
 from __future__ import annotations
@@ -93,12 +93,18 @@ class Recording:
     ):
         import rerun as rr
 
+        from features import LineslamError
+
         self.rr = rr
         self.stream = rr.RecordingStream(app_id)
-        if rrd_path is not None:
-            self.stream.save(str(rrd_path), default_blueprint=blueprint)
-        if spawn:
-            self.stream.spawn(default_blueprint=blueprint)
+        try:
+            if rrd_path is not None:
+                self.stream.save(str(rrd_path), default_blueprint=blueprint)
+            if spawn:
+                self.stream.spawn(default_blueprint=blueprint)
+        except (RuntimeError, OSError) as exc:
+            target = rrd_path if rrd_path is not None else "the rerun viewer"
+            raise LineslamError(f"cannot open {target} for the recording: {exc}") from None
 
     def close(self) -> None:
         """Flush and close (writes the .rrd footer)."""
@@ -260,16 +266,24 @@ def blueprint(prefixes: list[str]):
     maps = rrb.Horizontal(
         *[rrb.Spatial2DView(origin=f"/{p}/world", name=f"{p} map") for p in prefixes]
     )
+    line_spaces = rrb.Horizontal(
+        *[
+            rrb.Spatial2DView(origin=f"/{p}/line_space", name=f"{p} line space (α°, d)")
+            for p in prefixes
+        ]
+    )
     series = rrb.Horizontal(
-        rrb.Spatial2DView(origin=f"/{prefixes[-1]}/line_space", name="line space (α°, d)"),
         rrb.TimeSeriesView(
             origin="/",
             name="pose NEES with the 95 % band",
             contents=[f"/{p}/metrics/nees_pose" for p in prefixes]
-            + [f"/{p}/metrics/nees_band/**" for p in prefixes[:1]],
+            + [f"/{prefixes[0]}/metrics/nees_band/**"],
         ),
         rrb.TimeSeriesView(
-            origin="/", name="NIS per dof", contents=[f"/{p}/metrics/nis_per_dof" for p in prefixes]
+            origin="/",
+            name="NIS per dof with the 95 % band",
+            contents=[f"/{p}/metrics/nis_per_dof" for p in prefixes]
+            + [f"/{prefixes[0]}/metrics/nis_band/**"],
         ),
         rrb.TimeSeriesView(
             origin="/",
@@ -277,4 +291,6 @@ def blueprint(prefixes: list[str]):
             contents=[f"/{p}/metrics/position_error_m" for p in prefixes],
         ),
     )
-    return rrb.Blueprint(rrb.Vertical(maps, series, row_shares=[3, 2]), collapse_panels=True)
+    return rrb.Blueprint(
+        rrb.Vertical(maps, line_spaces, series, row_shares=[3, 2, 2]), collapse_panels=True
+    )

@@ -40,7 +40,7 @@ def plot_map(ax, name: str, walls, trace: dict) -> None:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"{name}: map (±2σ bands) and trajectories")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="best")
 
 
 def plot_nees(ax, traces: dict) -> None:
