@@ -35,8 +35,8 @@ from slam.ekf import LineEKF
 
 @dataclass(frozen=True)
 class StepInput:
-    """One step of data. ``odometry`` is None at the first step; ``truth_pose`` and
-    ``line_labels`` exist only in simulation (the true infinite line of every wall hit)."""
+    """One step of data. ``odometry`` is None at the first step; ``truth_pose`` (the robot's
+    true pose) and ``wall_ids`` (the wall each beam hit, -1 for none) exist only in simulation."""
 
     stamp: float
     odometry: Odometry | None
