@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -153,15 +154,30 @@ def _cmd_run(args: argparse.Namespace) -> int:
         writable_file(Path(args.rrd))
     scenario = build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
-    backend = EKFBackend(
-        source.poses[0].as_array(),
-        scenario.T_robot_laser,
-        AssociationConfig(method=args.association),
-        update_mode=args.update,
-    )
+    if args.backend == "ekf":
+        backend = EKFBackend(
+            source.poses[0].as_array(),
+            scenario.T_robot_laser,
+            AssociationConfig(method=args.association),
+            update_mode=args.update,
+        )
+    else:
+        from slam.graph import GraphBackend
+
+        backend = GraphBackend(
+            source.poses[0].as_array(),
+            scenario.T_robot_laser,
+            AssociationConfig(method=args.association),
+        )
     watch = args.rrd is not None or args.spawn
     trace = TraceObserver() if watch else None
     result = run_slam(source, backend, default_extraction(args.noise), trace)
+    if args.backend != "ekf":
+        from slam.graph import finish_run
+
+        start = time.perf_counter()
+        result = finish_run(result, backend, args.backend)
+        result = replace(result, runtime_s=result.runtime_s + time.perf_counter() - start)
     meta = {
         "scenario": scenario.name,
         "backend": args.backend,
@@ -256,7 +272,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--scenario", default="corridor-loop", help="scenario name (lineslam scenarios)"
     )
-    run.add_argument("--backend", default="ekf", choices=["ekf"], help="SLAM back end")
+    run.add_argument(
+        "--backend",
+        default="ekf",
+        choices=["ekf", "isam2", "batch"],
+        help="SLAM back end: the EKF, gtsam iSAM2 (online), or batch LM",
+    )
     run.add_argument(
         "--noise",
         default="inflated",

@@ -62,7 +62,10 @@ def per_step_metrics(result) -> dict:
     if result.truth is not None:
         e = pose_errors(result.estimate, result.truth)
         nees_all = np.full(n_steps, np.nan)
-        nees_all[1:] = nees(e[1:], result.estimate_cov[1:])
+        if getattr(result, "nees_pose", None) is not None:
+            nees_all[1:] = np.asarray(result.nees_pose)[1:]
+        else:
+            nees_all[1:] = nees(e[1:], result.estimate_cov[1:])
         out["nees_pose"] = nees_all
         out["position_error_m"] = np.hypot(e[:, 0], e[:, 1])
     else:

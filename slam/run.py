@@ -197,6 +197,7 @@ class RunResult:
     association_possible: int
     runtime_s: float
     lines_per_step: float
+    nees_pose: np.ndarray | None = None  # set by back ends with their own NEES (gtsam)
 
 
 def dead_reckoning(pose0: np.ndarray, odometry: list[Odometry]) -> np.ndarray:
@@ -456,7 +457,10 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
     )
     if result.truth is not None:
         e = pose_errors(result.estimate, result.truth)
-        n = nees(e[1:], result.estimate_cov[1:])  # step 0 is the known start
+        if result.nees_pose is not None:  # the back end's own (body-frame) NEES
+            n = np.asarray(result.nees_pose)[1:]
+        else:
+            n = nees(e[1:], result.estimate_cov[1:])  # step 0 is the known start
         low, high = chi2_band(3)
         out.update(
             association_precision=(

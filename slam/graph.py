@@ -1,0 +1,298 @@
+"""The gtsam factor-graph back end: iSAM2 online, and batch Levenberg-Marquardt.
+
+Variables: ``X(k)`` a Pose2 per step, ``L(j)`` a line landmark (alpha, d) in the world frame,
+stored in a 2-vector (gtsam has no 2-D line type; retraction is additive, so alpha is wrapped in
+the error and when read). Factors: a prior on ``X(0)``, a ``BetweenFactorPose2`` per odometry
+increment with the odometry model's covariance, and one stacked line factor per scan over the
+scan's pose and all the landmarks it observes (a ``CustomFactor`` costs ~12 µs a call, so one
+per scan instead of one per line), whitened by the block-diagonal line covariances of the noise
+policy.
+
+Association and landmark creation are the EKF's (:mod:`slam.association`), run on a Gaussian
+view of the graph: the predicted pose with its marginal (carried forward through the odometry
+like an EKF prediction) and each landmark's iSAM2 marginal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from features import LineslamError, Pose2, wrap_angle
+from slam.association import (
+    NEW,
+    AssociationConfig,
+    Extents,
+    associate,
+    endpoints_to_world,
+    project_on_lines,
+)
+from slam.ekf import LineEKF
+from slam.models import line_to_world, motion, observe_lines
+
+
+class GraphError(LineslamError):
+    """The factor graph cannot be solved as posed (e.g. an unconstrained variable)."""
+
+
+def body_jacobian(theta: float) -> np.ndarray:
+    """d(x, y, theta) / d(body tangent) for ``pose.retract(xi)``: [[R, 0], [0, 1]]."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
+    """Stacked error ``h(pose, line_j) - z_j`` (alpha wrapped) of k observations, with the
+    Jacobians (2k, 3) w.r.t. the pose's body tangent and (k, 2, 2) w.r.t. each line."""
+    z_hat, H_pose, H_line = observe_lines(pose_xyt, lines_world, T_robot_laser)
+    err = z_hat - np.asarray(z, dtype=float)
+    err[:, 0] = wrap_angle(err[:, 0])
+    J_body = H_pose @ body_jacobian(pose_xyt[2])  # (k, 2, 3)
+    return err.ravel(), J_body.reshape(-1, 3), H_line
+
+
+def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2):
+    """One CustomFactor over ``[pose_key, *landmark_keys]``: observation i sees landmark
+    ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance ``covs[i]``."""
+    import gtsam
+
+    k = len(z)
+    z = np.asarray(z, dtype=float)
+    R = np.zeros((2 * k, 2 * k))
+    for i, c in enumerate(covs):
+        R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = c
+    noise = gtsam.noiseModel.Gaussian.Covariance(R)
+    slots = np.asarray(slots)
+
+    def error(this, values, jacobians):
+        pose = values.atPose2(pose_key)
+        xyt = np.array([pose.x(), pose.y(), pose.theta()])
+        lines = np.array([values.atVector(landmark_keys[s]) for s in slots])
+        err, J_pose, J_line = line_scan_error(xyt, lines, z, T_robot_laser)
+        if jacobians is not None:
+            jacobians[0] = J_pose
+            for m in range(len(landmark_keys)):
+                J = np.zeros((2 * k, 2))
+                for i in np.flatnonzero(slots == m):
+                    J[2 * i : 2 * i + 2] = J_line[i]
+                jacobians[m + 1] = J
+        return err
+
+    return gtsam.CustomFactor(noise, [pose_key, *landmark_keys], error)
+
+
+def world_cov(pose_theta: float, body_cov: np.ndarray) -> np.ndarray:
+    """A Pose2 marginal (body frame) as the covariance of (x, y, theta) in the world."""
+    J = body_jacobian(pose_theta)
+    return J @ body_cov @ J.T
+
+
+@dataclass
+class GraphBackend:
+    """iSAM2 back end with the EKF's association; ``batch()`` re-solves the whole graph."""
+
+    pose0: np.ndarray
+    T_robot_laser: Pose2
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    P0: np.ndarray = field(default_factory=lambda: np.diag([1e-6, 1e-6, 1e-8]))
+
+    def __post_init__(self) -> None:
+        import gtsam
+        from gtsam.symbol_shorthand import L, X
+
+        self.gtsam, self.X, self.L = gtsam, X, L
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        self.isam = gtsam.ISAM2(params)
+        self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the batch solve
+        self.initial = gtsam.Values()
+        self.k = 0
+        self.pose = np.asarray(self.pose0, dtype=float).copy()
+        self.pose_cov = np.asarray(self.P0, dtype=float).copy()  # world frame
+        self.lines: list[np.ndarray] = []
+        self.line_covs: list[np.ndarray] = []
+        self.extents = Extents()
+        self.seconds_marginals = 0.0
+        prior = gtsam.PriorFactorPose2(
+            X(0), Pose2_(self.pose), gtsam.noiseModel.Gaussian.Covariance(self.P0)
+        )
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._new_graph.add(prior)
+        self._new_values.insert(X(0), Pose2_(self.pose))
+        self.nees_body: list[float] = []
+
+    @property
+    def n_landmarks(self) -> int:
+        return len(self.lines)
+
+    @property
+    def ekf(self) -> LineEKF:
+        """A Gaussian view (pose, landmarks, block-diagonal marginals) for association and
+        for anything that reads a state: not a filter, nothing is updated through it."""
+        view = LineEKF(self.pose, self.pose_cov, self.T_robot_laser, psd_check="off")
+        if self.lines:
+            view.x = np.concatenate((self.pose, np.ravel(self.lines)))
+            n = view.x.size
+            P = np.zeros((n, n))
+            P[:3, :3] = self.pose_cov
+            for j, c in enumerate(self.line_covs):
+                P[3 + 2 * j : 5 + 2 * j, 3 + 2 * j : 5 + 2 * j] = c
+            view.P = P
+        return view
+
+    def step(self, odometry, lines):
+        from slam.run import StepRecord
+
+        gtsam, X, L = self.gtsam, self.X, self.L
+        if odometry is not None:
+            # predict the pose and its marginal (for the gate), add the odometry factor
+            self.pose, F, Fu = motion(self.pose, odometry.delta)
+            self.pose_cov = F @ self.pose_cov @ F.T + Fu @ odometry.cov @ Fu.T
+            self.k += 1
+            between = gtsam.BetweenFactorPose2(
+                X(self.k - 1),
+                X(self.k),
+                Pose2_(odometry.delta),
+                gtsam.noiseModel.Gaussian.Covariance(odometry.cov),
+            )
+            self._new_graph.add(between)
+            self._new_values.insert(X(self.k), Pose2_(self.pose))
+        view = self.ekf
+        ends_world = endpoints_to_world(
+            [ln.endpoints for ln in lines], self.pose, self.T_robot_laser
+        )
+        assoc = associate(view, lines, ends_world, self.extents, self.association)
+        keys, slots, zs, covs = [], [], [], []
+        n_new = 0
+        for i, (line, j) in enumerate(zip(lines, assoc.assignment, strict=True)):
+            if j == NEW:
+                j_new = self.n_landmarks
+                world, _, _ = line_to_world(self.pose, [line.alpha, line.d], self.T_robot_laser)
+                self.lines.append(world)
+                self.line_covs.append(np.diag([1.0, 1.0]))  # replaced after the update
+                self._new_values.insert(L(j_new), world)
+                self.extents.add(project_on_lines(ends_world[i][None], world[None])[0, 0])
+                assoc.assignment[i] = -(10 + j_new)
+                j = j_new
+                n_new += 1
+            elif j < 0:
+                continue
+            if L(int(j)) not in keys:
+                keys.append(L(int(j)))
+            slots.append(keys.index(L(int(j))))
+            zs.append([line.alpha, line.d])
+            covs.append(line.cov)
+        if zs:
+            self._new_graph.add(scan_factor(X(self.k), keys, slots, zs, covs, self.T_robot_laser))
+        self._update()
+        for i, j in enumerate(assoc.assignment):
+            if j >= 0:
+                self.extents.extend(
+                    int(j), project_on_lines(ends_world[i][None], self.lines[int(j)][None])[0, 0]
+                )
+        matched = sum(1 for j in assoc.assignment if j >= 0)
+        return StepRecord(
+            self.pose.copy(),
+            self.pose_cov.copy(),
+            len(lines),
+            matched,
+            n_new,
+            float("nan"),
+            0,
+            assoc.assignment,
+        )
+
+    def _update(self) -> None:
+        gtsam, X, L = self.gtsam, self.X, self.L
+        self.graph.push_back(self._new_graph)
+        self.initial.insert(self._new_values)
+        try:
+            self.isam.update(self._new_graph, self._new_values)
+        except RuntimeError as exc:
+            raise GraphError(f"iSAM2 update failed: {exc}") from None
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        estimate = self.isam.calculateEstimate()
+        pose = estimate.atPose2(X(self.k))
+        self.pose = np.array([pose.x(), pose.y(), pose.theta()])
+        self.pose_cov = world_cov(pose.theta(), self.isam.marginalCovariance(X(self.k)))
+        for j in range(self.n_landmarks):
+            line = estimate.atVector(L(j))
+            self.lines[j] = np.array([wrap_angle(line[0]), line[1]])
+            self.line_covs[j] = self.isam.marginalCovariance(L(j))
+
+    def batch(self):
+        """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns
+        (poses (K, 3), pose marginals (K, 3, 3) world frame, body-frame marginals, lines)."""
+        gtsam, X, L = self.gtsam, self.X, self.L
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(
+                self.graph, self.isam.calculateEstimate()
+            ).optimize()
+            marginals = gtsam.Marginals(self.graph, result)
+        except RuntimeError as exc:
+            raise GraphError(f"batch solve failed: {exc}") from None
+        poses, world, body = [], [], []
+        for k in range(self.k + 1):
+            p = result.atPose2(X(k))
+            poses.append([p.x(), p.y(), p.theta()])
+            b = marginals.marginalCovariance(X(k))
+            body.append(b)
+            world.append(world_cov(p.theta(), b))
+        lines = np.array(
+            [
+                [wrap_angle(result.atVector(L(j))[0]), result.atVector(L(j))[1]]
+                for j in range(self.n_landmarks)
+            ]
+        ).reshape(-1, 2)
+        covs = np.array(
+            [marginals.marginalCovariance(L(j)) for j in range(self.n_landmarks)]
+        ).reshape(-1, 2, 2)
+        return np.array(poses), np.array(world), np.array(body), lines, covs
+
+
+def Pose2_(xyt):
+    """A gtsam.Pose2 from (x, y, theta)."""
+    import gtsam
+
+    x, y, t = (float(v) for v in xyt)
+    return gtsam.Pose2(x, y, t)
+
+
+def body_nees(estimate_xyt: np.ndarray, truth_xyt: np.ndarray, body_cov: np.ndarray) -> np.ndarray:
+    """Pose NEES with the body-frame error Logmap(estimate^-1 truth) and the body marginal."""
+    import gtsam
+
+    out = np.empty(len(estimate_xyt))
+    for k, (e, t, c) in enumerate(zip(estimate_xyt, truth_xyt, body_cov, strict=True)):
+        xi = gtsam.Pose2.Logmap(Pose2_(e).between(Pose2_(t)))
+        out[k] = float(xi @ np.linalg.solve(c, xi))
+    return out
+
+
+def finish_run(result, backend: GraphBackend, mode: str):
+    """Turn a run of the graph back end into its reported result.
+
+    ``isam2``: the online estimates (each pose as iSAM2 had it at its own step, like a filter),
+    NEES from the body-frame error against the body-frame marginal. ``batch``: the whole graph
+    re-solved by Levenberg-Marquardt — the smoothed trajectory and map with their marginals.
+    """
+    from dataclasses import replace
+
+    if mode == "batch":
+        poses, world, body, lines, covs = backend.batch()
+        result = replace(
+            result, estimate=poses, estimate_cov=world, landmarks=lines, landmark_covs=covs
+        )
+    else:
+        body = np.array(
+            [
+                body_jacobian(p[2]).T @ c @ body_jacobian(p[2])
+                for p, c in zip(result.estimate, result.estimate_cov, strict=True)
+            ]
+        )
+    if result.truth is not None:
+        result = replace(result, nees_pose=body_nees(result.estimate, result.truth, body))
+    return result
