@@ -227,9 +227,13 @@ class GraphBackend:
         """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns
         (poses (K, 3), pose marginals (K, 3, 3) world frame, body-frame marginals, lines)."""
         gtsam, X, L = self.gtsam, self.X, self.L
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-12)  # converge to the optimum, not to gtsam's 1e-5
+        params.setAbsoluteErrorTol(1e-12)
+        params.setMaxIterations(100)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(
-                self.graph, self.isam.calculateEstimate()
+                self.graph, self.isam.calculateEstimate(), params
             ).optimize()
             marginals = gtsam.Marginals(self.graph, result)
         except RuntimeError as exc:

@@ -1,0 +1,153 @@
+"""The gtsam back end: factor Jacobians, exactness on noise-free data, iSAM2 vs batch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from features import Pose2, wrap_angle
+from scenarios.library import build_scenario
+from sensors.odometry import OdometryModel
+from slam.association import AssociationConfig
+from slam.graph import GraphBackend, GraphError, Pose2_, finish_run, scan_factor
+from slam.run import EKFBackend, SimulatedSource, default_extraction, run_slam
+
+gtsam = pytest.importorskip("gtsam")
+from gtsam.symbol_shorthand import L, X  # noqa: E402
+
+MOUNT = Pose2(0.2, -0.05, 0.1)
+
+
+def test_scan_factor_jacobians_match_numerical_derivatives():
+    """Analytic Jacobians (pose: body-frame tangent; lines: additive) against central
+    differences through Values.retract, to 1e-6."""
+    lines = [np.array([0.4, 5.0]), np.array([-2.0, 3.0]), np.array([1.9, 2.5])]
+    z = [[0.35, 3.9], [-2.2, 2.2], [1.7, 1.3], [0.3, 4.0]]
+    slots = [0, 1, 2, 0]  # landmark 0 is seen twice
+    covs = [np.diag([1e-4, 4e-4])] * 4
+    factor = scan_factor(X(0), [L(0), L(1), L(2)], slots, z, covs, MOUNT)
+    values = gtsam.Values()
+    values.insert(X(0), Pose2_([1.0, 0.5, 0.3]))
+    for j, line in enumerate(lines):
+        values.insert(L(j), line)
+    linear = factor.linearize(values)
+    A, b = linear.jacobian()  # whitened: A = W [J_pose | J_l0 | J_l1 | J_l2]
+    h = 1e-6
+    numeric = []
+    for i in range(3 + 2 * 3):
+        delta = gtsam.VectorValues()
+        d = np.zeros(9)
+        d[i] = h
+        delta.insert(X(0), d[:3])
+        for j in range(3):
+            delta.insert(L(j), d[3 + 2 * j : 5 + 2 * j])
+        plus = factor.whitenedError(values.retract(delta))
+        delta_m = gtsam.VectorValues()
+        delta_m.insert(X(0), -d[:3])
+        for j in range(3):
+            delta_m.insert(L(j), -d[3 + 2 * j : 5 + 2 * j])
+        minus = factor.whitenedError(values.retract(delta_m))
+        numeric.append((plus - minus) / (2 * h))
+    np.testing.assert_allclose(A, np.column_stack(numeric), atol=1e-6)
+
+
+def noise_free(steps: int):
+    """A 12 m x 6 m room driven round once, with exact odometry and exact ranges."""
+    from scenarios.library import Scenario
+    from scenarios.world import WaypointPath, World, polyline
+
+    room = World(polyline([(-2, -1), (10, -1), (10, 5), (-2, 5)], closed=True))
+    path = WaypointPath([(0, 0), (8, 0), (8, 3.5), (0, 3.5), (0, 0.5)])
+    scenario = Scenario("room", "test room", room, path, odometry=OdometryModel(0, 0, 0, 0))
+    scanner = scenario.scanner.ideal().noiseless()
+    return scenario, SimulatedSource(scenario, seed=0, steps=steps, scanner=scanner)
+
+
+def test_noise_free_data_gives_the_exact_trajectory_and_map():
+    scenario, source = noise_free(60)
+    backend = GraphBackend(source.poses[0].as_array(), scenario.T_robot_laser)
+    result = run_slam(source, backend, default_extraction("inflated"))
+    result = finish_run(result, backend, "batch")
+    assert len(result.landmarks) == 4
+    # exact ranges, exact odometry: only the round-off of the fits remains
+    np.testing.assert_allclose(result.estimate[:, :2], result.truth[:, :2], atol=1e-6)
+    np.testing.assert_allclose(wrap_angle(result.estimate[:, 2] - result.truth[:, 2]), 0, atol=1e-7)
+    truth = source.true_lines[result.landmark_labels]
+    np.testing.assert_allclose(wrap_angle(result.landmarks[:, 0] - truth[:, 0]), 0, atol=1e-7)
+    np.testing.assert_allclose(result.landmarks[:, 1], truth[:, 1], atol=1e-6)
+
+
+def test_isam2_after_full_relinearisation_equals_batch():
+    scenario = build_scenario("corridor")
+    source = SimulatedSource(scenario, seed=4, steps=80)
+    backend = GraphBackend(source.poses[0].as_array(), scenario.T_robot_laser)
+    run_slam(source, backend, default_extraction("inflated"))
+    for _ in range(5):  # relinearise everything at the current estimate
+        backend.isam.update()
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(0.0)
+    full = gtsam.ISAM2(params)
+    full.update(backend.graph, backend.isam.calculateEstimate())
+    for _ in range(20):  # each update relinearises everything (threshold 0): Gauss-Newton steps
+        full.update()
+    isam_est = full.calculateEstimate()
+    poses, _, _, lines, _ = backend.batch()
+    for k in range(0, backend.k + 1, 7):
+        p = isam_est.atPose2(X(k))
+        np.testing.assert_allclose([p.x(), p.y(), p.theta()], poses[k], atol=1e-6)
+    for j in range(backend.n_landmarks):
+        np.testing.assert_allclose(isam_est.atVector(L(j)), lines[j], atol=1e-6)
+
+
+def test_an_unconstrained_graph_is_a_clear_error():
+    backend = GraphBackend(np.zeros(3), MOUNT)
+    # a landmark variable with no factor: the batch solve must fail with GraphError
+    backend.graph.add(
+        gtsam.PriorFactorPose2(X(0), Pose2_([0, 0, 0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.1))
+    )
+    backend.isam.update(backend._new_graph, backend._new_values)
+    backend._new_graph, backend._new_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    backend.lines.append(np.array([0.0, 1.0]))
+    backend.line_covs.append(np.eye(2))
+    backend.graph.add(
+        gtsam.BetweenFactorPose2(
+            X(0), X(1), Pose2_([1, 0, 0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+        )
+    )
+    with pytest.raises(GraphError):
+        backend.batch()
+
+
+@pytest.mark.slow
+def test_ekf_map_lies_within_3_sigma_of_batch_and_batch_is_as_accurate():
+    scenario = build_scenario("corridor-loop")
+    results = {}
+    for name in ("ekf", "batch"):
+        source = SimulatedSource(scenario, seed=0)
+        if name == "ekf":
+            backend = EKFBackend(source.poses[0].as_array(), scenario.T_robot_laser)
+            results[name] = run_slam(source, backend, default_extraction("inflated"))
+        else:
+            backend = GraphBackend(
+                source.poses[0].as_array(), scenario.T_robot_laser, AssociationConfig()
+            )
+            result = run_slam(source, backend, default_extraction("inflated"))
+            results[name] = finish_run(result, backend, "batch")
+    ekf, batch = results["ekf"], results["batch"]
+    # the two maps need not have the same landmarks (association runs on each back end's own
+    # estimates): pair each batch landmark with the EKF landmark of the same true line closest
+    # to it, and test the difference against the two covariances
+    inside = []
+    for j, label in enumerate(batch.landmark_labels):
+        same = np.flatnonzero(ekf.landmark_labels == label)
+        if same.size == 0:
+            continue
+        diff = ekf.landmarks[same] - batch.landmarks[j]
+        diff[:, 0] = wrap_angle(diff[:, 0])
+        cov = ekf.landmark_covs[same] + batch.landmark_covs[j]
+        d2 = np.einsum("ni,nij,nj->n", diff, np.linalg.inv(cov), diff)
+        inside.append(d2.min() <= 11.8)  # 3 sigma in 2-D: chi2(2) at 0.997
+    assert len(inside) >= 30 and np.mean(inside) >= 0.9
+    from slam.metrics import ate_rmse
+
+    assert ate_rmse(batch.estimate, batch.truth) <= ate_rmse(ekf.estimate, ekf.truth)
