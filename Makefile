@@ -27,6 +27,7 @@ bench: venv
 	$(BIN)/python benchmarks/bench_features.py
 	$(BIN)/python benchmarks/bench_sensors.py
 	$(BIN)/python benchmarks/bench_slam.py
+	$(BIN)/python benchmarks/bench_graph.py
 
 lint: venv
 	$(BIN)/ruff check .

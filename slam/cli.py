@@ -184,6 +184,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "noise": args.noise,
         "association": args.association,
         "update": args.update,
+        "robust": args.robust if args.backend != "ekf" else None,
         "seed": args.seed,
         "version": package_version(),
     }
@@ -299,6 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     run.add_argument("--steps", type=int, default=None, help="only the first K steps")
     run.add_argument("--out", default=None, help="output folder for summary.json and files")
+    run.add_argument(
+        "--robust",
+        default="none",
+        choices=["none", "huber", "cauchy"],
+        help="robust kernel on the line factors (isam2 and batch back ends)",
+    )
     run.add_argument("--rrd", default=None, help="write a rerun recording to this .rrd file")
     run.add_argument("--spawn", action="store_true", help="open the rerun viewer live")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")

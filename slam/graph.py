@@ -15,6 +15,7 @@ like an EKF prediction) and each landmark's iSAM2 marginal.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,9 +53,13 @@ def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
     return err.ravel(), J_body.reshape(-1, 3), H_line
 
 
-def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2):
+ROBUST_KERNELS = ("none", "huber", "cauchy")
+
+
+def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2, robust="none"):
     """One CustomFactor over ``[pose_key, *landmark_keys]``: observation i sees landmark
-    ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance ``covs[i]``."""
+    ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance ``covs[i]``; ``robust`` wraps the
+    Gaussian in a Huber (k = 1.345) or Cauchy (k = 2.3849) kernel on the whitened error."""
     import gtsam
 
     k = len(z)
@@ -63,6 +68,16 @@ def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2):
     for i, c in enumerate(covs):
         R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = c
     noise = gtsam.noiseModel.Gaussian.Covariance(R)
+    if robust == "huber":
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(1.345), noise
+        )
+    elif robust == "cauchy":
+        noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(2.3849), noise
+        )
+    elif robust != "none":
+        raise GraphError(f"unknown robust kernel {robust!r}; choose one of {ROBUST_KERNELS}")
     slots = np.asarray(slots)
 
     def error(this, values, jacobians):
@@ -96,6 +111,7 @@ class GraphBackend:
     T_robot_laser: Pose2
     association: AssociationConfig = field(default_factory=AssociationConfig)
     P0: np.ndarray = field(default_factory=lambda: np.diag([1e-6, 1e-6, 1e-8]))
+    robust: str = "none"
 
     def __post_init__(self) -> None:
         import gtsam
@@ -121,7 +137,8 @@ class GraphBackend:
         self._new_values = gtsam.Values()
         self._new_graph.add(prior)
         self._new_values.insert(X(0), Pose2_(self.pose))
-        self.nees_body: list[float] = []
+        self.timings: list[tuple[float, float]] = []  # per step: (iSAM2 update, marginals) s
+        self.batch_seconds: dict = {}
 
     @property
     def n_landmarks(self) -> int:
@@ -185,7 +202,9 @@ class GraphBackend:
             zs.append([line.alpha, line.d])
             covs.append(line.cov)
         if zs:
-            self._new_graph.add(scan_factor(X(self.k), keys, slots, zs, covs, self.T_robot_laser))
+            self._new_graph.add(
+                scan_factor(X(self.k), keys, slots, zs, covs, self.T_robot_laser, self.robust)
+            )
         self._update()
         for i, j in enumerate(assoc.assignment):
             if j >= 0:
@@ -208,10 +227,12 @@ class GraphBackend:
         gtsam, X, L = self.gtsam, self.X, self.L
         self.graph.push_back(self._new_graph)
         self.initial.insert(self._new_values)
+        start = time.perf_counter()
         try:
             self.isam.update(self._new_graph, self._new_values)
         except RuntimeError as exc:
             raise GraphError(f"iSAM2 update failed: {exc}") from None
+        updated = time.perf_counter()
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         estimate = self.isam.calculateEstimate()
@@ -222,6 +243,7 @@ class GraphBackend:
             line = estimate.atVector(L(j))
             self.lines[j] = np.array([wrap_angle(line[0]), line[1]])
             self.line_covs[j] = self.isam.marginalCovariance(L(j))
+        self.timings.append((updated - start, time.perf_counter() - updated))
 
     def batch(self):
         """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns
@@ -231,13 +253,16 @@ class GraphBackend:
         params.setRelativeErrorTol(1e-12)  # converge to the optimum, not to gtsam's 1e-5
         params.setAbsoluteErrorTol(1e-12)
         params.setMaxIterations(100)
+        start = time.perf_counter()
         try:
             result = gtsam.LevenbergMarquardtOptimizer(
                 self.graph, self.isam.calculateEstimate(), params
             ).optimize()
+            solved = time.perf_counter()
             marginals = gtsam.Marginals(self.graph, result)
         except RuntimeError as exc:
             raise GraphError(f"batch solve failed: {exc}") from None
+        self.batch_seconds = {"lm": solved - start, "marginals": time.perf_counter() - solved}
         poses, world, body = [], [], []
         for k in range(self.k + 1):
             p = result.atPose2(X(k))

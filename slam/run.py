@@ -489,12 +489,16 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
 def map_errors(result: RunResult, world_lines) -> dict:
     """RMS errors of the landmarks against the true line each was created from."""
     if world_lines is None or result.landmarks.shape[0] == 0:
-        return {"map_alpha_rmse_deg": None, "map_d_rmse_m": None}
+        return {"map_alpha_rmse_deg": None, "map_d_rmse_m": None, "nees_landmark_mean": None}
     labelled = result.landmark_labels >= 0
     est = result.landmarks[labelled]
     true = np.asarray(world_lines)[result.landmark_labels[labelled]]
-    da = np.abs(np.angle(np.exp(1j * (est[:, 0] - true[:, 0]))))
-    dd = np.abs(est[:, 1] - true[:, 1])
+    signed = np.column_stack(
+        (np.angle(np.exp(1j * (est[:, 0] - true[:, 0]))), est[:, 1] - true[:, 1])
+    )
+    covs = result.landmark_covs[labelled]
+    landmark_nees = np.einsum("ni,ni->n", signed, np.linalg.solve(covs, signed[..., None])[..., 0])
+    da, dd = np.abs(signed[:, 0]), np.abs(signed[:, 1])
     # RMS errors are dominated by the odd phantom line (a segment across recess corners seen at
     # grazing incidence): the medians and the count of such outliers are reported beside them
     return {
@@ -503,6 +507,9 @@ def map_errors(result: RunResult, world_lines) -> dict:
         "map_alpha_median_deg": float(np.degrees(np.median(da))),
         "map_d_median_m": float(np.median(dd)),
         "map_outliers": int(np.sum((dd > 0.5) | (da > np.radians(5.0)))),
+        # landmark NEES against the true line each landmark was created from (2 dof)
+        "nees_landmark_mean": float(np.mean(landmark_nees)),
+        "nees_landmark_median": float(np.median(landmark_nees)),
     }
 
 
