@@ -82,11 +82,12 @@ def main() -> None:
     section.update(factor_linearisation())
     print(
         f"iSAM2 at {section['poses']} poses: update "
-        f"{section['isam2_update_ms_median_900_1100']:.2f} ms, marginals {section['isam2_marginals_ms_median_900_1100']:.2f} ms per scan "
-        f"(median, poses 900-1100); batch LM on corridor-loop "
-        f"{section['batch_lm_s_corridor_loop']:.2f} s (+ marginals "
-        f"{section['batch_marginals_s_corridor_loop']:.2f} s); linearising 8 lines: stacked "
-        f"{section['stacked_8_lines_us']:.0f} µs, 8 factors {section['single_8_factors_us']:.0f} µs"
+        f"{section['isam2_update_ms_median_900_1100']:.2f} ms, marginals "
+        f"{section['isam2_marginals_ms_median_900_1100']:.2f} ms per scan (median, poses "
+        f"900-1100); batch LM on corridor-loop {section['batch_lm_s_corridor_loop']:.2f} s "
+        f"(+ marginals {section['batch_marginals_s_corridor_loop']:.2f} s); linearising 8 "
+        f"lines: stacked {section['stacked_8_lines_us']:.0f} µs, 8 factors "
+        f"{section['single_8_factors_us']:.0f} µs"
     )
     write_section(RESULTS, "slam.graph", section)
 

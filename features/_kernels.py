@@ -34,7 +34,8 @@ _TWO_PI = 2.0 * math.pi
 
 @njit(cache=True)
 def _wrap(a):
-    return math.pi - ((math.pi - a) % _TWO_PI)
+    w = math.pi - ((math.pi - a) % _TWO_PI)
+    return w + _TWO_PI if w <= -math.pi else w  # rounding may land on -pi: that is +pi
 
 
 @njit(cache=True)

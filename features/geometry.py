@@ -19,6 +19,8 @@ TWO_PI = 2.0 * np.pi
 def wrap_angle(angle):
     """Wrap angles (radians, scalar or array) to the half-open interval (-pi, pi]."""
     wrapped = np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), TWO_PI)
+    # rounding can land an input just above -pi on -pi itself: that is +pi in (-pi, pi]
+    wrapped = np.where(wrapped <= -np.pi, wrapped + TWO_PI, wrapped)
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 

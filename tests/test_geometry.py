@@ -33,6 +33,9 @@ def test_wrap_angle_is_in_half_open_interval_and_equivalent(a):
 def test_wrap_angle_edges_and_arrays():
     assert wrap_angle(np.pi) == np.pi
     assert wrap_angle(-np.pi) == np.pi
+    # found by hypothesis: just above pi, rounding used to give -pi
+    assert wrap_angle(np.pi + 4.440892098500626e-16) == np.pi
+    assert wrap_angle(np.array([np.pi + 4.440892098500626e-16]))[0] == np.pi
     np.testing.assert_allclose(wrap_angle(np.array([0.0, 3 * np.pi, -0.5])), [0.0, np.pi, -0.5])
 
 
