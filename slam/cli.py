@@ -49,7 +49,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(json.dumps({k: v for k, v in result.items() if k != "table"}, indent=2))
     else:
         scenario = result["runs"][0]["scenario"]
-        print(f"lineslam demo: EKF, naive vs inflated, on {scenario} (seed {args.seed})\n")
+        print(f"lineslam demo: naive vs inflated, on {scenario} (seed {args.seed})\n")
         print(result["table"])
         print(
             f"wrote {', '.join(result['files'])} to {out}/ "
@@ -260,6 +260,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     demo.add_argument("--steps", type=int, default=None, help="only the first K steps")
+    demo.add_argument(
+        "--backends",
+        default="ekf,isam2",
+        help="back ends to compare (default ekf,isam2; batch also available)",
+    )
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.add_argument("--json", action="store_true", help="print the result as JSON")
     demo.set_defaults(func=_cmd_demo)

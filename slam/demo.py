@@ -32,9 +32,17 @@ POLICIES = ("naive", "inflated")
 
 
 def run_policies(
-    scenario_name: str, seed: int, steps: int | None, policies, quiet: bool, version: str
+    scenario_name: str,
+    seed: int,
+    steps: int | None,
+    policies,
+    quiet: bool,
+    version: str,
+    backend_name: str = "ekf",
 ):
-    """Run every policy on the same data; returns {policy: (summary, trace)}."""
+    """Run every policy on the same data with one back end; returns {policy: (summary, trace)}."""
+    from slam.graph import GraphBackend, finish_run
+
     scenario = build_scenario(scenario_name)
     # load the compiled kernels before anything is timed
     warm = SimulatedSource(scenario, seed=seed, steps=3)
@@ -46,15 +54,16 @@ def run_policies(
     out = {}
     for noise in policies:
         source = SimulatedSource(scenario, seed=seed, steps=steps)
-        backend = EKFBackend(
-            source.poses[0].as_array(), scenario.T_robot_laser, AssociationConfig()
-        )
+        make = EKFBackend if backend_name == "ekf" else GraphBackend
+        backend = make(source.poses[0].as_array(), scenario.T_robot_laser, AssociationConfig())
         trace = TraceObserver()
-        progress = ProgressObserver(len(source), f"ekf/{noise}", quiet)
+        progress = ProgressObserver(len(source), f"{backend_name}/{noise}", quiet)
         result = run_slam(source, backend, default_extraction(noise), Observers(trace, progress))
+        if backend_name != "ekf":
+            result = finish_run(result, backend, backend_name)
         meta = {
             "scenario": scenario.name,
-            "backend": "ekf",
+            "backend": backend_name,
             "noise": noise,
             "association": "jcbb",
             "update": "stacked",
@@ -100,7 +109,7 @@ def table(summaries: list[dict]) -> str:
 
 
 def report(summaries: list[dict], overhead: float) -> str:
-    by = {s["noise"]: s for s in summaries}
+    by = {s["noise"]: s for s in summaries if s["backend"] == "ekf"}
     naive, inflated = by.get("naive"), by.get("inflated")
     lines = [
         "# lineslam demo",
@@ -141,12 +150,23 @@ def report(summaries: list[dict], overhead: float) -> str:
 
 
 def run_demo(
-    out_dir: Path, seed: int = 0, steps: int | None = None, quiet: bool = False, version: str = ""
+    out_dir: Path,
+    seed: int = 0,
+    steps: int | None = None,
+    quiet: bool = False,
+    version: str = "",
+    backends=("ekf", "isam2"),
 ) -> dict:
-    """Run the demo and write every file; returns a summary for the CLI."""
+    """Run the demo and write every file; returns a summary for the CLI. The recording and the
+    figures show the EKF runs; the other back ends add rows to the table and summary.json."""
     from viz.slam_figures import write_demo_figures
 
     scenario, runs = run_policies(DEFAULT_SCENARIO, seed, steps, POLICIES, quiet, version)
+    others = []
+    for name in backends:
+        if name != "ekf":
+            _, extra = run_policies(DEFAULT_SCENARIO, seed, steps, POLICIES, quiet, version, name)
+            others += [s for s, _ in extra.values()]
     log_s = log_recording(out_dir / "demo.rrd", scenario, runs)
     run_s = sum(s["runtime_s"] - s["trace_s"] for s, _ in runs.values())
     trace_s = sum(s["trace_s"] for s, _ in runs.values())
@@ -154,6 +174,7 @@ def run_demo(
     summaries = [s for s, _ in runs.values()]
     for s in summaries:
         s["viz_overhead_fraction"] = overhead
+    summaries += others
     (out_dir / "summary.json").write_text(json.dumps(summaries, indent=2) + "\n")
     figures = write_demo_figures(
         scenario.world.walls, {k: t for k, (_, t) in runs.items()}, out_dir

@@ -53,10 +53,15 @@ def test_demo_writes_every_file(demo):
     for name in ("demo.rrd", "summary.json", "report.md", "maps.png", "nees.png"):
         assert (demo / name).stat().st_size > 0, name
     summaries = json.loads((demo / "summary.json").read_text())
-    assert [s["noise"] for s in summaries] == ["naive", "inflated"]
+    assert [(s["backend"], s["noise"]) for s in summaries] == [
+        ("ekf", "naive"),
+        ("ekf", "inflated"),
+        ("isam2", "naive"),
+        ("isam2", "inflated"),
+    ]
     assert all(s["steps"] == 60 and "nees_pose_mean" in s for s in summaries)
     report = (demo / "report.md").read_text()
-    assert "maps.png" in report and "| ekf | inflated |" in report
+    assert "maps.png" in report and "| ekf | inflated |" in report and "| isam2 | naive |" in report
 
 
 def test_demo_figures_are_images_of_the_expected_size(demo):
@@ -94,7 +99,11 @@ def test_demo_recording_has_the_entities_and_the_summary_numbers(demo):
         ):
             assert f"/{run}/{e}" in entities, (run, e)
         assert rows(chunks, f"/{run}/world/scan") == 60  # one scan per step
-    summaries = {s["noise"]: s for s in json.loads((demo / "summary.json").read_text())}
+    summaries = {
+        s["noise"]: s
+        for s in json.loads((demo / "summary.json").read_text())
+        if s["backend"] == "ekf"
+    }
     for run, s in summaries.items():
         steps, nees = scalars(chunks, f"/{run}/metrics/nees_pose")
         np.testing.assert_array_equal(steps, np.arange(1, 60))  # step 0 is the known start
