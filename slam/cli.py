@@ -241,6 +241,117 @@ def describe_run(summary: dict, out) -> str:
     return text
 
 
+def make_executor(args):
+    """The executor of a sweep, and a function that shuts it down."""
+    if args.scheduler or args.dask_local:
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise LineslamError(
+                "Dask is not installed: pip install 'lineslam[dask]' (or use --workers)"
+            ) from None
+        try:
+            if args.scheduler:
+                client = Client(args.scheduler, timeout="10s")
+                cluster = None
+            else:
+                cluster = LocalCluster(
+                    n_workers=args.dask_local,
+                    threads_per_worker=1,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                )
+                client = Client(cluster)
+        except (OSError, TimeoutError) as exc:
+            raise LineslamError(f"cannot reach the Dask scheduler: {exc}") from None
+
+        def close():
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+        return client.get_executor(pure=False), close
+    if args.workers == 1:
+        return None, lambda: None
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=args.workers)
+    return pool, pool.shutdown
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    import os
+
+    from scenarios.library import build_scenario
+    from slam.sweep import RunTask, aggregate, compare_markdown, run_sweep
+    from viz.compare_figures import write_compare_figures
+
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    noises = [n.strip() for n in args.noise.split(",") if n.strip()]
+    bad = set(backends) - {"ekf", "isam2", "batch"}
+    bad |= set(noises) - {"naive", "inflated", "inflated-sources"}
+    if bad or not backends or not noises:
+        raise LineslamError(f"unknown back ends or noise policies: {', '.join(sorted(bad))}")
+    if args.runs < 1 or args.seed < 0:
+        raise LineslamError("--runs must be >= 1 and --seed >= 0")
+    if args.workers is None:
+        args.workers = os.cpu_count() or 1
+    build_scenario(args.scenario)  # a clear error for an unknown name, before any work
+    out = writable_folder(Path(args.out))
+    pairs = tuple((b, n) for b in backends for n in noises)
+    tasks = [RunTask(args.scenario, args.seed + i, pairs, args.steps) for i in range(args.runs)]
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=args.runs, desc="runs", unit="run", disable=args.quiet or args.json, file=sys.stderr
+    )
+    executor, close = make_executor(args)
+    start = time.perf_counter()
+    try:
+        results = run_sweep(tasks, executor, progress=lambda: bar.update(1))
+    finally:
+        close()
+        bar.close()
+    elapsed = time.perf_counter() - start
+    summary = aggregate(results, pairs)
+    meta = {
+        "scenario": args.scenario,
+        "seed": args.seed,
+        "steps": args.steps,
+        "engine": "dask" if (args.scheduler or args.dask_local) else f"{args.workers} workers",
+        "elapsed_s": elapsed,
+        "version": package_version(),
+    }
+    summary.update(meta)
+    try:
+        (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+        (out / "report.md").write_text(compare_markdown(summary, meta))
+        write_compare_figures(summary, out)
+    except OSError as exc:
+        raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        print(
+            f"lineslam compare: {args.runs} runs of {args.scenario} in {elapsed:.0f} s "
+            f"({meta['engine']})"
+        )
+        for p in summary["pairs"]:
+            if p["runs_ok"]:
+                print(
+                    f"  {p['backend']:>5} / {p['noise']:<16} ANEES {p['anees_pose_mean']:8.2f}"
+                    f" (band {p['band'][0]:.2f}-{p['band'][1]:.2f}), {p['in_band_fraction']:.0%}"
+                    f" of steps in band, ATE {p['ate_rmse_m_mean']:.3f} m, "
+                    f"{len(p['failures'])} failures: {p['verdict']}"
+                )
+            else:
+                print(
+                    f"  {p['backend']:>5} / {p['noise']:<16} all {len(p['failures'])} runs failed"
+                )
+        print(f"  wrote summary.json, report.md, anees.png, ate.png to {out}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lineslam",
@@ -315,6 +426,42 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--spawn", action="store_true", help="open the rerun viewer live")
     run.add_argument("--json", action="store_true", help="print the summary as JSON")
     run.set_defaults(func=_cmd_run)
+
+    cmp_ = sub.add_parser(
+        "compare",
+        help="Monte Carlo comparison of back ends and noise policies",
+        description="Run N simulated runs (each with its own scanner and noise, seed S+i) "
+        "through every back end x noise policy and report consistency (ANEES against the chi2 "
+        "band) and accuracy.",
+    )
+    cmp_.add_argument("--scenario", default="corridor-loop")
+    cmp_.add_argument("--runs", type=int, default=20)
+    cmp_.add_argument("--backends", default="ekf", help="comma-separated: ekf, isam2, batch")
+    cmp_.add_argument(
+        "--noise",
+        default="naive,inflated",
+        help="comma-separated: naive, inflated, inflated-sources",
+    )
+    cmp_.add_argument("--seed", type=int, default=0)
+    cmp_.add_argument("--steps", type=int, default=None, help="only the first K steps of each run")
+    cmp_.add_argument("--out", default="out/compare")
+    cmp_.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="local processes (default: the machine's cores; 1 = in this process)",
+    )
+    cmp_.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a Dask scheduler")
+    cmp_.add_argument(
+        "--dask-local",
+        type=int,
+        default=None,
+        metavar="K",
+        help="start a local Dask cluster of K workers on 127.0.0.1",
+    )
+    cmp_.add_argument("--quiet", action="store_true", help="no progress bar")
+    cmp_.add_argument("--json", action="store_true", help="print summary.json")
+    cmp_.set_defaults(func=_cmd_compare)
 
     scen = sub.add_parser("scenarios", help="list the named scenarios")
     scen.add_argument("--json", action="store_true", help="print the list as JSON")
