@@ -76,11 +76,8 @@ def run_task(task: RunTask) -> dict:
                 result, {"backend": backend_name, "noise": noise}, source.true_lines
             )
             steps = per_step_metrics(result)
-            out["pairs"][key] = {
-                "ok": True,
-                "summary": summary,
-                "nees_pose": np.asarray(steps["nees_pose"]).tolist(),
-            }
+            nees = [float(v) if math.isfinite(v) else None for v in steps["nees_pose"]]
+            out["pairs"][key] = {"ok": True, "summary": summary, "nees_pose": nees}
         except (LineslamError, np.linalg.LinAlgError, ValueError, RuntimeError) as exc:
             out["pairs"][key] = {
                 "ok": False,
@@ -146,7 +143,9 @@ def aggregate(results: list[dict], pairs) -> dict:
         ]
         entry = {"backend": backend, "noise": noise, "runs_ok": len(ok), "failures": failures}
         if ok:
-            nees = np.array([p["nees_pose"] for p in ok], dtype=float)  # (runs, steps)
+            nees = np.array(  # (runs, steps); None (no NEES, e.g. at the start) -> nan
+                [[np.nan if v is None else v for v in p["nees_pose"]] for p in ok], dtype=float
+            )
             with warnings.catch_warnings():  # step 0 (the known start) has no NEES
                 warnings.simplefilter("ignore", RuntimeWarning)
                 anees = np.nanmean(nees, axis=0)
