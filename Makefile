@@ -28,6 +28,7 @@ bench: venv
 	$(BIN)/python benchmarks/bench_sensors.py
 	$(BIN)/python benchmarks/bench_slam.py
 	$(BIN)/python benchmarks/bench_graph.py
+	$(BIN)/python benchmarks/bench_compare.py
 
 lint: venv
 	$(BIN)/ruff check .
