@@ -1,0 +1,133 @@
+"""The PLS / LMS driver over pyserial: open, command with ACK and reply, stream scans.
+
+It never hangs forever (every read has a timeout and every command a bounded number of retries),
+never yields a scan from a telegram whose CRC failed, and counts what it dropped by cause.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from features import LineslamError, Scan
+from sensors import pls
+
+PROFILES = {  # model: (parity, distance bits)
+    "pls": ("E", 13),
+    "lms": ("N", 13),
+}
+
+
+class DriverError(LineslamError):
+    """The scanner did not answer as the protocol requires."""
+
+
+@dataclass
+class PLSDriver:
+    """A scanner on a serial port (or a pty)."""
+
+    port: str
+    model: str = "pls"
+    baud: int = 9600
+    timeout: float = 0.5
+    retries: int = 3
+    dropped: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        import serial
+
+        if self.model not in PROFILES:
+            raise DriverError(f"unknown scanner model {self.model!r}; choose pls or lms")
+        parity, self.distance_bits = PROFILES[self.model]
+        try:
+            self.serial = serial.Serial(
+                self.port, self.baud, bytesize=8, parity=parity, stopbits=1, timeout=0.05
+            )
+        except (serial.SerialException, OSError) as exc:
+            raise DriverError(f"cannot open {self.port}: {exc}") from None
+        self.parser = pls.TelegramParser()
+        self.queue: list = []  # (telegram, host time of arrival) parsed but not yet consumed
+
+    def close(self) -> None:
+        self.serial.close()
+
+    def _next(self, timeout: float):
+        """The next telegram (and its arrival time), or None after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while not self.queue:
+            if time.monotonic() >= deadline:
+                return None
+            chunk = self.serial.read(4096)
+            if chunk:
+                arrived = time.time()
+                self.queue.extend((t, arrived) for t in self.parser.feed(chunk))
+        return self.queue.pop(0)
+
+    def _read_until(self, predicate, timeout: float):
+        deadline = time.monotonic() + timeout
+        while True:
+            item = self._next(max(0.0, deadline - time.monotonic()))
+            if item is None:
+                return None
+            if predicate(item[0]):
+                return item[0]
+
+    def command(self, telegram: bytes, reply_code: int) -> pls.Telegram:
+        """Send a command; wait for its ACK and reply (code ``reply_code``), retrying."""
+        for _ in range(self.retries):
+            naks = self.parser.naks
+            self.serial.write(telegram)
+            reply = self._read_until(lambda t: t.command == reply_code, self.timeout)
+            if reply is not None:
+                return reply
+            if self.parser.naks > naks:
+                continue  # rejected: send again
+        raise DriverError(f"no {reply_code:#04x} reply after {self.retries} tries")
+
+    def start(self) -> None:
+        """Continuous output of all values (``20 24``)."""
+        reply = self.command(pls.continuous_output(), 0xA0)
+        if reply.data[:1] != b"\x00":
+            raise DriverError("the scanner refused continuous output")
+
+    def stop(self) -> None:
+        self.command(pls.stop_output(), 0xA0)
+
+    def scans(self, count: int, timeout: float = 5.0) -> Iterator[Scan]:
+        """Up to ``count`` scans with host timestamps (the arrival of the telegram's last byte
+        minus its transmission time); stops after ``timeout`` s without a valid scan."""
+        bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
+        bits = 11 if self.model == "pls" else 10
+        produced = 0
+        previous = None
+        last = time.monotonic()
+        while produced < count and time.monotonic() - last < timeout:
+            item = self._next(0.1)
+            if item is None:
+                continue
+            t, arrived = item
+            if t.command != 0xB0:
+                continue
+            try:
+                values = pls.decode_measured_values(t, self.distance_bits)
+            except pls.ProtocolError:
+                self.dropped["undecodable"] = self.dropped.get("undecodable", 0) + 1
+                continue
+            if values.ranges.size != bearings.size:
+                self.dropped["wrong_size"] = self.dropped.get("wrong_size", 0) + 1
+                continue
+            # the scan ended before its telegram was sent; telegrams that arrived in one read
+            # are spaced by their transmission time
+            duration = len(t.raw) * bits / self.baud
+            stamp = arrived - duration
+            if previous is not None and stamp <= previous:
+                stamp = previous + duration
+            previous = stamp
+            produced += 1
+            last = time.monotonic()
+            yield Scan(bearings, values.ranges, stamp)
+        for cause, n in self.parser.dropped.items():
+            self.dropped[cause] = n

@@ -1,0 +1,67 @@
+"""End to end over a real pseudo-terminal: emulator <-> pyserial driver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sensors.emulator import Emulator
+from sensors.pls_driver import DriverError, PLSDriver
+
+
+def scan_source(n, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        ranges = np.round(1.0 + rng.uniform(0, 20, 361), 2)
+        ranges[rng.integers(361, size=5)] = np.nan  # no returns
+        yield ranges
+
+
+def link(faults, n=200, seed=1):
+    emulator = Emulator(
+        scan_source(n, seed), baud=500000, faults=faults, seed=seed, scan_period=0.002
+    )
+    emulator.start()
+    driver = PLSDriver(emulator.path, baud=500000, timeout=0.3, retries=5)
+    return emulator, driver
+
+
+def same(a, b):
+    return np.array_equal(np.isnan(a), np.isnan(b)) and np.allclose(
+        a[~np.isnan(a)], b[~np.isnan(b)]
+    )
+
+
+def test_received_scans_equal_the_emulators():
+    emulator, driver = link(0.0)
+    try:
+        driver.start()
+        got = list(driver.scans(150))
+        driver.stop()
+    finally:
+        driver.close()
+        emulator.close()
+    assert len(got) == 150
+    assert all(same(g.ranges, s) for g, s in zip(got, emulator.sent, strict=False))
+    assert all(v == 0 for v in driver.dropped.values())
+    assert np.all(np.diff([g.stamp for g in got]) > 0)
+
+
+def test_with_faults_no_corrupted_scan_is_accepted_and_drops_are_counted():
+    emulator, driver = link(0.1, n=300, seed=5)
+    try:
+        driver.start()  # may meet an injected NAK: the driver retries
+        got = list(driver.scans(200, timeout=3.0))
+    finally:
+        driver.close()
+        emulator.close()
+    # every accepted scan is a clean one, in order: the corrupted ones never reach the caller
+    assert len(got) >= 150
+    assert all(same(g.ranges, s) for g, s in zip(got, emulator.sent, strict=False))
+    assert emulator.injected["corrupted"] > 0
+    assert driver.dropped["bad_crc"] + driver.dropped["garbage_bytes"] > 0
+
+
+def test_a_port_that_cannot_be_opened_is_a_clear_error():
+    with pytest.raises(DriverError, match="cannot open"):
+        PLSDriver("/dev/does-not-exist")
