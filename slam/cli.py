@@ -352,6 +352,60 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    import os
+
+    import numpy as np
+
+    from scenarios.library import build_scenario
+    from sensors.emulator import Emulator
+    from sensors.simulated_pls import SimulatedPLS
+
+    if not 0.0 <= args.faults < 1.0:
+        raise LineslamError(f"--faults must be a probability in [0, 1), got {args.faults}")
+    scenario = build_scenario(args.scenario)
+    stamps, poses = scenario.path.sample(0.04)  # the PLS's scan rate
+    pls_sim = SimulatedPLS(scenario.scanner)
+    rng = np.random.default_rng(args.seed)
+
+    def scans():
+        for stamp, pose in zip(stamps, scenario.laser_poses(poses), strict=True):
+            yield pls_sim.measure(scenario.world.walls, pose, rng, float(stamp)).scan.ranges
+
+    emulator = Emulator(
+        scans(), baud=args.baud, model=args.model, faults=args.faults, seed=args.seed
+    )
+    if args.link:
+        try:
+            if os.path.lexists(args.link):
+                os.remove(args.link)
+            os.symlink(emulator.path, args.link)
+        except OSError as exc:
+            raise LineslamError(f"cannot create the link {args.link}: {exc.strerror}") from None
+    print(
+        f"lineslam emulate: a {args.model.upper()} on {args.link or emulator.path} "
+        f"({emulator.path}), {args.baud} baud, scenario {scenario.name}, faults {args.faults}"
+        " — Ctrl-C to stop",
+        flush=True,
+    )
+    import signal
+
+    def interrupted(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupted)  # stop cleanly on Ctrl-C and on kill
+    try:
+        emulator.serve()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.close()
+        if args.link and os.path.islink(args.link):
+            os.remove(args.link)
+    print(f"sent {len(emulator.sent)} scans; injected {emulator.injected}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lineslam",
@@ -462,6 +516,23 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--quiet", action="store_true", help="no progress bar")
     cmp_.add_argument("--json", action="store_true", help="print summary.json")
     cmp_.set_defaults(func=_cmd_compare)
+
+    emu = sub.add_parser(
+        "emulate",
+        help="an emulated PLS/LMS on a pseudo-terminal",
+        description="Open a pty that behaves like the scanner: it answers the commands, streams "
+        "B0 telegrams of the simulator driving a scenario at the link's rate, and can inject "
+        "faults.",
+    )
+    emu.add_argument("--scenario", default="corridor-loop")
+    emu.add_argument("--baud", type=int, default=9600, choices=[9600, 19200, 38400, 500000])
+    emu.add_argument("--model", default="pls", choices=["pls", "lms"])
+    emu.add_argument(
+        "--faults", type=float, default=0.0, help="probability of a fault per telegram"
+    )
+    emu.add_argument("--link", default=None, help="create this symlink to the pty")
+    emu.add_argument("--seed", type=int, default=0)
+    emu.set_defaults(func=_cmd_emulate)
 
     scen = sub.add_parser("scenarios", help="list the named scenarios")
     scen.add_argument("--json", action="store_true", help="print the list as JSON")

@@ -65,3 +65,39 @@ def test_with_faults_no_corrupted_scan_is_accepted_and_drops_are_counted():
 def test_a_port_that_cannot_be_opened_is_a_clear_error():
     with pytest.raises(DriverError, match="cannot open"):
         PLSDriver("/dev/does-not-exist")
+
+
+def test_emulate_command_serves_a_driver_through_its_link(tmp_path):
+    import subprocess
+    import sys
+
+    link = tmp_path / "pls0"
+    cmd = [
+        sys.executable,
+        "-m",
+        "slam.cli",
+        "emulate",
+        "--scenario",
+        "corridor",
+        "--baud",
+        "38400",
+        "--link",
+        str(link),
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        assert "lineslam emulate" in proc.stdout.readline()
+        driver = PLSDriver(str(link), baud=38400)
+        try:
+            driver.start()
+            scans = list(driver.scans(5))
+            driver.stop()
+        finally:
+            driver.close()
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=10)
+    assert len(scans) == 5 and all(s.n_beams == 361 for s in scans)
+    # the corridor's walls are within 50 m: most beams return
+    assert np.mean(np.isfinite(scans[0].ranges)) > 0.5
+    assert "sent" in out and not link.exists()
