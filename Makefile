@@ -26,6 +26,7 @@ demo: venv
 bench: venv
 	$(BIN)/python benchmarks/bench_features.py
 	$(BIN)/python benchmarks/bench_sensors.py
+	$(BIN)/python benchmarks/bench_protocol.py
 	$(BIN)/python benchmarks/bench_slam.py
 	$(BIN)/python benchmarks/bench_graph.py
 	$(BIN)/python benchmarks/bench_compare.py
