@@ -96,9 +96,10 @@ class PLSDriver:
     def stop(self) -> None:
         self.command(pls.stop_output(), 0xA0)
 
-    def scans(self, count: int, timeout: float = 5.0) -> Iterator[Scan]:
+    def scans(self, count: int, timeout: float = 5.0, on_telegram=None) -> Iterator[Scan]:
         """Up to ``count`` scans with host timestamps (the arrival of the telegram's last byte
-        minus its transmission time); stops after ``timeout`` s without a valid scan."""
+        minus its transmission time); stops after ``timeout`` s without a valid scan.
+        ``on_telegram(raw, stamp)`` sees every scan telegram before its scan is yielded."""
         bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
         bits = 11 if self.model == "pls" else 10
         produced = 0
@@ -126,6 +127,8 @@ class PLSDriver:
             if previous is not None and stamp <= previous:
                 stamp = previous + duration
             previous = stamp
+            if on_telegram is not None:
+                on_telegram(t.raw, stamp)
             produced += 1
             last = time.monotonic()
             yield Scan(bearings, values.ranges, stamp)

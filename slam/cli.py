@@ -406,6 +406,109 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _online_backend():
+    import numpy as np
+
+    from features import Pose2
+    from slam.association import AssociationConfig
+    from slam.run import EKFBackend
+
+    # the start pose defines the world frame; the PLS sits at the robot's origin here
+    return EKFBackend(np.zeros(3), Pose2(0.0, 0.0, 0.0), AssociationConfig())
+
+
+def _finish_session(stats: dict, extra: dict, args) -> int:
+    stats.update(extra)
+    stats["version"] = package_version()
+    if args.out:
+        out = writable_folder(Path(args.out))
+        (out / "summary.json").write_text(json.dumps(stats, indent=1) + "\n")
+    if args.json:
+        print(json.dumps(stats, indent=1))
+    else:
+        print(
+            f"{stats['scans_received']} scans, {stats['landmarks']} landmarks, "
+            f"{stats['mean_processing_ms']:.1f} ms per scan"
+            + (f", dropped {stats['telegrams_dropped']}" if "telegrams_dropped" in stats else "")
+        )
+    return 0
+
+
+def _cmd_online(args: argparse.Namespace) -> int:
+    from sensors.pls_driver import PLSDriver
+    from sensors.recording import Recorder
+    from slam.online import map_scans
+    from slam.run import default_extraction
+
+    if args.scans < 1:
+        raise LineslamError(f"--scans must be at least 1, got {args.scans}")
+    recorder = Recorder(args.record) if args.record else None
+    driver = PLSDriver(args.port, model=args.model, baud=args.baud)
+    backend = _online_backend()
+    last = [time.monotonic()]
+
+    def status(n, backend):
+        if not args.quiet and time.monotonic() - last[0] > 1.0:
+            last[0] = time.monotonic()
+            print(
+                f"\r{n} scans, {backend.ekf.n_landmarks} landmarks, dropped "
+                f"{sum(driver.parser.dropped.values())}",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    try:
+        driver.start()
+        scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
+        stats = map_scans(scans, backend, default_extraction(args.noise), status)
+        driver.stop()
+    except KeyboardInterrupt:
+        stats = {
+            "scans_received": 0,
+            "landmarks": backend.ekf.n_landmarks,
+            "runtime_s": 0.0,
+            "mean_processing_ms": None,
+            "interrupted": True,
+        }
+    finally:
+        driver.close()
+        if recorder is not None:
+            recorder.close()
+    return _finish_session(
+        stats,
+        {"telegrams_dropped": dict(driver.dropped), "port": args.port, "noise": args.noise},
+        args,
+    )
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from features import Scan
+    from sensors import pls
+    from sensors.recording import is_recording, read_recording
+    from slam.online import map_scans
+    from slam.run import default_extraction
+
+    path = Path(args.log)
+    if not path.is_file():
+        raise LineslamError(f"no such file: {path}")
+    if not is_recording(path):
+        raise LineslamError(f"{path} is not a lineslam recording (CARMEN logs: issue 9)")
+    records, truncated = read_recording(path)
+    bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
+    scans = []
+    for r in records:
+        if r.kind == "T":
+            values = pls.decode_measured_values(r.payload)
+            scans.append(Scan(bearings, values.ranges, r.stamp))
+    stats = map_scans(iter(scans), _online_backend(), default_extraction(args.noise))
+    return _finish_session(
+        stats, {"log": str(path), "truncated_last_record": truncated, "noise": args.noise}, args
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lineslam",
@@ -533,6 +636,34 @@ def build_parser() -> argparse.ArgumentParser:
     emu.add_argument("--link", default=None, help="create this symlink to the pty")
     emu.add_argument("--seed", type=int, default=0)
     emu.set_defaults(func=_cmd_emulate)
+
+    onl = sub.add_parser(
+        "online",
+        help="map live from a PLS/LMS on a serial port (or an emulator's pty)",
+        description="Map live with the EKF; without odometry the motion model is a random walk "
+        "(line-only SLAM). --record keeps every telegram for lineslam replay.",
+    )
+    onl.add_argument("--port", required=True, help="serial device or pty")
+    onl.add_argument("--model", default="pls", choices=["pls", "lms"])
+    onl.add_argument("--baud", type=int, default=9600, choices=[9600, 19200, 38400, 500000])
+    onl.add_argument(
+        "--noise", default="inflated", choices=["naive", "inflated", "inflated-sources"]
+    )
+    onl.add_argument("--record", default=None, help="append every telegram to this file")
+    onl.add_argument("--scans", type=int, default=100, help="stop after N scans (default 100)")
+    onl.add_argument("--out", default=None, help="write summary.json here")
+    onl.add_argument("--quiet", action="store_true", help="no live status")
+    onl.add_argument("--json", action="store_true", help="print the summary as JSON")
+    onl.set_defaults(func=_cmd_online)
+
+    rep = sub.add_parser("replay", help="map a recording made by lineslam online again")
+    rep.add_argument("log", help="the recording (lineslam online --record)")
+    rep.add_argument(
+        "--noise", default="inflated", choices=["naive", "inflated", "inflated-sources"]
+    )
+    rep.add_argument("--out", default=None, help="write summary.json here")
+    rep.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rep.set_defaults(func=_cmd_replay)
 
     scen = sub.add_parser("scenarios", help="list the named scenarios")
     scen.add_argument("--json", action="store_true", help="print the list as JSON")

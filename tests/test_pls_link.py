@@ -101,3 +101,80 @@ def test_emulate_command_serves_a_driver_through_its_link(tmp_path):
     # the corridor's walls are within 50 m: most beams return
     assert np.mean(np.isfinite(scans[0].ranges)) > 0.5
     assert "sent" in out and not link.exists()
+
+
+def test_online_mapping_with_a_recording_that_replays_bit_for_bit(tmp_path, capsys):
+    """Emulator -> driver -> EKF for 60 scans, recorded; the replay gives the same map."""
+    import json
+    import threading
+
+    from scenarios.library import build_scenario
+    from sensors.simulated_pls import SimulatedPLS
+    from slam.cli import main
+
+    scenario = build_scenario("corridor")
+    stamps, poses = scenario.path.sample(0.04)
+    sim = SimulatedPLS(scenario.scanner)
+    rng = np.random.default_rng(0)
+    laser = scenario.laser_poses(poses)
+    scans = (
+        sim.measure(scenario.world.walls, p, rng, float(t)).scan.ranges
+        for t, p in zip(stamps, laser, strict=True)
+    )
+    emulator = Emulator(scans, baud=500000, scan_period=0.002)
+    threading.Thread(target=emulator.serve, daemon=True).start()
+    record = tmp_path / "session.rec"
+    try:
+        assert (
+            main(
+                [
+                    "online",
+                    "--port",
+                    emulator.path,
+                    "--baud",
+                    "500000",
+                    "--scans",
+                    "60",
+                    "--record",
+                    str(record),
+                    "--quiet",
+                    "--json",
+                ]
+            )
+            == 0
+        )
+    finally:
+        emulator.close()
+    online = json.loads(capsys.readouterr().out)
+    assert online["scans_received"] == 60 and online["landmarks"] >= 2
+    assert main(["replay", str(record), "--json"]) == 0
+    replay = json.loads(capsys.readouterr().out)
+    assert replay["scans_received"] == 60 and not replay["truncated_last_record"]
+    assert replay["map"] == online["map"] and replay["pose"] == online["pose"]  # bit for bit
+
+
+def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from sensors.recording import read_recording
+
+    path = tmp_path / "killed.rec"
+    code = (
+        "import time, sys\n"
+        "from sensors.recording import Recorder\n"
+        f"r = Recorder({str(path)!r})\n"
+        "k = 0\n"
+        "while True:\n"
+        "    r.telegram(bytes([2, 128]) + bytes(730), time.time()); k += 1\n"
+        "    if k == 20: print('ready', flush=True)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(0.05)
+    proc.kill()  # SIGKILL: no chance to clean up
+    proc.wait(5)
+    records, truncated = read_recording(path)
+    assert len(records) >= 20 and all(len(r.payload) == 732 for r in records)
+    assert isinstance(truncated, bool)  # at most the record in flight is lost

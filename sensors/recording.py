@@ -1,0 +1,83 @@
+"""An append-only recording of a live session: every telegram with its host time.
+
+Format (little-endian): the 8-byte magic ``LSLREC01``, then records of
+``kind (1 byte) | host time (float64) | length (uint32) | payload``, kind ``T`` for a raw
+telegram and ``O`` for an odometry line (UTF-8). The file is flushed after every record, so a
+``kill -9`` loses at most the record being written; the reader stops cleanly at a truncated
+last record and reports it.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+from features import LineslamError
+
+MAGIC = b"LSLREC01"
+HEADER = struct.Struct("<cdI")
+
+
+class RecordingError(LineslamError):
+    """A file that is not a lineslam recording."""
+
+
+class Recorder:
+    """Appends records to ``path`` (created with the magic if new)."""
+
+    def __init__(self, path: str | Path):
+        path = Path(path)
+        new = not path.exists() or path.stat().st_size == 0
+        try:
+            self.file = open(path, "ab")
+        except OSError as exc:
+            raise RecordingError(f"cannot open {path} for recording: {exc.strerror}") from None
+        if new:
+            self.file.write(MAGIC)
+            self._flush()
+
+    def _flush(self) -> None:
+        self.file.flush()
+        os.fsync(self.file.fileno())
+
+    def telegram(self, raw: bytes, stamp: float) -> None:
+        self.file.write(HEADER.pack(b"T", stamp, len(raw)) + raw)
+        self._flush()
+
+    def odometry(self, line: str, stamp: float) -> None:
+        data = line.encode()
+        self.file.write(HEADER.pack(b"O", stamp, len(data)) + data)
+        self._flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+@dataclass(frozen=True)
+class Record:
+    kind: str
+    stamp: float
+    payload: bytes
+
+
+def read_recording(path: str | Path) -> tuple[list[Record], bool]:
+    """All complete records, and whether the file ended in a truncated one."""
+    data = Path(path).read_bytes()
+    if not data.startswith(MAGIC):
+        raise RecordingError(f"{path} is not a lineslam recording (no {MAGIC.decode()} header)")
+    records, i = [], len(MAGIC)
+    while i + HEADER.size <= len(data):
+        kind, stamp, length = HEADER.unpack_from(data, i)
+        if i + HEADER.size + length > len(data):
+            return records, True
+        payload = data[i + HEADER.size : i + HEADER.size + length]
+        records.append(Record(kind.decode(), stamp, payload))
+        i += HEADER.size + length
+    return records, i != len(data)
+
+
+def is_recording(path: str | Path) -> bool:
+    with open(path, "rb") as fh:
+        return fh.read(len(MAGIC)) == MAGIC

@@ -1,0 +1,42 @@
+"""Mapping a stream of scans as they come: live from a scanner, or again from a recording.
+
+Without odometry the motion model is a random walk: each scan predicts a zero increment with
+a large process noise (line-only SLAM). The same loop serves ``lineslam online`` and the replay
+of its recordings, so a replay reproduces the online map bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from features import ExtractionConfig, extract_lines
+from sensors.odometry import Odometry
+
+#: Random-walk process noise per scan (x, y in m^2, theta in rad^2): 10 cm and 3° per scan.
+RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
+
+
+def map_scans(scans, backend, extraction: ExtractionConfig, status=None) -> dict:
+    """Feed every scan of ``scans`` to ``backend``; returns the run's statistics."""
+    processing = []
+    received = 0
+    start = time.perf_counter()
+    for scan in scans:
+        t0 = time.perf_counter()
+        lines = extract_lines(scan, extraction)
+        odometry = None if received == 0 else Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
+        backend.step(odometry, lines)
+        processing.append(time.perf_counter() - t0)
+        received += 1
+        if status is not None:
+            status(received, backend)
+    return {
+        "scans_received": received,
+        "landmarks": backend.ekf.n_landmarks,
+        "runtime_s": time.perf_counter() - start,
+        "mean_processing_ms": 1e3 * float(np.mean(processing)) if processing else None,
+        "pose": backend.ekf.pose.tolist(),
+        "map": backend.ekf.landmarks().tolist(),
+    }
