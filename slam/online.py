@@ -20,6 +20,11 @@ RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
 
 def map_scans(scans, backend, extraction: ExtractionConfig, status=None) -> dict:
     """Feed every scan of ``scans`` to ``backend``; returns the run's statistics."""
+    from features import Scan
+
+    # load the compiled kernels now, not inside the first scan's processing time
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 361)
+    extract_lines(Scan(angles, 2.0 / np.maximum(np.cos(angles), 0.2)), extraction)
     processing = []
     received = 0
     start = time.perf_counter()
