@@ -42,6 +42,8 @@ def map_scans(scans, backend, extraction: ExtractionConfig, status=None) -> dict
         "landmarks": backend.ekf.n_landmarks,
         "runtime_s": time.perf_counter() - start,
         "mean_processing_ms": 1e3 * float(np.mean(processing)) if processing else None,
+        # the mean includes the first scan's one-off loading of the EKF's compiled kernels
+        "median_processing_ms": 1e3 * float(np.median(processing)) if processing else None,
         "pose": backend.ekf.pose.tolist(),
         "map": backend.ekf.landmarks().tolist(),
     }
