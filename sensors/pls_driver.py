@@ -15,6 +15,11 @@ import numpy as np
 from features import LineslamError, Scan
 from sensors import pls
 
+
+def frame_reset() -> bytes:
+    return pls.frame(0x10)
+
+
 PROFILES = {  # model: (parity, distance bits)
     "pls": ("E", 13),
     "lms": ("N", 13),
@@ -95,6 +100,26 @@ class PLSDriver:
 
     def stop(self) -> None:
         self.command(pls.stop_output(), 0xA0)
+
+    def set_baud(self, baud: int) -> None:
+        """Switch the link: setup mode with the password first (the PLS requires it), then
+        ``20 4x``, then the host side."""
+        if self.model == "pls":
+            self.command(pls.setup_mode(), 0xA0)
+        reply = self.command(pls.change_baud(baud), 0xA0)
+        if reply.data[:1] != b"\x00":
+            raise DriverError(f"the scanner refused {baud} baud")
+        time.sleep(0.05)
+        self.serial.baudrate = baud
+        self.baud = baud
+
+    def reset(self, timeout: float = 10.0) -> None:
+        """Reset (``10``): wait for ``91``, then for the power-on ``90`` at 9600 baud; the
+        scanner is then back in values-on-request mode and must be set up again."""
+        self.command(frame_reset(), 0x91)
+        self.serial.baudrate = self.baud = 9600
+        if self._read_until(lambda t: t.command == 0x90, timeout) is None:
+            raise DriverError(f"no power-on telegram within {timeout} s after the reset")
 
     def scans(self, count: int, timeout: float = 5.0, on_telegram=None) -> Iterator[Scan]:
         """Up to ``count`` scans with host timestamps (the arrival of the telegram's last byte

@@ -55,8 +55,9 @@ def test_with_faults_no_corrupted_scan_is_accepted_and_drops_are_counted():
     finally:
         driver.close()
         emulator.close()
-    # every accepted scan is a clean one, in order: the corrupted ones never reach the caller
-    assert len(got) >= 150
+    # every accepted scan is a clean one, in order: the corrupted ones never reach the caller,
+    # and no clean one is lost (every lost telegram was an injected fault)
+    assert len(got) == min(200, len(emulator.sent))
     assert all(same(g.ranges, s) for g, s in zip(got, emulator.sent, strict=False))
     assert emulator.injected["corrupted"] > 0
     assert driver.dropped["bad_crc"] + driver.dropped["garbage_bytes"] > 0
@@ -178,3 +179,29 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
     records, truncated = read_recording(path)
     assert len(records) >= 20 and all(len(r.payload) == 732 for r in records)
     assert isinstance(truncated, bool)  # at most the record in flight is lost
+
+
+def test_baud_change_and_recovery_after_a_reset():
+    emulator = Emulator(scan_source(100, 3), baud=9600, scan_period=0.002)
+    emulator.start()
+    driver = PLSDriver(emulator.path, baud=9600, timeout=0.5)
+    try:
+        driver.set_baud(500000)
+        assert emulator.baud == 500000 and driver.serial.baudrate == 500000
+        driver.start()
+        first = list(driver.scans(10))
+        driver.reset()  # back to 9600 and values on request
+        assert emulator.baud == 9600 and not emulator.streaming
+        driver.set_baud(500000)
+        driver.start()
+        again = list(driver.scans(10))
+    finally:
+        driver.close()
+        emulator.close()
+    assert len(first) == len(again) == 10
+    assert all(same(g.ranges, s) for g, s in zip(first, emulator.sent, strict=False))
+    # after the reset the stream resumes: the scans are a contiguous run of what was sent
+    # (those streamed while the reset was under way were discarded with the old session)
+    start = next(k for k, s in enumerate(emulator.sent) if same(again[0].ranges, s))
+    assert all(same(g.ranges, s) for g, s in zip(again, emulator.sent[start:], strict=False))
+    assert start >= 10
