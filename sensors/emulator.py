@@ -21,6 +21,22 @@ from sensors import pls
 BITS_PER_BYTE = {"pls": 11, "lms": 10}  # 8E1 = start + 8 + parity + stop; 8N1 = 10
 
 
+def host_baud(slave_fd: int) -> int | None:
+    """The baud rate the host side configured on the pty (termios keeps it, though a pty does
+    not act on it; parity it does not keep, so a parity mismatch cannot be emulated)."""
+    import termios
+
+    speeds = {
+        getattr(termios, f"B{b}"): b
+        for b in (9600, 19200, 38400, 500000)
+        if hasattr(termios, f"B{b}")
+    }
+    try:
+        return speeds.get(termios.tcgetattr(slave_fd)[4])
+    except termios.error:
+        return None
+
+
 def scan_telegram(ranges_m: np.ndarray, status: int = 0x10) -> bytes:
     """A PLS ``B0`` reply in centimetres; ``nan`` (no return) is sent as ``0x1FFF``."""
     cm = np.where(np.isfinite(ranges_m), np.round(np.nan_to_num(ranges_m) * 100.0), 0x1FFF)
@@ -39,6 +55,7 @@ class Emulator:
     faults: float = 0.0
     seed: int = 0
     scan_period: float = 0.04
+    boot_time: float = 0.3  # seconds from a reset to the power-on telegram
     sent: list = field(default_factory=list)  # the range arrays streamed, in order
     injected: dict = field(default_factory=lambda: {"corrupted": 0, "naks": 0})
 
@@ -49,9 +66,18 @@ class Emulator:
         self.streaming = False
         self.stop_event = threading.Event()
         self.parser = pls.TelegramParser(from_scanner=False)
+        self.power_on_at = None  # when a reset scanner has booted and sends its 90
+
+    def _mismatched(self) -> bool:
+        """The host listens at another baud rate: it would receive noise."""
+        host = host_baud(self.slave)
+        return host is not None and host != self.baud
 
     def _pay_out(self, data: bytes) -> None:
-        """Write at the link's rate: a pty would otherwise deliver any baud instantly."""
+        """Write at the link's rate: a pty would otherwise deliver any baud instantly. If the
+        host's port is set to another baud rate, it receives noise instead, as it would."""
+        if self._mismatched():
+            data = bytes(self.rng.integers(0, 256, len(data)).astype(np.uint8))
         chunk = max(1, self.baud // (BITS_PER_BYTE[self.model] * 100))  # ~10 ms of bytes
         for k in range(0, len(data), chunk):
             if self.stop_event.is_set():
@@ -101,10 +127,10 @@ class Emulator:
             self._reply(0xA0, b"\x00")
         elif t.command == 0x30:
             self._send_scan()
-        elif t.command == 0x10:  # reset: 91, then the power-on 90 at 9600 baud
+        elif t.command == 0x10:  # reset: 91, then (after booting) the power-on 90 at 9600
             self._reply(0x91)
             self.baud, self.streaming = 9600, False
-            self._pay_out(pls.frame(0x90, b"PLS emulator", 0x80, 0x10))
+            self.power_on_at = time.monotonic() + self.boot_time
         else:
             self._pay_out(bytes([pls.NAK]))
 
@@ -133,8 +159,13 @@ class Emulator:
                     chunk = os.read(self.master, 4096)
                 except OSError:
                     break
+                if self._mismatched():
+                    continue  # at the wrong baud rate the scanner hears noise
                 for t in self.parser.feed(chunk):
                     self._handle(t)
+            if self.power_on_at is not None and time.monotonic() >= self.power_on_at:
+                self.power_on_at = None
+                self._pay_out(pls.frame(0x90, b"PLS emulator", 0x80, 0x10))
             if self.streaming and time.monotonic() >= next_scan:
                 self._send_scan()
                 next_scan = time.monotonic() + self.scan_period

@@ -36,7 +36,7 @@ class PLSDriver:
 
     port: str
     model: str = "pls"
-    baud: int = 9600
+    baud: int | None = 9600  # None: probe 9600, 38400, 19200, 500000
     timeout: float = 0.5
     retries: int = 3
     dropped: dict = field(default_factory=dict)
@@ -49,15 +49,53 @@ class PLSDriver:
         parity, self.distance_bits = PROFILES[self.model]
         try:
             self.serial = serial.Serial(
-                self.port, self.baud, bytesize=8, parity=parity, stopbits=1, timeout=0.05
+                self.port,
+                self.baud or 9600,
+                bytesize=8,
+                parity=parity,
+                stopbits=1,
+                timeout=0.05,
             )
         except (serial.SerialException, OSError) as exc:
             raise DriverError(f"cannot open {self.port}: {exc}") from None
         self.parser = pls.TelegramParser()
         self.queue: list = []  # (telegram, host time of arrival) parsed but not yet consumed
+        if self.baud is None:
+            self.baud = self.probe()
 
-    def close(self) -> None:
-        self.serial.close()
+    def probe(self, rates=(9600, 38400, 19200, 500000)) -> int:
+        """Find the scanner's baud rate: at each rate, ask for values on request (``20 25``,
+        harmless in any state) and wait briefly for its ``A0`` reply."""
+        for baud in rates:
+            self._host_baud(baud)
+            self.serial.reset_input_buffer()
+            self.parser = pls.TelegramParser()
+            self.queue.clear()
+            self.serial.write(pls.stop_output())
+            if self._read_until(lambda t: t.command == 0xA0, 0.3) is not None:
+                return baud
+        raise DriverError(
+            f"no scanner answers on {self.port} at {', '.join(map(str, rates))} baud (check "
+            "the cable, the baud rate and the parity: the PLS uses 8E1)"
+        )
+
+    def _host_baud(self, baud: int) -> None:
+        """Set the host side's baud rate (only when it changes: re-applying the same rate to a
+        pty with parity set can fail)."""
+        if self.serial.baudrate == baud:
+            return
+        try:
+            self.serial.baudrate = baud
+        except (OSError, ValueError) as exc:
+            raise DriverError(f"cannot set {self.port} to {baud} baud: {exc}") from None
+
+    def close(self, restore_baud: bool = False) -> None:
+        """Close the port; ``restore_baud`` first switches the scanner back to 9600."""
+        try:
+            if restore_baud and self.baud != 9600:
+                self.set_baud(9600)
+        finally:
+            self.serial.close()
 
     def _next(self, timeout: float):
         """The next telegram (and its arrival time), or None after ``timeout`` seconds."""
@@ -110,14 +148,15 @@ class PLSDriver:
         if reply.data[:1] != b"\x00":
             raise DriverError(f"the scanner refused {baud} baud")
         time.sleep(0.05)
-        self.serial.baudrate = baud
+        self._host_baud(baud)
         self.baud = baud
 
     def reset(self, timeout: float = 10.0) -> None:
         """Reset (``10``): wait for ``91``, then for the power-on ``90`` at 9600 baud; the
         scanner is then back in values-on-request mode and must be set up again."""
         self.command(frame_reset(), 0x91)
-        self.serial.baudrate = self.baud = 9600
+        self._host_baud(9600)
+        self.baud = 9600
         if self._read_until(lambda t: t.command == 0x90, timeout) is None:
             raise DriverError(f"no power-on telegram within {timeout} s after the reset")
 

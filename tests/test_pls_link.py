@@ -205,3 +205,30 @@ def test_baud_change_and_recovery_after_a_reset():
     start = next(k for k, s in enumerate(emulator.sent) if same(again[0].ranges, s))
     assert all(same(g.ranges, s) for g, s in zip(again, emulator.sent[start:], strict=False))
     assert start >= 10
+
+
+def test_the_driver_finds_the_scanners_baud_rate_and_restores_9600():
+    emulator = Emulator(scan_source(20, 4), baud=38400, scan_period=0.002)
+    emulator.start()
+    try:
+        driver = PLSDriver(emulator.path, baud=None)  # probe: 9600 hears noise, 38400 answers
+        assert driver.baud == 38400
+        driver.start()
+        assert len(list(driver.scans(3))) == 3
+        driver.stop()
+        driver.close(restore_baud=True)
+        assert emulator.baud == 9600
+    finally:
+        emulator.close()
+
+
+def test_at_the_wrong_baud_rate_nothing_is_accepted():
+    emulator = Emulator(scan_source(20, 4), baud=38400, scan_period=0.002)
+    emulator.start()
+    try:
+        driver = PLSDriver(emulator.path, baud=9600, timeout=0.2, retries=2)
+        with pytest.raises(DriverError, match="no 0xa0 reply"):
+            driver.start()
+        driver.close()
+    finally:
+        emulator.close()
