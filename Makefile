@@ -27,6 +27,7 @@ bench: venv
 	$(BIN)/python benchmarks/bench_features.py
 	$(BIN)/python benchmarks/bench_sensors.py
 	$(BIN)/python benchmarks/bench_protocol.py
+	$(BIN)/python benchmarks/bench_online.py
 	$(BIN)/python benchmarks/bench_slam.py
 	$(BIN)/python benchmarks/bench_graph.py
 	$(BIN)/python benchmarks/bench_compare.py

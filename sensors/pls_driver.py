@@ -193,6 +193,7 @@ class PLSDriver:
             previous = stamp
             if on_telegram is not None:
                 on_telegram(t.raw, stamp)
+            self.last_arrival = arrived  # host time the telegram's last byte was read
             produced += 1
             last = time.monotonic()
             yield Scan(bearings, values.ranges, stamp)

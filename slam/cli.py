@@ -461,7 +461,13 @@ def _cmd_online(args: argparse.Namespace) -> int:
     try:
         driver.start()
         scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
-        stats = map_scans(scans, backend, default_extraction(args.noise), status)
+        stats = map_scans(
+            scans,
+            backend,
+            default_extraction(args.noise),
+            status,
+            arrival=lambda: driver.last_arrival,
+        )
         driver.stop()
     except KeyboardInterrupt:
         stats = {

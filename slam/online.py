@@ -18,14 +18,17 @@ from sensors.odometry import Odometry
 RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
 
 
-def map_scans(scans, backend, extraction: ExtractionConfig, status=None) -> dict:
-    """Feed every scan of ``scans`` to ``backend``; returns the run's statistics."""
+def map_scans(scans, backend, extraction: ExtractionConfig, status=None, arrival=None) -> dict:
+    """Feed every scan of ``scans`` to ``backend``; returns the run's statistics.
+    ``arrival()`` (live only) gives the host time at which the current scan's last byte was
+    read, for the latency from the last byte to the updated map."""
     from features import Scan
 
     # load the compiled kernels now, not inside the first scan's processing time
     angles = np.linspace(-np.pi / 2, np.pi / 2, 361)
     extract_lines(Scan(angles, 2.0 / np.maximum(np.cos(angles), 0.2)), extraction)
     processing = []
+    latency = []
     received = 0
     start = time.perf_counter()
     for scan in scans:
@@ -34,6 +37,8 @@ def map_scans(scans, backend, extraction: ExtractionConfig, status=None) -> dict
         odometry = None if received == 0 else Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
         backend.step(odometry, lines)
         processing.append(time.perf_counter() - t0)
+        if arrival is not None:
+            latency.append(time.time() - arrival())
         received += 1
         if status is not None:
             status(received, backend)
@@ -44,6 +49,7 @@ def map_scans(scans, backend, extraction: ExtractionConfig, status=None) -> dict
         "mean_processing_ms": 1e3 * float(np.mean(processing)) if processing else None,
         # the mean includes the first scan's one-off loading of the EKF's compiled kernels
         "median_processing_ms": 1e3 * float(np.median(processing)) if processing else None,
+        "latency_ms_median": 1e3 * float(np.median(latency)) if latency else None,
         "pose": backend.ekf.pose.tolist(),
         "map": backend.ekf.landmarks().tolist(),
     }
