@@ -56,6 +56,8 @@ class Emulator:
     seed: int = 0
     scan_period: float = 0.04
     boot_time: float = 0.3  # seconds from a reset to the power-on telegram
+    odometry: object = None  # optional iterator of (x, y, theta), one pose per scan
+    odometry_out: object = None  # a text file / FIFO / pty for CARMEN ODOM lines
     sent: list = field(default_factory=list)  # the range arrays streamed, in order
     injected: dict = field(default_factory=lambda: {"corrupted": 0, "naks": 0})
 
@@ -140,6 +142,13 @@ class Emulator:
         except StopIteration:
             self.streaming = False
             return False
+        if self.odometry is not None and self.odometry_out is not None:
+            x, y, th = next(self.odometry)
+            now = time.time()  # the scan is sent now: its host stamp on the other side
+            self.odometry_out.write(
+                f"ODOM {x:.6f} {y:.6f} {th:.6f} 0 0 0 {now:.6f} emulator {now:.6f}\n"
+            )
+            self.odometry_out.flush()
         data = scan_telegram(ranges)
         intact = True
         if self.faults and self.rng.random() < self.faults:

@@ -81,3 +81,43 @@ def read_recording(path: str | Path) -> tuple[list[Record], bool]:
 def is_recording(path: str | Path) -> bool:
     with open(path, "rb") as fh:
         return fh.read(len(MAGIC)) == MAGIC
+
+
+class OdometryFollower:
+    """Reads CARMEN ``ODOM x y theta tv rv accel ipc_timestamp host logger_timestamp`` lines
+    as they are appended to a file, FIFO or pty; malformed lines are counted, not fatal."""
+
+    def __init__(self, path: str | Path):
+        try:
+            self.file = open(path, encoding="utf-8", errors="replace")  # noqa: SIM115
+        except OSError as exc:
+            raise RecordingError(f"cannot open odometry source {path}: {exc.strerror}") from None
+        self.poses: list[tuple[float, tuple[float, float, float]]] = []
+        self.malformed = 0
+        self.partial = ""
+
+    def poll(self) -> None:
+        """Take every complete line written so far."""
+        text = self.partial + self.file.read()
+        lines = text.split("\n")
+        self.partial = lines.pop()  # an incomplete last line waits for the rest
+        for line in lines:
+            fields = line.split()
+            if not fields or fields[0] != "ODOM":
+                continue
+            try:
+                x, y, th = (float(v) for v in fields[1:4])
+                self.poses.append((float(fields[7]), (x, y, th)))
+            except (ValueError, IndexError):
+                self.malformed += 1
+
+    def pose_at(self, stamp: float, slack: float = 0.05):
+        """The latest pose logged no later than ``stamp + slack`` (None if none yet)."""
+        self.poll()
+        best = None
+        for t, pose in self.poses:
+            if t <= stamp + slack:
+                best = pose
+            else:
+                break
+        return best

@@ -442,6 +442,13 @@ def _cmd_online(args: argparse.Namespace) -> int:
 
     if args.scans < 1:
         raise LineslamError(f"--scans must be at least 1, got {args.scans}")
+    follower = None
+    if args.odometry != "none":
+        from sensors.recording import OdometryFollower
+
+        if not args.odometry.startswith("carmen:"):
+            raise LineslamError("--odometry takes none or carmen:PATH")
+        follower = OdometryFollower(args.odometry.split(":", 1)[1])
     recorder = Recorder(args.record) if args.record else None
     driver = PLSDriver(args.port, model=args.model, baud=args.baud)
     backend = _online_backend()
@@ -467,6 +474,7 @@ def _cmd_online(args: argparse.Namespace) -> int:
             default_extraction(args.noise),
             status,
             arrival=lambda: driver.last_arrival,
+            odometry_source=follower,
         )
         driver.stop()
     except KeyboardInterrupt:
@@ -640,6 +648,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--faults", type=float, default=0.0, help="probability of a fault per telegram"
     )
     emu.add_argument("--link", default=None, help="create this symlink to the pty")
+    emu.add_argument(
+        "--odometry-out",
+        default=None,
+        help="write the robot's odometry as CARMEN ODOM lines to this file/FIFO/pty",
+    )
     emu.add_argument("--seed", type=int, default=0)
     emu.set_defaults(func=_cmd_emulate)
 
@@ -654,6 +667,11 @@ def build_parser() -> argparse.ArgumentParser:
     onl.add_argument("--baud", type=int, default=9600, choices=[9600, 19200, 38400, 500000])
     onl.add_argument(
         "--noise", default="inflated", choices=["naive", "inflated", "inflated-sources"]
+    )
+    onl.add_argument(
+        "--odometry",
+        default="none",
+        help="none (random walk) or carmen:PATH (ODOM lines from a file/FIFO/pty)",
     )
     onl.add_argument("--record", default=None, help="append every telegram to this file")
     onl.add_argument("--scans", type=int, default=100, help="stop after N scans (default 100)")

@@ -18,10 +18,26 @@ from sensors.odometry import Odometry
 RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
 
 
-def map_scans(scans, backend, extraction: ExtractionConfig, status=None, arrival=None) -> dict:
+def map_scans(
+    scans,
+    backend,
+    extraction: ExtractionConfig,
+    status=None,
+    arrival=None,
+    odometry_source=None,
+    odometry_model=None,
+) -> dict:
     """Feed every scan of ``scans`` to ``backend``; returns the run's statistics.
     ``arrival()`` (live only) gives the host time at which the current scan's last byte was
-    read, for the latency from the last byte to the updated map."""
+    read, for the latency from the last byte to the updated map. ``odometry_source`` (an
+    :class:`sensors.recording.OdometryFollower`) gives the robot's pose at each scan's stamp:
+    the increments between consecutive scans, with ``odometry_model``'s covariance, replace the
+    random walk."""
+    from features import Pose2
+    from sensors.odometry import OdometryModel, relative_pose
+
+    model = OdometryModel() if odometry_model is None else odometry_model
+    previous_pose = None
     from features import Scan
 
     # load the compiled kernels now, not inside the first scan's processing time
@@ -34,7 +50,16 @@ def map_scans(scans, backend, extraction: ExtractionConfig, status=None, arrival
     for scan in scans:
         t0 = time.perf_counter()
         lines = extract_lines(scan, extraction)
-        odometry = None if received == 0 else Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
+        pose = None if odometry_source is None else odometry_source.pose_at(scan.stamp)
+        if received == 0:
+            odometry = None
+        elif pose is not None and previous_pose is not None:
+            delta = relative_pose(Pose2(*previous_pose), Pose2(*pose))
+            odometry = Odometry(scan.stamp, delta, model.increment_covariance(delta))
+        else:
+            odometry = Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
+        if pose is not None:
+            previous_pose = pose
         backend.step(odometry, lines)
         processing.append(time.perf_counter() - t0)
         if arrival is not None:

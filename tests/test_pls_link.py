@@ -232,3 +232,62 @@ def test_at_the_wrong_baud_rate_nothing_is_accepted():
         driver.close()
     finally:
         emulator.close()
+
+
+def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
+    """The emulator writes the robot's odometry as CARMEN ODOM lines; online reads them and
+    ends near the true relative pose (line SLAM with odometry, 80 scans of a corridor)."""
+    import json
+    import threading
+
+    from scenarios.library import build_scenario
+    from sensors.odometry import OdometryModel, relative_pose, simulate_odometry
+    from sensors.simulated_pls import SimulatedPLS
+    from slam.cli import main
+    from slam.run import dead_reckoning
+
+    scenario = build_scenario("corridor")
+    stamps, poses = scenario.path.sample(0.04)
+    stamps, poses = stamps[::5], poses[::5]  # every 5th scan position: 0.1 m apart
+    rng = np.random.default_rng(2)
+    sim = SimulatedPLS(scenario.scanner)
+    # the laser sits at the robot's origin here, as online assumes
+    scans = (
+        sim.measure(scenario.world.walls, p, rng, float(t)).scan.ranges
+        for t, p in zip(stamps, poses, strict=True)
+    )
+    increments = simulate_odometry(poses, stamps, OdometryModel(), rng)
+    odometry = iter(map(tuple, dead_reckoning(poses[0].as_array(), increments)))
+    odom_path = tmp_path / "odom.log"
+    with open(odom_path, "w", encoding="utf-8") as odom_out:
+        emulator = Emulator(
+            scans, baud=500000, scan_period=0.002, odometry=odometry, odometry_out=odom_out
+        )
+        threading.Thread(target=emulator.serve, daemon=True).start()
+        try:
+            assert (
+                main(
+                    [
+                        "online",
+                        "--port",
+                        emulator.path,
+                        "--baud",
+                        "500000",
+                        "--scans",
+                        "80",
+                        "--odometry",
+                        f"carmen:{odom_path}",
+                        "--quiet",
+                        "--json",
+                    ]
+                )
+                == 0
+            )
+        finally:
+            emulator.close()
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["scans_received"] == 80
+    travelled = relative_pose(poses[0], poses[79])
+    estimate = np.array(summary["pose"])
+    assert np.hypot(*(estimate[:2] - travelled[:2])) < 0.3
+    assert travelled[0] > 7.0  # the robot did move: 80 x 0.1 m
