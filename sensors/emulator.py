@@ -131,12 +131,22 @@ class Emulator:
             self._send_scan()
         elif t.command == 0x10:  # reset: 91, then (after booting) the power-on 90 at 9600
             self._reply(0x91)
-            self.baud, self.streaming = 9600, False
-            self.power_on_at = time.monotonic() + self.boot_time
+            self._power_cycle()
+            self.injected["resets"] -= 1  # asked for, not a fault
         else:
             self._pay_out(bytes([pls.NAK]))
 
+    def _power_cycle(self) -> None:
+        """A reset as if the scanner lost power: streaming stops, the link falls back to
+        9600 baud, and the power-on 90 follows after the boot time."""
+        self.injected["resets"] = self.injected.get("resets", 0) + 1
+        self.baud, self.streaming = 9600, False
+        self.power_on_at = time.monotonic() + self.boot_time
+
     def _send_scan(self) -> bool:
+        if self.faults and self.rng.random() < 0.02 * self.faults:
+            self._power_cycle()
+            return False
         try:
             ranges = next(self.scans)
         except StopIteration:

@@ -79,6 +79,16 @@ class PLSDriver:
             "the cable, the baud rate and the parity: the PLS uses 8E1)"
         )
 
+    def _recover(self) -> None:
+        """After an unexpected power-on telegram: back to the session's baud rate and to
+        continuous output (the scanner comes up at 9600 in values-on-request mode)."""
+        target = self.baud
+        self._host_baud(9600)
+        self.baud = 9600
+        if target != 9600:
+            self.set_baud(target)
+        self.start()
+
     def _host_baud(self, baud: int) -> None:
         """Set the host side's baud rate (only when it changes: re-applying the same rate to a
         pty with parity set can fail)."""
@@ -160,9 +170,30 @@ class PLSDriver:
         if self._read_until(lambda t: t.command == 0x90, timeout) is None:
             raise DriverError(f"no power-on telegram within {timeout} s after the reset")
 
-    def scans(self, count: int, timeout: float = 5.0, on_telegram=None) -> Iterator[Scan]:
+    def _silence(self) -> bool:
+        """The stream stopped: a scanner that reset itself has fallen back to 9600 baud and
+        values-on-request (its power-on telegram was sent at 9600, unreadable at our rate).
+        Ask at 9600; if it answers, set the session up again. Returns whether it did."""
+        target = self.baud
+        self._host_baud(9600)
+        self.queue.clear()
+        self.serial.write(pls.stop_output())
+        if self._read_until(lambda t: t.command == 0xA0, 0.3) is None:
+            self._host_baud(target)
+            return False
+        self.dropped["scanner_resets"] = self.dropped.get("scanner_resets", 0) + 1
+        self.baud = 9600
+        if target != 9600:
+            self.set_baud(target)
+        self.start()
+        return True
+
+    def scans(
+        self, count: int, timeout: float = 5.0, on_telegram=None, stall: float = 0.5
+    ) -> Iterator[Scan]:
         """Up to ``count`` scans with host timestamps (the arrival of the telegram's last byte
-        minus its transmission time); stops after ``timeout`` s without a valid scan.
+        minus its transmission time); stops after ``timeout`` s without a valid scan. After
+        ``stall`` s of silence it checks whether the scanner reset and, if so, recovers.
         ``on_telegram(raw, stamp)`` sees every scan telegram before its scan is yielded."""
         bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
         bits = 11 if self.model == "pls" else 10
@@ -172,8 +203,15 @@ class PLSDriver:
         while produced < count and time.monotonic() - last < timeout:
             item = self._next(0.1)
             if item is None:
+                if time.monotonic() - last > stall and self._silence():
+                    last = time.monotonic()
                 continue
             t, arrived = item
+            if t.command == 0x90:  # a power-on telegram we could read: set the scanner up again
+                self.dropped["scanner_resets"] = self.dropped.get("scanner_resets", 0) + 1
+                self._recover()
+                last = time.monotonic()
+                continue
             if t.command != 0xB0:
                 continue
             try:

@@ -291,3 +291,23 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
     estimate = np.array(summary["pose"])
     assert np.hypot(*(estimate[:2] - travelled[:2])) < 0.3
     assert travelled[0] > 7.0  # the robot did move: 80 x 0.1 m
+
+
+def test_the_driver_recovers_from_scanner_resets_during_a_stream():
+    emulator = Emulator(
+        scan_source(400, 9), baud=500000, faults=0.3, seed=9, scan_period=0.002, boot_time=0.05
+    )
+    emulator.start()
+    driver = PLSDriver(emulator.path, baud=500000, timeout=0.3, retries=8)
+    try:
+        driver.start()
+        got = list(driver.scans(250, timeout=3.0))
+    finally:
+        driver.close()
+        emulator.close()
+    assert emulator.injected.get("resets", 0) >= 1
+    assert driver.dropped.get("scanner_resets", 0) == emulator.injected["resets"]
+    assert len(got) == 250
+    # every accepted scan is one the emulator sent intact, in order
+    sent = iter(emulator.sent)
+    assert all(any(same(g.ranges, s) for s in sent) for g in got)
