@@ -42,21 +42,23 @@ class PLSDriver:
     dropped: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        import termios
+
         import serial
 
         if self.model not in PROFILES:
             raise DriverError(f"unknown scanner model {self.model!r}; choose pls or lms")
         parity, self.distance_bits = PROFILES[self.model]
+        settings = dict(bytesize=8, parity=parity, stopbits=1, timeout=0.05)
         try:
-            self.serial = serial.Serial(
-                self.port,
-                self.baud or 9600,
-                bytesize=8,
-                parity=parity,
-                stopbits=1,
-                timeout=0.05,
-            )
-        except (serial.SerialException, OSError) as exc:
+            try:
+                self.serial = serial.Serial(self.port, self.baud or 9600, **settings)
+            except termios.error:
+                # a pty refuses to be opened again at the non-standard rate it was left at:
+                # open at 9600 and switch
+                self.serial = serial.Serial(self.port, 9600, **settings)
+                self.serial.baudrate = self.baud or 9600
+        except (serial.SerialException, OSError, termios.error) as exc:
             raise DriverError(f"cannot open {self.port}: {exc}") from None
         self.parser = pls.TelegramParser()
         self.queue: list = []  # (telegram, host time of arrival) parsed but not yet consumed
@@ -94,9 +96,11 @@ class PLSDriver:
         pty with parity set can fail)."""
         if self.serial.baudrate == baud:
             return
+        import termios
+
         try:
             self.serial.baudrate = baud
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, termios.error) as exc:
             raise DriverError(f"cannot set {self.port} to {baud} baud: {exc}") from None
 
     def close(self, restore_baud: bool = False) -> None:

@@ -406,7 +406,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _online_backend():
+def _online_backend(name: str = "ekf"):
     import numpy as np
 
     from features import Pose2
@@ -414,10 +414,21 @@ def _online_backend():
     from slam.run import EKFBackend
 
     # the start pose defines the world frame; the PLS sits at the robot's origin here
+    if name == "isam2":
+        from slam.graph import GraphBackend
+
+        return GraphBackend(np.zeros(3), Pose2(0.0, 0.0, 0.0), AssociationConfig())
     return EKFBackend(np.zeros(3), Pose2(0.0, 0.0, 0.0), AssociationConfig())
 
 
-def _finish_session(stats: dict, extra: dict, args) -> int:
+def _finish_session(stats: dict, extra: dict, args, trace=None) -> int:
+    result = stats.pop("result", None)
+    if trace is not None and result is not None and (args.rrd or args.spawn):
+        from viz.rerun_log import Recording, blueprint
+
+        recording = Recording(rrd_path=args.rrd, spawn=args.spawn, blueprint=blueprint(["live"]))
+        recording.log_run("live", trace.trace(result))
+        recording.close()
     stats.update(extra)
     stats["version"] = package_version()
     if args.out:
@@ -449,9 +460,14 @@ def _cmd_online(args: argparse.Namespace) -> int:
         if not args.odometry.startswith("carmen:"):
             raise LineslamError("--odometry takes none or carmen:PATH")
         follower = OdometryFollower(args.odometry.split(":", 1)[1])
+    if args.rrd is not None:
+        writable_file(Path(args.rrd))
     recorder = Recorder(args.record) if args.record else None
     driver = PLSDriver(args.port, model=args.model, baud=args.baud)
-    backend = _online_backend()
+    backend = _online_backend(args.backend)
+    from slam.run import TraceObserver
+
+    trace = TraceObserver() if (args.rrd or args.spawn) else None
     last = [time.monotonic()]
 
     def status(n, backend):
@@ -475,6 +491,7 @@ def _cmd_online(args: argparse.Namespace) -> int:
             status,
             arrival=lambda: driver.last_arrival,
             odometry_source=follower,
+            observer=trace,
         )
         driver.stop()
     except KeyboardInterrupt:
@@ -491,8 +508,14 @@ def _cmd_online(args: argparse.Namespace) -> int:
             recorder.close()
     return _finish_session(
         stats,
-        {"telegrams_dropped": dict(driver.dropped), "port": args.port, "noise": args.noise},
+        {
+            "telegrams_dropped": dict(driver.dropped),
+            "port": args.port,
+            "noise": args.noise,
+            "backend": args.backend,
+        },
         args,
+        trace,
     )
 
 
@@ -518,6 +541,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             values = pls.decode_measured_values(r.payload)
             scans.append(Scan(bearings, values.ranges, r.stamp))
     stats = map_scans(iter(scans), _online_backend(), default_extraction(args.noise))
+    args.rrd = args.spawn = None
     return _finish_session(
         stats, {"log": str(path), "truncated_last_record": truncated, "noise": args.noise}, args
     )
@@ -673,6 +697,9 @@ def build_parser() -> argparse.ArgumentParser:
         default="none",
         help="none (random walk) or carmen:PATH (ODOM lines from a file/FIFO/pty)",
     )
+    onl.add_argument("--backend", default="ekf", choices=["ekf", "isam2"])
+    onl.add_argument("--rrd", default=None, help="write a rerun recording to this .rrd file")
+    onl.add_argument("--spawn", action="store_true", help="open the rerun viewer")
     onl.add_argument("--record", default=None, help="append every telegram to this file")
     onl.add_argument("--scans", type=int, default=100, help="stop after N scans (default 100)")
     onl.add_argument("--out", default=None, help="write summary.json here")

@@ -311,3 +311,51 @@ def test_the_driver_recovers_from_scanner_resets_during_a_stream():
     # every accepted scan is one the emulator sent intact, in order
     sent = iter(emulator.sent)
     assert all(any(same(g.ranges, s) for s in sent) for g in got)
+
+
+@pytest.mark.parametrize("backend", ["ekf", "isam2"])
+def test_online_records_for_rerun_with_either_back_end(tmp_path, capsys, backend):
+    import json
+    import subprocess
+    import sys
+    import threading
+    from pathlib import Path
+
+    from slam.cli import main
+
+    emulator = Emulator(scan_source(30, 6), baud=500000, scan_period=0.002)
+    threading.Thread(target=emulator.serve, daemon=True).start()
+    rrd = tmp_path / "live.rrd"
+    try:
+        assert (
+            main(
+                [
+                    "online",
+                    "--port",
+                    emulator.path,
+                    "--baud",
+                    "500000",
+                    "--scans",
+                    "20",
+                    "--backend",
+                    backend,
+                    "--rrd",
+                    str(rrd),
+                    "--quiet",
+                    "--json",
+                ]
+            )
+            == 0
+        )
+    finally:
+        emulator.close()
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["backend"] == backend and summary["scans_received"] == 20
+    rerun = Path(sys.executable).with_name("rerun")
+    assert (
+        subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True).returncode == 0
+    )
+    from rerun.chunk import RrdReader
+
+    entities = {c.entity_path for c in RrdReader(str(rrd)).stream().to_chunks()}
+    assert {"/live/world/scan", "/live/world/map/lines", "/live/world/robot/pose"} <= entities
