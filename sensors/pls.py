@@ -185,6 +185,47 @@ def decode_measured_values(telegram, distance_bits: int = 13, max_range_m: float
     )
 
 
+def _telegram(telegram) -> Telegram:
+    return telegram if isinstance(telegram, Telegram) else parse_telegram(telegram)
+
+
+def decode_mode_reply(telegram) -> bool:
+    """An ``A0`` mode-switch reply: True if the switch succeeded (data byte 0)."""
+    t = _telegram(telegram)
+    if t.command != 0xA0 or len(t.data) < 1:
+        raise ProtocolError(f"not a mode-switch reply: code {t.command:#04x}")
+    return t.data[0] == 0
+
+
+def decode_errors(telegram) -> list[tuple[int, int, bool]]:
+    """A ``B2`` error telegram (§4.5): (error type, error number, still relevant) pairs."""
+    t = _telegram(telegram)
+    if t.command != 0xB2 or len(t.data) % 2:
+        raise ProtocolError("not an error telegram (B2 with type/number pairs)")
+    return [
+        (t.data[k] & 0x7F, t.data[k + 1], not t.data[k] & 0x80) for k in range(0, len(t.data), 2)
+    ]
+
+
+def decode_power_on(telegram) -> str:
+    """A ``90`` power-on telegram (§4.4): its identification text."""
+    t = _telegram(telegram)
+    if t.command != 0x90:
+        raise ProtocolError(f"not a power-on telegram: code {t.command:#04x}")
+    return t.data.decode("ascii", errors="replace").strip("\x00 ")
+
+
+def is_not_acknowledged(telegram) -> bool:
+    """A ``92`` telegram: the scanner did not accept the last command (§4.1)."""
+    return _telegram(telegram).command == 0x92
+
+
+def status_level(status: int) -> str:
+    """The general status of a reply's status byte (§4.6, bits 0-2)."""
+    level = status & 0x07
+    return "error" if level >= 3 else ("warning" if level == 2 else "ok")
+
+
 # --- commands the driver sends (§4.1-4.2) ---------------------------------------------------
 
 

@@ -484,6 +484,7 @@ def _cmd_online(args: argparse.Namespace) -> int:
     try:
         driver.start()
         scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
+        # Ctrl-C (SIGINT) ends the session inside map_scans, which keeps what was mapped
         stats = map_scans(
             scans,
             backend,
@@ -493,15 +494,8 @@ def _cmd_online(args: argparse.Namespace) -> int:
             odometry_source=follower,
             observer=trace,
         )
-        driver.stop()
-    except KeyboardInterrupt:
-        stats = {
-            "scans_received": 0,
-            "landmarks": backend.ekf.n_landmarks,
-            "runtime_s": 0.0,
-            "mean_processing_ms": None,
-            "interrupted": True,
-        }
+        if not stats["interrupted"]:
+            driver.stop()
     finally:
         driver.close()
         if recorder is not None:

@@ -11,87 +11,135 @@ import time
 
 import numpy as np
 
-from features import ExtractionConfig, extract_lines
-from sensors.odometry import Odometry
+from features import ExtractionConfig, Pose2, Scan, extract_lines
+from sensors.odometry import Odometry, OdometryModel, relative_pose
 
 #: Random-walk process noise per scan (x, y in m^2, theta in rad^2): 10 cm and 3° per scan.
 RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
 
 
-def map_scans(
-    scans,
-    backend,
-    extraction: ExtractionConfig,
-    status=None,
-    arrival=None,
-    odometry_source=None,
-    odometry_model=None,
-    observer=None,
-) -> dict:
-    """Feed every scan of ``scans`` to ``backend``; returns the run's statistics.
-    ``arrival()`` (live only) gives the host time at which the current scan's last byte was
-    read, for the latency from the last byte to the updated map. ``odometry_source`` (an
-    :class:`sensors.recording.OdometryFollower`) gives the robot's pose at each scan's stamp:
-    the increments between consecutive scans, with ``odometry_model``'s covariance, replace the
-    random walk. ``observer`` (a :class:`slam.run.TraceObserver`) sees every step; the
-    returned ``result`` (a :class:`slam.run.RunResult` without truth) lets it finish a trace."""
-    from features import Pose2
-    from sensors.odometry import OdometryModel, relative_pose
+class LiveMapper:
+    """One mapping session: feeds scans to a back end and keeps its history and timings."""
 
-    model = OdometryModel() if odometry_model is None else odometry_model
-    previous_pose = None
-    from features import Scan
+    def __init__(
+        self,
+        backend,
+        extraction: ExtractionConfig,
+        odometry_source=None,
+        odometry_model: OdometryModel | None = None,
+        observer=None,
+        arrival=None,
+    ):
+        self.backend, self.extraction = backend, extraction
+        self.odometry_source, self.observer, self.arrival = odometry_source, observer, arrival
+        self.model = OdometryModel() if odometry_model is None else odometry_model
+        self.previous_pose = None
+        self.processing: list[float] = []
+        self.latency: list[float] = []
+        self.history = {k: [] for k in ("pose", "cov", "nis", "dof", "stamp")}
+        # load the compiled kernels now, not inside the first scan's processing time
+        angles = np.linspace(-np.pi / 2, np.pi / 2, 361)
+        extract_lines(Scan(angles, 2.0 / np.maximum(np.cos(angles), 0.2)), extraction)
 
-    # load the compiled kernels now, not inside the first scan's processing time
-    angles = np.linspace(-np.pi / 2, np.pi / 2, 361)
-    extract_lines(Scan(angles, 2.0 / np.maximum(np.cos(angles), 0.2)), extraction)
-    processing = []
-    latency = []
-    poses, covs, nis, dofs, stamps = [], [], [], [], []
-    received = 0
-    start = time.perf_counter()
-    for scan in scans:
-        t0 = time.perf_counter()
-        lines = extract_lines(scan, extraction)
-        pose = None if odometry_source is None else odometry_source.pose_at(scan.stamp)
-        if received == 0:
+    @property
+    def received(self) -> int:
+        return len(self.history["pose"])
+
+    def _odometry(self, scan: Scan):
+        pose = None if self.odometry_source is None else self.odometry_source.pose_at(scan.stamp)
+        if self.received == 0:
             odometry = None
-        elif pose is not None and previous_pose is not None:
-            delta = relative_pose(Pose2(*previous_pose), Pose2(*pose))
-            odometry = Odometry(scan.stamp, delta, model.increment_covariance(delta))
+        elif pose is not None and self.previous_pose is not None:
+            delta = relative_pose(Pose2(*self.previous_pose), Pose2(*pose))
+            odometry = Odometry(scan.stamp, delta, self.model.increment_covariance(delta))
         else:
             odometry = Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
         if pose is not None:
-            previous_pose = pose
-        record = backend.step(odometry, lines)
-        processing.append(time.perf_counter() - t0)
-        poses.append(record.pose)
-        covs.append(record.pose_cov)
-        nis.append(record.nis)
-        dofs.append(record.nis_dof)
-        stamps.append(scan.stamp)
-        if observer is not None:
-            observer.on_step(received, _Step(scan), lines, record, backend)
-        if arrival is not None:
-            latency.append(time.time() - arrival())
-        received += 1
-        if status is not None:
-            status(received, backend)
-    if observer is not None and received:
-        observer.finish(backend)
-    result = _result(stamps, poses, covs, nis, dofs, backend) if received else None
-    return {
-        "result": result,
-        "scans_received": received,
-        "landmarks": backend.ekf.n_landmarks,
-        "runtime_s": time.perf_counter() - start,
-        "mean_processing_ms": 1e3 * float(np.mean(processing)) if processing else None,
-        # the mean includes the first scan's one-off loading of the EKF's compiled kernels
-        "median_processing_ms": 1e3 * float(np.median(processing)) if processing else None,
-        "latency_ms_median": 1e3 * float(np.median(latency)) if latency else None,
-        "pose": backend.ekf.pose.tolist(),
-        "map": backend.ekf.landmarks().tolist(),
-    }
+            self.previous_pose = pose
+        return odometry
+
+    def step(self, scan: Scan) -> None:
+        t0 = time.perf_counter()
+        lines = extract_lines(scan, self.extraction)  # extract
+        record = self.backend.step(self._odometry(scan), lines)  # predict, associate, update
+        self.processing.append(time.perf_counter() - t0)
+        if self.arrival is not None:
+            self.latency.append(time.time() - self.arrival())
+        if self.observer is not None:
+            self.observer.on_step(self.received, _Step(scan), lines, record, self.backend)
+        for key, value in (
+            ("pose", record.pose),
+            ("cov", record.pose_cov),
+            ("nis", record.nis),
+            ("dof", record.nis_dof),
+            ("stamp", scan.stamp),
+        ):
+            self.history[key].append(value)
+
+    def statistics(self, runtime_s: float, interrupted: bool) -> dict:
+        if self.observer is not None and self.received:
+            self.observer.finish(self.backend)
+        ekf = self.backend.ekf
+        return {
+            "result": self._result() if self.received else None,
+            "scans_received": self.received,
+            "interrupted": interrupted,
+            "landmarks": ekf.n_landmarks,
+            "runtime_s": runtime_s,
+            "mean_processing_ms": 1e3 * float(np.mean(self.processing))
+            if self.processing
+            else None,
+            # the mean includes the first scan's one-off loading of the EKF's compiled kernels
+            "median_processing_ms": 1e3 * float(np.median(self.processing))
+            if self.processing
+            else None,
+            "latency_ms_median": 1e3 * float(np.median(self.latency)) if self.latency else None,
+            "pose": ekf.pose.tolist(),
+            "map": ekf.landmarks().tolist(),
+        }
+
+    def _result(self):
+        from slam.run import RunResult
+
+        ekf = self.backend.ekf
+        L = ekf.n_landmarks
+        lo, hi = self.backend.extents.arrays()
+        estimate = np.array(self.history["pose"])
+        return RunResult(
+            stamps=np.array(self.history["stamp"]),
+            estimate=estimate,
+            estimate_cov=np.array(self.history["cov"]),
+            truth=None,
+            odometry_poses=estimate,
+            nis=np.array(self.history["nis"], dtype=float),
+            nis_dof=np.array(self.history["dof"]),
+            landmarks=ekf.landmarks(),
+            landmark_covs=np.array([ekf.landmark_cov(j) for j in range(L)]).reshape(L, 2, 2),
+            extents=np.column_stack((lo, hi)) if L else np.zeros((0, 2)),
+            landmark_labels=np.full(L, -1),
+            association_correct=0,
+            association_total=0,
+            association_possible=0,
+            runtime_s=0.0,
+            lines_per_step=0.0,
+        )
+
+
+def map_scans(scans, backend, extraction: ExtractionConfig, status=None, **options) -> dict:
+    """Feed every scan of ``scans`` to ``backend`` (``options``: see :class:`LiveMapper`);
+    returns the session's statistics, with ``result`` (a RunResult without truth). Ctrl-C ends
+    the session and keeps what was mapped."""
+    mapper = LiveMapper(backend, extraction, **options)
+    start = time.perf_counter()
+    interrupted = False
+    try:
+        for scan in scans:
+            mapper.step(scan)
+            if status is not None:
+                status(mapper.received, backend)
+    except KeyboardInterrupt:
+        interrupted = True
+    return mapper.statistics(time.perf_counter() - start, interrupted)
 
 
 class _Step:
@@ -101,30 +149,3 @@ class _Step:
         self.scan = scan
         self.truth_pose = None
         self.wall_ids = None
-
-
-def _result(stamps, poses, covs, nis, dofs, backend):
-    from slam.run import RunResult
-
-    ekf = backend.ekf
-    L = ekf.n_landmarks
-    lo, hi = backend.extents.arrays()
-    estimate = np.array(poses)
-    return RunResult(
-        stamps=np.array(stamps),
-        estimate=estimate,
-        estimate_cov=np.array(covs),
-        truth=None,
-        odometry_poses=estimate,
-        nis=np.array(nis, dtype=float),
-        nis_dof=np.array(dofs),
-        landmarks=ekf.landmarks(),
-        landmark_covs=np.array([ekf.landmark_cov(j) for j in range(L)]).reshape(L, 2, 2),
-        extents=np.column_stack((lo, hi)) if L else np.zeros((0, 2)),
-        landmark_labels=np.full(L, -1),
-        association_correct=0,
-        association_total=0,
-        association_possible=0,
-        runtime_s=0.0,
-        lines_per_step=0.0,
-    )

@@ -145,3 +145,43 @@ def test_valid_frames_between_garbage_are_all_recovered(pieces, chunk):
         t.raw for i in range(0, len(stream), chunk) for t in parser.feed(stream[i : i + chunk])
     ]
     assert found == frames
+
+
+def test_reply_decoders():
+    from sensors.pls import (
+        decode_errors,
+        decode_mode_reply,
+        decode_power_on,
+        is_not_acknowledged,
+        status_level,
+    )
+
+    assert decode_mode_reply(hexbytes("02 80 03 00 A0 00 10 16 0A")) is True
+    assert decode_mode_reply(hexbytes("02 80 03 00 A0 01 10 14 0B")) is False
+    assert is_not_acknowledged(hexbytes("02 80 02 00 92 10 7F 33"))
+    errors = frame(0xB2, bytes([0x03, 0x0A, 0x84, 0x01]), 0x80, 0x13)
+    assert decode_errors(errors) == [(3, 10, True), (4, 1, False)]
+    assert decode_power_on(frame(0x90, b"PLS 101-112 V1.0\x00", 0x80, 0x10)) == "PLS 101-112 V1.0"
+    assert [status_level(s) for s in (0x10, 0x12, 0x13, 0x00)] == ["ok", "warning", "error", "ok"]
+    with pytest.raises(ProtocolError):
+        decode_errors(hexbytes("02 80 03 00 A0 00 10 16 0A"))
+
+
+def test_a_session_interrupted_by_ctrl_c_keeps_what_was_mapped():
+    from features import Pose2
+    from slam.association import AssociationConfig
+    from slam.online import map_scans
+    from slam.run import EKFBackend, default_extraction
+    from tests.helpers import segment
+
+    def scans():
+        for k in range(5):
+            phi, r = segment(0.0, 3.0, -30.0, 30.0)
+            from features import Scan
+
+            yield Scan(phi, r, float(k))
+        raise KeyboardInterrupt
+
+    backend = EKFBackend(np.zeros(3), Pose2(0, 0, 0), AssociationConfig())
+    stats = map_scans(scans(), backend, default_extraction("inflated"))
+    assert stats["interrupted"] and stats["scans_received"] == 5 and stats["landmarks"] == 1
