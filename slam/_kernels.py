@@ -13,13 +13,7 @@ import math
 import numpy as np
 from numba import njit
 
-_TWO_PI = 2.0 * math.pi
-
-
-@njit(cache=True)
-def _wrap(a):
-    w = math.pi - ((math.pi - a) % _TWO_PI)
-    return w + _TWO_PI if w <= -math.pi else w  # rounding may land on -pi: that is +pi
+from features._kernels import _wrap  # the one compiled angle wrap, to (-pi, pi]
 
 
 @njit(cache=True)
