@@ -16,6 +16,10 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from features.errors import LineslamError
+from features.noise import NoisePolicy
+
+#: the --noise choices: the noise policies of features.noise
+NOISE_CHOICES = [p.value for p in NoisePolicy]
 
 
 def package_version() -> str:
@@ -289,7 +293,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     noises = [n.strip() for n in args.noise.split(",") if n.strip()]
     bad = set(backends) - {"ekf", "isam2", "batch"}
-    bad |= set(noises) - {"naive", "inflated", "inflated-sources"}
+    bad |= set(noises) - set(NOISE_CHOICES)
     if bad or not backends or not noises:
         raise LineslamError(f"unknown back ends or noise policies: {', '.join(sorted(bad))}")
     if args.runs < 1 or args.seed < 0:
@@ -423,7 +427,7 @@ def _online_backend(name: str = "ekf"):
 
 def _finish_session(stats: dict, extra: dict, args, trace=None) -> int:
     result = stats.pop("result", None)
-    if trace is not None and result is not None and (args.rrd or args.spawn):
+    if trace is not None and result is not None:
         from viz.rerun_log import Recording, blueprint
 
         recording = Recording(rrd_path=args.rrd, spawn=args.spawn, blueprint=blueprint(["live"]))
@@ -535,7 +539,6 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             values = pls.decode_measured_values(r.payload)
             scans.append(Scan(bearings, values.ranges, r.stamp))
     stats = map_scans(iter(scans), _online_backend(), default_extraction(args.noise))
-    args.rrd = args.spawn = None
     return _finish_session(
         stats, {"log": str(path), "truncated_last_record": truncated, "noise": args.noise}, args
     )
@@ -587,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--noise",
         default="inflated",
-        choices=["naive", "inflated", "inflated-sources"],
+        choices=NOISE_CHOICES,
         help="line noise policy (default inflated)",
     )
     run.add_argument(
@@ -683,9 +686,7 @@ def build_parser() -> argparse.ArgumentParser:
     onl.add_argument("--port", required=True, help="serial device or pty")
     onl.add_argument("--model", default="pls", choices=["pls", "lms"])
     onl.add_argument("--baud", type=int, default=9600, choices=[9600, 19200, 38400, 500000])
-    onl.add_argument(
-        "--noise", default="inflated", choices=["naive", "inflated", "inflated-sources"]
-    )
+    onl.add_argument("--noise", default="inflated", choices=NOISE_CHOICES)
     onl.add_argument(
         "--odometry",
         default="none",
@@ -703,9 +704,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser("replay", help="map a recording made by lineslam online again")
     rep.add_argument("log", help="the recording (lineslam online --record)")
-    rep.add_argument(
-        "--noise", default="inflated", choices=["naive", "inflated", "inflated-sources"]
-    )
+    rep.add_argument("--noise", default="inflated", choices=NOISE_CHOICES)
     rep.add_argument("--out", default=None, help="write summary.json here")
     rep.add_argument("--json", action="store_true", help="print the summary as JSON")
     rep.set_defaults(func=_cmd_replay)
