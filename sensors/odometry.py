@@ -75,6 +75,10 @@ class OdometryModel:
         if not as_real(self.wheel_base_error, "wheel_base_error") > -1.0:
             raise FeatureError("OdometryModel.wheel_base_error must be > -1")
 
+    def describe(self) -> dict:
+        """The model's parameters by name (for summaries)."""
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
     def rtr_variances(self, rot1: float, trans: float, rot2: float) -> np.ndarray:
         """Variances of the noise on (rot1, trans, rot2)."""
         return np.array(

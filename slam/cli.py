@@ -138,9 +138,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from scenarios.library import build_scenario
-    from slam.association import AssociationConfig
     from slam.run import (
-        EKFBackend,
         SimulatedSource,
         TraceObserver,
         default_extraction,
@@ -158,30 +156,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         writable_file(Path(args.rrd))
     scenario = build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
-    if args.backend == "ekf":
-        backend = EKFBackend(
-            source.poses[0].as_array(),
-            scenario.T_robot_laser,
-            AssociationConfig(method=args.association),
-            update_mode=args.update,
-        )
-    else:
-        from slam.graph import GraphBackend
-
-        backend = GraphBackend(
-            source.poses[0].as_array(),
-            scenario.T_robot_laser,
-            AssociationConfig(method=args.association),
-        )
+    backend = make_backend(args, source.poses[0].as_array(), scenario.T_robot_laser)
     watch = args.rrd is not None or args.spawn
     trace = TraceObserver() if watch else None
     result = run_slam(source, backend, default_extraction(args.noise), trace)
-    if args.backend != "ekf":
-        from slam.graph import finish_run
-
-        start = time.perf_counter()
-        result = finish_run(result, backend, args.backend)
-        result = replace(result, runtime_s=result.runtime_s + time.perf_counter() - start)
+    result = finish_backend(result, backend, args.backend)
     meta = {
         "scenario": scenario.name,
         "backend": args.backend,
@@ -217,6 +196,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
     else:
         print(describe_run(summary, out))
     return 0
+
+
+def make_backend(args, pose0, T_robot_laser):
+    """The back end ``args.backend`` names (ekf, isam2 or batch), starting at ``pose0``."""
+    from slam.association import AssociationConfig
+
+    association = AssociationConfig(method=getattr(args, "association", "jcbb"))
+    if args.backend == "ekf":
+        from slam.run import EKFBackend
+
+        return EKFBackend(
+            pose0, T_robot_laser, association, update_mode=getattr(args, "update", "stacked")
+        )
+    from slam.graph import GraphBackend
+
+    return GraphBackend(pose0, T_robot_laser, association, robust=getattr(args, "robust", "none"))
+
+
+def finish_backend(result, backend, name: str):
+    """The reported result of a run (the graph back ends' own trajectory and marginals), with
+    the finishing time counted in the run time."""
+    if name == "ekf":
+        return result
+    from slam.graph import finish_run
+
+    start = time.perf_counter()
+    result = finish_run(result, backend, name)
+    return replace(result, runtime_s=result.runtime_s + time.perf_counter() - start)
 
 
 def _fmt(value, spec: str, scale: float = 1.0, unit: str = "") -> str:
@@ -518,19 +525,31 @@ def _cmd_online(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from features import Scan
-    from sensors import pls
-    from sensors.recording import is_recording, read_recording
-    from slam.online import map_scans
-    from slam.run import default_extraction
+    from sensors.recording import is_recording
 
     path = Path(args.log)
     if not path.is_file():
         raise LineslamError(f"no such file: {path}")
-    if not is_recording(path):
-        raise LineslamError(f"{path} is not a lineslam recording (CARMEN logs: issue 9)")
+    if is_recording(path):
+        return _replay_recording(path, args)
+    return _replay_carmen(path, args)
+
+
+def _replay_recording(path: Path, args) -> int:
+    """A recording of ``lineslam online``: mapped by the same loop, so bit for bit the same."""
+    import numpy as np
+
+    from features import Scan
+    from sensors import pls
+    from sensors.recording import read_recording
+    from slam.online import map_scans
+    from slam.run import default_extraction
+
+    for option, default in (("odometry", None), ("relations", None), ("backend", "ekf")):
+        if getattr(args, option) != default:
+            raise LineslamError(
+                f"--{option} applies to CARMEN logs; {path} is a lineslam recording"
+            )
     records, truncated = read_recording(path)
     bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
     scans = []
@@ -542,6 +561,139 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return _finish_session(
         stats, {"log": str(path), "truncated_last_record": truncated, "noise": args.noise}, args
     )
+
+
+def _replay_carmen(path: Path, args) -> int:
+    from sensors.carmen import read_carmen
+    from slam.relations import DEFAULT_TOLERANCE, evaluate_relations, read_relations
+    from slam.replay import LogSource, log_extraction, parse_odometry_noise
+    from slam.run import (
+        Observers,
+        ProgressObserver,
+        TraceObserver,
+        run_slam,
+        summarize,
+        write_run_outputs,
+    )
+
+    if args.seed < 0:
+        raise LineslamError(f"--seed must be non-negative, got {args.seed}")
+    if args.steps is not None and args.steps < 2:
+        raise LineslamError(f"--steps must be at least 2, got {args.steps}")
+    out = writable_folder(Path(args.out)) if args.out else None
+    if args.rrd is not None:
+        writable_file(Path(args.rrd))
+    relations = read_relations(args.relations) if args.relations else None
+    model = parse_odometry_noise(args.odometry_noise)
+    log = read_carmen(path)
+    mode = args.odometry or "log"
+    source = LogSource(log, mode, model, seed=args.seed, steps=args.steps)
+    extraction, scanner = log_extraction(log, args.noise)
+    backend = make_backend(args, source.pose0, source.T_robot_laser)
+    watch = args.rrd is not None or args.spawn
+    trace = TraceObserver() if watch else None
+    progress = ProgressObserver(len(source), path.name, quiet=args.quiet or args.json)
+    observer = Observers(progress, trace) if trace is not None else progress
+    result = run_slam(source, backend, extraction, observer)
+    result = finish_backend(result, backend, args.backend)
+    duration = log.duration_s
+    if duration is not None and args.steps is not None:
+        duration = float(source.stamps[-1] - source.stamps[0])
+    meta = {
+        "log": str(path),
+        "backend": args.backend,
+        "noise": args.noise,
+        "scanner": scanner,
+        "odometry": mode,
+        "odometry_noise": model.describe(),
+        "reference": "the poses logged on the laser lines" if mode == "synthetic" else None,
+        "seed": args.seed,
+        "version": package_version(),
+        "read": log.report(),
+    }
+    summary = summarize(result, meta)
+    summary["log_duration_s"] = duration
+    summary["real_time_factor"] = (
+        duration / result.runtime_s if duration is not None and result.runtime_s > 0 else None
+    )
+    if relations is not None:
+        tolerance = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
+        summary["relations"] = evaluate_relations(
+            result.stamps, result.estimate, relations, tolerance
+        )
+    if watch:
+        from viz.rerun_log import Recording, blueprint
+
+        recording = Recording(rrd_path=args.rrd, spawn=args.spawn, blueprint=blueprint([mode]))
+        recording.log_run(mode, trace.trace(result))
+        recording.close()
+    if out is not None:
+        try:
+            summary["files"] = write_run_outputs(result, summary, out)
+        except OSError as exc:
+            raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(describe_replay(summary, out))
+    return 0
+
+
+def describe_replay(summary: dict, out) -> str:
+    s = summary
+    read = s["read"]
+    rt = s["real_time_factor"]
+    lines = [
+        f"lineslam replay: {Path(s['log']).name} ({read['scans']} scans, clock {read['clock']}, "
+        f"{read['malformed_lines']} malformed lines), {s['backend']}, noise {s['noise']}, "
+        f"odometry {s['odometry']}",
+        f"  {s['steps']} steps, {s['landmarks']} landmarks in {s['runtime_s']:.1f} s "
+        + (f"({rt:.0f}x real time)" if rt is not None else "(the log's duration is unknown)"),
+    ]
+    if s.get("ate_rmse_m") is not None:
+        lines.append(
+            f"  ATE against the logged reference {s['ate_rmse_m']:.3f} m (odometry alone "
+            f"{s['odometry_ate_rmse_m']:.2f} m), final position error "
+            f"{s['final_position_error_m']:.3f} m"
+        )
+    if "relations" in s:
+        r = s["relations"]
+        lines.append(
+            f"  relations: {r['matched']}/{r['total']} matched, translation "
+            f"{r['trans_abs_mean_m']:.3f} ± {r['trans_abs_std_m']:.3f} m, rotation "
+            f"{r['rot_abs_mean_deg']:.2f} ± {r['rot_abs_std_deg']:.2f}°"
+        )
+    if out is not None:
+        lines.append(f"  wrote {', '.join(s['files'])} to {out}/")
+    return "\n".join(lines)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from slam.metrics import read_tum
+    from slam.relations import evaluate_relations, read_relations
+
+    relations = read_relations(args.relations)
+    stamps, poses = read_tum(args.trajectory)
+    result = evaluate_relations(stamps, poses, relations, args.tolerance)
+    result["trajectory"] = str(args.trajectory)
+    result["relations_file"] = str(args.relations)
+    if args.out:
+        out = writable_folder(Path(args.out))
+        (out / "summary.json").write_text(json.dumps({"relations": result}, indent=2) + "\n")
+    if args.json:
+        print(json.dumps({"relations": result}, indent=2))
+    else:
+        r = result
+        print(
+            f"lineslam eval: {r['matched']} of {r['total']} relations matched "
+            f"(tolerance {r['tolerance_s']:g} s)\n"
+            f"  translation  {r['trans_abs_mean_m']:.4f} ± {r['trans_abs_std_m']:.4f} m   "
+            f"squared {r['trans_sq_mean_m2']:.5f} ± {r['trans_sq_std_m2']:.5f} m²   "
+            f"max {r['trans_abs_max_m']:.3f} m\n"
+            f"  rotation     {r['rot_abs_mean_deg']:.3f} ± {r['rot_abs_std_deg']:.3f}°   "
+            f"squared {r['rot_sq_mean_deg2']:.3f} ± {r['rot_sq_std_deg2']:.3f} deg²"
+        )
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -702,12 +854,60 @@ def build_parser() -> argparse.ArgumentParser:
     onl.add_argument("--json", action="store_true", help="print the summary as JSON")
     onl.set_defaults(func=_cmd_online)
 
-    rep = sub.add_parser("replay", help="map a recording made by lineslam online again")
-    rep.add_argument("log", help="the recording (lineslam online --record)")
+    rep = sub.add_parser(
+        "replay",
+        help="map a recorded log: a CARMEN log, or a recording of lineslam online",
+        description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM, plain or .gz) with any back "
+        "end. --odometry log uses the poses logged on the laser lines as odometry (raw logs); "
+        "--odometry synthetic treats them as the reference trajectory (the 'corrected' logs) "
+        "and simulates noisy odometry from them. A recording of lineslam online is mapped "
+        "again bit for bit.",
+    )
+    rep.add_argument("log", help="a CARMEN log, or a recording (lineslam online --record)")
+    rep.add_argument("--backend", default="ekf", choices=["ekf", "isam2", "batch"])
     rep.add_argument("--noise", default="inflated", choices=NOISE_CHOICES)
-    rep.add_argument("--out", default=None, help="write summary.json here")
+    rep.add_argument(
+        "--odometry",
+        default=None,
+        choices=["log", "synthetic"],
+        help="log (default): the logged robot poses are odometry; synthetic: they are the "
+        "reference and odometry is simulated from them",
+    )
+    rep.add_argument(
+        "--odometry-noise",
+        default=None,
+        metavar="NAME=VALUE,...",
+        help="odometry noise model (alpha1..alpha4, wheel_radius_error_left/right, "
+        "wheel_base_error, wheel_base); default " + "the replay model (see README)",
+    )
+    rep.add_argument("--seed", type=int, default=0, help="seed of the synthetic odometry")
+    rep.add_argument("--steps", type=int, default=None, help="only the first K scans")
+    rep.add_argument("--relations", default=None, help="score the trajectory on this file")
+    rep.add_argument(
+        "--tolerance", type=float, default=None, help="stamp tolerance for --relations (s)"
+    )
+    rep.add_argument("--out", default=None, help="write summary.json, TUM files and map.json")
+    rep.add_argument("--rrd", default=None, help="write a rerun recording to this .rrd file")
+    rep.add_argument("--spawn", action="store_true", help="open the rerun viewer")
+    rep.add_argument("--quiet", action="store_true", help="no progress bar")
     rep.add_argument("--json", action="store_true", help="print the summary as JSON")
     rep.set_defaults(func=_cmd_replay)
+
+    ev = sub.add_parser(
+        "eval",
+        help="score a trajectory on ground-truth relations (Kuemmerle et al. 2009)",
+        description="Match each relation's two stamps to the trajectory's poses, compose the "
+        "SE(2) relative pose and report mean ± std of the absolute and squared translational "
+        "and rotational errors. Refuses when fewer than 90 %% of the relations match.",
+    )
+    ev.add_argument("--relations", required=True, help="relations file (t1 t2 dx dy dz r p yaw)")
+    ev.add_argument("--trajectory", required=True, help="TUM trajectory (t x y z qx qy qz qw)")
+    ev.add_argument(
+        "--tolerance", type=float, default=0.01, help="stamp tolerance in seconds (0.01)"
+    )
+    ev.add_argument("--out", default=None, help="write summary.json here")
+    ev.add_argument("--json", action="store_true", help="print the result as JSON")
+    ev.set_defaults(func=_cmd_eval)
 
     scen = sub.add_parser("scenarios", help="list the named scenarios")
     scen.add_argument("--json", action="store_true", help="print the list as JSON")

@@ -331,10 +331,10 @@ class TraceObserver:
         return out
 
 
-def run_slam(
-    source: SimulatedSource, backend: EKFBackend, extraction: ExtractionConfig, observer=None
-) -> RunResult:
-    """Run the loop over every step of ``source``; scores association against the truth.
+def run_slam(source, backend: EKFBackend, extraction: ExtractionConfig, observer=None) -> RunResult:
+    """Run the loop over every step of ``source`` (a :class:`SimulatedSource`, a
+    :class:`slam.replay.LogSource`, ...); scores association against the truth where the source
+    knows each beam's wall.
     ``observer`` (e.g. a :class:`TraceObserver`) sees every step's finished values."""
     observer = NullObserver() if observer is None else observer
     stamps, est, cov, nis, dof, truth = [], [], [], [], [], []
@@ -354,6 +354,7 @@ def run_slam(
         n_lines += len(lines)
         if step.truth_pose is not None:
             truth.append(step.truth_pose)
+        if step.wall_ids is not None:  # simulation: the true wall of every beam is known
             c, t, p = score_association(
                 lines,
                 record.assignment,

@@ -1,0 +1,305 @@
+"""CARMEN text logs (plain or gzip): ``FLASER``, ``ROBOTLASER1``, ``ODOM`` and ``PARAM`` lines.
+
+Line formats (whitespace separated, ``#`` starts a comment):
+
+- ``FLASER n r1 .. rn x y theta odom_x odom_y odom_theta ipc_timestamp host logger_timestamp``:
+  ranges in metres; ``x y theta`` is the laser's pose in the world and ``odom_x ..`` the robot's
+  (CARMEN's ``laser_pose`` and ``robot_pose``). Beam ``i`` is at ``-90° + i·180°/(n-1)`` for
+  n = 181 or 361 and at ``-90° + i·180°/n`` for n = 180 or 360 (other n: ``n - 1`` steps over
+  180°). The laser's forward offset on the robot is ``PARAM robot_frontlaser_offset``.
+- ``ROBOTLASER1 type start_angle fov resolution max_range accuracy remission_mode n r.. nrem
+  rem.. laser_x laser_y laser_theta robot_x robot_y robot_theta tv rv forward_safety
+  side_safety turn_axis ipc_timestamp host logger_timestamp``: beam ``i`` at
+  ``start_angle + i·resolution``; the mount is the laser pose seen from the robot pose.
+- ``ODOM x y theta tv rv accel ipc_timestamp host logger_timestamp``.
+- ``PARAM name value ..``.
+
+A range at or above the scanner's maximum (the line's ``max_range``, else ``PARAM
+robot_front_laser_max``, else 50 m) is "no return" and becomes ``nan``. Malformed lines are
+kept as ``(line number, reason)`` in :attr:`CarmenLog.malformed` and never stop the reader; a file
+with no usable scan raises :class:`CarmenError`.
+
+Timestamps: the ipc timestamps when they increase over the laser lines; else the logger
+timestamps when those do; else (broken clocks, e.g. a 32-bit wrap) the ipc timestamps repaired in
+line order — a step that goes backwards or jumps by more than ten median steps is replaced by
+the median step — or, when too many steps are broken, the line order itself.
+:attr:`CarmenLog.clock` says which was used.
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from features import LineslamError, Pose2, Scan
+
+#: "no return" threshold (m) when neither the line nor a PARAM gives the scanner's maximum
+DEFAULT_MAX_RANGE = 50.0
+#: PARAM names that carry the front laser's maximum range (m), in order of preference
+MAX_RANGE_PARAMS = ("robot_front_laser_max", "laser_front_laser_max_range")
+
+
+class CarmenError(LineslamError):
+    """A CARMEN log that cannot be used (unreadable, or no usable scan)."""
+
+
+@dataclass(frozen=True, slots=True)
+class LaserReading:
+    """One laser line: its scan (stamp = the log's chosen clock), the world poses of the robot
+    and of the laser logged on the line, and where it came from."""
+
+    line_no: int
+    kind: str
+    scan: Scan
+    T_world_robot: np.ndarray
+    T_world_laser: np.ndarray
+    ipc_stamp: float
+    logger_stamp: float
+    T_robot_laser: np.ndarray | None = None  # ROBOTLASER1 carries its mount on every line
+
+
+@dataclass
+class CarmenLog:
+    path: str
+    readings: list[LaserReading]
+    #: (M, 4) ``ODOM`` lines: ipc timestamp, x, y, theta
+    odometry: np.ndarray
+    params: dict[str, str]
+    malformed: list[tuple[int, str]]
+    clock: str
+    repaired_stamps: int = 0
+    lines: int = 0
+    ignored: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.readings)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return np.array([r.scan.stamp for r in self.readings])
+
+    @property
+    def duration_s(self) -> float | None:
+        """The log's real duration (None when its clock is broken, see :func:`choose_clock`)."""
+        s = self.stamps
+        if self.clock == "line-order":
+            return None
+        return float(s[-1] - s[0]) if s.size > 1 else 0.0
+
+    @property
+    def T_robot_laser(self) -> Pose2:
+        """The laser's mount on the robot: from ROBOTLASER1 lines, else ``PARAM
+        robot_frontlaser_offset`` (forward only), else at the robot's origin."""
+        for r in self.readings:
+            if r.T_robot_laser is not None:
+                return Pose2(*r.T_robot_laser)
+        return Pose2(_param_float(self.params, "robot_frontlaser_offset", 0.0), 0.0, 0.0)
+
+    def reference_poses(self) -> np.ndarray:
+        """(N, 3) the robot pose logged on each laser line (world frame)."""
+        return np.array([r.T_world_robot for r in self.readings])
+
+    def report(self) -> dict:
+        """What was read and what was not, for summaries."""
+        return {
+            "path": self.path,
+            "scans": len(self.readings),
+            "odom_lines": int(self.odometry.shape[0]),
+            "params": len(self.params),
+            "malformed_lines": len(self.malformed),
+            "malformed_examples": [f"line {n}: {why}" for n, why in self.malformed[:5]],
+            "clock": self.clock,
+            "repaired_stamps": self.repaired_stamps,
+            "duration_s": self.duration_s,
+        }
+
+
+def _param_float(params: dict[str, str], name: str, default: float) -> float:
+    try:
+        value = float(params[name])
+    except (KeyError, ValueError):
+        return default
+    return value if math.isfinite(value) else default
+
+
+def flaser_bearings(n: int) -> np.ndarray:
+    """Bearings (rad) of an n-beam FLASER line, by the CARMEN convention (module docstring)."""
+    steps = n if n in (180, 360) else n - 1
+    return np.radians(-90.0 + np.arange(n) * 180.0 / steps)
+
+
+class _Malformed(Exception):
+    pass
+
+
+def _floats(fields: list[str], start: int, count: int, what: str) -> list[float]:
+    if len(fields) < start + count:
+        raise _Malformed(f"{what}: expected at least {start + count} fields, got {len(fields)}")
+    try:
+        values = [float(v) for v in fields[start : start + count]]
+    except ValueError as exc:
+        raise _Malformed(f"{what}: {exc}") from None
+    return values
+
+
+def _check_pose(values, what: str) -> np.ndarray:
+    pose = np.asarray(values, dtype=float)
+    if not np.all(np.isfinite(pose)):
+        raise _Malformed(f"{what} is not finite")
+    return pose
+
+
+def _parse_flaser(fields: list[str]):
+    n = _count(fields, 1, "FLASER beam count")
+    ranges = np.array(_floats(fields, 2, n, "FLASER ranges"))
+    tail = _floats(fields, 2 + n, 7, "FLASER poses and ipc timestamp")
+    logger = _floats(fields, 2 + n + 8, 1, "FLASER logger timestamp")[0]
+    laser = _check_pose(tail[0:3], "FLASER laser pose")
+    robot = _check_pose(tail[3:6], "FLASER robot pose")
+    return flaser_bearings(n), ranges, None, laser, robot, tail[6], logger, None
+
+
+def _parse_robotlaser(fields: list[str]):
+    head = _floats(fields, 2, 5, "ROBOTLASER1 header")
+    start_angle, fov, resolution, max_range = head[0], head[1], head[2], head[3]
+    n = _count(fields, 8, "ROBOTLASER1 beam count")
+    ranges = np.array(_floats(fields, 9, n, "ROBOTLASER1 ranges"))
+    n_rem = _count(fields, 9 + n, "ROBOTLASER1 remission count")
+    i = 10 + n + n_rem
+    tail = _floats(fields, i, 12, "ROBOTLASER1 poses, velocities and ipc timestamp")
+    logger = _floats(fields, i + 13, 1, "ROBOTLASER1 logger timestamp")[0]
+    if not (math.isfinite(resolution) and resolution > 0.0 and math.isfinite(start_angle)):
+        raise _Malformed(f"ROBOTLASER1 angular resolution {resolution} is not positive")
+    if n > 1 and abs((n - 1) * resolution - fov) > resolution + 1e-6:
+        raise _Malformed(f"ROBOTLASER1: {n} beams of {resolution} rad do not span fov {fov}")
+    laser = _check_pose(tail[0:3], "ROBOTLASER1 laser pose")
+    robot = _check_pose(tail[3:6], "ROBOTLASER1 robot pose")
+    mount = Pose2(*robot).inverse().compose(Pose2(*laser)).as_array()
+    bearings = start_angle + resolution * np.arange(n)
+    return bearings, ranges, max_range, laser, robot, tail[11], logger, mount
+
+
+def _count(fields: list[str], i: int, what: str) -> int:
+    if len(fields) <= i:
+        raise _Malformed(f"{what} missing")
+    try:
+        n = int(fields[i])
+    except ValueError:
+        raise _Malformed(f"{what} {fields[i]!r} is not an integer") from None
+    if not 0 <= n <= 100_000:
+        raise _Malformed(f"{what} {n} is impossible")
+    if n < 2 and what.endswith("beam count"):
+        raise _Malformed(f"{what} {n}: a scan needs at least 2 beams")
+    return n
+
+
+def read_carmen(path: str | Path) -> CarmenLog:
+    """Read a CARMEN log (``.gz`` by its magic bytes, else plain text); see the module doc."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            gz = fh.read(2) == b"\x1f\x8b"
+        opener = gzip.open if gz else open
+        with opener(path, "rt", encoding="utf-8", errors="replace") as fh:
+            text_lines = fh.readlines()
+    except (OSError, EOFError) as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise CarmenError(f"cannot read CARMEN log {path}: {reason}") from None
+    params: dict[str, str] = {}
+    raw, odom, malformed = [], [], []
+    ignored: dict[str, int] = {}
+    for line_no, line in enumerate(text_lines, start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        kind = fields[0]
+        try:
+            if kind == "PARAM":
+                if len(fields) < 3:
+                    raise _Malformed("PARAM needs a name and a value")
+                params[fields[1]] = fields[2]
+            elif kind == "ODOM":
+                v = _floats(fields, 1, 7, "ODOM")
+                odom.append((v[6], *_check_pose(v[0:3], "ODOM pose")))
+            elif kind == "FLASER":
+                raw.append((line_no, kind, *_parse_flaser(fields)))
+            elif kind == "ROBOTLASER1":
+                raw.append((line_no, kind, *_parse_robotlaser(fields)))
+            else:
+                ignored[kind] = ignored.get(kind, 0) + 1
+        except _Malformed as exc:
+            malformed.append((line_no, str(exc)))
+    if not raw:
+        detail = f"; {len(malformed)} malformed lines, first: line {malformed[0][0]}: " + (
+            malformed[0][1] if malformed else ""
+        )
+        raise CarmenError(
+            f"{path} holds no usable FLASER or ROBOTLASER1 scan"
+            + (detail if malformed else f" ({len(text_lines)} lines read)")
+        )
+    default_max = DEFAULT_MAX_RANGE
+    for name in MAX_RANGE_PARAMS:
+        default_max = _param_float(params, name, default_max)
+    ipc = np.array([r[7] for r in raw])
+    logger = np.array([r[8] for r in raw])
+    stamps, clock, repaired = choose_clock(ipc, logger)
+    readings = []
+    for (line_no, kind, bearings, ranges, max_range, laser, robot, t_ipc, t_log, mount), t in zip(
+        raw, stamps, strict=True
+    ):
+        limit = max_range if max_range is not None and max_range > 0 else default_max
+        with np.errstate(invalid="ignore"):
+            ranges = np.where(np.isfinite(ranges) & (ranges > 0) & (ranges < limit), ranges, np.nan)
+        readings.append(
+            LaserReading(
+                line_no, kind, Scan(bearings, ranges, t), robot, laser, t_ipc, t_log, mount
+            )
+        )
+    odometry = np.array(odom, dtype=float).reshape(-1, 4)
+    return CarmenLog(
+        str(path), readings, odometry, params, malformed, clock, repaired, len(text_lines), ignored
+    )
+
+
+def choose_clock(ipc: np.ndarray, logger: np.ndarray) -> tuple[np.ndarray, str, int]:
+    """The stamps to use (see the module docstring), the clock's name, and how many steps were
+    repaired. When more than 5 % of the steps would need repair the clock is useless (e.g. every
+    stamp printed as 4.29497e+09) and the stamps become the line order, one second per scan
+    (clock ``line-order``: the log's real duration is then unknown)."""
+    for stamps, name in ((ipc, "ipc"), (logger, "logger")):
+        if stamps.size < 2 or np.all(np.diff(stamps) > 0):
+            return stamps.astype(float), name, 0
+    dt = np.diff(ipc)
+    good = dt[dt > 0]
+    step = float(np.median(good)) if good.size else 1.0
+    bad = (dt <= 0) | (dt > 10.0 * step)
+    if bad.sum() > 0.05 * dt.size:
+        return np.arange(ipc.size, dtype=float), "line-order", int(bad.sum())
+    dt = np.where(bad, step, dt)
+    return np.concatenate(([ipc[0]], ipc[0] + np.cumsum(dt))), "ipc-repaired", int(bad.sum())
+
+
+def is_carmen(path: str | Path) -> bool:
+    """Whether ``path`` looks like a CARMEN log (its first non-comment line is a known message)."""
+    try:
+        with open(path, "rb") as fh:
+            gz = fh.read(2) == b"\x1f\x8b"
+        opener = gzip.open if gz else open
+        with opener(path, "rt", encoding="utf-8", errors="replace") as fh:
+            for _, line in zip(range(200), fh, strict=False):
+                fields = line.split()
+                if fields and not fields[0].startswith("#"):
+                    return fields[0] in KNOWN_MESSAGES
+    except (OSError, EOFError, UnicodeError):
+        return False
+    return False
+
+
+#: message names a CARMEN log may start with
+KNOWN_MESSAGES = frozenset(
+    {"PARAM", "SYNC", "ODOM", "FLASER", "RLASER", "ROBOTLASER1", "TRUEPOS", "NEFF", "RAWLASER1"}
+)

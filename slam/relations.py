@@ -1,0 +1,150 @@
+"""The relations metric of Kümmerle et al., "On measuring the accuracy of SLAM algorithms"
+(Autonomous Robots 27(4), 2009).
+
+A relation ``(t1, t2, δ_ref)`` is the true relative pose of the robot from time t1 to t2. The
+estimate's relative pose is ``δ_est = x(t1)⁻¹ · x(t2)`` and the error of the relation is
+``ε = δ_ref⁻¹ · δ_est`` (eq. 2 of the paper: ``δ_est ⊖ δ_ref``); its translational error is
+``|trans(ε)|`` and its rotational error ``|rot(ε)|``. Reported: mean ± std of the absolute and
+squared translational (m, m²) and rotational (deg, deg²) errors and the largest translational
+error, over the relations whose two stamps match an estimated pose within a tolerance.
+
+Relation files hold one relation per line, ``t1 t2 dx dy dz roll pitch yaw`` (metres, radians);
+``#`` starts a comment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from features import LineslamError, wrap_angle
+
+#: stamps closer than this (s) are the same instant (CARMEN prints microseconds)
+DEFAULT_TOLERANCE = 0.01
+#: the metric is refused when fewer than this fraction of the relations can be matched
+MIN_MATCHED_FRACTION = 0.9
+
+
+class RelationsError(LineslamError):
+    """An unreadable relations file, or too few relations matched to score a trajectory."""
+
+
+@dataclass(frozen=True)
+class Relations:
+    t1: np.ndarray
+    t2: np.ndarray
+    #: (N, 3) the true relative poses (dx, dy, dyaw) of the robot from t1 to t2
+    delta: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t1.size)
+
+
+def read_relations(path: str | Path) -> Relations:
+    """Parse a relations file; a malformed line is an error naming the line."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise RelationsError(f"cannot read relations file {path}: {exc.strerror}") from None
+    rows = []
+    for line_no, line in enumerate(text.splitlines(), start=1):
+        fields = line.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) != 8:
+            raise RelationsError(
+                f"{path}, line {line_no}: expected 8 fields (t1 t2 dx dy dz roll pitch yaw), "
+                f"got {len(fields)}"
+            )
+        try:
+            values = [float(v) for v in fields]
+        except ValueError as exc:
+            raise RelationsError(f"{path}, line {line_no}: {exc}") from None
+        if not np.all(np.isfinite(values)):
+            raise RelationsError(f"{path}, line {line_no}: values must be finite")
+        rows.append(values)
+    if not rows:
+        raise RelationsError(f"{path} holds no relation")
+    data = np.array(rows)
+    return Relations(data[:, 0], data[:, 1], data[:, [2, 3, 7]])
+
+
+def relations_from_trajectory(stamps, poses, pairs) -> Relations:
+    """The relations a trajectory itself implies for index pairs ``pairs`` (tests, synthetic
+    ground truth)."""
+    stamps, poses = np.asarray(stamps, float), np.asarray(poses, float)
+    i, j = np.asarray(pairs, int).T
+    return Relations(stamps[i], stamps[j], relative_poses(poses[i], poses[j]))
+
+
+def relative_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3) ``a⁻¹ · b`` for (N, 3) SE(2) poses."""
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    return np.column_stack((c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[:, 2] - a[:, 2])))
+
+
+def match_stamps(stamps: np.ndarray, query: np.ndarray, tolerance: float) -> np.ndarray:
+    """Index of the estimated pose nearest in time to each query stamp, -1 beyond tolerance."""
+    order = np.argsort(stamps, kind="stable")
+    sorted_stamps = stamps[order]
+    right = np.clip(np.searchsorted(sorted_stamps, query), 1, max(1, sorted_stamps.size - 1))
+    left = right - 1
+    if sorted_stamps.size == 1:
+        right = left = np.zeros_like(right)
+    nearest = np.where(
+        np.abs(sorted_stamps[left] - query) <= np.abs(sorted_stamps[right] - query), left, right
+    )
+    ok = np.abs(sorted_stamps[nearest] - query) <= tolerance
+    return np.where(ok, order[nearest], -1)
+
+
+def evaluate_relations(
+    stamps,
+    poses,
+    relations: Relations,
+    tolerance: float = DEFAULT_TOLERANCE,
+    min_fraction: float = MIN_MATCHED_FRACTION,
+) -> dict:
+    """The metric (module docstring) of the trajectory ``(stamps, poses)`` on ``relations``;
+    raises :class:`RelationsError` when fewer than ``min_fraction`` of them match."""
+    stamps, poses = np.asarray(stamps, float), np.asarray(poses, float)
+    if stamps.ndim != 1 or poses.shape != (stamps.size, 3) or stamps.size == 0:
+        raise RelationsError(
+            f"a trajectory needs N stamps and (N, 3) poses, got {stamps.shape} and {poses.shape}"
+        )
+    if not tolerance >= 0.0:
+        raise RelationsError(f"the stamp tolerance must be non-negative, got {tolerance}")
+    i = match_stamps(stamps, relations.t1, tolerance)
+    j = match_stamps(stamps, relations.t2, tolerance)
+    ok = (i >= 0) & (j >= 0)
+    total, matched = len(relations), int(ok.sum())
+    if matched < min_fraction * total:
+        raise RelationsError(
+            f"only {matched} of {total} relations ({matched / total:.0%}) have both stamps "
+            f"within {tolerance:g} s of an estimated pose (trajectory {stamps.min():.3f} to "
+            f"{stamps.max():.3f} s, relations {relations.t1.min():.3f} to "
+            f"{relations.t2.max():.3f} s); at least {min_fraction:.0%} are needed — is the "
+            "trajectory from the log these relations belong to, stamped with its ipc timestamps?"
+        )
+    est = relative_poses(poses[i[ok]], poses[j[ok]])
+    err = relative_poses(relations.delta[ok], est)
+    trans = np.hypot(err[:, 0], err[:, 1])
+    rot = np.degrees(np.abs(err[:, 2]))
+    return {
+        "total": total,
+        "matched": matched,
+        "tolerance_s": tolerance,
+        "trans_abs_mean_m": float(trans.mean()),
+        "trans_abs_std_m": float(trans.std()),
+        "trans_sq_mean_m2": float(np.mean(trans**2)),
+        "trans_sq_std_m2": float(np.std(trans**2)),
+        "rot_abs_mean_deg": float(rot.mean()),
+        "rot_abs_std_deg": float(rot.std()),
+        "rot_sq_mean_deg2": float(np.mean(rot**2)),
+        "rot_sq_std_deg2": float(np.std(rot**2)),
+        "trans_abs_max_m": float(trans.max()),
+    }
