@@ -234,13 +234,12 @@ def read_carmen(path: str | Path) -> CarmenLog:
         except _Malformed as exc:
             malformed.append((line_no, str(exc)))
     if not raw:
-        detail = f"; {len(malformed)} malformed lines, first: line {malformed[0][0]}: " + (
-            malformed[0][1] if malformed else ""
-        )
-        raise CarmenError(
-            f"{path} holds no usable FLASER or ROBOTLASER1 scan"
-            + (detail if malformed else f" ({len(text_lines)} lines read)")
-        )
+        if malformed:
+            first = f"line {malformed[0][0]}: {malformed[0][1]}"
+            detail = f"; {len(malformed)} malformed lines, the first {first}"
+        else:
+            detail = f" ({len(text_lines)} lines read)"
+        raise CarmenError(f"{path} holds no usable FLASER or ROBOTLASER1 scan{detail}")
     default_max = DEFAULT_MAX_RANGE
     for name in MAX_RANGE_PARAMS:
         default_max = _param_float(params, name, default_max)

@@ -97,6 +97,12 @@ def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2, r
     return gtsam.CustomFactor(noise, [pose_key, *landmark_keys], error)
 
 
+def one_line(exc: Exception) -> str:
+    """gtsam's multi-paragraph exception text as one line (its first sentence or two)."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
 def world_cov(pose_theta: float, body_cov: np.ndarray) -> np.ndarray:
     """A Pose2 marginal (body frame) as the covariance of (x, y, theta) in the world."""
     J = body_jacobian(pose_theta)
@@ -120,6 +126,7 @@ class GraphBackend:
         self.gtsam, self.X, self.L = gtsam, X, L
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
+        params.setFactorization("QR")
         self.isam = gtsam.ISAM2(params)
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the batch solve
         self.initial = gtsam.Values()
@@ -231,7 +238,7 @@ class GraphBackend:
         try:
             self.isam.update(self._new_graph, self._new_values)
         except RuntimeError as exc:
-            raise GraphError(f"iSAM2 update failed: {exc}") from None
+            raise GraphError(f"iSAM2 update failed: {one_line(exc)}") from None
         updated = time.perf_counter()
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
@@ -261,7 +268,7 @@ class GraphBackend:
             solved = time.perf_counter()
             marginals = gtsam.Marginals(self.graph, result)
         except RuntimeError as exc:
-            raise GraphError(f"batch solve failed: {exc}") from None
+            raise GraphError(f"batch solve failed: {one_line(exc)}") from None
         self.batch_seconds = {"lm": solved - start, "marginals": time.perf_counter() - solved}
         poses, world, body = [], [], []
         for k in range(self.k + 1):

@@ -1,0 +1,191 @@
+"""The CARMEN log reader: line formats, bearings, no-return masking, mounts, clocks, malformed
+lines, and the shipped logs (skipped when ../shared/datasets is absent)."""
+
+from __future__ import annotations
+
+import gzip
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from features import Pose2
+from sensors.carmen import CarmenError, choose_clock, flaser_bearings, is_carmen, read_carmen
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+CARMEN = DATASETS / "carmen"
+needs_datasets = pytest.mark.skipif(
+    not CARMEN.is_dir(), reason="../shared/datasets/carmen is not beside the project"
+)
+
+
+def flaser(ranges, laser=(0, 0, 0), robot=(0, 0, 0), t=0.0) -> str:
+    values = " ".join(f"{r:g}" for r in ranges)
+    poses = " ".join(f"{v:g}" for v in (*laser, *robot))
+    return f"FLASER {len(ranges)} {values} {poses} {t:.6f} host {t:.6f}\n"
+
+
+def robotlaser(ranges, start, res, max_range, laser, robot, t) -> str:
+    n = len(ranges)
+    values = " ".join(f"{r:g}" for r in ranges)
+    poses = " ".join(f"{v:.9g}" for v in (*laser, *robot))
+    return (
+        f"ROBOTLASER1 0 {start:.9g} {res * (n - 1):.9g} {res:.9g} {max_range} 0.01 0 {n} "
+        f"{values} 2 7 8 {poses} 0.1 0.0 0.5 0.3 0.0 {t:.6f} host {t:.6f}\n"
+    )
+
+
+@pytest.mark.parametrize(
+    ("n", "last_deg"), [(180, 89.0), (181, 90.0), (360, 89.5), (361, 90.0), (91, 90.0)]
+)
+def test_flaser_bearings_follow_the_carmen_convention(n, last_deg):
+    b = np.degrees(flaser_bearings(n))
+    assert b[0] == pytest.approx(-90.0) and b[-1] == pytest.approx(last_deg)
+    assert np.allclose(np.diff(b), np.diff(b)[0])
+
+
+def test_a_plain_and_a_gzip_log_read_the_same(tmp_path):
+    text = (
+        "# comment\nPARAM robot_frontlaser_offset 0.25 host 0\nPARAM robot_front_laser_max 30 h 0\n"
+        "ODOM 1 2 0.5 0 0 0 0.5 host 0.5\n"
+        + flaser([1.0, 2.0, 35.0, 0.0, 3.0], (1.25, 0, 0), (1, 0, 0), 1.0)
+        + flaser([1.5] * 5, (2.25, 0, 0), (2, 0, 0), 2.0)
+        + "NEFF 3\n"
+    )
+    plain = tmp_path / "a.log"
+    plain.write_text(text)
+    packed = tmp_path / "a.log.gz"
+    packed.write_bytes(gzip.compress(text.encode()))
+    for path in (plain, packed):
+        log = read_carmen(path)
+        assert len(log) == 2 and log.clock == "ipc" and not log.malformed
+        scan = log.readings[0].scan
+        # 35 m >= the PARAM maximum of 30 m and 0.0 are "no return"
+        assert np.array_equal(np.isnan(scan.ranges), [False, False, True, True, False])
+        assert np.degrees(scan.angles).tolist() == pytest.approx([-90, -45, 0, 45, 90])
+        assert log.T_robot_laser == Pose2(0.25, 0.0, 0.0)
+        assert log.reference_poses()[:, 0].tolist() == [1.0, 2.0]  # the robot pose, not the laser's
+        assert log.odometry.tolist() == [[0.5, 1.0, 2.0, 0.5]]
+        assert log.ignored == {"NEFF": 1} and log.duration_s == pytest.approx(1.0)
+        assert is_carmen(path)
+
+
+def test_robotlaser1_lines_carry_their_bearings_maximum_and_mount(tmp_path):
+    robot = np.array([1.0, 2.0, 0.3])
+    T_robot_laser = Pose2(0.2, -0.05, 0.01)
+    laser = Pose2(*robot).compose(T_robot_laser).as_array()
+    path = tmp_path / "r.log"
+    path.write_text(
+        robotlaser([1.0, 8.0, 2.0, 7.9], -1.0, 0.5, 8.0, laser, robot, 5.0)
+        + robotlaser([1.0, 1.0, 2.0, 2.0], -1.0, 0.5, 8.0, laser, robot, 5.1)
+    )
+    log = read_carmen(path)
+    assert len(log) == 2 and not log.malformed
+    scan = log.readings[0].scan
+    assert scan.angles.tolist() == pytest.approx([-1.0, -0.5, 0.0, 0.5])
+    assert np.isnan(scan.ranges[1]) and scan.ranges[3] == pytest.approx(7.9)
+    assert np.allclose(log.T_robot_laser.as_array(), T_robot_laser.as_array(), atol=1e-7)
+
+
+def test_malformed_lines_are_reported_with_their_line_and_never_stop_the_reader(tmp_path):
+    good = flaser([1.0] * 4, t=1.0)
+    path = tmp_path / "bad.log"
+    path.write_text(
+        good
+        + "FLASER 4 1.0 1.0\n"  # truncated (line 2)
+        + "FLASER x 1 2\n"  # count is no integer (line 3)
+        + flaser([1.0] * 4, t=2.0).replace(" 1 ", " one ", 1)  # a range that is no number
+        + "ODOM 1 2\n"  # line 5
+        + "FLASER 1 1.0 0 0 0 0 0 0 3.0 h 3.0\n"  # one beam is no scan (line 6)
+        + flaser([2.0] * 4, t=4.0)
+    )
+    log = read_carmen(path)
+    assert len(log) == 2  # the two good scans
+    lines = [n for n, _ in log.malformed]
+    assert lines == [2, 3, 4, 5, 6]
+    reasons = dict(log.malformed)
+    assert "expected at least" in reasons[2] and "not an integer" in reasons[3]
+    assert log.report()["malformed_lines"] == 5
+
+
+def test_a_log_without_usable_scans_is_a_clear_error(tmp_path):
+    empty = tmp_path / "odom-only.log"
+    empty.write_text("ODOM 1 2 0 0 0 0 0.1 h 0.1\n")
+    with pytest.raises(CarmenError, match="no usable FLASER or ROBOTLASER1 scan"):
+        read_carmen(empty)
+    broken = tmp_path / "broken.log"
+    broken.write_text("FLASER 3 1 2\n")
+    with pytest.raises(CarmenError, match="line 1: FLASER ranges"):
+        read_carmen(broken)
+    binary = tmp_path / "noise.bin"
+    binary.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(CarmenError):
+        read_carmen(binary)
+    with pytest.raises(CarmenError, match="cannot read"):
+        read_carmen(tmp_path / "missing.log")
+    bad_gzip = tmp_path / "cut.log.gz"
+    bad_gzip.write_bytes(gzip.compress(b"FLASER 2 1 1 0 0 0 0 0 0 1 h 1\n" * 50)[:40])
+    with pytest.raises(CarmenError):
+        read_carmen(bad_gzip)
+
+
+def test_clocks_are_repaired_or_replaced_by_line_order():
+    t = np.arange(10.0)
+    assert choose_clock(t, t)[1] == "ipc"
+    stamps, clock, repaired = choose_clock(np.r_[t[:5], t[5:] - 1.5], t + 100)
+    assert clock == "logger" and repaired == 0 and stamps[0] == 100
+    ipc = np.r_[np.arange(0.0, 50.0), np.arange(48.9, 100.0)]  # one step back
+    stamps, clock, repaired = choose_clock(ipc, ipc)
+    assert clock == "ipc-repaired" and repaired == 1 and np.all(np.diff(stamps) > 0)
+    assert stamps[-1] - stamps[0] == pytest.approx(49.0 + 1.0 + 51.0)  # the median step
+    wrapped = np.r_[-0.4, -0.9, np.full(30, 4.29497e9)]
+    stamps, clock, _ = choose_clock(wrapped, wrapped)
+    assert clock == "line-order" and stamps.tolist() == list(range(32))
+
+
+@needs_datasets
+@pytest.mark.parametrize(
+    ("name", "scans", "beams", "clock", "offset"),
+    [
+        ("aces", 440, 180, "ipc", 0.0),
+        ("fr079", 4791, 360, "ipc", -0.04),
+        ("intel", 910, 180, "ipc-repaired", 0.0),
+        ("infinite-corridor", 1941, 180, "line-order", 0.0),
+    ],
+)
+def test_the_shipped_logs(name, scans, beams, clock, offset):
+    log = read_carmen(CARMEN / f"{name}-corrected.log.gz")
+    assert len(log) == scans and log.readings[0].scan.n_beams == beams
+    assert log.clock == clock and not log.malformed
+    assert log.T_robot_laser.x == pytest.approx(offset)
+    assert np.all(np.diff(log.stamps) > 0)
+
+
+@needs_datasets
+def test_the_bearing_convention_makes_consecutive_aces_scans_coincide():
+    """Carried into the world with the logged (GMapping) poses, the points of consecutive scans
+    lie on each other (median nearest-neighbour distance 4.3 cm); mirrored bearings give ten
+    times more. (A half-beam offset is too small for this test to see; mapping with the logged
+    poses held fixed, it raises the mean NIS per dof from 1.6 to 1.8-2.0.)"""
+    from scipy.spatial import cKDTree
+
+    log = read_carmen(CARMEN / "aces-corrected.log.gz")
+
+    def spread(bearing_offset_deg: float, mirror: bool) -> float:
+        dists = []
+        for k in range(100, 300, 5):
+            pts = []
+            for r in log.readings[k : k + 2]:
+                angles = r.scan.angles + np.radians(bearing_offset_deg)
+                angles = -angles if mirror else angles
+                ok = np.isfinite(r.scan.ranges) & (r.scan.ranges < 8.0)
+                local = np.column_stack(
+                    (r.scan.ranges[ok] * np.cos(angles[ok]), r.scan.ranges[ok] * np.sin(angles[ok]))
+                )
+                pts.append(Pose2(*r.T_world_laser).transform_points(local))
+            dists.append(np.median(cKDTree(pts[0]).query(pts[1])[0]))
+        return float(np.median(dists))
+
+    right = spread(0.0, False)
+    assert right < 0.06  # measured 4.3 cm: 1° beams a few metres away are ~5 cm apart
+    assert spread(0.0, True) > 5 * right  # measured 49 cm
