@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from features import wrap_angle
+from features import LineslamError, wrap_angle
 
 
 def chi2_band(dof: int, runs: int = 1, probability: float = 0.95) -> tuple[float, float]:
@@ -47,9 +48,27 @@ def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
             )
 
 
+class TrajectoryError(LineslamError):
+    """A trajectory file that cannot be read."""
+
+
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a (2-D) TUM trajectory: stamps (N,) and poses (N, 3)."""
-    data = np.loadtxt(path, ndmin=2)
+    """Read a (2-D) TUM trajectory: stamps (N,) and poses (N, 3); ``#`` lines are comments."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an empty file is reported below, not warned
+            data = np.loadtxt(path, ndmin=2, comments="#")
+    except OSError as exc:
+        raise TrajectoryError(f"cannot read trajectory {path}: {exc}") from None
+    except ValueError as exc:
+        raise TrajectoryError(
+            f"{path} is not a TUM trajectory (t x y z qx qy qz qw per line): {exc}"
+        ) from None
+    if data.shape[0] == 0 or data.shape[1] != 8 or not np.all(np.isfinite(data)):
+        raise TrajectoryError(
+            f"{path} is not a TUM trajectory: need 8 finite numbers per line (t x y z qx qy qz "
+            f"qw), got {data.shape[1] if data.size else 0} columns in {data.shape[0]} lines"
+        )
     yaw = 2.0 * np.arctan2(data[:, 6], data[:, 7])
     return data[:, 0], np.column_stack((data[:, 1], data[:, 2], wrap_angle(yaw)))
 

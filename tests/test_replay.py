@@ -1,0 +1,196 @@
+"""Replaying CARMEN logs: the log source's odometry modes, ``lineslam replay`` end to end on a
+log written from the simulator (known truth), the relations metric through replay, errors, and
+a short stretch of a shipped log."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from features import Pose2
+from scenarios.library import build_scenario
+from sensors.carmen import read_carmen
+from sensors.odometry import OdometryModel
+from slam.cli import main
+from slam.metrics import ate_rmse, read_tum
+from slam.replay import LogSource, ReplayError, parse_odometry_noise
+from slam.run import SimulatedSource, dead_reckoning
+
+CARMEN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen"
+STEPS = 250  # the corridor-loop's first 250 steps: 100 m with loop-free corridor driving
+
+
+def write_simulated_log(path: Path, robot_poses: str, seed: int = 0, steps: int = STEPS):
+    """A CARMEN log of the simulated PLS on corridor-loop: FLASER lines (361 beams, no return as
+    81.91 m) whose robot pose is the truth (``robot_poses="truth"``, like a corrected log) or the
+    dead-reckoned noisy odometry (``"odometry"``, like a raw log). Returns the source."""
+    scenario = build_scenario("corridor-loop")
+    source = SimulatedSource(scenario, seed=seed, steps=steps)
+    truth = np.array([p.as_array() for p in source.poses])
+    robot = truth if robot_poses == "truth" else dead_reckoning(truth[0], source.odometry)
+    mount = scenario.T_robot_laser
+    lines = [
+        "# written by lineslam's tests\n",
+        "PARAM laser_front_laser_type PLS host 0\n",
+        f"PARAM robot_frontlaser_offset {mount.x} host 0\n",
+    ]
+    for k, step in enumerate(source):
+        ranges = np.where(np.isfinite(step.scan.ranges), step.scan.ranges, 81.91)
+        laser = Pose2(*robot[k]).compose(mount).as_array()
+        t = 1000.0 + step.stamp
+        lines.append(
+            f"FLASER 361 {' '.join(f'{r:.3f}' for r in ranges)} "
+            f"{' '.join(f'{v:.6f}' for v in (*laser, *robot[k]))} {t:.6f} sim {t:.6f}\n"
+        )
+    path.write_text("".join(lines))
+    return source, truth
+
+
+def test_log_source_odometry_modes(tmp_path):
+    path = tmp_path / "sim.log"
+    write_simulated_log(path, "truth", steps=40)
+    log = read_carmen(path)
+    assert len(log) == 40 and log.T_robot_laser.x == pytest.approx(0.2)
+    exact = LogSource(log, "synthetic", OdometryModel(0.0, 0.0, 0.0, 0.0), seed=0)
+    assert np.allclose(dead_reckoning(exact.pose0, exact.odometry), exact.reference, atol=1e-9)
+    a = LogSource(log, "synthetic", seed=3)
+    b = LogSource(log, "synthetic", seed=3)
+    c = LogSource(log, "synthetic", seed=4)
+    assert np.array_equal(a.odometry[5].delta, b.odometry[5].delta)
+    assert not np.array_equal(a.odometry[5].delta, c.odometry[5].delta)
+    steps = list(a)
+    assert steps[0].odometry is None and steps[3].truth_pose is not None
+    raw = LogSource(log, "log")
+    assert np.allclose(dead_reckoning(raw.pose0, raw.odometry), raw.reference, atol=1e-9)
+    assert all(s.truth_pose is None for s in raw)
+    with pytest.raises(ReplayError, match="odometry must be one of"):
+        LogSource(log, "gps")
+
+
+def test_odometry_noise_option():
+    m = parse_odometry_noise("alpha1=0.01, wheel_base_error=0.02")
+    assert m.alpha1 == 0.01 and m.wheel_base_error == 0.02
+    assert m.alpha3 == parse_odometry_noise(None).alpha3  # the rest keep the replay defaults
+    for bad, match in (
+        ("alpha9=1", "NAME=VALUE"),
+        ("alpha1", "NAME=VALUE"),
+        ("alpha1=x", "not a number"),
+        ("alpha1=-1", "non-negative"),
+    ):
+        with pytest.raises(ReplayError, match=match):
+            parse_odometry_noise(bad)
+
+
+def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsys):
+    """Known truth: the log's poses are the simulator's true poses; the replay's ATE against
+    them is what SLAM on the simulator gets (a few cm) and far below odometry's."""
+    path = tmp_path / "sim.log"
+    write_simulated_log(path, "truth")
+    out = tmp_path / "out"
+    args = ["replay", str(path), "--odometry", "synthetic", "--seed", "1", "--out", str(out)]
+    assert main([*args, "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["scanner"] == "pls" and s["odometry"] == "synthetic" and s["steps"] == STEPS
+    assert s["read"]["malformed_lines"] == 0 and s["read"]["clock"] == "ipc"
+    # the EKF on the simulated corridor: ~3 cm; the synthetic odometry alone drifts ~1 m
+    assert s["ate_rmse_m"] < 0.15 and s["ate_rmse_m"] < 0.3 * s["odometry_ate_rmse_m"]
+    assert s["real_time_factor"] > 10.0  # the issue's target (measured in make bench)
+    assert set(s["files"]) == {
+        "summary.json",
+        "trajectory.tum",
+        "truth.tum",
+        "odometry.tum",
+        "map.json",
+    }
+    stamps, poses = read_tum(out / "trajectory.tum")
+    ref_stamps, ref = read_tum(out / "truth.tum")
+    assert np.array_equal(stamps, ref_stamps) and stamps[0] == pytest.approx(1000.0)
+    assert ate_rmse(poses, ref) == pytest.approx(s["ate_rmse_m"], abs=1e-5)
+    assert len(json.loads((out / "map.json").read_text())["landmarks"]) == s["landmarks"]
+
+
+def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
+    """The log carries noisy odometry (raw log); relations from the simulator's truth at the
+    log's ipc stamps score the replay: SLAM's relative poses beat the odometry's."""
+    from slam.relations import relations_from_trajectory
+
+    path = tmp_path / "raw.log"
+    source, truth = write_simulated_log(path, "odometry")
+    stamps = 1000.0 + np.asarray(source.stamps)
+    pairs = [(k, k + 40) for k in range(0, STEPS - 40, 3)]
+    rel = relations_from_trajectory(stamps, truth, pairs)
+    rel_file = tmp_path / "sim.relations"
+    rel_file.write_text(
+        "".join(
+            f"{a:.6f} {b:.6f} {d[0]:.6f} {d[1]:.6f} 0 0 0 {d[2]:.6f}\n"
+            for a, b, d in zip(rel.t1, rel.t2, rel.delta, strict=True)
+        )
+    )
+    out = tmp_path / "out"
+    # the log's odometry noise is the simulator's (OdometryModel's defaults): say so
+    sim = "alpha1=0.002,alpha2=0.0005,alpha3=0.002,alpha4=0.0001"
+    argv = ["replay", str(path), "--relations", str(rel_file), "--odometry-noise", sim]
+    argv += ["--out", str(out), "--json"]
+    assert main(argv) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["odometry"] == "log" and s.get("ate_rmse_m") is None  # no reference
+    r = s["relations"]
+    assert r["matched"] == r["total"] == len(pairs)
+    # the same metric on the odometry the log carries
+    assert (
+        main(
+            [
+                "eval",
+                "--relations",
+                str(rel_file),
+                "--trajectory",
+                str(out / "odometry.tum"),
+                "--json",
+            ]
+        )
+        == 0
+    )
+    odo = json.loads(capsys.readouterr().out)["relations"]
+    assert r["trans_abs_mean_m"] < 0.1  # over 40 steps: measured 4.3 cm; odometry 12.3 cm
+    assert r["trans_abs_mean_m"] < 0.5 * odo["trans_abs_mean_m"]
+    assert r["rot_abs_mean_deg"] < 0.5 * odo["rot_abs_mean_deg"]
+
+
+def test_replay_errors_are_one_line(tmp_path, capsys):
+    garbage = tmp_path / "garbage.log"
+    garbage.write_bytes(b"\x00\x01 not a log at all\n" * 20)
+    cases = [
+        (["replay", str(tmp_path / "missing.log")], "no such file"),
+        (["replay", str(garbage)], "no usable FLASER"),
+        (["replay", str(garbage), "--odometry-noise", "alpha1=x"], "not a number"),
+        (["replay", str(garbage), "--relations", str(tmp_path / "none")], "cannot read"),
+        (["replay", str(garbage), "--seed", "-1"], "non-negative"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 1
+        err = capsys.readouterr().err.strip()
+        assert message in err and "\n" not in err, (argv, err)
+
+
+@pytest.mark.skipif(
+    not CARMEN.is_dir(), reason="../shared/datasets/carmen is not beside the project"
+)
+def test_a_stretch_of_the_aces_log_beats_its_synthetic_odometry(capsys):
+    """Real data: the first 120 scans (about 120 m of corridors) of aces-corrected, synthetic
+    odometry (seed 0): SLAM's ATE against the logged reference is below odometry's."""
+    argv = [
+        "replay",
+        str(CARMEN / "aces-corrected.log.gz"),
+        "--odometry",
+        "synthetic",
+        "--steps",
+        "120",
+        "--json",
+    ]
+    assert main(argv) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["scanner"] == "lms" and s["steps"] == 120
+    assert s["ate_rmse_m"] < 0.5 * s["odometry_ate_rmse_m"]
