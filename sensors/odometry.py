@@ -39,10 +39,19 @@ class Odometry:
 
 
 def delta_to_rtr(delta) -> tuple[float, float, float]:
-    """(dx, dy, dtheta) -> (rot1, trans, rot2); a pure rotation has rot1 = 0."""
+    """(dx, dy, dtheta) -> (rot1, trans, rot2); a pure rotation has rot1 = 0.
+
+    A motion whose direction points backwards (|rot1| > 90°) is a backward translation
+    (``trans < 0``) after a turn of less than 90°: a robot turning on the spot while it slips
+    a centimetre back is not "turn 150°, creep forward, turn back 120°", which would make the
+    rotation noise (proportional to rot1² and rot2²) many times too large and discontinuous in
+    the increment.
+    """
     dx, dy, dth = (float(v) for v in delta)
     trans = math.hypot(dx, dy)
     rot1 = math.atan2(dy, dx) if trans > 1e-9 else 0.0
+    if abs(rot1) > 0.5 * math.pi:
+        rot1, trans = float(wrap_angle(rot1 - math.pi)), -trans
     return rot1, trans, float(wrap_angle(dth - rot1))
 
 

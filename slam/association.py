@@ -207,7 +207,13 @@ def _jcbb(ekf, z, R, d2, gate, config) -> np.ndarray:
 
     def joint_d2(pairs):
         nu, S = ekf.innovation([(j, z[i], R[i]) for i, j in pairs])
-        return float(nu @ np.linalg.solve(S, nu))
+        try:  # a joint covariance that is not positive definite pairs nothing
+            c = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            return np.inf
+        w = np.linalg.solve(c, nu)
+        value = float(w @ w)
+        return value if np.isfinite(value) else np.inf
 
     def recurse(i, pairs, d2_pairs):
         if i == m:

@@ -118,6 +118,9 @@ class GraphBackend:
     association: AssociationConfig = field(default_factory=AssociationConfig)
     P0: np.ndarray = field(default_factory=lambda: np.diag([1e-6, 1e-6, 1e-8]))
     robust: str = "none"
+    #: landmarks farther than this (m) from the robot keep their last marginal (see
+    #: :meth:`_nearby_landmarks`); 50 m is the PLS's and the LMS's maximum range
+    marginal_radius: float = 50.0
 
     def __post_init__(self) -> None:
         import gtsam
@@ -249,8 +252,30 @@ class GraphBackend:
         for j in range(self.n_landmarks):
             line = estimate.atVector(L(j))
             self.lines[j] = np.array([wrap_angle(line[0]), line[1]])
-            self.line_covs[j] = self.isam.marginalCovariance(L(j))
+        for j in self._nearby_landmarks():
+            self.line_covs[j] = self.isam.marginalCovariance(L(int(j)))
         self.timings.append((updated - start, time.perf_counter() - updated))
+
+    def _nearby_landmarks(self) -> np.ndarray:
+        """Landmarks whose mapped segment passes within ``marginal_radius`` of the robot: the
+        only ones the next scans can see, so the only marginals the gate needs refreshed (the
+        others keep their last; :meth:`refresh_marginals` renews all)."""
+        if not self.lines:
+            return np.zeros(0, dtype=int)
+        lines = np.array(self.lines)
+        lo, hi = self.extents.arrays()
+        n = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))
+        t = np.column_stack((-n[:, 1], n[:, 0]))
+        foot = lines[:, 1:2] * n
+        p = self.pose[:2]
+        along = np.clip(np.einsum("ij,ij->i", p - foot, t), lo, hi)
+        nearest = foot + along[:, None] * t
+        return np.flatnonzero(np.hypot(*(nearest - p).T) <= self.marginal_radius)
+
+    def refresh_marginals(self) -> None:
+        """Renew every landmark's marginal (for the reported map)."""
+        for j in range(self.n_landmarks):
+            self.line_covs[j] = self.isam.marginalCovariance(self.L(j))
 
     def batch(self):
         """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns
@@ -323,6 +348,8 @@ def finish_run(result, backend: GraphBackend, mode: str):
             result, estimate=poses, estimate_cov=world, landmarks=lines, landmark_covs=covs
         )
     else:
+        backend.refresh_marginals()
+        result = replace(result, landmark_covs=np.array(backend.line_covs).reshape(-1, 2, 2))
         body = np.array(
             [
                 body_jacobian(p[2]).T @ c @ body_jacobian(p[2])
