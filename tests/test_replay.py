@@ -194,3 +194,34 @@ def test_a_stretch_of_the_aces_log_beats_its_synthetic_odometry(capsys):
     s = json.loads(capsys.readouterr().out)
     assert s["scanner"] == "lms" and s["steps"] == 120
     assert s["ate_rmse_m"] < 0.5 * s["odometry_ate_rmse_m"]
+
+
+def test_replay_records_to_rerun_and_writes_evo_readable_tum(tmp_path, capsys):
+    """--rrd records the replay (trajectory estimate and reference, one scan per step); the TUM
+    files keep the rules of evo's reader: 8 single-space-separated numbers per line, no
+    trailing delimiter, a unit quaternion about z."""
+    pytest.importorskip("rerun")
+    from rerun.chunk import RrdReader
+
+    path = tmp_path / "sim.log"
+    write_simulated_log(path, "truth", steps=60)
+    rrd, out = tmp_path / "replay.rrd", tmp_path / "out"
+    argv = ["replay", str(path), "--odometry", "synthetic", "--rrd", str(rrd)]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    entities = {c.entity_path for c in RrdReader(str(rrd)).stream().to_chunks()}
+    for e in (
+        "synthetic/world/trajectory/estimate",
+        "synthetic/world/trajectory/truth",
+        "synthetic/world/scan",
+        "synthetic/metrics/nees_pose",
+    ):
+        assert f"/{e}" in entities or e in entities, e
+    for name in ("trajectory.tum", "truth.tum", "odometry.tum"):
+        rows = (out / name).read_text().splitlines()
+        assert len(rows) == 60
+        for row in rows:
+            fields = row.split(" ")
+            assert len(fields) == 8 and all(fields) and row == row.strip()
+            t, x, y, z, qx, qy, qz, qw = (float(v) for v in fields)
+            assert z == qx == qy == 0.0 and qz**2 + qw**2 == pytest.approx(1.0, abs=1e-8)
