@@ -121,6 +121,8 @@ class GraphBackend:
     #: landmarks farther than this (m) from the robot keep their last marginal (see
     #: :meth:`_nearby_landmarks`); 50 m is the PLS's and the LMS's maximum range
     marginal_radius: float = 50.0
+    #: ... and those nearby but not observed are refreshed every this many steps
+    marginal_every: int = 5
 
     def __post_init__(self) -> None:
         import gtsam
@@ -140,6 +142,7 @@ class GraphBackend:
         self.line_covs: list[np.ndarray] = []
         self.extents = Extents()
         self.seconds_marginals = 0.0
+        self._refreshed: list[int] = []  # the step of each landmark's last marginal
         prior = gtsam.PriorFactorPose2(
             X(0), Pose2_(self.pose), gtsam.noiseModel.Gaussian.Covariance(self.P0)
         )
@@ -215,7 +218,7 @@ class GraphBackend:
             self._new_graph.add(
                 scan_factor(X(self.k), keys, slots, zs, covs, self.T_robot_laser, self.robust)
             )
-        self._update()
+        self._update(observed=[int(gtsam.Symbol(key).index()) for key in keys])
         for i, j in enumerate(assoc.assignment):
             if j >= 0:
                 self.extents.extend(
@@ -233,7 +236,7 @@ class GraphBackend:
             assoc.assignment,
         )
 
-    def _update(self) -> None:
+    def _update(self, observed=()) -> None:
         gtsam, X, L = self.gtsam, self.X, self.L
         self.graph.push_back(self._new_graph)
         self.initial.insert(self._new_values)
@@ -252,8 +255,16 @@ class GraphBackend:
         for j in range(self.n_landmarks):
             line = estimate.atVector(L(j))
             self.lines[j] = np.array([wrap_angle(line[0]), line[1]])
+        # marginals: every landmark this scan observed, and the others nearby every
+        # ``marginal_every`` steps (they change slowly; this is most of an iSAM2 step's cost)
+        self._refreshed.extend([-(10**9)] * (self.n_landmarks - len(self._refreshed)))
+        due = set(int(j) for j in observed)
         for j in self._nearby_landmarks():
-            self.line_covs[j] = self.isam.marginalCovariance(L(int(j)))
+            if self.k - self._refreshed[j] >= self.marginal_every:
+                due.add(int(j))
+        for j in due:
+            self.line_covs[j] = self.isam.marginalCovariance(L(j))
+            self._refreshed[j] = self.k
         self.timings.append((updated - start, time.perf_counter() - updated))
 
     def _nearby_landmarks(self) -> np.ndarray:
