@@ -8,10 +8,10 @@ and its median real-time factor is the headline figure (target >= 10x). Writes t
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
+import os
 import statistics
+import subprocess
 import sys
 from pathlib import Path
 
@@ -21,20 +21,32 @@ CARMEN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen"
 LOGS = ("fr079", "aces", "infinite-corridor")
 
 
-def replay(name: str, backend: str, noise: str) -> dict:
-    from slam.cli import main
+#: a replay that takes longer than this is stopped and reported as such (seconds)
+TIME_LIMIT = 900.0
 
-    argv = ["replay", str(CARMEN / f"{name}-corrected.log.gz"), "--odometry", "synthetic"]
-    argv += ["--backend", backend, "--noise", noise, "--seed", "0", "--json", "--quiet"]
-    buffer = io.StringIO()
-    with contextlib.redirect_stdout(buffer):
-        if main(argv) != 0:
-            raise SystemExit(f"replay of {name} with {backend}/{noise} failed")
-    s = json.loads(buffer.getvalue())
+
+def replay(name: str, backend: str, noise: str) -> dict:
+    """One replay in its own process (stopped after TIME_LIMIT seconds)."""
+    argv = [sys.executable, "-m", "slam.cli", "replay", str(CARMEN / f"{name}-corrected.log.gz")]
+    argv += ["--odometry", "synthetic", "--backend", backend, "--noise", noise, "--seed", "0"]
+    argv += ["--json", "--quiet"]
+    row = {"log": name, "backend": backend, "noise": noise}
+    try:
+        run = subprocess.run(
+            argv,
+            capture_output=True,
+            text=True,
+            timeout=TIME_LIMIT,
+            env=os.environ,
+            cwd=Path(__file__).resolve().parents[1],
+        )
+    except subprocess.TimeoutExpired:
+        return {**row, "timed_out_after_s": TIME_LIMIT}
+    if run.returncode != 0:
+        return {**row, "error": run.stderr.strip().splitlines()[-1:]}
+    s = json.loads(run.stdout)
     return {
-        "log": name,
-        "backend": backend,
-        "noise": noise,
+        **row,
         "steps": s["steps"],
         "landmarks": s["landmarks"],
         "ate_rmse_m": s["ate_rmse_m"],
@@ -47,11 +59,26 @@ def replay(name: str, backend: str, noise: str) -> dict:
     }
 
 
+def describe(r: dict) -> str:
+    head = f"{r['log']:18s} {r['backend']:6s} {r['noise']:9s}"
+    if "timed_out_after_s" in r:
+        return f"{head} stopped after {r['timed_out_after_s']:.0f} s"
+    if "error" in r:
+        return f"{head} failed: {r['error']}"
+    rtf = r["real_time_factor"]
+    return (
+        f"{head} ATE {r['ate_rmse_m']:6.2f} m (odometry {r['odometry_ate_rmse_m']:6.2f} m)  "
+        f"{r['landmarks']:4d} landmarks  {r['runtime_s']:6.1f} s  "
+        + (f"{rtf:5.0f}x real time" if rtf is not None else "duration unknown")
+    )
+
+
 def main() -> None:
     if not CARMEN.is_dir():
         print(f"bench_replay: skipped, {CARMEN} is absent", file=sys.stderr)
         return
     replay("aces", "ekf", "inflated")  # compile and cache the kernels once
+    print(describe(replay("aces", "ekf", "inflated")), flush=True)
     headline = [replay("fr079", "ekf", "inflated") for _ in range(3)]
     rows = [headline[0]]
     for name in LOGS:
@@ -62,14 +89,7 @@ def main() -> None:
                 else:
                     r = replay(name, backend, noise)
                     rows.append(r)
-                rtf = r["real_time_factor"]
-                print(
-                    f"{name:18s} {backend:6s} {noise:9s} ATE {r['ate_rmse_m']:6.2f} m "
-                    f"(odometry {r['odometry_ate_rmse_m']:6.2f} m)  {r['landmarks']:4d} landmarks  "
-                    f"{r['runtime_s']:6.1f} s  "
-                    + (f"{rtf:5.0f}x real time" if rtf is not None else "duration unknown"),
-                    flush=True,
-                )
+                print(describe(r), flush=True)
     factor = statistics.median(h["real_time_factor"] for h in headline)
     write_section(
         RESULTS,
