@@ -18,8 +18,10 @@ from features.noise import NoisePolicy, line_covariances
 from features.polar_fit import LineFit, fit_line, fit_lines, line_ranges
 from features.scan import Scan
 from features.systematic import (
+    BIAS_PARAMETERS,
     SystematicBound,
     SystematicParams,
+    bias_sensitivities,
     closed_form_bound,
     constant_bias_closed_form,
     incidence_bias_closed_form,
@@ -28,6 +30,8 @@ from features.systematic import (
 )
 
 __all__ = [
+    "BIAS_PARAMETERS",
+    "bias_sensitivities",
     "ExtractionConfig",
     "FeatureError",
     "LineFeature",

@@ -22,6 +22,7 @@ from features.segmentation import seam_start, segment_scan
 from features.systematic import (
     SystematicBound,
     SystematicParams,
+    bias_sensitivities,
     bounds_from_arrays,
     systematic_sources_batch,
 )
@@ -152,6 +153,10 @@ class LineFeature:
         Distance between the end points, metres.
     policy : NoisePolicy
         The policy that produced ``cov``.
+    sensitivity : (2, 2) ndarray or None
+        For the ``bias-state`` policy: d(alpha, d) / d(k, w), the line's Jacobian with respect to
+        the scanner parameters the estimator carries (:func:`features.bias_sensitivities`);
+        None for the other policies.
     """
 
     alpha: float
@@ -165,6 +170,7 @@ class LineFeature:
     sigma_r: float
     length: float
     policy: NoisePolicy
+    sensitivity: np.ndarray | None = None
 
 
 def extract_lines(
@@ -224,6 +230,11 @@ def extract_lines(
     bounds, worst = bounds_from_arrays(sources, quant, config.systematic.tilt != 0.0)
     deterministic = sources[:, [0, 1, 2, 4], :]
     cov = line_covariances(cov_random, worst, deterministic, quant, chosen)
+    sensitivity = (
+        bias_sensitivities(phi, alpha, d, seg_s, seg_e)
+        if chosen is NoisePolicy.BIAS_STATE
+        else [None] * alpha.size
+    )
 
     features = []
     for j in range(alpha.size):
@@ -241,6 +252,7 @@ def extract_lines(
                 sigma_r=float(sigma[j]),
                 length=float(length[j]),
                 policy=chosen,
+                sensitivity=sensitivity[j],
             )
         )
     return features

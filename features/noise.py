@@ -12,6 +12,16 @@ The values of :class:`NoisePolicy` are the CLI's ``--noise`` choices.
   ``Q (cos eps, sin eps)`` sweeps an ellipse as the unknown phase eps varies (eq. 30); ``Q Q^T``
   has that ellipse as its one-sigma contour. This keeps the alpha-d correlation that each source
   induces instead of discarding it.
+- ``bias-state``: the scanner's global range slope ``k`` (``dr = k r``) and incidence
+  coefficient ``w`` are not noise but states of the estimator (random constants, one value for
+  every line of every scan; see :data:`features.systematic.BIAS_PARAMETERS` and
+  ``LineFeature.sensitivity``). The line's covariance keeps, as rank-one terms like
+  ``inflated-sources``, what the states do not model: ``cov = cov_random + v_c v_c^T + v_k
+  v_k^T (+ v_t v_t^T) + Q Q^T`` — the constant offset r_b (absorbed into the map, hence not
+  observable and not a state: as a state the EKF grew spurious confidence in it), the range
+  source of eq. 20 (``k (r - r_min)``: a PLS's slope resets at every signal band, a sawtooth that
+  no single global slope describes), the tilt and quantization. With a bias-free scanner (all
+  bounds zero) it is ``cov_random``: the naive policy.
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ class NoisePolicy(StrEnum):
     NAIVE = "naive"
     INFLATED = "inflated"
     INFLATED_SOURCES = "inflated-sources"
+    BIAS_STATE = "bias-state"
 
     @classmethod
     def parse(cls, value) -> NoisePolicy:
@@ -58,7 +69,8 @@ def line_covariances(
     worst : (m, 2)
         worst-case bound ``(bound_alpha, bound_d)``.
     sources : (m, S, 2)
-        signed deterministic per-source errors (quantization excluded).
+        signed deterministic per-source errors (quantization excluded), in the order constant,
+        range, incidence (and tilt).
     quantization : (m, 2, 2)
         quantization matrices Q.
     """
@@ -70,6 +82,7 @@ def line_covariances(
         out[:, 0, 0] += worst[:, 0] ** 2
         out[:, 1, 1] += worst[:, 1] ** 2
         return out
-    # INFLATED_SOURCES
+    if policy is NoisePolicy.BIAS_STATE:  # the incidence error is the estimator's state
+        sources = sources[:, [0, 1] + list(range(3, sources.shape[1])), :]
     rank_one = np.einsum("msi,msj->mij", sources, sources)
     return cov_random + rank_one + quantization @ np.swapaxes(quantization, 1, 2)

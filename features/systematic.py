@@ -32,6 +32,9 @@ from features.geometry import wrap_angle
 from features.polar_fit import MIN_COS_INCIDENCE, as_real, check_polar_arrays, kernels
 
 SOURCES = ("constant", "range", "incidence", "quantization", "tilt")
+#: The scanner parameters the ``bias-state`` policy estimates, in state order: the range slope
+#: ``k`` of ``dr = k r`` and the incidence coefficient ``w`` of ``dr = w |tan beta|``.
+BIAS_PARAMETERS = ("k", "w")
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,6 +111,28 @@ def bounds_from_arrays(sources: np.ndarray, quant: np.ndarray, with_tilt: bool):
         SystematicBound(names, used[j], a, d, quant[j]) for j, (a, d) in enumerate(worst.tolist())
     ]
     return bounds, worst
+
+
+def bias_sensitivities(phi, alpha, d, starts, ends) -> np.ndarray:
+    """(m, 2, 2) Jacobians of each segment's fitted line ``(alpha, d)`` (rows) with respect to the
+    scanner parameters :data:`BIAS_PARAMETERS` (columns), by the one Gauss-Newton step of eqs.
+    15-16 that sec. 2.2 uses for the bounds, evaluated for unit parameters.
+
+    ``k`` is the slope of a range error ``k r`` over the whole range (as a scanner without
+    signal bands has it): its column is the range source of eq. 20 (``k (r - r_min)``) plus
+    ``r_min`` times the constant source, both for unit parameters. ``w``'s column is the
+    incidence source of eqs. 23-24 for ``w = 1``. Both are exact derivatives of the one-step
+    line error, which is linear in the range errors.
+    """
+    unit = SystematicParams(r_b=1.0, k=1.0, w=1.0, b=0.0, q_r=1.0)
+    sources, _ = systematic_sources_batch(phi, alpha, d, starts, ends, unit)
+    out = np.empty((len(starts), 2, 2))
+    for j, (s, e) in enumerate(zip(starts, ends, strict=True)):
+        cos_beta = np.cos(wrap_angle(phi[s:e] - alpha[j]))
+        r_min = d[j] / np.max(cos_beta)  # the closest fitted range, as in the kernel
+        out[j, :, 0] = sources[j, 1] + r_min * sources[j, 0]
+        out[j, :, 1] = sources[j, 2]
+    return out
 
 
 def systematic_sources_batch(phi, alpha, d, starts, ends, params: SystematicParams):

@@ -78,8 +78,9 @@ def observe_many(pose, lines, mount):
 
 
 @njit(cache=True)
-def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset, sigmas):
-    """Individual compatibility of m observed lines with L landmarks.
+def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset, sigmas, offset):
+    """Individual compatibility of m observed lines with L landmarks (landmark j's state starts
+    at ``offset + 2 j``).
 
     Returns (gated (m, L), raw (m, L)): the Mahalanobis distance of the (alpha, d) innovation
     with ``S = J Sigma J^T + R`` (J = [H_pose | H_line], Sigma the pose-and-landmark block of P),
@@ -98,8 +99,8 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
     for j in range(L):
         a_hat = z_hat[j, 0]
         d_hat = z_hat[j, 1]
-        idx[3] = 3 + 2 * j
-        idx[4] = 4 + 2 * j
+        idx[3] = offset + 2 * j
+        idx[4] = offset + 1 + 2 * j
         for r in range(2):
             for c in range(3):
                 J[r, c] = H_pose[j, r, c]

@@ -155,6 +155,7 @@ def individual_compatibility(ekf, z, R, endpoints_world, extents: Extents, confi
         float(config.max_gap),
         float(config.max_offset),
         float(config.offset_sigmas),
+        int(ekf.offset),
     )
 
 
@@ -165,13 +166,22 @@ def associate(ekf, lines, endpoints_world, extents: Extents, config: Association
         return Association(np.zeros(0, dtype=int), np.zeros((0, ekf.n_landmarks)))
     z = np.array([[ln.alpha, ln.d] for ln in lines])
     R = np.array([ln.cov for ln in lines])
-    d2, _ = individual_compatibility(ekf, z, R, endpoints_world, extents, config)
+    J_b = bias_sensitivities(ekf, lines)
+    if J_b is not None:
+        # the individual gate sees the bias states as extra measurement noise about their
+        # estimate (their cross-covariances with pose and map are left out: a gate, not an
+        # update); the joint test of JCBB uses the exact innovation covariance
+        z_gate = z - J_b @ ekf.bias
+        R_gate = R + J_b @ ekf.bias_cov @ np.swapaxes(J_b, 1, 2)
+    else:
+        z_gate, R_gate = z, R
+    d2, _ = individual_compatibility(ekf, z_gate, R_gate, endpoints_world, extents, config)
     compatible = d2.copy()  # for the novelty test, short lines included
     short = np.array([ln.length < config.min_match_length for ln in lines])
     d2[short] = np.inf  # too short to tell a wall from a parallel one a recess behind it
     gate = config.gate
     if config.method == "jcbb" and ekf.n_landmarks:
-        assignment = _jcbb(ekf, z, R, d2, gate, config)
+        assignment = _jcbb(ekf, z, R, d2, gate, config, J_b)
     else:
         assignment = np.full(m, SKIP)
         for i in range(m):
@@ -199,14 +209,28 @@ def associate(ekf, lines, endpoints_world, extents: Extents, config: Association
     return Association(assignment, d2)
 
 
-def _jcbb(ekf, z, R, d2, gate, config) -> np.ndarray:
+def bias_sensitivities(ekf, lines):
+    """(m, 2, B) the lines' sensitivities to the filter's bias states (None without any)."""
+    if not getattr(ekf, "n_bias", 0):
+        return None
+    if any(ln.sensitivity is None for ln in lines):
+        raise FeatureError(
+            "a filter with bias states needs lines extracted with the bias-state policy"
+        )
+    return np.array([ln.sensitivity for ln in lines])
+
+
+def _jcbb(ekf, z, R, d2, gate, config, J_b=None) -> np.ndarray:
     """Joint compatibility branch and bound over the individually compatible candidates."""
     m = z.shape[0]
     candidates = [list(np.argsort(d2[i])[: int(np.sum(d2[i] <= gate))]) for i in range(m)]
     best = {"pairs": [], "d2": np.inf}
 
     def joint_d2(pairs):
-        nu, S = ekf.innovation([(j, z[i], R[i]) for i, j in pairs])
+        nu, S = ekf.innovation(
+            [(j, z[i], R[i]) for i, j in pairs],
+            None if J_b is None else J_b[[i for i, _ in pairs]],
+        )
         try:  # a joint covariance that is not positive definite pairs nothing
             c = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:

@@ -11,7 +11,6 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -20,6 +19,8 @@ from features.noise import NoisePolicy
 
 #: the --noise choices: the noise policies of features.noise
 NOISE_CHOICES = [p.value for p in NoisePolicy]
+#: the --backend choices (slam.run.BACKENDS, spelled out so that --help needs no numpy)
+BACKENDS = ("ekf", "ekf-fej", "isam2", "batch")
 
 
 def package_version() -> str:
@@ -142,6 +143,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         SimulatedSource,
         TraceObserver,
         default_extraction,
+        finish_backend,
         run_slam,
         summarize,
         write_run_outputs,
@@ -156,10 +158,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         writable_file(Path(args.rrd))
     scenario = build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
-    backend = make_backend(args, source.poses[0].as_array(), scenario.T_robot_laser)
+    extraction = default_extraction(args.noise)
+    backend = make_backend(args, source.poses[0].as_array(), scenario.T_robot_laser, extraction)
     watch = args.rrd is not None or args.spawn
     trace = TraceObserver() if watch else None
-    result = run_slam(source, backend, default_extraction(args.noise), trace)
+    result = run_slam(source, backend, extraction, trace)
     result = finish_backend(result, backend, args.backend)
     meta = {
         "scenario": scenario.name,
@@ -167,7 +170,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "noise": args.noise,
         "association": args.association,
         "update": args.update,
-        "robust": args.robust if args.backend != "ekf" else None,
+        "robust": args.robust if args.backend in ("isam2", "batch") else None,
         "seed": args.seed,
         "version": package_version(),
     }
@@ -177,7 +180,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         start = time.perf_counter()
         recording = Recording(
-            rrd_path=args.rrd, spawn=args.spawn, blueprint=blueprint([args.noise])
+            rrd_path=args.rrd,
+            spawn=args.spawn,
+            blueprint=blueprint([args.noise], bias=args.noise == "bias-state"),
         )
         recording.log_walls(args.noise, scenario.world.walls)
         recording.log_run(args.noise, trace.trace(result))
@@ -198,32 +203,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def make_backend(args, pose0, T_robot_laser):
-    """The back end ``args.backend`` names (ekf, isam2 or batch), starting at ``pose0``."""
+def make_backend(args, pose0, T_robot_laser, extraction):
+    """The back end the command's arguments name (see :func:`slam.run.make_backend`)."""
     from slam.association import AssociationConfig
+    from slam.run import make_backend as build
 
-    association = AssociationConfig(method=getattr(args, "association", "jcbb"))
-    if args.backend == "ekf":
-        from slam.run import EKFBackend
-
-        return EKFBackend(
-            pose0, T_robot_laser, association, update_mode=getattr(args, "update", "stacked")
-        )
-    from slam.graph import GraphBackend
-
-    return GraphBackend(pose0, T_robot_laser, association, robust=getattr(args, "robust", "none"))
-
-
-def finish_backend(result, backend, name: str):
-    """The reported result of a run (the graph back ends' own trajectory and marginals), with
-    the finishing time counted in the run time."""
-    if name == "ekf":
-        return result
-    from slam.graph import finish_run
-
-    start = time.perf_counter()
-    result = finish_run(result, backend, name)
-    return replace(result, runtime_s=result.runtime_s + time.perf_counter() - start)
+    return build(
+        args.backend,
+        pose0,
+        T_robot_laser,
+        extraction,
+        AssociationConfig(method=getattr(args, "association", "jcbb")),
+        update_mode=getattr(args, "update", "stacked"),
+        robust=getattr(args, "robust", "none"),
+    )
 
 
 def _fmt(value, spec: str, scale: float = 1.0, unit: str = "") -> str:
@@ -247,9 +240,23 @@ def describe_run(summary: dict, out) -> str:
         f"{_fmt(s.get('nees_pose_in_band_fraction'), '.0f', 100, ' %')} of steps in the 95 % band; "
         f"NIS/dof {_fmt(s.get('nis_per_dof_mean'), '.2f')}"
     )
+    if s.get("bias"):
+        text += "\n" + describe_bias(s["bias"])
     if out is not None:
         text += f"\n  wrote {', '.join(s['files'])} to {out}/"
     return text
+
+
+def describe_bias(bias: dict) -> str:
+    """One line: each estimated scanner parameter ± its sd (and the truth in simulation)."""
+    parts = []
+    for name, b in bias.items():
+        unit, scale = ("", 1.0) if name == "k" else (" cm", 100.0)
+        part = f"{name} = {b['estimate'] * scale:.4g} ± {b['std'] * scale:.2g}{unit}"
+        if b.get("truth") is not None:
+            part += f" (true {b['truth'] * scale:.4g}{unit})"
+        parts.append(part)
+    return "  scanner parameters (bias states): " + ", ".join(parts)
 
 
 def make_executor(args):
@@ -299,7 +306,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     noises = [n.strip() for n in args.noise.split(",") if n.strip()]
-    bad = set(backends) - {"ekf", "isam2", "batch"}
+    bad = set(backends) - set(BACKENDS)
     bad |= set(noises) - set(NOISE_CHOICES)
     if bad or not backends or not noises:
         raise LineslamError(f"unknown back ends or noise policies: {', '.join(sorted(bad))}")
@@ -417,19 +424,14 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _online_backend(name: str = "ekf"):
+def _online_backend(name: str, extraction):
     import numpy as np
 
     from features import Pose2
-    from slam.association import AssociationConfig
-    from slam.run import EKFBackend
+    from slam.run import make_backend as build
 
     # the start pose defines the world frame; the PLS sits at the robot's origin here
-    if name == "isam2":
-        from slam.graph import GraphBackend
-
-        return GraphBackend(np.zeros(3), Pose2(0.0, 0.0, 0.0), AssociationConfig())
-    return EKFBackend(np.zeros(3), Pose2(0.0, 0.0, 0.0), AssociationConfig())
+    return build(name, np.zeros(3), Pose2(0.0, 0.0, 0.0), extraction)
 
 
 def _finish_session(stats: dict, extra: dict, args, trace=None) -> int:
@@ -475,7 +477,8 @@ def _cmd_online(args: argparse.Namespace) -> int:
         writable_file(Path(args.rrd))
     recorder = Recorder(args.record) if args.record else None
     driver = PLSDriver(args.port, model=args.model, baud=args.baud)
-    backend = _online_backend(args.backend)
+    extraction = default_extraction(args.noise)
+    backend = _online_backend(args.backend, extraction)
     from slam.run import TraceObserver
 
     trace = TraceObserver() if (args.rrd or args.spawn) else None
@@ -499,7 +502,7 @@ def _cmd_online(args: argparse.Namespace) -> int:
         stats = map_scans(
             scans,
             backend,
-            default_extraction(args.noise),
+            extraction,
             status,
             arrival=lambda: driver.last_arrival,
             odometry_source=follower,
@@ -557,7 +560,8 @@ def _replay_recording(path: Path, args) -> int:
         if r.kind == "T":
             values = pls.decode_measured_values(r.payload)
             scans.append(Scan(bearings, values.ranges, r.stamp))
-    stats = map_scans(iter(scans), _online_backend(), default_extraction(args.noise))
+    extraction = default_extraction(args.noise)
+    stats = map_scans(iter(scans), _online_backend("ekf", extraction), extraction)
     return _finish_session(
         stats, {"log": str(path), "truncated_last_record": truncated, "noise": args.noise}, args
     )
@@ -571,6 +575,7 @@ def _replay_carmen(path: Path, args) -> int:
         Observers,
         ProgressObserver,
         TraceObserver,
+        finish_backend,
         run_slam,
         summarize,
         write_run_outputs,
@@ -589,7 +594,7 @@ def _replay_carmen(path: Path, args) -> int:
     mode = args.odometry or "log"
     source = LogSource(log, mode, model, seed=args.seed, steps=args.steps)
     extraction, scanner = log_extraction(log, args.noise)
-    backend = make_backend(args, source.pose0, source.T_robot_laser)
+    backend = make_backend(args, source.pose0, source.T_robot_laser, extraction)
     watch = args.rrd is not None or args.spawn
     trace = TraceObserver() if watch else None
     progress = ProgressObserver(len(source), path.name, quiet=args.quiet or args.json)
@@ -624,7 +629,11 @@ def _replay_carmen(path: Path, args) -> int:
     if watch:
         from viz.rerun_log import Recording, blueprint
 
-        recording = Recording(rrd_path=args.rrd, spawn=args.spawn, blueprint=blueprint([mode]))
+        recording = Recording(
+            rrd_path=args.rrd,
+            spawn=args.spawn,
+            blueprint=blueprint([mode], bias=args.noise == "bias-state"),
+        )
         recording.log_run(mode, trace.trace(result))
         recording.close()
     if out is not None:
@@ -656,6 +665,8 @@ def describe_replay(summary: dict, out) -> str:
             f"{s['odometry_ate_rmse_m']:.2f} m), final position error "
             f"{s['final_position_error_m']:.3f} m"
         )
+    if s.get("bias"):
+        lines.append(describe_bias(s["bias"]))
     if "relations" in s:
         r = s["relations"]
         lines.append(
@@ -736,8 +747,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--backend",
         default="ekf",
-        choices=["ekf", "isam2", "batch"],
-        help="SLAM back end: the EKF, gtsam iSAM2 (online), or batch LM",
+        choices=list(BACKENDS),
+        help="SLAM back end: the EKF, the EKF with first-estimates Jacobians (ekf-fej), gtsam "
+        "iSAM2 (online), or batch LM",
     )
     run.add_argument(
         "--noise",
@@ -780,11 +792,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp_.add_argument("--scenario", default="corridor-loop")
     cmp_.add_argument("--runs", type=int, default=20)
-    cmp_.add_argument("--backends", default="ekf", help="comma-separated: ekf, isam2, batch")
+    cmp_.add_argument(
+        "--backends", default="ekf", help="comma-separated: ekf, ekf-fej, isam2, batch"
+    )
     cmp_.add_argument(
         "--noise",
         default="naive,inflated",
-        help="comma-separated: naive, inflated, inflated-sources",
+        help="comma-separated: " + ", ".join(NOISE_CHOICES),
     )
     cmp_.add_argument("--seed", type=int, default=0)
     cmp_.add_argument("--steps", type=int, default=None, help="only the first K steps of each run")
@@ -844,7 +858,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="none",
         help="none (random walk) or carmen:PATH (ODOM lines from a file/FIFO/pty)",
     )
-    onl.add_argument("--backend", default="ekf", choices=["ekf", "isam2"])
+    onl.add_argument("--backend", default="ekf", choices=["ekf", "ekf-fej", "isam2"])
     onl.add_argument("--rrd", default=None, help="write a rerun recording to this .rrd file")
     onl.add_argument("--spawn", action="store_true", help="open the rerun viewer")
     onl.add_argument("--record", default=None, help="append every telegram to this file")
@@ -864,7 +878,7 @@ def build_parser() -> argparse.ArgumentParser:
         "again bit for bit.",
     )
     rep.add_argument("log", help="a CARMEN log, or a recording (lineslam online --record)")
-    rep.add_argument("--backend", default="ekf", choices=["ekf", "isam2", "batch"])
+    rep.add_argument("--backend", default="ekf", choices=list(BACKENDS))
     rep.add_argument("--noise", default="inflated", choices=NOISE_CHOICES)
     rep.add_argument(
         "--odometry",

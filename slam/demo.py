@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from scenarios.library import DEFAULT_SCENARIO, build_scenario
-from slam.association import AssociationConfig
 from slam.run import (
     EKFBackend,
     Observers,
@@ -24,6 +23,8 @@ from slam.run import (
     SimulatedSource,
     TraceObserver,
     default_extraction,
+    finish_backend,
+    make_backend,
     run_slam,
     summarize,
 )
@@ -41,8 +42,6 @@ def run_policies(
     backend_name: str = "ekf",
 ):
     """Run every policy on the same data with one back end; returns {policy: (summary, trace)}."""
-    from slam.graph import GraphBackend, finish_run
-
     scenario = build_scenario(scenario_name)
     # load the compiled kernels before anything is timed
     warm = SimulatedSource(scenario, seed=seed, steps=3)
@@ -54,13 +53,14 @@ def run_policies(
     out = {}
     for noise in policies:
         source = SimulatedSource(scenario, seed=seed, steps=steps)
-        make = EKFBackend if backend_name == "ekf" else GraphBackend
-        backend = make(source.poses[0].as_array(), scenario.T_robot_laser, AssociationConfig())
+        extraction = default_extraction(noise)
+        backend = make_backend(
+            backend_name, source.poses[0].as_array(), scenario.T_robot_laser, extraction
+        )
         trace = TraceObserver()
         progress = ProgressObserver(len(source), f"{backend_name}/{noise}", quiet)
-        result = run_slam(source, backend, default_extraction(noise), Observers(trace, progress))
-        if backend_name != "ekf":
-            result = finish_run(result, backend, backend_name)
+        result = run_slam(source, backend, extraction, Observers(trace, progress))
+        result = finish_backend(result, backend, backend_name)
         meta = {
             "scenario": scenario.name,
             "backend": backend_name,

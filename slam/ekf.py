@@ -1,6 +1,9 @@
 """EKF-SLAM with line landmarks.
 
-The state is ``[x, y, theta, alpha_1, d_1, ..., alpha_L, d_L]`` (world frame). Prediction is
+The state is ``[x, y, theta, b_1..b_B, alpha_1, d_1, ..., alpha_L, d_L]`` (world frame), where
+the optional ``b`` are scanner parameters estimated as random constants (the ``bias-state``
+noise policy: a line observation is ``h(pose, line) + J_b b`` with the line's sensitivity
+``J_b``; ``B = 0`` otherwise). Prediction is
 block-sparse (only the robot rows and columns change); an update touches only the robot and the
 observed landmarks through a sparse H; landmark augmentation adds the full cross-covariances
 ``P_new = [[P, P Gx^T], [Gx P, Gx Pxx Gx^T + Gz R Gz^T]]`` in one place (:meth:`add_landmark`).
@@ -16,6 +19,15 @@ check that both agree to round-off.
 Every update is computed into temporaries and validated (finite, S positive definite, the new
 covariance symmetric positive semi-definite) before it is committed, so a failed update leaves
 the filter exactly as it was.
+
+First-estimates Jacobians (``fej=True``; Huang, Mourikis & Roumeliotis, "Analysis and
+improvement of the consistency of extended Kalman filter based SLAM", ICRA 2008): the
+standard EKF evaluates every Jacobian at the latest estimate, which gives the linearised
+system a spurious observable direction (global heading) and the filter spurious confidence.
+FEJ evaluates the measurement Jacobians of each landmark at its *first* estimate, and the
+propagation Jacobian with the position difference ``p_{k+1|k} - p_{k|k-1}`` (both first
+estimates of the robot's position) instead of ``p_{k+1|k} - p_{k|k}``; the robot pose is
+linearised at its prediction, its first estimate. Innovations still use the latest estimate.
 """
 
 from __future__ import annotations
@@ -47,16 +59,45 @@ class LineEKF:
         After each update: "cheap" checks finite values and non-negative variances (the sparse
         update is exactly symmetric by construction); "full" also runs a Cholesky factorisation
         of P (O(n^3)); "off" checks nothing.
+    bias0, bias_cov0 : (B,) and (B, B) array_like, optional
+        Prior of the scanner parameters carried as states (none by default).
+    fej : bool
+        First-estimates Jacobians (see the module docstring).
     """
 
-    def __init__(self, pose0, P0, T_robot_laser: Pose2, engine="sparse", psd_check="cheap"):
+    def __init__(
+        self,
+        pose0,
+        P0,
+        T_robot_laser: Pose2,
+        engine="sparse",
+        psd_check="cheap",
+        bias0=None,
+        bias_cov0=None,
+        fej: bool = False,
+    ):
         pose0 = np.asarray(pose0, dtype=float)
         P0 = np.asarray(P0, dtype=float)
         if pose0.shape != (3,) or P0.shape != (3, 3):
             raise FilterError("LineEKF needs a (3,) start pose and a (3, 3) covariance")
         _check_covariance(P0, "P0")
-        self.x = pose0.copy()
-        self.P = P0.copy()
+        bias0 = np.zeros(0) if bias0 is None else np.asarray(bias0, dtype=float).ravel()
+        nb = bias0.size
+        bias_cov0 = np.zeros((0, 0)) if bias_cov0 is None else np.asarray(bias_cov0, float)
+        if bias_cov0.shape != (nb, nb) or not np.all(np.isfinite(bias0)):
+            raise FilterError("the bias prior needs a finite (B,) mean and a (B, B) covariance")
+        if nb:
+            _check_covariance(bias_cov0, "the bias prior")
+        #: number of scanner-parameter states, and where the landmarks start in x
+        self.n_bias = nb
+        self.offset = 3 + nb
+        self.x = np.concatenate((pose0, bias0))
+        self.P = np.zeros((3 + nb, 3 + nb))
+        self.P[:3, :3] = P0
+        self.P[3:, 3:] = bias_cov0
+        self.fej = bool(fej)
+        self.first_landmarks = np.zeros((0, 2))  # FEJ: each landmark's first estimate
+        self.first_position = pose0[:2].copy()  # FEJ: p_{k|k-1}, the last predicted position
         self.T_robot_laser = T_robot_laser
         if engine not in ("sparse", "filterpy"):
             raise FilterError(f"unknown EKF engine {engine!r}; choose sparse or filterpy")
@@ -71,7 +112,7 @@ class LineEKF:
 
     @property
     def n_landmarks(self) -> int:
-        return (self.x.size - 3) // 2
+        return (self.x.size - self.offset) // 2
 
     @property
     def pose(self) -> np.ndarray:
@@ -81,14 +122,23 @@ class LineEKF:
     def pose_cov(self) -> np.ndarray:
         return self.P[:3, :3].copy()
 
+    @property
+    def bias(self) -> np.ndarray:
+        return self.x[3 : self.offset].copy()
+
+    @property
+    def bias_cov(self) -> np.ndarray:
+        return self.P[3 : self.offset, 3 : self.offset].copy()
+
     def landmark(self, j: int) -> np.ndarray:
-        return self.x[3 + 2 * j : 5 + 2 * j].copy()
+        k = self.offset + 2 * j
+        return self.x[k : k + 2].copy()
 
     def landmarks(self) -> np.ndarray:
-        return self.x[3:].reshape(-1, 2).copy()
+        return self.x[self.offset :].reshape(-1, 2).copy()
 
     def landmark_cov(self, j: int) -> np.ndarray:
-        k = 3 + 2 * j
+        k = self.offset + 2 * j
         return self.P[k : k + 2, k : k + 2].copy()
 
     # --- prediction ----------------------------------------------------------------------------
@@ -98,6 +148,11 @@ class LineEKF:
         ``cov_delta``; block-sparse: P_rr <- F P_rr F^T + F_u Q F_u^T, P_rm <- F P_rm."""
         delta, cov_delta = _checked(delta, cov_delta, 3, "predict: the odometry increment")
         new_pose, F, Fu = motion(self.x[:3], delta)
+        if self.fej:  # the position difference of first estimates: p_{k+1|k} - p_{k|k-1}
+            step = new_pose[:2] - self.first_position
+            F = F.copy()
+            F[0, 2], F[1, 2] = -step[1], step[0]
+            self.first_position = new_pose[:2].copy()
         P_rr = F @ self.P[:3, :3] @ F.T + Fu @ cov_delta @ Fu.T
         P_rm = F @ self.P[:3, 3:]
         self.x[:3] = new_pose
@@ -107,20 +162,35 @@ class LineEKF:
 
     # --- update --------------------------------------------------------------------------------
 
-    def _linearise(self, pairs):
-        """Stacked innovation, the non-zero columns of H and H restricted to them."""
+    def _linearise(self, pairs, sensitivities=None):
+        """Stacked innovation, the non-zero columns of H and H restricted to them.
+        ``sensitivities`` (k, 2, B): each observation's Jacobian w.r.t. the bias states."""
         k = len(pairs)
+        o, nb = self.offset, self.n_bias
         ids = np.array([int(j) for j, _, _ in pairs])
         if np.any(ids < 0) or np.any(ids >= self.n_landmarks):
             raise FilterError("update refers to a landmark that does not exist")
         landmarks, slot = np.unique(ids, return_inverse=True)
-        cols = np.concatenate(([0, 1, 2], (3 + 2 * landmarks[:, None] + np.arange(2)).ravel()))
-        z_hat, H_pose, H_line = observe_lines(self.x[:3], self.landmarks()[ids], self.T_robot_laser)
+        cols = np.concatenate((np.arange(o), (o + 2 * landmarks[:, None] + np.arange(2)).ravel()))
+        lines = self.landmarks()[ids]
+        z_hat, H_pose, H_line = observe_lines(self.x[:3], lines, self.T_robot_laser)
+        if self.fej:  # Jacobians at each landmark's first estimate
+            _, H_pose, H_line = observe_lines(
+                self.x[:3], self.first_landmarks[ids], self.T_robot_laser
+            )
         H = np.zeros((k, 2, cols.size))
         H[:, :, :3] = H_pose
+        if nb:
+            if sensitivities is None or np.shape(sensitivities) != (k, 2, nb):
+                raise FilterError(
+                    f"an update with {nb} bias states needs (k, 2, {nb}) sensitivities"
+                )
+            J_b = np.asarray(sensitivities, dtype=float)
+            H[:, :, 3:o] = J_b
+            z_hat = z_hat + J_b @ self.x[3:o]
         rows = np.arange(k)
-        H[rows, :, 3 + 2 * slot] = H_line[:, :, 0]
-        H[rows, :, 4 + 2 * slot] = H_line[:, :, 1]
+        H[rows, :, o + 2 * slot] = H_line[:, :, 0]
+        H[rows, :, o + 1 + 2 * slot] = H_line[:, :, 1]
         z = np.array([z for _, z, _ in pairs], dtype=float)
         nu = line_residual(z, z_hat).ravel()
         R = np.zeros((2 * k, 2 * k))
@@ -128,14 +198,15 @@ class LineEKF:
             R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_i
         return nu, cols, H.reshape(2 * k, cols.size), R, z_hat.ravel()
 
-    def innovation(self, pairs):
+    def innovation(self, pairs, sensitivities=None):
         """``(nu, S)`` of a stacked update, without changing anything (used for gating)."""
-        nu, cols, H, R, _ = self._linearise(pairs)
+        nu, cols, H, R, _ = self._linearise(pairs, sensitivities)
         S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
         return nu, S
 
-    def update(self, pairs) -> float:
-        """One stacked EKF update with ``pairs = [(landmark j, z (2,), R (2, 2)), ...]``.
+    def update(self, pairs, sensitivities=None) -> float:
+        """One stacked EKF update with ``pairs = [(landmark j, z (2,), R (2, 2)), ...]`` (and,
+        with bias states, each line's sensitivity (2, B) in ``sensitivities``).
 
         Returns the normalised innovation squared (NIS, with ``2 len(pairs)`` dof). Raises
         :class:`FilterError` and leaves the state untouched if the update is not possible.
@@ -149,7 +220,7 @@ class LineEKF:
                 raise FilterError("each update pair needs a (2,) line and a (2, 2) covariance")
             if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R_i))):
                 raise FilterError("update got a non-finite measurement or covariance")
-        nu, cols, H, R, z_hat = self._linearise(pairs)
+        nu, cols, H, R, z_hat = self._linearise(pairs, sensitivities)
         S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
         try:  # both engines: the innovation covariance must be positive definite
             np.linalg.cholesky(0.5 * (S + S.T))
@@ -160,7 +231,7 @@ class LineEKF:
         else:
             x_new, P_new, S = self._sparse_update(nu, cols, H, R)
         x_new[2] = wrap_angle(x_new[2])
-        x_new[3::2] = wrap_angle(x_new[3::2])
+        x_new[self.offset :: 2] = wrap_angle(x_new[self.offset :: 2])
         self._check(x_new, P_new)
         nis = float(nu @ np.linalg.solve(S, nu))
         self.x, self.P = x_new, P_new
@@ -229,17 +300,29 @@ class LineEKF:
 
     # --- augmentation --------------------------------------------------------------------------
 
-    def add_landmark(self, z, R) -> int:
-        """Add the landmark seen as sensor line ``z`` with covariance ``R``; returns its index.
+    def add_landmark(self, z, R, sensitivity=None) -> int:
+        """Add the landmark seen as sensor line ``z`` with covariance ``R`` (and, with bias
+        states, the line's sensitivity (2, B)); returns its index.
 
-        ``P_new = [[P, P Gx^T], [Gx P, Gx Pxx Gx^T + Gz R Gz^T]]`` where Gx touches only the
-        robot pose (the new line depends on the pose and the measurement only).
+        The new line is ``g(pose, z - J_b b)``, so ``P_new = [[P, P Gx^T], [Gx P, Gx P_xx Gx^T +
+        Gz R Gz^T]]`` where Gx = [G_pose, -G_z J_b] touches only the robot pose and the bias
+        states (the new line depends on them and the measurement only).
         """
         z, R = _checked(z, R, 2, "add_landmark: the line")
+        o, nb = self.offset, self.n_bias
+        J_b = np.zeros((2, nb))
+        if nb:
+            if sensitivity is None or np.shape(sensitivity) != (2, nb):
+                raise FilterError(
+                    f"a landmark seen with {nb} bias states needs a (2, {nb}) sensitivity"
+                )
+            J_b = np.asarray(sensitivity, dtype=float)
+            z = z - J_b @ self.x[3:o]
         line_w, G_pose, G_z = line_to_world(self.x[:3], z, self.T_robot_laser)
+        G = np.hstack((G_pose, -G_z @ J_b))  # w.r.t. [pose, bias]
         n = self.x.size
-        cross = G_pose @ self.P[:3, :]  # Gx P, (2, n)
-        P_ll = G_pose @ self.P[:3, :3] @ G_pose.T + G_z @ R @ G_z.T
+        cross = G @ self.P[:o, :]  # Gx P, (2, n)
+        P_ll = G @ self.P[:o, :o] @ G.T + G_z @ R @ G_z.T
         P_new = np.empty((n + 2, n + 2))
         P_new[:n, :n] = self.P
         P_new[n:, :n] = cross
@@ -247,6 +330,7 @@ class LineEKF:
         P_new[n:, n:] = 0.5 * (P_ll + P_ll.T)
         self.x = np.concatenate((self.x, line_w))
         self.P = P_new
+        self.first_landmarks = np.vstack((self.first_landmarks, line_w))
         return self.n_landmarks - 1
 
     # --- metrics -------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from slam.association import (
     AssociationConfig,
     Extents,
     associate,
+    bias_sensitivities,
     endpoints_to_world,
     project_on_lines,
 )
@@ -56,10 +57,22 @@ def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
 ROBUST_KERNELS = ("none", "huber", "cauchy")
 
 
-def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2, robust="none"):
-    """One CustomFactor over ``[pose_key, *landmark_keys]``: observation i sees landmark
-    ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance ``covs[i]``; ``robust`` wraps the
-    Gaussian in a Huber (k = 1.345) or Cauchy (k = 2.3849) kernel on the whitened error."""
+def scan_factor(
+    pose_key,
+    landmark_keys,
+    slots,
+    z,
+    covs,
+    T_robot_laser: Pose2,
+    robust="none",
+    bias_key=None,
+    sensitivities=None,
+):
+    """One CustomFactor over ``[pose_key, *landmark_keys(, bias_key)]``: observation i sees
+    landmark ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance ``covs[i]``; ``robust``
+    wraps the Gaussian in a Huber (k = 1.345) or Cauchy (k = 2.3849) kernel on the whitened
+    error. With ``bias_key`` the scanner-parameter variable adds ``sensitivities[i] @ b`` to
+    observation i's prediction (the bias-state policy)."""
     import gtsam
 
     k = len(z)
@@ -79,12 +92,16 @@ def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2, r
     elif robust != "none":
         raise GraphError(f"unknown robust kernel {robust!r}; choose one of {ROBUST_KERNELS}")
     slots = np.asarray(slots)
+    J_bias = None if bias_key is None else np.asarray(sensitivities, dtype=float).reshape(2 * k, -1)
 
     def error(this, values, jacobians):
         pose = values.atPose2(pose_key)
         xyt = np.array([pose.x(), pose.y(), pose.theta()])
         lines = np.array([values.atVector(landmark_keys[s]) for s in slots])
         err, J_pose, J_line = line_scan_error(xyt, lines, z, T_robot_laser)
+        if J_bias is not None:
+            err = err + J_bias @ values.atVector(bias_key)
+            err[0::2] = wrap_angle(err[0::2])
         if jacobians is not None:
             jacobians[0] = J_pose
             for m in range(len(landmark_keys)):
@@ -92,9 +109,12 @@ def scan_factor(pose_key, landmark_keys, slots, z, covs, T_robot_laser: Pose2, r
                 for i in np.flatnonzero(slots == m):
                     J[2 * i : 2 * i + 2] = J_line[i]
                 jacobians[m + 1] = J
+            if J_bias is not None:
+                jacobians[len(landmark_keys) + 1] = J_bias
         return err
 
-    return gtsam.CustomFactor(noise, [pose_key, *landmark_keys], error)
+    keys = [pose_key, *landmark_keys] + ([] if bias_key is None else [bias_key])
+    return gtsam.CustomFactor(noise, keys, error)
 
 
 def one_line(exc: Exception) -> str:
@@ -123,6 +143,8 @@ class GraphBackend:
     marginal_radius: float = 50.0
     #: ... and those nearby but not observed are refreshed every this many steps
     marginal_every: int = 5
+    #: (mean, covariance) of the scanner-parameter variable B(0), or None for none
+    bias_prior: tuple | None = None
 
     def __post_init__(self) -> None:
         import gtsam
@@ -150,6 +172,21 @@ class GraphBackend:
         self._new_values = gtsam.Values()
         self._new_graph.add(prior)
         self._new_values.insert(X(0), Pose2_(self.pose))
+        self.bias = np.zeros(0)
+        self.bias_cov = np.zeros((0, 0))
+        self.B = None
+        if self.bias_prior is not None:
+            from gtsam.symbol_shorthand import B
+
+            self.B = B(0)
+            mean, cov = (np.asarray(v, dtype=float) for v in self.bias_prior)
+            self.bias, self.bias_cov = mean.copy(), cov.copy()
+            # a zero bound is a known parameter: a variance floor keeps the prior regular
+            cov = cov + 1e-14 * np.eye(mean.size)
+            self._new_graph.add(
+                gtsam.PriorFactorVector(self.B, mean, gtsam.noiseModel.Gaussian.Covariance(cov))
+            )
+            self._new_values.insert(self.B, mean)
         self.timings: list[tuple[float, float]] = []  # per step: (iSAM2 update, marginals) s
         self.batch_seconds: dict = {}
 
@@ -161,14 +198,22 @@ class GraphBackend:
     def ekf(self) -> LineEKF:
         """A Gaussian view (pose, landmarks, block-diagonal marginals) for association and
         for anything that reads a state: not a filter, nothing is updated through it."""
-        view = LineEKF(self.pose, self.pose_cov, self.T_robot_laser, psd_check="off")
+        nb = self.bias.size
+        view = LineEKF(
+            self.pose,
+            self.pose_cov,
+            self.T_robot_laser,
+            psd_check="off",
+            bias0=self.bias if nb else None,
+            bias_cov0=self.bias_cov if nb else None,
+        )
         if self.lines:
-            view.x = np.concatenate((self.pose, np.ravel(self.lines)))
-            n = view.x.size
+            view.x = np.concatenate((self.pose, self.bias, np.ravel(self.lines)))
+            n, o = view.x.size, view.offset
             P = np.zeros((n, n))
-            P[:3, :3] = self.pose_cov
+            P[:o, :o] = view.P
             for j, c in enumerate(self.line_covs):
-                P[3 + 2 * j : 5 + 2 * j, 3 + 2 * j : 5 + 2 * j] = c
+                P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] = c
             view.P = P
         return view
 
@@ -194,12 +239,16 @@ class GraphBackend:
             [ln.endpoints for ln in lines], self.pose, self.T_robot_laser
         )
         assoc = associate(view, lines, ends_world, self.extents, self.association)
-        keys, slots, zs, covs = [], [], [], []
+        J_b = bias_sensitivities(view, lines)
+        keys, slots, zs, covs, sens = [], [], [], [], []
         n_new = 0
         for i, (line, j) in enumerate(zip(lines, assoc.assignment, strict=True)):
             if j == NEW:
                 j_new = self.n_landmarks
-                world, _, _ = line_to_world(self.pose, [line.alpha, line.d], self.T_robot_laser)
+                z = np.array([line.alpha, line.d])
+                if J_b is not None:  # the line as a bias-free scanner would have seen it
+                    z = z - J_b[i] @ self.bias
+                world, _, _ = line_to_world(self.pose, z, self.T_robot_laser)
                 self.lines.append(world)
                 self.line_covs.append(np.diag([1.0, 1.0]))  # replaced after the update
                 self._new_values.insert(L(j_new), world)
@@ -214,9 +263,21 @@ class GraphBackend:
             slots.append(keys.index(L(int(j))))
             zs.append([line.alpha, line.d])
             covs.append(line.cov)
+            if J_b is not None:
+                sens.append(J_b[i])
         if zs:
             self._new_graph.add(
-                scan_factor(X(self.k), keys, slots, zs, covs, self.T_robot_laser, self.robust)
+                scan_factor(
+                    X(self.k),
+                    keys,
+                    slots,
+                    zs,
+                    covs,
+                    self.T_robot_laser,
+                    self.robust,
+                    self.B,
+                    sens if sens else None,
+                )
             )
         self._update(observed=[int(gtsam.Symbol(key).index()) for key in keys])
         for i, j in enumerate(assoc.assignment):
@@ -234,6 +295,8 @@ class GraphBackend:
             float("nan"),
             0,
             assoc.assignment,
+            self.bias.copy(),
+            self.bias_cov.copy(),
         )
 
     def _update(self, observed=()) -> None:
@@ -251,6 +314,9 @@ class GraphBackend:
         estimate = self.isam.calculateEstimate()
         pose = estimate.atPose2(X(self.k))
         self.pose = np.array([pose.x(), pose.y(), pose.theta()])
+        if self.B is not None:
+            self.bias = np.asarray(estimate.atVector(self.B), dtype=float)
+            self.bias_cov = self.isam.marginalCovariance(self.B)
         self.pose_cov = world_cov(pose.theta(), self.isam.marginalCovariance(X(self.k)))
         for j in range(self.n_landmarks):
             line = estimate.atVector(L(j))

@@ -17,7 +17,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from features import ExtractionConfig, LineFeature, NoisePolicy, Pose2, Scan, extract_lines
+from features import (
+    BIAS_PARAMETERS,
+    ExtractionConfig,
+    LineFeature,
+    LineslamError,
+    NoisePolicy,
+    Pose2,
+    Scan,
+    extract_lines,
+)
 from scenarios.library import Scenario
 from sensors.odometry import Odometry, simulate_odometry
 from sensors.simulated_pls import SimulatedPLS
@@ -27,6 +36,7 @@ from slam.association import (
     AssociationConfig,
     Extents,
     associate,
+    bias_sensitivities,
     endpoints_to_world,
     project_on_lines,
 )
@@ -58,6 +68,14 @@ class SimulatedSource:
         self.odometry = simulate_odometry(poses, stamps, scenario.odometry, self.rng)
         self.pls = SimulatedPLS(scenario.scanner if scanner is None else scanner)
         self.T_robot_laser = scenario.T_robot_laser
+        #: the simulated scanner's values of the bias-state parameters: w, and the global slope
+        #: of its range error — k for a single-band scanner; 0 for a banded one, whose slope k
+        #: resets at every band edge (a sawtooth without a global slope)
+        errors = self.pls.errors
+        self.bias_truth = {
+            "k": errors.k if np.isinf(errors.band_width) else 0.0,
+            "w": errors.w,
+        }
         lines = scenario.world.lines_world()
         self.wall_line_ids = true_line_ids(lines)
         #: (K, 2) the true (alpha, d) of each true-line id (landmark labels are these ids)
@@ -116,6 +134,71 @@ class StepRecord:
     nis: float
     nis_dof: int
     assignment: np.ndarray
+    bias: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    bias_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+#: the back ends: the EKF, the EKF with first-estimates Jacobians, gtsam iSAM2 and batch LM
+BACKENDS = ("ekf", "ekf-fej", "isam2", "batch")
+
+
+def bias_prior(extraction: ExtractionConfig):
+    """The prior of the bias states (:data:`features.BIAS_PARAMETERS`) under the extraction's
+    policy: zero mean and the configured bounds as standard deviations (the bound read as one
+    sigma, as the inflated policy reads it); None unless the policy is ``bias-state``."""
+    if extraction.policy is not NoisePolicy.BIAS_STATE:
+        return None
+    bounds = np.array([getattr(extraction.systematic, name) for name in BIAS_PARAMETERS])
+    return np.zeros(bounds.size), np.diag(bounds**2)
+
+
+def make_backend(
+    name: str,
+    pose0,
+    T_robot_laser: Pose2,
+    extraction: ExtractionConfig,
+    association: AssociationConfig | None = None,
+    update_mode: str = "stacked",
+    robust: str = "none",
+):
+    """The back end ``name`` (one of :data:`BACKENDS`) starting at ``pose0``, with bias states
+    when the extraction's policy is ``bias-state``."""
+    association = AssociationConfig() if association is None else association
+    prior = bias_prior(extraction)
+    if name in ("ekf", "ekf-fej"):
+        return EKFBackend(
+            np.asarray(pose0, dtype=float),
+            T_robot_laser,
+            association,
+            update_mode=update_mode,
+            bias_prior=prior,
+            fej=name == "ekf-fej",
+        )
+    if name in ("isam2", "batch"):
+        from slam.graph import GraphBackend
+
+        return GraphBackend(
+            np.asarray(pose0, dtype=float),
+            T_robot_laser,
+            association,
+            robust=robust,
+            bias_prior=prior,
+        )
+    raise LineslamError(f"unknown back end {name!r}; choose one of {', '.join(BACKENDS)}")
+
+
+def finish_backend(result, backend, name: str):
+    """The reported result of a run: the graph back ends' own trajectory and marginals (see
+    :func:`slam.graph.finish_run`), with the finishing time counted in the run time."""
+    if name not in ("isam2", "batch"):
+        return result
+    from dataclasses import replace
+
+    from slam.graph import finish_run
+
+    start = time.perf_counter()
+    result = finish_run(result, backend, name)
+    return replace(result, runtime_s=result.runtime_s + time.perf_counter() - start)
 
 
 @dataclass
@@ -129,9 +212,21 @@ class EKFBackend:
     update_mode: str = "stacked"
     engine: str = "sparse"
     P0: np.ndarray = field(default_factory=lambda: np.diag([1e-6, 1e-6, 1e-8]))
+    #: (mean, covariance) of the scanner-parameter states, or None for none
+    bias_prior: tuple | None = None
+    fej: bool = False
 
     def __post_init__(self) -> None:
-        self.ekf = LineEKF(self.pose0, self.P0, self.T_robot_laser, engine=self.engine)
+        b0, B0 = (None, None) if self.bias_prior is None else self.bias_prior
+        self.ekf = LineEKF(
+            self.pose0,
+            self.P0,
+            self.T_robot_laser,
+            engine=self.engine,
+            bias0=b0,
+            bias_cov0=B0,
+            fej=self.fej,
+        )
         self.extents = Extents()
 
     def step(self, odometry: Odometry | None, lines: list[LineFeature]) -> StepRecord:
@@ -142,18 +237,20 @@ class EKFBackend:
             [ln.endpoints for ln in lines], ekf.x[:3], self.T_robot_laser
         )
         assoc = associate(ekf, lines, ends_world, self.extents, self.association)
+        J_b = bias_sensitivities(ekf, lines)
+        used = [i for i, j in enumerate(assoc.assignment) if j >= 0]
         pairs = [
-            (int(j), np.array([ln.alpha, ln.d]), ln.cov)
-            for ln, j in zip(lines, assoc.assignment, strict=True)
-            if j >= 0
+            (int(assoc.assignment[i]), np.array([lines[i].alpha, lines[i].d]), lines[i].cov)
+            for i in used
         ]
+        sens = None if J_b is None else J_b[used]
         nis, dof = 0.0, 0
         if pairs:
             if self.update_mode == "stacked":
-                nis, dof = ekf.update(pairs), 2 * len(pairs)
+                nis, dof = ekf.update(pairs, sens), 2 * len(pairs)
             else:
-                for pair in pairs:
-                    nis += ekf.update([pair])
+                for m, pair in enumerate(pairs):
+                    nis += ekf.update([pair], None if sens is None else sens[m : m + 1])
                     dof += 2
         # extents grow with what was matched; new lines become landmarks
         for i, j in enumerate(assoc.assignment):
@@ -162,12 +259,25 @@ class EKFBackend:
         n_new = 0
         for i, j in enumerate(assoc.assignment):
             if j == NEW:
-                new = ekf.add_landmark([lines[i].alpha, lines[i].d], lines[i].cov)
+                new = ekf.add_landmark(
+                    [lines[i].alpha, lines[i].d],
+                    lines[i].cov,
+                    None if J_b is None else J_b[i],
+                )
                 self.extents.add(self._interval(new, ends_world[i]))
                 assoc.assignment[i] = -(10 + new)  # remember which landmark it created
                 n_new += 1
         return StepRecord(
-            ekf.pose, ekf.pose_cov, len(lines), len(pairs), n_new, nis, dof, assoc.assignment
+            ekf.pose,
+            ekf.pose_cov,
+            len(lines),
+            len(pairs),
+            n_new,
+            nis,
+            dof,
+            assoc.assignment,
+            ekf.bias,
+            ekf.bias_cov,
         )
 
     def _interval(self, j: int, ends_world: np.ndarray) -> np.ndarray:
@@ -198,6 +308,11 @@ class RunResult:
     runtime_s: float
     lines_per_step: float
     nees_pose: np.ndarray | None = None  # set by back ends with their own NEES (gtsam)
+    #: (K, B) and (K, B, B): the bias states' estimate and covariance after each step
+    bias: np.ndarray | None = None
+    bias_cov: np.ndarray | None = None
+    #: the true values of the bias parameters (simulation), by name
+    bias_truth: dict | None = None
 
 
 def dead_reckoning(pose0: np.ndarray, odometry: list[Odometry]) -> np.ndarray:
@@ -328,6 +443,15 @@ class TraceObserver:
         out["trajectory_estimate"] = result.estimate
         out["trajectory_truth"] = result.truth
         out["trajectory_odometry"] = result.odometry_poses
+        if result.bias is not None:  # per parameter: estimate and sd after each step
+            out["bias"] = {
+                name: {
+                    "estimate": result.bias[:, i],
+                    "std": np.sqrt(result.bias_cov[:, i, i]),
+                    "truth": (result.bias_truth or {}).get(name),
+                }
+                for i, name in enumerate(BIAS_PARAMETERS[: result.bias.shape[1]])
+            }
         return out
 
 
@@ -337,7 +461,7 @@ def run_slam(source, backend: EKFBackend, extraction: ExtractionConfig, observer
     knows each beam's wall.
     ``observer`` (e.g. a :class:`TraceObserver`) sees every step's finished values."""
     observer = NullObserver() if observer is None else observer
-    stamps, est, cov, nis, dof, truth = [], [], [], [], [], []
+    stamps, est, cov, nis, dof, truth, bias, bias_cov = [], [], [], [], [], [], [], []
     labels: dict[int, int] = {}
     correct = total = possible = 0
     n_lines = 0
@@ -351,6 +475,8 @@ def run_slam(source, backend: EKFBackend, extraction: ExtractionConfig, observer
         cov.append(record.pose_cov)
         nis.append(record.nis)
         dof.append(record.nis_dof)
+        bias.append(record.bias)
+        bias_cov.append(record.bias_cov)
         n_lines += len(lines)
         if step.truth_pose is not None:
             truth.append(step.truth_pose)
@@ -386,6 +512,9 @@ def run_slam(source, backend: EKFBackend, extraction: ExtractionConfig, observer
         association_possible=possible,
         runtime_s=runtime,
         lines_per_step=n_lines / max(1, len(stamps)),
+        bias=np.array(bias) if bias and bias[0].size else None,
+        bias_cov=np.array(bias_cov) if bias and bias[0].size else None,
+        bias_truth=getattr(source, "bias_truth", None),
     )
 
 
@@ -422,7 +551,11 @@ def default_extraction(policy: str | NoisePolicy) -> ExtractionConfig:
 
 
 __all__ = [
+    "BACKENDS",
     "EKFBackend",
+    "bias_prior",
+    "finish_backend",
+    "make_backend",
     "NullObserver",
     "Observers",
     "ProgressObserver",
@@ -452,6 +585,8 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
         steps_per_s=steps / result.runtime_s if result.runtime_s > 0 else float("inf"),
         lines_per_step=result.lines_per_step,
     )
+    if result.bias is not None:
+        out["bias"] = bias_summary(result)
     used = result.nis_dof > 0
     out["nis_per_dof_mean"] = (
         float(np.mean(result.nis[used] / result.nis_dof[used])) if used.any() else None
@@ -484,6 +619,26 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
             nees_band=[low, high],
         )
         out.update(map_errors(result, true_lines))
+    return out
+
+
+def bias_summary(result: RunResult) -> dict:
+    """The bias states at the end of a run: estimate and standard deviation per parameter, and
+    in simulation the true value and its distance in sigmas."""
+    est, cov = result.bias[-1], result.bias_cov[-1]
+    out = {}
+    for i, name in enumerate(BIAS_PARAMETERS[: est.size]):
+        sd = float(np.sqrt(cov[i, i]))
+        entry = {
+            "estimate": float(est[i]),
+            "std": sd,
+            "prior_std": float(np.sqrt(result.bias_cov[0][i, i])),
+        }
+        if result.bias_truth is not None and name in result.bias_truth:
+            truth = float(result.bias_truth[name])
+            entry["truth"] = truth
+            entry["error_sigmas"] = (float(est[i]) - truth) / sd if sd > 0 else None
+        out[name] = entry
     return out
 
 

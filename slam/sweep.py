@@ -38,9 +38,15 @@ def run_task(task: RunTask) -> dict:
     from features import SystematicParams
     from scenarios.library import build_scenario
     from sensors.pls_model import ScannerErrorModel
-    from slam.association import AssociationConfig
     from slam.metrics import per_step_metrics
-    from slam.run import EKFBackend, SimulatedSource, default_extraction, run_slam, summarize
+    from slam.run import (
+        SimulatedSource,
+        default_extraction,
+        finish_backend,
+        make_backend,
+        run_slam,
+        summarize,
+    )
 
     scenario = build_scenario(task.scenario)
     scanner = ScannerErrorModel.draw(np.random.default_rng([task.seed, 1]), SystematicParams())
@@ -59,19 +65,11 @@ def run_task(task: RunTask) -> dict:
         key = f"{backend_name}/{noise}"
         try:
             source = SimulatedSource(scenario, seed=task.seed, steps=task.steps, scanner=scanner)
-            if backend_name == "ekf":
-                backend = EKFBackend(
-                    source.poses[0].as_array(), scenario.T_robot_laser, AssociationConfig()
-                )
-            else:
-                from slam.graph import GraphBackend, finish_run
-
-                backend = GraphBackend(
-                    source.poses[0].as_array(), scenario.T_robot_laser, AssociationConfig()
-                )
-            result = run_slam(source, backend, default_extraction(noise))
-            if backend_name != "ekf":
-                result = finish_run(result, backend, backend_name)
+            extraction = default_extraction(noise)
+            backend = make_backend(
+                backend_name, source.poses[0].as_array(), scenario.T_robot_laser, extraction
+            )
+            result = finish_backend(run_slam(source, backend, extraction), backend, backend_name)
             summary = summarize(
                 result, {"backend": backend_name, "noise": noise}, source.true_lines
             )

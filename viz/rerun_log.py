@@ -17,6 +17,8 @@ the run. Entity hierarchy under a per-run prefix (``naive/``, ``inflated/``)::
     line_space/landmarks, line_space/observations   (α [deg], d [m]) with 2σ ellipses
     metrics/nees_pose, metrics/nees_band/{low,high}, metrics/nis_per_dof,
     metrics/nis_band/{low,high}, metrics/position_error_m
+    bias/{k,w}/{estimate,minus_2sigma,plus_2sigma,truth}   the scanner parameters estimated
+                                 as states (bias-state policy), over time
 """
 
 from __future__ import annotations
@@ -256,9 +258,25 @@ class Recording:
                 rr.Scalars,
                 scalars=np.full(len(steps), value),
             )
+        # the scanner parameters estimated as states (bias-state policy), each with ±2σ
+        for name, values in trace.get("bias", {}).items():
+            estimate, sd = np.asarray(values["estimate"]), np.asarray(values["std"])
+            for label, series in (
+                ("estimate", estimate),
+                ("minus_2sigma", estimate - 2 * sd),
+                ("plus_2sigma", estimate + 2 * sd),
+            ):
+                self._columns(f"{prefix}/bias/{name}/{label}", steps, rr.Scalars, scalars=series)
+            if values.get("truth") is not None:
+                self._columns(
+                    f"{prefix}/bias/{name}/truth",
+                    steps,
+                    rr.Scalars,
+                    scalars=np.full(len(steps), values["truth"]),
+                )
 
 
-def blueprint(prefixes: list[str]):
+def blueprint(prefixes: list[str], bias: bool = False):
     """One blueprint: the maps side by side, the line space, NEES of every run overlaid, NIS,
     and position errors."""
     import rerun.blueprint as rrb
@@ -291,6 +309,19 @@ def blueprint(prefixes: list[str]):
             contents=[f"/{p}/metrics/position_error_m" for p in prefixes],
         ),
     )
-    return rrb.Blueprint(
-        rrb.Vertical(maps, line_spaces, series, row_shares=[3, 2, 2]), collapse_panels=True
-    )
+    rows, shares = [maps, line_spaces, series], [3, 2, 2]
+    if bias:
+        rows.append(
+            rrb.Horizontal(
+                *[
+                    rrb.TimeSeriesView(
+                        origin="/",
+                        name=f"scanner parameter {name} (estimate ± 2σ, truth)",
+                        contents=[f"/{p}/bias/{name}/**" for p in prefixes],
+                    )
+                    for name in ("k", "w")
+                ]
+            )
+        )
+        shares.append(2)
+    return rrb.Blueprint(rrb.Vertical(*rows, row_shares=shares), collapse_panels=True)
