@@ -153,6 +153,7 @@ class LineEKF:
             F = F.copy()
             F[0, 2], F[1, 2] = -step[1], step[0]
             self.first_position = new_pose[:2].copy()
+        self.last_F = F  # the propagation Jacobian used (for analyses such as observability)
         P_rr = F @ self.P[:3, :3] @ F.T + Fu @ cov_delta @ Fu.T
         P_rm = F @ self.P[:3, 3:]
         self.x[:3] = new_pose
