@@ -39,6 +39,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise LineslamError(f"--seed must be non-negative, got {args.seed}")
     if args.steps is not None and args.steps < 2:
         raise LineslamError(f"--steps must be at least 2, got {args.steps}")
+    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    policies = tuple(n.strip() for n in args.noise.split(",") if n.strip())
+    bad = (set(backends) - set(BACKENDS)) | (set(policies) - set(NOISE_CHOICES))
+    if bad or not backends or not policies:
+        raise LineslamError(f"unknown back ends or noise policies: {', '.join(sorted(bad))}")
     out = writable_folder(Path(args.out))
     try:
         result = run_demo(
@@ -47,6 +52,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             steps=args.steps,
             quiet=args.quiet or args.json,
             version=package_version(),
+            backends=backends,
+            policies=policies,
         )
     except OSError as exc:
         raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
@@ -54,7 +61,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(json.dumps({k: v for k, v in result.items() if k != "table"}, indent=2))
     else:
         scenario = result["runs"][0]["scenario"]
-        print(f"lineslam demo: naive vs inflated, on {scenario} (seed {args.seed})\n")
+        print(f"lineslam demo: {' vs '.join(policies)}, on {scenario} (seed {args.seed})\n")
         print(result["table"])
         print(
             f"wrote {', '.join(result['files'])} to {out}/ "
@@ -718,10 +725,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="the main job: naive vs inflated EKF-SLAM on the default scenario",
-        description="Run the EKF with the naive and the inflated noise policy on the same "
+        help="the main job: naive vs inflated vs bias-state SLAM on the default scenario",
+        description="Run the EKF (and the other --backends) with each noise policy on the same "
         "simulated corridor-loop data; print a table and write demo.rrd, summary.json, "
-        "report.md and PNG figures.",
+        "report.md and PNG figures (the recording and figures show the EKF runs).",
     )
     demo.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -729,7 +736,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--backends",
         default="ekf,isam2",
-        help="back ends to compare (default ekf,isam2; batch also available)",
+        help="back ends to compare (default ekf,isam2; ekf-fej and batch also available)",
+    )
+    demo.add_argument(
+        "--noise",
+        default="naive,inflated,bias-state",
+        help="noise policies (default naive,inflated,bias-state; also inflated-sources)",
     )
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.add_argument("--json", action="store_true", help="print the result as JSON")

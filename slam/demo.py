@@ -29,7 +29,7 @@ from slam.run import (
     summarize,
 )
 
-POLICIES = ("naive", "inflated")
+POLICIES = ("naive", "inflated", "bias-state")
 
 
 def run_policies(
@@ -81,7 +81,7 @@ def log_recording(path, scenario, runs: dict) -> float:
     from viz.rerun_log import Recording, blueprint
 
     start = time.perf_counter()
-    recording = Recording(rrd_path=path, blueprint=blueprint(list(runs)))
+    recording = Recording(rrd_path=path, blueprint=blueprint(list(runs), bias="bias-state" in runs))
     for noise, (_, trace) in runs.items():
         recording.log_walls(noise, scenario.world.walls)
         recording.log_run(noise, trace)
@@ -110,7 +110,7 @@ def table(summaries: list[dict]) -> str:
 
 def report(summaries: list[dict], overhead: float) -> str:
     by = {s["noise"]: s for s in summaries if s["backend"] == "ekf"}
-    naive, inflated = by.get("naive"), by.get("inflated")
+    naive, inflated, bias = by.get("naive"), by.get("inflated"), by.get("bias-state")
     lines = [
         "# lineslam demo",
         "",
@@ -140,6 +140,16 @@ def report(summaries: list[dict], overhead: float) -> str:
             f"{inflated['final_position_error_m']:.3f} m (ATE {naive['ate_rmse_m']:.3f} vs "
             f"{inflated['ate_rmse_m']:.3f} m)."
         )
+    if bias and bias.get("nees_pose_mean") is not None and bias.get("bias"):
+        k, w = bias["bias"]["k"], bias["bias"]["w"]
+        lines += [
+            "",
+            f"The bias-state filter estimates the scanner's range slope and incidence "
+            f"coefficient as states instead of inflating for them (k = {k['estimate']:.4f} ± "
+            f"{k['std']:.4f}, w = {100 * w['estimate']:.2f} ± {100 * w['std']:.2f} cm): mean NEES "
+            f"{bias['nees_pose_mean']:.1f} with {bias['nees_pose_in_band_fraction']:.0%} of the "
+            f"steps in the band, ATE {bias['ate_rmse_m']:.3f} m, {bias['landmarks']} landmarks.",
+        ]
     lines += [
         "",
         f"Logging the recording took {overhead:.0%} of the runs' time. Open it with "
@@ -156,16 +166,17 @@ def run_demo(
     quiet: bool = False,
     version: str = "",
     backends=("ekf", "isam2"),
+    policies=POLICIES,
 ) -> dict:
     """Run the demo and write every file; returns a summary for the CLI. The recording and the
     figures show the EKF runs; the other back ends add rows to the table and summary.json."""
     from viz.slam_figures import write_demo_figures
 
-    scenario, runs = run_policies(DEFAULT_SCENARIO, seed, steps, POLICIES, quiet, version)
+    scenario, runs = run_policies(DEFAULT_SCENARIO, seed, steps, policies, quiet, version)
     others = []
     for name in backends:
         if name != "ekf":
-            _, extra = run_policies(DEFAULT_SCENARIO, seed, steps, POLICIES, quiet, version, name)
+            _, extra = run_policies(DEFAULT_SCENARIO, seed, steps, policies, quiet, version, name)
             others += [s for s, _ in extra.values()]
     log_s = log_recording(out_dir / "demo.rrd", scenario, runs)
     run_s = sum(s["runtime_s"] - s["trace_s"] for s, _ in runs.values())

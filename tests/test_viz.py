@@ -54,11 +54,11 @@ def test_demo_writes_every_file(demo):
         assert (demo / name).stat().st_size > 0, name
     summaries = json.loads((demo / "summary.json").read_text())
     assert [(s["backend"], s["noise"]) for s in summaries] == [
-        ("ekf", "naive"),
-        ("ekf", "inflated"),
-        ("isam2", "naive"),
-        ("isam2", "inflated"),
+        (backend, noise)
+        for backend in ("ekf", "isam2")
+        for noise in ("naive", "inflated", "bias-state")
     ]
+    assert set(summaries[2]["bias"]) == {"k", "w"}
     assert all(s["steps"] == 60 and "nees_pose_mean" in s for s in summaries)
     report = (demo / "report.md").read_text()
     assert "maps.png" in report and "| ekf | inflated |" in report and "| isam2 | naive |" in report
@@ -68,7 +68,7 @@ def test_demo_figures_are_images_of_the_expected_size(demo):
     import matplotlib.image as mpimg
 
     maps, nees = mpimg.imread(demo / "maps.png"), mpimg.imread(demo / "nees.png")
-    assert maps.shape[:2] == (495, 1540) and nees.shape[:2] == (440, 880)
+    assert maps.shape[:2] == (495, 2310) and nees.shape[:2] == (440, 880)  # 3 maps
     # not blank: many distinct colours were drawn
     assert np.unique(maps.reshape(-1, maps.shape[2]), axis=0).shape[0] > 50
 
@@ -77,7 +77,8 @@ def test_demo_recording_has_the_entities_and_the_summary_numbers(demo):
     assert verify(demo / "demo.rrd").returncode == 0
     chunks = read_chunks(demo / "demo.rrd")
     entities = {c.entity_path for c in chunks}
-    for run in ("naive", "inflated"):
+    assert "/bias-state/bias/k/estimate" in entities and "/bias-state/bias/w/truth" in entities
+    for run in ("naive", "inflated", "bias-state"):
         for e in (
             "world/truth/walls",
             "world/scan",

@@ -33,6 +33,7 @@ RUN_COLOURS = {
     "naive": [230, 60, 60],
     "inflated": [60, 120, 230],
     "inflated-sources": [140, 60, 200],
+    "bias-state": [40, 160, 80],
 }
 
 
