@@ -182,8 +182,31 @@ def aggregate(results: list[dict], pairs) -> dict:
                 association_precision_mean=float(col("association_precision").mean()),
                 verdict=verdict(float(np.nanmean(anees)), band),
             )
+            if summaries[0].get("bias"):
+                entry["bias"] = bias_statistics([x["bias"] for x in summaries])
         out.append(entry)
     return {"runs": len(results), "band": out[0].get("band") if out else None, "pairs": out}
+
+
+def bias_statistics(biases: list[dict]) -> dict:
+    """Per estimated scanner parameter over the runs: mean estimate, mean sd, the mean squared
+    error in sigmas (1 if the sd is honest) and the fraction of runs within 3 sigma of the
+    truth."""
+    out = {}
+    for name in biases[0]:
+        est = np.array([b[name]["estimate"] for b in biases])
+        sd = np.array([b[name]["std"] for b in biases])
+        z = np.array([b[name].get("error_sigmas") for b in biases], dtype=float)
+        out[name] = {
+            "estimate_mean": float(est.mean()),
+            "std_mean": float(sd.mean()),
+            "truth_mean": float(np.mean([b[name].get("truth", np.nan) for b in biases])),
+            "error_sigmas_sq_mean": float(np.nanmean(z**2)) if np.isfinite(z).any() else None,
+            "within_3_sigma": float(np.mean(np.abs(z[np.isfinite(z)]) < 3.0))
+            if np.isfinite(z).any()
+            else None,
+        }
+    return out
 
 
 def compare_markdown(summary: dict, meta: dict) -> str:
@@ -214,6 +237,32 @@ def compare_markdown(summary: dict, meta: dict) -> str:
             f"{p['final_position_error_m_mean']:.3f} | {100 * p['map_d_median_m_mean']:.1f} | "
             f"{len(p['failures'])} | {p['verdict']} |"
         )
+    biased = [p for p in summary["pairs"] if p.get("bias")]
+    if biased:
+        lines += [
+            "",
+            "Scanner parameters estimated as states (bias-state), over the runs: the mean "
+            "estimate ± the mean sd, the true mean, the mean squared error in sigmas (1 when "
+            "the sd is honest), and the runs within 3σ. The truth of k is the global slope of "
+            "the range error: 0 for the banded scanners drawn here.",
+            "",
+            "| back end | parameter | estimate ± sd | truth | error² [σ²] | within 3σ |",
+            "|---|---|---|---|---|---|",
+        ]
+        for p in biased:
+            for name, b in p["bias"].items():
+                scale, unit = (1.0, "") if name == "k" else (100.0, " cm")
+                sq = (
+                    "n/a"
+                    if b["error_sigmas_sq_mean"] is None
+                    else f"{b['error_sigmas_sq_mean']:.1f}"
+                )
+                within = "n/a" if b["within_3_sigma"] is None else f"{b['within_3_sigma']:.0%}"
+                lines.append(
+                    f"| {p['backend']} | {name} | {scale * b['estimate_mean']:.4f} ± "
+                    f"{scale * b['std_mean']:.4f}{unit} | {scale * b['truth_mean']:.4f}{unit} | "
+                    f"{sq} | {within} |"
+                )
     lines += ["", "![ANEES](anees.png)", "", "![ATE](ate.png)", "", "## Verdicts", ""]
     for p in summary["pairs"]:
         if not p["runs_ok"]:
