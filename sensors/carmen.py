@@ -20,9 +20,9 @@ kept as ``(line number, reason)`` in :attr:`CarmenLog.malformed` and never stop 
 with no usable scan raises :class:`CarmenError`.
 
 Timestamps: the ipc timestamps when they increase over the laser lines; else the logger
-timestamps when those do; else (broken clocks, e.g. a 32-bit wrap) the ipc timestamps repaired in
-line order — a step that goes backwards or jumps by more than ten median steps is replaced by
-the median step — or, when too many steps are broken, the line order itself.
+timestamps when those do; else (broken clocks) the ipc timestamps with each stamp that does
+not increase moved to just after its predecessor — or, when too many are broken, the line order
+itself.
 :attr:`CarmenLog.clock` says which was used.
 """
 
@@ -265,21 +265,24 @@ def read_carmen(path: str | Path) -> CarmenLog:
 
 
 def choose_clock(ipc: np.ndarray, logger: np.ndarray) -> tuple[np.ndarray, str, int]:
-    """The stamps to use (see the module docstring), the clock's name, and how many steps were
-    repaired. When more than 5 % of the steps would need repair the clock is useless (e.g. every
-    stamp printed as 4.29497e+09) and the stamps become the line order, one second per scan
-    (clock ``line-order``: the log's real duration is then unknown)."""
+    """The stamps to use (see the module docstring), the clock's name, and how many stamps were
+    repaired. A repair moves only a stamp that does not increase, to 1 ms after the one before,
+    so every other stamp keeps its value (and still matches relations files). When more than
+    5 % of the stamps would need repair the clock is useless (e.g. every stamp printed as
+    4.29497e+09) and the stamps become the line order, one second per scan (clock
+    ``line-order``: the log's real duration is then unknown)."""
     for stamps, name in ((ipc, "ipc"), (logger, "logger")):
         if stamps.size < 2 or np.all(np.diff(stamps) > 0):
             return stamps.astype(float), name, 0
-    dt = np.diff(ipc)
-    good = dt[dt > 0]
-    step = float(np.median(good)) if good.size else 1.0
-    bad = (dt <= 0) | (dt > 10.0 * step)
-    if bad.sum() > 0.05 * dt.size:
-        return np.arange(ipc.size, dtype=float), "line-order", int(bad.sum())
-    dt = np.where(bad, step, dt)
-    return np.concatenate(([ipc[0]], ipc[0] + np.cumsum(dt))), "ipc-repaired", int(bad.sum())
+    out = ipc.astype(float).copy()
+    repaired = 0
+    for i in range(1, out.size):
+        if not out[i] > out[i - 1]:
+            out[i] = out[i - 1] + 1e-3
+            repaired += 1
+    if repaired > 0.05 * (out.size - 1):
+        return np.arange(ipc.size, dtype=float), "line-order", repaired
+    return out, "ipc-repaired", repaired
 
 
 def is_carmen(path: str | Path) -> bool:

@@ -134,10 +134,12 @@ def test_clocks_are_repaired_or_replaced_by_line_order():
     assert choose_clock(t, t)[1] == "ipc"
     stamps, clock, repaired = choose_clock(np.r_[t[:5], t[5:] - 1.5], t + 100)
     assert clock == "logger" and repaired == 0 and stamps[0] == 100
-    ipc = np.r_[np.arange(0.0, 50.0), np.arange(48.9, 100.0)]  # one step back
+    ipc = np.r_[np.arange(0.0, 50.0), 48.9, np.arange(50.0, 100.0)]  # one stamp back
     stamps, clock, repaired = choose_clock(ipc, ipc)
     assert clock == "ipc-repaired" and repaired == 1 and np.all(np.diff(stamps) > 0)
-    assert stamps[-1] - stamps[0] == pytest.approx(49.0 + 1.0 + 51.0)  # the median step
+    assert stamps[50] == pytest.approx(49.001)  # moved to just after its predecessor...
+    keep = np.arange(ipc.size) != 50
+    assert np.array_equal(stamps[keep], ipc[keep])  # ...and every other stamp kept exactly
     wrapped = np.r_[-0.4, -0.9, np.full(30, 4.29497e9)]
     stamps, clock, _ = choose_clock(wrapped, wrapped)
     assert clock == "line-order" and stamps.tolist() == list(range(32))
