@@ -142,7 +142,7 @@ class GraphBackend:
     #: :meth:`_nearby_landmarks`); 50 m is the PLS's and the LMS's maximum range
     marginal_radius: float = 50.0
     #: ... and those nearby but not observed are refreshed every this many steps
-    marginal_every: int = 5
+    marginal_every: int = 20
     #: (mean, covariance) of the scanner-parameter variable B(0), or None for none
     bias_prior: tuple | None = None
 
