@@ -300,14 +300,17 @@ class GraphBackend:
         )
 
     def _update(self, observed=()) -> None:
+        try:
+            self._update_estimates(observed)
+        except RuntimeError as exc:  # gtsam's errors (an ill-posed system) in one line
+            raise GraphError(f"iSAM2 update failed: {one_line(exc)}") from None
+
+    def _update_estimates(self, observed) -> None:
         gtsam, X, L = self.gtsam, self.X, self.L
         self.graph.push_back(self._new_graph)
         self.initial.insert(self._new_values)
         start = time.perf_counter()
-        try:
-            self.isam.update(self._new_graph, self._new_values)
-        except RuntimeError as exc:
-            raise GraphError(f"iSAM2 update failed: {one_line(exc)}") from None
+        self.isam.update(self._new_graph, self._new_values)
         updated = time.perf_counter()
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
@@ -351,8 +354,11 @@ class GraphBackend:
 
     def refresh_marginals(self) -> None:
         """Renew every landmark's marginal (for the reported map)."""
-        for j in range(self.n_landmarks):
-            self.line_covs[j] = self.isam.marginalCovariance(self.L(j))
+        try:
+            for j in range(self.n_landmarks):
+                self.line_covs[j] = self.isam.marginalCovariance(self.L(j))
+        except RuntimeError as exc:
+            raise GraphError(f"iSAM2 marginals failed: {one_line(exc)}") from None
 
     def batch(self):
         """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns
@@ -388,6 +394,9 @@ class GraphBackend:
         covs = np.array(
             [marginals.marginalCovariance(L(j)) for j in range(self.n_landmarks)]
         ).reshape(-1, 2, 2)
+        if self.B is not None:  # the smoothed scanner parameters
+            self.bias = np.asarray(result.atVector(self.B), dtype=float)
+            self.bias_cov = marginals.marginalCovariance(self.B)
         return np.array(poses), np.array(world), np.array(body), lines, covs
 
 
@@ -424,6 +433,10 @@ def finish_run(result, backend: GraphBackend, mode: str):
         result = replace(
             result, estimate=poses, estimate_cov=world, landmarks=lines, landmark_covs=covs
         )
+        if result.bias is not None:  # the last row becomes the smoothed estimate
+            bias, bias_cov = result.bias.copy(), result.bias_cov.copy()
+            bias[-1], bias_cov[-1] = backend.bias, backend.bias_cov
+            result = replace(result, bias=bias, bias_cov=bias_cov)
     else:
         backend.refresh_marginals()
         result = replace(result, landmark_covs=np.array(backend.line_covs).reshape(-1, 2, 2))
