@@ -143,8 +143,6 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from scenarios.library import build_scenario
     from slam.run import (
         SimulatedSource,
@@ -153,16 +151,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         finish_backend,
         run_slam,
         summarize,
-        write_run_outputs,
     )
 
-    if args.seed < 0:
-        raise LineslamError(f"--seed must be non-negative, got {args.seed}")
-    if args.steps is not None and args.steps < 2:
-        raise LineslamError(f"--steps must be at least 2, got {args.steps}")
-    out = writable_folder(Path(args.out)) if args.out else None
-    if args.rrd is not None:
-        writable_file(Path(args.rrd))
+    out = _run_outputs(args)
     scenario = build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
     extraction = default_extraction(args.noise)
@@ -183,30 +174,52 @@ def _cmd_run(args: argparse.Namespace) -> int:
     }
     summary = summarize(result, meta, source.true_lines)
     if watch:
-        from viz.rerun_log import Recording, blueprint
-
-        start = time.perf_counter()
-        recording = Recording(
-            rrd_path=args.rrd,
-            spawn=args.spawn,
-            blueprint=blueprint([args.noise], bias=args.noise == "bias-state"),
-        )
-        recording.log_walls(args.noise, scenario.world.walls)
-        recording.log_run(args.noise, trace.trace(result))
-        recording.close()
-        logging = time.perf_counter() - start
+        logging = _record_run(args, args.noise, trace, result, scenario.world.walls)
         summary["viz_overhead_fraction"] = (logging + trace.seconds) / (
             result.runtime_s - trace.seconds
         )
+    return _report_run(args, result, summary, out, describe_run)
+
+
+def _run_outputs(args):
+    """Check a SLAM command's common arguments before any work; returns the --out folder."""
+    if args.seed < 0:
+        raise LineslamError(f"--seed must be non-negative, got {args.seed}")
+    if args.steps is not None and args.steps < 2:
+        raise LineslamError(f"--steps must be at least 2, got {args.steps}")
+    out = writable_folder(Path(args.out)) if args.out else None
+    if args.rrd is not None:
+        writable_file(Path(args.rrd))
+    return out
+
+
+def _record_run(args, prefix: str, trace, result, walls=None) -> float:
+    """The rerun recording of one run (--rrd / --spawn); returns the seconds it took."""
+    from viz.rerun_log import Recording, blueprint
+
+    start = time.perf_counter()
+    recording = Recording(
+        rrd_path=args.rrd,
+        spawn=args.spawn,
+        blueprint=blueprint([prefix], bias=args.noise == "bias-state"),
+    )
+    if walls is not None:
+        recording.log_walls(prefix, walls)
+    recording.log_run(prefix, trace.trace(result))
+    recording.close()
+    return time.perf_counter() - start
+
+
+def _report_run(args, result, summary: dict, out, describe) -> int:
+    """Write summary.json, the TUM files and the map under --out; print JSON or ``describe``."""
+    from slam.run import write_run_outputs
+
     if out is not None:
         try:
             summary["files"] = write_run_outputs(result, summary, out)
         except OSError as exc:
             raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(describe_run(summary, out))
+    print(json.dumps(summary, indent=2) if args.json else describe(summary, out))
     return 0
 
 
@@ -585,16 +598,9 @@ def _replay_carmen(path: Path, args) -> int:
         finish_backend,
         run_slam,
         summarize,
-        write_run_outputs,
     )
 
-    if args.seed < 0:
-        raise LineslamError(f"--seed must be non-negative, got {args.seed}")
-    if args.steps is not None and args.steps < 2:
-        raise LineslamError(f"--steps must be at least 2, got {args.steps}")
-    out = writable_folder(Path(args.out)) if args.out else None
-    if args.rrd is not None:
-        writable_file(Path(args.rrd))
+    out = _run_outputs(args)
     relations = read_relations(args.relations) if args.relations else None
     model = parse_odometry_noise(args.odometry_noise)
     log = read_carmen(path)
@@ -634,25 +640,8 @@ def _replay_carmen(path: Path, args) -> int:
             result.stamps, result.estimate, relations, tolerance
         )
     if watch:
-        from viz.rerun_log import Recording, blueprint
-
-        recording = Recording(
-            rrd_path=args.rrd,
-            spawn=args.spawn,
-            blueprint=blueprint([mode], bias=args.noise == "bias-state"),
-        )
-        recording.log_run(mode, trace.trace(result))
-        recording.close()
-    if out is not None:
-        try:
-            summary["files"] = write_run_outputs(result, summary, out)
-        except OSError as exc:
-            raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(describe_replay(summary, out))
-    return 0
+        _record_run(args, mode, trace, result)
+    return _report_run(args, result, summary, out, describe_replay)
 
 
 def describe_replay(summary: dict, out) -> str:
