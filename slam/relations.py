@@ -72,6 +72,14 @@ def read_relations(path: str | Path) -> Relations:
     return Relations(data[:, 0], data[:, 1], data[:, [2, 3, 7]])
 
 
+def write_relations(path: str | Path, relations: Relations) -> None:
+    """Write relations in the file format :func:`read_relations` reads (2-D: z, roll and
+    pitch are 0), stamps to the microsecond."""
+    with open(path, "w") as fh:
+        for a, b, (dx, dy, dyaw) in zip(relations.t1, relations.t2, relations.delta, strict=True):
+            fh.write(f"{a:.6f} {b:.6f} {dx:.6f} {dy:.6f} 0 0 0 {dyaw:.6f}\n")
+
+
 def relations_from_trajectory(stamps, poses, pairs) -> Relations:
     """The relations a trajectory itself implies for index pairs ``pairs`` (tests, synthetic
     ground truth)."""

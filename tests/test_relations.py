@@ -18,6 +18,7 @@ from slam.relations import (
     read_relations,
     relations_from_trajectory,
     relative_poses,
+    write_relations,
 )
 
 RELATIONS = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "relations"
@@ -139,12 +140,7 @@ def test_lineslam_eval(tmp_path, capsys):
     stamps, poses = random_trajectory(60, 7, t0=1216.0)
     rel = relations_from_trajectory(stamps, poses, [(k, k + 2) for k in range(58)])
     rel_file = tmp_path / "r.relations"
-    rel_file.write_text(
-        "".join(
-            f"{a:.6f} {b:.6f} {d[0]:.6f} {d[1]:.6f} 0 0 0 {d[2]:.6f}\n"
-            for a, b, d in zip(rel.t1, rel.t2, rel.delta, strict=True)
-        )
-    )
+    write_relations(rel_file, rel)
     traj = tmp_path / "trajectory.tum"
     noisy = poses + np.random.default_rng(8).normal(0.0, [0.01, 0.01, 0.001], poses.shape)
     write_tum(traj, stamps, noisy)

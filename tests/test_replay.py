@@ -115,7 +115,7 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
 def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     """The log carries noisy odometry (raw log); relations from the simulator's truth at the
     log's ipc stamps score the replay: SLAM's relative poses beat the odometry's."""
-    from slam.relations import relations_from_trajectory
+    from slam.relations import relations_from_trajectory, write_relations
 
     path = tmp_path / "raw.log"
     source, truth = write_simulated_log(path, "odometry")
@@ -123,12 +123,7 @@ def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     pairs = [(k, k + 40) for k in range(0, STEPS - 40, 3)]
     rel = relations_from_trajectory(stamps, truth, pairs)
     rel_file = tmp_path / "sim.relations"
-    rel_file.write_text(
-        "".join(
-            f"{a:.6f} {b:.6f} {d[0]:.6f} {d[1]:.6f} 0 0 0 {d[2]:.6f}\n"
-            for a, b, d in zip(rel.t1, rel.t2, rel.delta, strict=True)
-        )
-    )
+    write_relations(rel_file, rel)
     out = tmp_path / "out"
     # the log's odometry noise is the simulator's (OdometryModel's defaults): say so
     sim = "alpha1=0.002,alpha2=0.0005,alpha3=0.002,alpha4=0.0001"
