@@ -130,6 +130,8 @@ class Association:
 
     assignment: np.ndarray
     d2: np.ndarray  # (m, L) individual Mahalanobis distances (inf where not compatible)
+    #: (m, 2, B) the lines' sensitivities to the filter's bias states (None without any)
+    sensitivities: np.ndarray | None = None
 
 
 def individual_compatibility(ekf, z, R, endpoints_world, extents: Extents, config):
@@ -206,7 +208,7 @@ def associate(ekf, lines, endpoints_world, extents: Extents, config: Association
         )
         if strong and not matched_loosely:
             assignment[i] = NEW
-    return Association(assignment, d2)
+    return Association(assignment, d2, J_b)
 
 
 def bias_sensitivities(ekf, lines):

@@ -26,7 +26,6 @@ from slam.association import (
     AssociationConfig,
     Extents,
     associate,
-    bias_sensitivities,
     endpoints_to_world,
     project_on_lines,
 )
@@ -239,7 +238,7 @@ class GraphBackend:
             [ln.endpoints for ln in lines], self.pose, self.T_robot_laser
         )
         assoc = associate(view, lines, ends_world, self.extents, self.association)
-        J_b = bias_sensitivities(view, lines)
+        J_b = assoc.sensitivities
         keys, slots, zs, covs, sens = [], [], [], [], []
         n_new = 0
         for i, (line, j) in enumerate(zip(lines, assoc.assignment, strict=True)):

@@ -36,7 +36,6 @@ from slam.association import (
     AssociationConfig,
     Extents,
     associate,
-    bias_sensitivities,
     endpoints_to_world,
     project_on_lines,
 )
@@ -237,7 +236,7 @@ class EKFBackend:
             [ln.endpoints for ln in lines], ekf.x[:3], self.T_robot_laser
         )
         assoc = associate(ekf, lines, ends_world, self.extents, self.association)
-        J_b = bias_sensitivities(ekf, lines)
+        J_b = assoc.sensitivities
         used = [i for i, j in enumerate(assoc.assignment) if j >= 0]
         pairs = [
             (int(assoc.assignment[i]), np.array([lines[i].alpha, lines[i].d]), lines[i].cov)
