@@ -11,7 +11,7 @@ per scan (issue 2 quotes ~800 scans/s for a plain numpy polar-fit pipeline on th
 far below the 3,000 scans/s target. These loops are short, read like the equations, and compile
 once (``cache=True`` keeps the machine code between processes).
 
-Status codes returned by the fit: ``features.polar_fit.FIT_*``.
+Status codes returned by the fit: ``features.fit_status.FIT_*``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numba import njit
 
-from features.polar_fit import (
+from features.fit_status import (
     FIT_DEGENERATE,
     FIT_INVISIBLE,
     FIT_NOT_CONVERGED,

@@ -14,23 +14,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from features.errors import FeatureError
+from features.fit_status import FIT_DEGENERATE, FIT_INVISIBLE, FIT_NOT_CONVERGED, FIT_OK
+
+# re-exported, so ``from features.polar_fit import MIN_COS_INCIDENCE`` keeps working
+from features.fit_status import MIN_COS_INCIDENCE as MIN_COS_INCIDENCE
 
 #: Gauss-Newton stops when |d alpha| < TOL rad and |d d| < TOL * (1 + d) m.
 FIT_TOL = 1e-10
 #: Upper bound on Gauss-Newton iterations; from the PCA start 3-5 are typical.
 FIT_MAX_ITER = 50
 
-#: A fit is rejected when some beam meets its line at an incidence beyond acos(1e-4) ~ 89.994°
-#: (a line through, or nearly through, the sensor: eq. 2 is singular there).
-MIN_COS_INCIDENCE = 1e-4
 #: Ranges outside [MIN_RANGE, MAX_RANGE] metres are rejected as input errors.
 MIN_RANGE, MAX_RANGE = 1e-6, 1e6
-
-# Status codes of the compiled fit.
-FIT_OK = 0
-FIT_NOT_CONVERGED = 1
-FIT_DEGENERATE = 2  # all points on one ray through the sensor, or a singular H^T H
-FIT_INVISIBLE = 3  # no line with cos(alpha - phi_i) > 0 at every beam was reachable
 
 
 def kernels():

@@ -28,8 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from features.errors import FeatureError
+from features.fit_status import MIN_COS_INCIDENCE
 from features.geometry import wrap_angle
-from features.polar_fit import MIN_COS_INCIDENCE, as_real, check_polar_arrays, kernels
+from features.polar_fit import as_real, check_polar_arrays, kernels
 
 SOURCES = ("constant", "range", "incidence", "quantization", "tilt")
 #: The scanner parameters the ``bias-state`` policy estimates, in state order: the range slope
