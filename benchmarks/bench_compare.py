@@ -1,4 +1,4 @@
-"""Benchmark of ``lineslam compare`` (issue 7): 100 runs of corridor-loop, EKF, naive and
+"""Benchmark of ``lineslam compare``: 100 runs of corridor-loop, EKF, naive and
 inflated, on the local process pool (the machine's cores). Target: <= 5 min. Writes the
 ``slam.compare`` section of ``benchmarks/results.json`` with the time and the verdicts."""
 

@@ -1,4 +1,4 @@
-"""Benchmark of ``features.extract_lines`` with full uncertainty (issue 2).
+"""Benchmark of ``features.extract_lines`` with full uncertainty.
 
 Workload: 361-beam PLS scans (0.5°, noise into a 5 cm truncating quantizer) of a 40 m corridor
 with door recesses every 2.5 m, from 60 seeded poses; ~10 lines per scan. Each repeat extracts
@@ -6,8 +6,8 @@ lines (segmentation, polar fits, eq. 11 covariances, systematic bounds, inflated
 every scan once; the figure is the median over repeats of scans per second, on one core (the
 process is pinned to one CPU where the OS allows it).
 
-Writes the ``features`` section of ``benchmarks/results.json``; other benchmarks add their own.
-Usage: ``python benchmarks/bench_features.py [--repeats N] [--out PATH]``.
+Writes the ``features.extract_lines`` section of ``benchmarks/results.json``; other benchmarks
+add their own. Usage: ``python benchmarks/bench_features.py [--repeats N] [--out PATH]``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Benchmarks of the gtsam back end (issue 6).
+"""Benchmarks of the gtsam back end.
 
 - iSAM2: the corridor loop driven three times (1,216 poses); the median time of the iSAM2
   update per scan over poses 900-1,100, and of the marginals the association gate needs.

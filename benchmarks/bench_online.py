@@ -1,4 +1,4 @@
-"""Benchmark of live mapping (issue 8): the emulator streams corridor-loop scans over a pty at
+"""Benchmark of live mapping: the emulator streams corridor-loop scans over a pty at
 500 kbaud, ``lineslam online`` maps 200 of them; reported: the median latency from the last
 byte of a telegram to the updated map, and the median processing time per scan. Writes the
 ``sensors.online`` section of ``benchmarks/results.json``."""

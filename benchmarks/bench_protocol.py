@@ -1,4 +1,4 @@
-"""Benchmark of the PLS telegram parser (issue 8): throughput in MB/s on a stream of full
+"""Benchmark of the PLS telegram parser: throughput in MB/s on a stream of full
 361-value scan telegrams, whole and cut into 64-byte chunks, with 5 % garbage; median of
 repeats. Writes the ``sensors.pls_protocol`` section of ``benchmarks/results.json``."""
 

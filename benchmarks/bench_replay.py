@@ -1,4 +1,4 @@
-"""Benchmark of replaying real logs (issue 9): the three "corrected" logs fr079, aces and
+"""Benchmark of replaying real logs: the three "corrected" logs fr079, aces and
 infinite-corridor with synthetic odometry (the replay's default noise model, seed 0), through
 the EKF and iSAM2 under the naive and inflated policies. Reported per run: ATE against the
 logged (GMapping) reference, odometry's ATE, landmarks, run time and the real-time factor (the

@@ -1,9 +1,9 @@
-"""Benchmarks of the simulated PLS (issue 3): ray casting and one full simulated scan.
+"""Benchmarks of the simulated PLS: ray casting and one full simulated scan.
 
-Ray casting: 361 beams against worlds of ~100 and ~300 walls from 200 seeded poses; one full
+Ray casting: 361 beams against worlds of ~100 and ~400 walls from 200 seeded poses; one full
 scan adds incidence angles, the error model, noise and quantization. Also times
 ``lineslam paper`` at its full size (3000 scans per position; must be under 3 minutes).
-Median of repeats; writes the ``sensors`` sections of ``benchmarks/results.json``.
+Median of repeats; writes the ``sensors.simulated_pls`` section of ``benchmarks/results.json``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Benchmarks of the EKF back end (issue 4).
+"""Benchmarks of the EKF back end.
 
 - One EKF step with 100 landmarks: block-sparse predict, gating of 8 observed lines against all
   landmarks (individual compatibility), and one stacked update of the 8 pairs. Median over

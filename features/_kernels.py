@@ -7,9 +7,10 @@ given as half-open index ranges ``[starts[j], ends[j])`` into flat per-point arr
 
 Why numba: a numpy pipeline that batches the Gauss-Newton fits and the split recursion across
 segments spends its time in the per-call overhead of a hundred or more small array operations
-per scan (issue 2 quotes ~800 scans/s for a plain numpy polar-fit pipeline on this kind of scan),
-far below the 3,000 scans/s target. These loops are short, read like the equations, and compile
-once (``cache=True`` keeps the machine code between processes).
+per scan (such a plain numpy polar-fit pipeline was measured at ~800 scans/s on this kind of
+scan), far below the 3,000 scans/s target that ``benchmarks/bench_features.py`` checks. These
+loops are short, read like the equations, and compile once (``cache=True`` keeps the machine
+code between processes).
 
 Status codes returned by the fit: ``features.fit_status.FIT_*``.
 """

@@ -1,1 +1,2 @@
-"""Worlds, robot paths and the named scenario library (see issue 3)."""
+"""Worlds and robot paths (``world``), the named scenario library (``library``) and the paper's
+experiments reproduced in simulation (``paper``)."""
