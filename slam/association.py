@@ -41,6 +41,8 @@ from features import FeatureError, Pose2
 
 NEW = -1  # a new landmark
 SKIP = -2  # ambiguous or too weak: not used
+#: nearest neighbour with an ambiguity test, or joint compatibility branch and bound
+ASSOCIATION_METHODS = ("nn", "jcbb")
 
 
 @lru_cache(maxsize=256)
@@ -65,7 +67,7 @@ class AssociationConfig:
     min_match_length: float = 0.6
 
     def __post_init__(self) -> None:
-        if self.method not in ("nn", "jcbb"):
+        if self.method not in ASSOCIATION_METHODS:
             raise FeatureError(f"unknown association method {self.method!r}; choose nn or jcbb")
         for p in (self.gate_probability, self.novelty_probability):
             if not 0.0 < p < 1.0:
@@ -134,56 +136,57 @@ class Association:
     sensitivities: np.ndarray | None = None
 
 
-def individual_compatibility(ekf, z, R, endpoints_world, extents: Extents, config):
+def individual_compatibility(view, z, R, endpoints_world, extents: Extents, config):
     """(m, L) Mahalanobis distances, inf where the overlap or offset rule fails; and the raw
     distances (compiled: :func:`slam._kernels.compatibility`)."""
     from slam import _kernels
 
-    m, L = z.shape[0], ekf.n_landmarks
+    m, L = z.shape[0], view.n_landmarks
     if L == 0:
         return np.full((m, 0), np.inf), np.full((m, 0), np.inf)
     lo, hi = extents.arrays()
-    mount = ekf.T_robot_laser
+    mount = view.T_robot_laser
     return _kernels.compatibility(
-        np.ascontiguousarray(ekf.x[:3]),
-        ekf.P,
+        np.ascontiguousarray(view.x[:3]),
+        view.P,
         np.ascontiguousarray(z, dtype=float),
         np.ascontiguousarray(R, dtype=float),
         np.ascontiguousarray(endpoints_world, dtype=float),
-        ekf.landmarks(),
+        view.landmarks(),
         lo,
         hi,
         np.array([mount.x, mount.y, mount.theta]),
         float(config.max_gap),
         float(config.max_offset),
         float(config.offset_sigmas),
-        int(ekf.offset),
+        int(view.offset),
     )
 
 
-def associate(ekf, lines, endpoints_world, extents: Extents, config: AssociationConfig):
-    """Assign each extracted line (``LineFeature``) to a landmark, NEW or SKIP."""
+def associate(view, lines, endpoints_world, extents: Extents, config: AssociationConfig):
+    """Assign each extracted line (``LineFeature``) to a landmark, NEW or SKIP, against an
+    estimator's Gaussian ``view`` (a :class:`slam.estimator.GaussianMap`)."""
     m = len(lines)
     if m == 0:
-        return Association(np.zeros(0, dtype=int), np.zeros((0, ekf.n_landmarks)))
+        return Association(np.zeros(0, dtype=int), np.zeros((0, view.n_landmarks)))
     z = np.array([[ln.alpha, ln.d] for ln in lines])
     R = np.array([ln.cov for ln in lines])
-    J_b = bias_sensitivities(ekf, lines)
+    J_b = bias_sensitivities(view, lines)
     if J_b is not None:
         # the individual gate sees the bias states as extra measurement noise about their
         # estimate (their cross-covariances with pose and map are left out: a gate, not an
         # update); the joint test of JCBB uses the exact innovation covariance
-        z_gate = z - J_b @ ekf.bias
-        R_gate = R + J_b @ ekf.bias_cov @ np.swapaxes(J_b, 1, 2)
+        z_gate = z - J_b @ view.bias
+        R_gate = R + J_b @ view.bias_cov @ np.swapaxes(J_b, 1, 2)
     else:
         z_gate, R_gate = z, R
-    d2, _ = individual_compatibility(ekf, z_gate, R_gate, endpoints_world, extents, config)
+    d2, _ = individual_compatibility(view, z_gate, R_gate, endpoints_world, extents, config)
     compatible = d2.copy()  # for the novelty test, short lines included
     short = np.array([ln.length < config.min_match_length for ln in lines])
     d2[short] = np.inf  # too short to tell a wall from a parallel one a recess behind it
     gate = config.gate
-    if config.method == "jcbb" and ekf.n_landmarks:
-        assignment = _jcbb(ekf, z, R, d2, gate, config, J_b)
+    if config.method == "jcbb" and view.n_landmarks:
+        assignment = _jcbb(view, z, R, d2, gate, config, J_b)
     else:
         assignment = np.full(m, SKIP)
         for i in range(m):
@@ -211,9 +214,9 @@ def associate(ekf, lines, endpoints_world, extents: Extents, config: Association
     return Association(assignment, d2, J_b)
 
 
-def bias_sensitivities(ekf, lines):
-    """(m, 2, B) the lines' sensitivities to the filter's bias states (None without any)."""
-    if not getattr(ekf, "n_bias", 0):
+def bias_sensitivities(view, lines):
+    """(m, 2, B) the lines' sensitivities to the view's bias states (None without any)."""
+    if not view.n_bias:
         return None
     if any(ln.sensitivity is None for ln in lines):
         raise FeatureError(
@@ -222,14 +225,14 @@ def bias_sensitivities(ekf, lines):
     return np.array([ln.sensitivity for ln in lines])
 
 
-def _jcbb(ekf, z, R, d2, gate, config, J_b=None) -> np.ndarray:
+def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
     """Joint compatibility branch and bound over the individually compatible candidates."""
     m = z.shape[0]
     candidates = [list(np.argsort(d2[i])[: int(np.sum(d2[i] <= gate))]) for i in range(m)]
     best = {"pairs": [], "d2": np.inf}
 
     def joint_d2(pairs):
-        nu, S = ekf.innovation(
+        nu, S = view.innovation(
             [(j, z[i], R[i]) for i, j in pairs],
             None if J_b is None else J_b[[i for i, _ in pairs]],
         )

@@ -13,8 +13,10 @@ forms the dense n x n Joseph product ``(I - K H) P (I - K H)^T + K R K^T`` (O(n^
 100 landmarks) and keeps a private identity ``_I`` that must be resized by hand when the state
 grows (if stale, ``update()`` raises after modifying ``x``). The sparse update here evaluates
 the same Joseph form expanded, ``P - K H P - (K H P)^T + K S K^T`` with ``S = H P H^T + R``, in
-O(n^2). ``engine="filterpy"`` runs filterpy's class on the same linearisation instead; the tests
-check that both agree to round-off.
+O(n^2). ``engine="filterpy"`` runs filterpy's ``ExtendedKalmanFilter`` end to end instead: its
+dense ``predict`` (F P F^T + Q over the whole state, the motion model as ``predict_x``) and its
+``update`` on the same linearisation, the filter resized in one place when a landmark is added;
+both engines give the same trajectory to round-off (tested to 1e-9).
 
 Every update is computed into temporaries and validated (finite, S positive definite, the new
 covariance symmetric positive semi-definite) before it is committed, so a failed update leaves
@@ -32,18 +34,28 @@ linearised at its prediction, its first estimate. Innovations still use the late
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-from features import LineslamError, Pose2, wrap_angle
-from slam.models import line_residual, line_to_world, motion, observe_lines
+from features import Pose2, wrap_angle
+from sensors.odometry import Odometry
+from slam.estimator import Correction, EstimatorError, GaussianMap, Observation
+from slam.models import line_to_world, motion
+from slam.result import RunResult
+
+#: the update implementations (see the module docstring)
+EKF_ENGINES = ("sparse", "filterpy")
+#: one stacked update per scan, or one update per line
+UPDATE_MODES = ("stacked", "sequential")
 
 
-class FilterError(LineslamError):
+class FilterError(EstimatorError):
     """The filter could not perform an operation (the state is left unchanged)."""
 
 
-class LineEKF:
-    """EKF over the robot pose and line landmarks.
+class LineEKF(GaussianMap):
+    """EKF over the robot pose, the optional bias states and line landmarks.
 
     Parameters
     ----------
@@ -54,7 +66,7 @@ class LineEKF:
     T_robot_laser : Pose2
         The laser's mounting pose on the robot.
     engine : {"sparse", "filterpy"}
-        Update implementation (see the module docstring).
+        Predict and update implementation (see the module docstring).
     psd_check : {"cheap", "full", "off"}
         After each update: "cheap" checks finite values and non-negative variances (the sparse
         update is exactly symmetric by construction); "full" also runs a Cholesky factorisation
@@ -88,64 +100,30 @@ class LineEKF:
             raise FilterError("the bias prior needs a finite (B,) mean and a (B, B) covariance")
         if nb:
             _check_covariance(bias_cov0, "the bias prior")
-        #: number of scanner-parameter states, and where the landmarks start in x
-        self.n_bias = nb
-        self.offset = 3 + nb
-        self.x = np.concatenate((pose0, bias0))
-        self.P = np.zeros((3 + nb, 3 + nb))
-        self.P[:3, :3] = P0
-        self.P[3:, 3:] = bias_cov0
-        self.fej = bool(fej)
-        self.first_landmarks = np.zeros((0, 2))  # FEJ: each landmark's first estimate
-        self.first_position = pose0[:2].copy()  # FEJ: p_{k|k-1}, the last predicted position
-        self.T_robot_laser = T_robot_laser
-        if engine not in ("sparse", "filterpy"):
+        if engine not in EKF_ENGINES:
             raise FilterError(f"unknown EKF engine {engine!r}; choose sparse or filterpy")
         if psd_check not in ("cheap", "full", "off"):
             raise FilterError(f"unknown psd_check {psd_check!r}; choose cheap, full or off")
+        P = np.zeros((3 + nb, 3 + nb))
+        P[:3, :3] = P0
+        P[3:, 3:] = bias_cov0
+        super().__init__(np.concatenate((pose0, bias0)), P, 3 + nb, T_robot_laser)
+        self.fej = bool(fej)
+        if self.fej:
+            self.first_landmarks = np.zeros((0, 2))
+        self.first_position = pose0[:2].copy()  # FEJ: p_{k|k-1}, the last predicted position
         self.engine = engine
         self.psd_check = psd_check
         self.last_nis: float = float("nan")
         self.last_dof: int = 0
-
-    # --- state access --------------------------------------------------------------------------
-
-    @property
-    def n_landmarks(self) -> int:
-        return (self.x.size - self.offset) // 2
-
-    @property
-    def pose(self) -> np.ndarray:
-        return self.x[:3].copy()
-
-    @property
-    def pose_cov(self) -> np.ndarray:
-        return self.P[:3, :3].copy()
-
-    @property
-    def bias(self) -> np.ndarray:
-        return self.x[3 : self.offset].copy()
-
-    @property
-    def bias_cov(self) -> np.ndarray:
-        return self.P[3 : self.offset, 3 : self.offset].copy()
-
-    def landmark(self, j: int) -> np.ndarray:
-        k = self.offset + 2 * j
-        return self.x[k : k + 2].copy()
-
-    def landmarks(self) -> np.ndarray:
-        return self.x[self.offset :].reshape(-1, 2).copy()
-
-    def landmark_cov(self, j: int) -> np.ndarray:
-        k = self.offset + 2 * j
-        return self.P[k : k + 2, k : k + 2].copy()
+        self._kf = _FilterpyEKF(self.x.size) if engine == "filterpy" else None
 
     # --- prediction ----------------------------------------------------------------------------
 
     def predict(self, delta, cov_delta) -> None:
         """Move the robot by an odometry increment ``delta`` (robot frame) with covariance
-        ``cov_delta``; block-sparse: P_rr <- F P_rr F^T + F_u Q F_u^T, P_rm <- F P_rm."""
+        ``cov_delta``: P_rr <- F P_rr F^T + F_u Q F_u^T, P_rm <- F P_rm (block-sparse with the
+        sparse engine, filterpy's dense F P F^T + Q with the filterpy engine)."""
         delta, cov_delta = _checked(delta, cov_delta, 3, "predict: the odometry increment")
         new_pose, F, Fu = motion(self.x[:3], delta)
         if self.fej:  # the position difference of first estimates: p_{k+1|k} - p_{k|k-1}
@@ -154,7 +132,11 @@ class LineEKF:
             F[0, 2], F[1, 2] = -step[1], step[0]
             self.first_position = new_pose[:2].copy()
         self.last_F = F  # the propagation Jacobian used (for analyses such as observability)
-        P_rr = F @ self.P[:3, :3] @ F.T + Fu @ cov_delta @ Fu.T
+        Q = Fu @ cov_delta @ Fu.T
+        if self._kf is not None:
+            self.x, self.P = self._kf.predict(self.x, self.P, new_pose, F, Q)
+            return
+        P_rr = F @ self.P[:3, :3] @ F.T + Q
         P_rm = F @ self.P[:3, 3:]
         self.x[:3] = new_pose
         self.P[:3, :3] = 0.5 * (P_rr + P_rr.T)
@@ -162,48 +144,6 @@ class LineEKF:
         self.P[3:, :3] = P_rm.T
 
     # --- update --------------------------------------------------------------------------------
-
-    def _linearise(self, pairs, sensitivities=None):
-        """Stacked innovation, the non-zero columns of H and H restricted to them.
-        ``sensitivities`` (k, 2, B): each observation's Jacobian w.r.t. the bias states."""
-        k = len(pairs)
-        o, nb = self.offset, self.n_bias
-        ids = np.array([int(j) for j, _, _ in pairs])
-        if np.any(ids < 0) or np.any(ids >= self.n_landmarks):
-            raise FilterError("update refers to a landmark that does not exist")
-        landmarks, slot = np.unique(ids, return_inverse=True)
-        cols = np.concatenate((np.arange(o), (o + 2 * landmarks[:, None] + np.arange(2)).ravel()))
-        lines = self.landmarks()[ids]
-        z_hat, H_pose, H_line = observe_lines(self.x[:3], lines, self.T_robot_laser)
-        if self.fej:  # Jacobians at each landmark's first estimate
-            _, H_pose, H_line = observe_lines(
-                self.x[:3], self.first_landmarks[ids], self.T_robot_laser
-            )
-        H = np.zeros((k, 2, cols.size))
-        H[:, :, :3] = H_pose
-        if nb:
-            if sensitivities is None or np.shape(sensitivities) != (k, 2, nb):
-                raise FilterError(
-                    f"an update with {nb} bias states needs (k, 2, {nb}) sensitivities"
-                )
-            J_b = np.asarray(sensitivities, dtype=float)
-            H[:, :, 3:o] = J_b
-            z_hat = z_hat + J_b @ self.x[3:o]
-        rows = np.arange(k)
-        H[rows, :, o + 2 * slot] = H_line[:, :, 0]
-        H[rows, :, o + 1 + 2 * slot] = H_line[:, :, 1]
-        z = np.array([z for _, z, _ in pairs], dtype=float)
-        nu = line_residual(z, z_hat).ravel()
-        R = np.zeros((2 * k, 2 * k))
-        for i, (_, _, R_i) in enumerate(pairs):
-            R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_i
-        return nu, cols, H.reshape(2 * k, cols.size), R, z_hat.ravel()
-
-    def innovation(self, pairs, sensitivities=None):
-        """``(nu, S)`` of a stacked update, without changing anything (used for gating)."""
-        nu, cols, H, R, _ = self._linearise(pairs, sensitivities)
-        S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
-        return nu, S
 
     def update(self, pairs, sensitivities=None) -> float:
         """One stacked EKF update with ``pairs = [(landmark j, z (2,), R (2, 2)), ...]`` (and,
@@ -221,14 +161,19 @@ class LineEKF:
                 raise FilterError("each update pair needs a (2,) line and a (2, 2) covariance")
             if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R_i))):
                 raise FilterError("update got a non-finite measurement or covariance")
-        nu, cols, H, R, z_hat = self._linearise(pairs, sensitivities)
+        try:
+            nu, cols, H, R, z_hat = self.linearise(pairs, sensitivities)
+        except EstimatorError as exc:
+            raise FilterError(str(exc)) from None
         S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
         try:  # both engines: the innovation covariance must be positive definite
             np.linalg.cholesky(0.5 * (S + S.T))
         except np.linalg.LinAlgError:
             raise FilterError("innovation covariance is not positive definite") from None
-        if self.engine == "filterpy":
-            x_new, P_new, S = self._filterpy_update(nu, cols, H, R, z_hat)
+        if self._kf is not None:
+            H_full = np.zeros((H.shape[0], self.x.size))
+            H_full[:, cols] = H
+            x_new, P_new, S = self._kf.update(self.x, self.P, z_hat + nu, H_full, z_hat, R)
         else:
             x_new, P_new, S = self._sparse_update(nu, cols, H, R)
         x_new[2] = wrap_angle(x_new[2])
@@ -256,29 +201,6 @@ class LineEKF:
         P_new = self.P - A
         P_new -= A.T
         return x_new, P_new, S
-
-    def _filterpy_update(self, nu, cols, H_small, R, z_hat):
-        from filterpy.kalman import ExtendedKalmanFilter
-
-        n = self.x.size
-        H = np.zeros((H_small.shape[0], n))
-        H[:, cols] = H_small
-        ekf = ExtendedKalmanFilter(dim_x=n, dim_z=H.shape[0])
-        ekf.x = self.x.copy()
-        ekf.P = self.P.copy()
-        z = z_hat + nu  # the measurement as filterpy sees it; residual() wraps the angles
-
-        def residual(a, b):
-            r = a - b
-            r[0::2] = wrap_angle(r[0::2])
-            return r
-
-        try:
-            ekf.update(z, lambda _x: H, lambda _x: z_hat, R=R, residual=residual)
-        except np.linalg.LinAlgError:
-            raise FilterError("innovation covariance is singular") from None
-        P_new = 0.5 * (ekf.P + ekf.P.T)
-        return ekf.x.copy(), P_new, ekf.S.copy()
 
     def _check(self, x_new, P_new) -> None:
         if self.psd_check == "off":
@@ -331,16 +253,143 @@ class LineEKF:
         P_new[n:, n:] = 0.5 * (P_ll + P_ll.T)
         self.x = np.concatenate((self.x, line_w))
         self.P = P_new
-        self.first_landmarks = np.vstack((self.first_landmarks, line_w))
+        if self.first_landmarks is not None:
+            self.first_landmarks = np.vstack((self.first_landmarks, line_w))
+        if self._kf is not None:
+            self._kf.resize(self.x.size)
         return self.n_landmarks - 1
 
-    # --- metrics -------------------------------------------------------------------------------
 
-    def pose_nees(self, true_pose) -> float:
-        """World-frame pose NEES with the heading error wrapped, against the filter's P_rr."""
-        e = np.asarray(self.x[:3] - np.asarray(true_pose, dtype=float))
-        e[2] = wrap_angle(e[2])
-        return float(e @ np.linalg.solve(self.P[:3, :3], e))
+class _FilterpyEKF:
+    """filterpy's ``ExtendedKalmanFilter`` over the whole state, kept across steps and resized
+    here, in one place, when the state grows (its identity ``_I``, ``F`` and ``Q`` must follow
+    ``dim_x``). The caller's ``x`` and ``P`` are copied in before each call, so a failed call
+    leaves the caller's state untouched."""
+
+    def __init__(self, n: int):
+        from filterpy.kalman import ExtendedKalmanFilter
+
+        class MotionEKF(ExtendedKalmanFilter):
+            """``predict_x`` applies the motion model's prediction of the pose."""
+
+            new_pose = None
+
+            def predict_x(self, u=0):
+                self.x = self.x.copy()
+                self.x[:3] = self.new_pose
+
+        self.kf = MotionEKF(dim_x=n, dim_z=2)
+        self.resize(n)
+
+    def resize(self, n: int) -> None:
+        kf = self.kf
+        kf.dim_x = n
+        kf._I = np.eye(n)
+        kf.F = np.eye(n)
+        kf.Q = np.zeros((n, n))
+
+    def predict(self, x, P, new_pose, F_pose, Q_pose):
+        kf = self.kf
+        kf.x, kf.P = x.copy(), P.copy()
+        kf.F[:3, :3] = F_pose
+        kf.Q[:3, :3] = Q_pose
+        kf.new_pose = new_pose
+        kf.predict()
+        return kf.x, kf.P
+
+    def update(self, x, P, z, H, z_hat, R):
+        kf = self.kf
+        kf.x, kf.P = x.copy(), P.copy()
+
+        def residual(a, b):  # the angle innovations wrapped
+            r = a - b
+            r[0::2] = wrap_angle(r[0::2])
+            return r
+
+        try:
+            kf.update(z, lambda _x: H, lambda _x: z_hat, R=R, residual=residual)
+        except np.linalg.LinAlgError:
+            raise FilterError("innovation covariance is singular") from None
+        return kf.x.copy(), 0.5 * (kf.P + kf.P.T), kf.S.copy()
+
+
+class EKFEstimator:
+    """The EKF as an :class:`~slam.estimator.Estimator`: a :class:`LineEKF`, updated once per
+    scan with every matched line stacked (``update_mode="stacked"``) or line by line
+    (``"sequential"``); new lines are added after the update, from the updated pose."""
+
+    def __init__(
+        self,
+        pose0,
+        P0,
+        T_robot_laser: Pose2,
+        bias_prior: tuple | None = None,
+        fej: bool = False,
+        engine: str = "sparse",
+        update_mode: str = "stacked",
+    ):
+        if update_mode not in UPDATE_MODES:
+            raise FilterError(f"unknown update mode {update_mode!r}; choose stacked or sequential")
+        b0, B0 = (None, None) if bias_prior is None else bias_prior
+        self.filter = LineEKF(
+            pose0, P0, T_robot_laser, engine=engine, bias0=b0, bias_cov0=B0, fej=fej
+        )
+        self.T_robot_laser = T_robot_laser
+        self.update_mode = update_mode
+
+    n_landmarks = property(lambda self: self.filter.n_landmarks)
+    pose = property(lambda self: self.filter.pose)
+    pose_cov = property(lambda self: self.filter.pose_cov)
+    bias = property(lambda self: self.filter.bias)
+    bias_cov = property(lambda self: self.filter.bias_cov)
+
+    def predict(self, odometry: Odometry) -> None:
+        self.filter.predict(odometry.delta, odometry.cov)
+
+    def view(self) -> GaussianMap:
+        return self.filter  # the filter's own joint Gaussian: exact
+
+    def correct(self, observations: Sequence[Observation]) -> Correction:
+        ekf = self.filter
+        k = len(observations)
+        landmarks = np.full(k, -1)
+        created = np.zeros(k, dtype=bool)
+        initial = np.full((k, 2), np.nan)
+        used = [i for i, o in enumerate(observations) if o.landmark is not None]
+        pairs = [
+            (int(observations[i].landmark), observations[i].z, observations[i].R) for i in used
+        ]
+        sens = None
+        if ekf.n_bias:
+            sens = np.array([observations[i].sensitivity for i in used]).reshape(-1, 2, ekf.n_bias)
+        nis, dof = 0.0, 0
+        if pairs:
+            if self.update_mode == "stacked":
+                nis, dof = ekf.update(pairs, sens), 2 * len(pairs)
+            else:
+                for m, pair in enumerate(pairs):
+                    nis += ekf.update([pair], None if sens is None else sens[m : m + 1])
+                    dof += 2
+        for i in used:
+            landmarks[i] = observations[i].landmark
+        for i, o in enumerate(observations):
+            if o.landmark is None:
+                landmarks[i] = ekf.add_landmark(o.z, o.R, o.sensitivity)
+                created[i] = True
+                initial[i] = ekf.landmark(landmarks[i])
+        return Correction(landmarks, created, initial, nis, dof)
+
+    def landmark(self, j: int) -> np.ndarray:
+        return self.filter.landmark(j)
+
+    def landmarks(self) -> np.ndarray:
+        return self.filter.landmarks()
+
+    def landmark_covs(self) -> np.ndarray:
+        return self.filter.landmark_covs()
+
+    def finish(self, result: RunResult) -> RunResult:
+        return result  # a filter's estimates are final at each step
 
 
 def _check_covariance(C: np.ndarray, what: str) -> None:

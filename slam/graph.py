@@ -8,9 +8,11 @@ scan's pose and all the landmarks it observes (a ``CustomFactor`` costs ~12 µs 
 per scan instead of one per line), whitened by the block-diagonal line covariances of the noise
 policy.
 
-Association and landmark creation are the EKF's (:mod:`slam.association`), run on a Gaussian
-view of the graph: the predicted pose with its marginal (carried forward through the odometry
-like an EKF prediction) and each landmark's iSAM2 marginal.
+:class:`GraphEstimator` is an :class:`~slam.estimator.Estimator`: the recipe's association
+runs on its Gaussian view (:meth:`GraphEstimator.view`): the predicted pose with its marginal
+(carried forward through the odometry like an EKF prediction) and each landmark's iSAM2
+marginal, block-diagonal. ``finish`` reports iSAM2's online estimates (``mode="isam2"``) or
+the whole graph re-solved by Levenberg-Marquardt (``mode="batch"``).
 """
 
 from __future__ import annotations
@@ -20,20 +22,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from features import LineslamError, Pose2, wrap_angle
-from slam.association import (
-    NEW,
-    AssociationConfig,
-    Extents,
-    associate,
-    endpoints_to_world,
-    project_on_lines,
+from features import Pose2, wrap_angle
+from sensors.odometry import Odometry
+from slam.association import Extents
+from slam.estimator import (
+    INITIAL_POSE_COV,
+    Correction,
+    EstimatorError,
+    GaussianMap,
 )
-from slam.ekf import LineEKF
+from slam.evaluation import nees
 from slam.models import line_to_world, motion, observe_lines
+from slam.result import RunResult
+
+#: robust kernels on the whitened line errors: none, Huber (k = 1.345), Cauchy (k = 2.3849)
+ROBUST_KERNELS = ("none", "huber", "cauchy")
+#: what :meth:`GraphEstimator.finish` reports: iSAM2's online estimates, or a batch re-solve
+GRAPH_MODES = ("isam2", "batch")
 
 
-class GraphError(LineslamError):
+class GraphError(EstimatorError):
     """The factor graph cannot be solved as posed (e.g. an unconstrained variable)."""
 
 
@@ -51,9 +59,6 @@ def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
     err[:, 0] = wrap_angle(err[:, 0])
     J_body = H_pose @ body_jacobian(pose_xyt[2])  # (k, 2, 3)
     return err.ravel(), J_body.reshape(-1, 3), H_line
-
-
-ROBUST_KERNELS = ("none", "huber", "cauchy")
 
 
 def scan_factor(
@@ -129,13 +134,16 @@ def world_cov(pose_theta: float, body_cov: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class GraphBackend:
-    """iSAM2 back end with the EKF's association; ``batch()`` re-solves the whole graph."""
+class GraphEstimator:
+    """iSAM2 over the poses, the line landmarks and the optional bias variable ``B(0)``.
+
+    ``extents`` is the map's :class:`~slam.association.Extents` (owned by the recipe): the
+    marginal refresh reads it to find the landmarks near the robot.
+    """
 
     pose0: np.ndarray
     T_robot_laser: Pose2
-    association: AssociationConfig = field(default_factory=AssociationConfig)
-    P0: np.ndarray = field(default_factory=lambda: np.diag([1e-6, 1e-6, 1e-8]))
+    P0: np.ndarray = field(default_factory=lambda: INITIAL_POSE_COV.copy())
     robust: str = "none"
     #: landmarks farther than this (m) from the robot keep their last marginal (see
     #: :meth:`_nearby_landmarks`); 50 m is the PLS's and the LMS's maximum range
@@ -144,11 +152,19 @@ class GraphBackend:
     marginal_every: int = 20
     #: (mean, covariance) of the scanner-parameter variable B(0), or None for none
     bias_prior: tuple | None = None
+    mode: str = "isam2"
+    extents: Extents = field(default_factory=Extents)
 
     def __post_init__(self) -> None:
         import gtsam
         from gtsam.symbol_shorthand import L, X
 
+        if self.robust not in ROBUST_KERNELS:
+            raise GraphError(
+                f"unknown robust kernel {self.robust!r}; choose one of {', '.join(ROBUST_KERNELS)}"
+            )
+        if self.mode not in GRAPH_MODES:
+            raise GraphError(f"unknown graph mode {self.mode!r}; choose isam2 or batch")
         self.gtsam, self.X, self.L = gtsam, X, L
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
@@ -157,29 +173,27 @@ class GraphBackend:
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the batch solve
         self.initial = gtsam.Values()
         self.k = 0
-        self.pose = np.asarray(self.pose0, dtype=float).copy()
-        self.pose_cov = np.asarray(self.P0, dtype=float).copy()  # world frame
+        self._pose = np.asarray(self.pose0, dtype=float).copy()
+        self._pose_cov = np.asarray(self.P0, dtype=float).copy()  # world frame
         self.lines: list[np.ndarray] = []
         self.line_covs: list[np.ndarray] = []
-        self.extents = Extents()
-        self.seconds_marginals = 0.0
         self._refreshed: list[int] = []  # the step of each landmark's last marginal
         prior = gtsam.PriorFactorPose2(
-            X(0), Pose2_(self.pose), gtsam.noiseModel.Gaussian.Covariance(self.P0)
+            X(0), Pose2_(self._pose), gtsam.noiseModel.Gaussian.Covariance(self.P0)
         )
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._new_graph.add(prior)
-        self._new_values.insert(X(0), Pose2_(self.pose))
-        self.bias = np.zeros(0)
-        self.bias_cov = np.zeros((0, 0))
+        self._new_values.insert(X(0), Pose2_(self._pose))
+        self._bias = np.zeros(0)
+        self._bias_cov = np.zeros((0, 0))
         self.B = None
         if self.bias_prior is not None:
             from gtsam.symbol_shorthand import B
 
             self.B = B(0)
             mean, cov = (np.asarray(v, dtype=float) for v in self.bias_prior)
-            self.bias, self.bias_cov = mean.copy(), cov.copy()
+            self._bias, self._bias_cov = mean.copy(), cov.copy()
             # a zero bound is a known parameter: a variance floor keeps the prior regular
             cov = cov + 1e-14 * np.eye(mean.size)
             self._new_graph.add(
@@ -189,85 +203,87 @@ class GraphBackend:
         self.timings: list[tuple[float, float]] = []  # per step: (iSAM2 update, marginals) s
         self.batch_seconds: dict = {}
 
-    @property
-    def n_landmarks(self) -> int:
-        return len(self.lines)
+    n_landmarks = property(lambda self: len(self.lines))
+    pose = property(lambda self: self._pose.copy())
+    pose_cov = property(lambda self: self._pose_cov.copy())
+    bias = property(lambda self: self._bias.copy())
+    bias_cov = property(lambda self: self._bias_cov.copy())
 
-    @property
-    def ekf(self) -> LineEKF:
-        """A Gaussian view (pose, landmarks, block-diagonal marginals) for association and
-        for anything that reads a state: not a filter, nothing is updated through it."""
-        nb = self.bias.size
-        view = LineEKF(
-            self.pose,
-            self.pose_cov,
-            self.T_robot_laser,
-            psd_check="off",
-            bias0=self.bias if nb else None,
-            bias_cov0=self.bias_cov if nb else None,
+    def landmark(self, j: int) -> np.ndarray:
+        return self.lines[j].copy()
+
+    def landmarks(self) -> np.ndarray:
+        return np.array(self.lines).reshape(-1, 2)
+
+    def landmark_covs(self) -> np.ndarray:
+        return np.array(self.line_covs).reshape(-1, 2, 2)
+
+    def finish(self, result: RunResult) -> RunResult:
+        """See :func:`finish_graph`."""
+        return finish_graph(result, self)
+
+    def view(self) -> GaussianMap:
+        """Pose, bias and landmarks with their marginals (block-diagonal: the graph's
+        cross-covariances are not formed)."""
+        nb = self._bias.size
+        o = 3 + nb
+        x = np.concatenate((self._pose, self._bias, np.ravel(self.lines)))
+        P = np.zeros((x.size, x.size))
+        P[:3, :3] = self._pose_cov
+        P[3:o, 3:o] = self._bias_cov
+        for j, c in enumerate(self.line_covs):
+            P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] = c
+        return GaussianMap(x, P, o, self.T_robot_laser)
+
+    def predict(self, odometry: Odometry) -> None:
+        """Predict the pose and its marginal (for the gate) and add the odometry factor."""
+        gtsam, X = self.gtsam, self.X
+        self._pose, F, Fu = motion(self._pose, odometry.delta)
+        self._pose_cov = F @ self._pose_cov @ F.T + Fu @ odometry.cov @ Fu.T
+        self.k += 1
+        between = gtsam.BetweenFactorPose2(
+            X(self.k - 1),
+            X(self.k),
+            Pose2_(odometry.delta),
+            gtsam.noiseModel.Gaussian.Covariance(odometry.cov),
         )
-        if self.lines:
-            view.x = np.concatenate((self.pose, self.bias, np.ravel(self.lines)))
-            n, o = view.x.size, view.offset
-            P = np.zeros((n, n))
-            P[:o, :o] = view.P
-            for j, c in enumerate(self.line_covs):
-                P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] = c
-            view.P = P
-        return view
+        self._new_graph.add(between)
+        self._new_values.insert(X(self.k), Pose2_(self._pose))
 
-    def step(self, odometry, lines):
-        from slam.run import StepRecord
-
-        gtsam, X, L = self.gtsam, self.X, self.L
-        if odometry is not None:
-            # predict the pose and its marginal (for the gate), add the odometry factor
-            self.pose, F, Fu = motion(self.pose, odometry.delta)
-            self.pose_cov = F @ self.pose_cov @ F.T + Fu @ odometry.cov @ Fu.T
-            self.k += 1
-            between = gtsam.BetweenFactorPose2(
-                X(self.k - 1),
-                X(self.k),
-                Pose2_(odometry.delta),
-                gtsam.noiseModel.Gaussian.Covariance(odometry.cov),
-            )
-            self._new_graph.add(between)
-            self._new_values.insert(X(self.k), Pose2_(self.pose))
-        view = self.ekf
-        ends_world = endpoints_to_world(
-            [ln.endpoints for ln in lines], self.pose, self.T_robot_laser
-        )
-        assoc = associate(view, lines, ends_world, self.extents, self.association)
-        J_b = assoc.sensitivities
+    def correct(self, observations) -> Correction:
+        """One stacked line factor over this scan's pose and every landmark it sees; a new
+        line's landmark starts from the line as a bias-free scanner would have seen it from
+        the predicted pose. Then one iSAM2 update."""
+        L = self.L
+        k = len(observations)
+        landmarks = np.full(k, -1)
+        created = np.zeros(k, dtype=bool)
+        initial = np.full((k, 2), np.nan)
         keys, slots, zs, covs, sens = [], [], [], [], []
-        n_new = 0
-        for i, (line, j) in enumerate(zip(lines, assoc.assignment, strict=True)):
-            if j == NEW:
-                j_new = self.n_landmarks
-                z = np.array([line.alpha, line.d])
-                if J_b is not None:  # the line as a bias-free scanner would have seen it
-                    z = z - J_b[i] @ self.bias
-                world, _, _ = line_to_world(self.pose, z, self.T_robot_laser)
+        for i, o in enumerate(observations):
+            j = o.landmark
+            if j is None:
+                j = self.n_landmarks
+                z = np.asarray(o.z, dtype=float)
+                if o.sensitivity is not None:
+                    z = z - o.sensitivity @ self._bias
+                world, _, _ = line_to_world(self._pose, z, self.T_robot_laser)
                 self.lines.append(world)
                 self.line_covs.append(np.diag([1.0, 1.0]))  # replaced after the update
-                self._new_values.insert(L(j_new), world)
-                self.extents.add(project_on_lines(ends_world[i][None], world[None])[0, 0])
-                assoc.assignment[i] = -(10 + j_new)
-                j = j_new
-                n_new += 1
-            elif j < 0:
-                continue
+                self._new_values.insert(L(j), world)
+                created[i], initial[i] = True, world
+            landmarks[i] = j
             if L(int(j)) not in keys:
                 keys.append(L(int(j)))
             slots.append(keys.index(L(int(j))))
-            zs.append([line.alpha, line.d])
-            covs.append(line.cov)
-            if J_b is not None:
-                sens.append(J_b[i])
+            zs.append(o.z)
+            covs.append(o.R)
+            if o.sensitivity is not None:
+                sens.append(o.sensitivity)
         if zs:
             self._new_graph.add(
                 scan_factor(
-                    X(self.k),
+                    self.X(self.k),
                     keys,
                     slots,
                     zs,
@@ -278,25 +294,8 @@ class GraphBackend:
                     sens if sens else None,
                 )
             )
-        self._update(observed=[int(gtsam.Symbol(key).index()) for key in keys])
-        for i, j in enumerate(assoc.assignment):
-            if j >= 0:
-                self.extents.extend(
-                    int(j), project_on_lines(ends_world[i][None], self.lines[int(j)][None])[0, 0]
-                )
-        matched = sum(1 for j in assoc.assignment if j >= 0)
-        return StepRecord(
-            self.pose.copy(),
-            self.pose_cov.copy(),
-            len(lines),
-            matched,
-            n_new,
-            float("nan"),
-            0,
-            assoc.assignment,
-            self.bias.copy(),
-            self.bias_cov.copy(),
-        )
+        self._update(observed=[int(j) for j in landmarks])
+        return Correction(landmarks, created, initial, float("nan"), 0)
 
     def _update(self, observed=()) -> None:
         try:
@@ -315,11 +314,11 @@ class GraphBackend:
         self._new_values = gtsam.Values()
         estimate = self.isam.calculateEstimate()
         pose = estimate.atPose2(X(self.k))
-        self.pose = np.array([pose.x(), pose.y(), pose.theta()])
+        self._pose = np.array([pose.x(), pose.y(), pose.theta()])
         if self.B is not None:
-            self.bias = np.asarray(estimate.atVector(self.B), dtype=float)
-            self.bias_cov = self.isam.marginalCovariance(self.B)
-        self.pose_cov = world_cov(pose.theta(), self.isam.marginalCovariance(X(self.k)))
+            self._bias = np.asarray(estimate.atVector(self.B), dtype=float)
+            self._bias_cov = self.isam.marginalCovariance(self.B)
+        self._pose_cov = world_cov(pose.theta(), self.isam.marginalCovariance(X(self.k)))
         for j in range(self.n_landmarks):
             line = estimate.atVector(L(j))
             self.lines[j] = np.array([wrap_angle(line[0]), line[1]])
@@ -338,15 +337,17 @@ class GraphBackend:
     def _nearby_landmarks(self) -> np.ndarray:
         """Landmarks whose mapped segment passes within ``marginal_radius`` of the robot: the
         only ones the next scans can see, so the only marginals the gate needs refreshed (the
-        others keep their last; :meth:`refresh_marginals` renews all)."""
-        if not self.lines:
+        others keep their last; :meth:`refresh_marginals` renews all). Landmarks created by
+        this scan have no extent yet; they were observed, so they are refreshed anyway."""
+        n = len(self.extents)
+        if n == 0:
             return np.zeros(0, dtype=int)
-        lines = np.array(self.lines)
+        lines = np.array(self.lines[:n])
         lo, hi = self.extents.arrays()
         n = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))
         t = np.column_stack((-n[:, 1], n[:, 0]))
         foot = lines[:, 1:2] * n
-        p = self.pose[:2]
+        p = self._pose[:2]
         along = np.clip(np.einsum("ij,ij->i", p - foot, t), lo, hi)
         nearest = foot + along[:, None] * t
         return np.flatnonzero(np.hypot(*(nearest - p).T) <= self.marginal_radius)
@@ -394,8 +395,8 @@ class GraphBackend:
             [marginals.marginalCovariance(L(j)) for j in range(self.n_landmarks)]
         ).reshape(-1, 2, 2)
         if self.B is not None:  # the smoothed scanner parameters
-            self.bias = np.asarray(result.atVector(self.B), dtype=float)
-            self.bias_cov = marginals.marginalCovariance(self.B)
+            self._bias = np.asarray(result.atVector(self.B), dtype=float)
+            self._bias_cov = marginals.marginalCovariance(self.B)
         return np.array(poses), np.array(world), np.array(body), lines, covs
 
 
@@ -407,38 +408,41 @@ def Pose2_(xyt):
     return gtsam.Pose2(x, y, t)
 
 
-def body_nees(estimate_xyt: np.ndarray, truth_xyt: np.ndarray, body_cov: np.ndarray) -> np.ndarray:
-    """Pose NEES with the body-frame error Logmap(estimate^-1 truth) and the body marginal."""
+def body_errors(estimate_xyt: np.ndarray, truth_xyt: np.ndarray) -> np.ndarray:
+    """(K, 3) body-frame pose errors ``Logmap(estimate^-1 truth)``, the error a Pose2 marginal
+    describes."""
     import gtsam
 
-    out = np.empty(len(estimate_xyt))
-    for k, (e, t, c) in enumerate(zip(estimate_xyt, truth_xyt, body_cov, strict=True)):
-        xi = gtsam.Pose2.Logmap(Pose2_(e).between(Pose2_(t)))
-        out[k] = float(xi @ np.linalg.solve(c, xi))
-    return out
+    return np.array(
+        [
+            gtsam.Pose2.Logmap(Pose2_(e).between(Pose2_(t)))
+            for e, t in zip(estimate_xyt, truth_xyt, strict=True)
+        ]
+    ).reshape(-1, 3)
 
 
-def finish_run(result, backend: GraphBackend, mode: str):
-    """Turn a run of the graph back end into its reported result.
+def finish_graph(result: RunResult, estimator: GraphEstimator) -> RunResult:
+    """Turn a run of the graph estimator into its reported result.
 
     ``isam2``: the online estimates (each pose as iSAM2 had it at its own step, like a filter),
-    NEES from the body-frame error against the body-frame marginal. ``batch``: the whole graph
-    re-solved by Levenberg-Marquardt — the smoothed trajectory and map with their marginals.
+    every landmark's marginal renewed. ``batch``: the whole graph re-solved by
+    Levenberg-Marquardt — the smoothed trajectory and map with their marginals. Either way the
+    pose NEES is the body-frame error against the body-frame marginal.
     """
     from dataclasses import replace
 
-    if mode == "batch":
-        poses, world, body, lines, covs = backend.batch()
+    if estimator.mode == "batch":
+        poses, world, body, lines, covs = estimator.batch()
         result = replace(
             result, estimate=poses, estimate_cov=world, landmarks=lines, landmark_covs=covs
         )
         if result.bias is not None:  # the last row becomes the smoothed estimate
             bias, bias_cov = result.bias.copy(), result.bias_cov.copy()
-            bias[-1], bias_cov[-1] = backend.bias, backend.bias_cov
+            bias[-1], bias_cov[-1] = estimator.bias, estimator.bias_cov
             result = replace(result, bias=bias, bias_cov=bias_cov)
     else:
-        backend.refresh_marginals()
-        result = replace(result, landmark_covs=np.array(backend.line_covs).reshape(-1, 2, 2))
+        estimator.refresh_marginals()
+        result = replace(result, landmark_covs=estimator.landmark_covs())
         body = np.array(
             [
                 body_jacobian(p[2]).T @ c @ body_jacobian(p[2])
@@ -446,5 +450,7 @@ def finish_run(result, backend: GraphBackend, mode: str):
             ]
         )
     if result.truth is not None:
-        result = replace(result, nees_pose=body_nees(result.estimate, result.truth, body))
+        errors = body_errors(result.estimate, result.truth)
+        result = replace(result, nees_pose=nees(errors, body))
     return result
+

@@ -1,8 +1,10 @@
 """Mapping a stream of scans as they come: live from a scanner, or again from a recording.
 
-Without odometry the motion model is a random walk: each scan predicts a zero increment with
-a large process noise (line-only SLAM). The same loop serves ``lineslam online`` and the replay
-of its recordings, so a replay reproduces the online map bit for bit.
+:func:`map_live` runs the same pipeline as every other command over a
+:class:`~slam.sources.LiveSource` (odometry from a pose follower, or a random walk), lets
+Ctrl-C end the session without losing what was mapped, finishes the estimator, and reports the
+session: scans, landmarks, processing time per scan and latency. A recording of a session
+replayed through it gives the online map bit for bit.
 """
 
 from __future__ import annotations
@@ -11,141 +13,83 @@ import time
 
 import numpy as np
 
-from features import ExtractionConfig, Pose2, Scan, extract_lines
-from sensors.odometry import Odometry, OdometryModel, relative_pose
+from features import ExtractionConfig, Scan, extract_lines
+from slam.line_slam import LineSlam
+from slam.pipeline import Observers, run
+from slam.result import RunResult
+from slam.sources import LiveSource
 
-#: Random-walk process noise per scan (x, y in m^2, theta in rad^2): 10 cm and 3° per scan.
-RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
 
+class LatencyObserver:
+    """The time from a scan's arrival (``arrival()``, wall clock) to the end of its mapping."""
 
-class LiveMapper:
-    """One mapping session: feeds scans to a back end and keeps its history and timings."""
-
-    def __init__(
-        self,
-        backend,
-        extraction: ExtractionConfig,
-        odometry_source=None,
-        odometry_model: OdometryModel | None = None,
-        observer=None,
-        arrival=None,
-    ):
-        self.backend, self.extraction = backend, extraction
-        self.odometry_source, self.observer, self.arrival = odometry_source, observer, arrival
-        self.model = OdometryModel() if odometry_model is None else odometry_model
-        self.previous_pose = None
-        self.processing: list[float] = []
+    def __init__(self, arrival):
+        self.arrival = arrival
         self.latency: list[float] = []
-        self.history = {k: [] for k in ("pose", "cov", "nis", "dof", "stamp")}
-        # load the compiled kernels now, not inside the first scan's processing time
-        angles = np.linspace(-np.pi / 2, np.pi / 2, 361)
-        extract_lines(Scan(angles, 2.0 / np.maximum(np.cos(angles), 0.2)), extraction)
 
-    @property
-    def received(self) -> int:
-        return len(self.history["pose"])
+    def on_step(self, k, step, record, slam) -> None:
+        self.latency.append(time.time() - self.arrival())
 
-    def _odometry(self, scan: Scan):
-        pose = None if self.odometry_source is None else self.odometry_source.pose_at(scan.stamp)
-        if self.received == 0:
-            odometry = None
-        elif pose is not None and self.previous_pose is not None:
-            delta = relative_pose(Pose2(*self.previous_pose), Pose2(*pose))
-            odometry = Odometry(scan.stamp, delta, self.model.increment_covariance(delta))
-        else:
-            odometry = Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
-        if pose is not None:
-            self.previous_pose = pose
-        return odometry
-
-    def step(self, scan: Scan) -> None:
-        t0 = time.perf_counter()
-        lines = extract_lines(scan, self.extraction)  # extract
-        record = self.backend.step(self._odometry(scan), lines)  # predict, associate, update
-        self.processing.append(time.perf_counter() - t0)
-        if self.arrival is not None:
-            self.latency.append(time.time() - self.arrival())
-        if self.observer is not None:
-            self.observer.on_step(self.received, _Step(scan), lines, record, self.backend)
-        for key, value in (
-            ("pose", record.pose),
-            ("cov", record.pose_cov),
-            ("nis", record.nis),
-            ("dof", record.nis_dof),
-            ("stamp", scan.stamp),
-        ):
-            self.history[key].append(value)
-
-    def statistics(self, runtime_s: float, interrupted: bool) -> dict:
-        if self.observer is not None and self.received:
-            self.observer.finish(self.backend)
-        ekf = self.backend.ekf
-        return {
-            "result": self._result() if self.received else None,
-            "scans_received": self.received,
-            "interrupted": interrupted,
-            "landmarks": ekf.n_landmarks,
-            "runtime_s": runtime_s,
-            "mean_processing_ms": 1e3 * float(np.mean(self.processing))
-            if self.processing
-            else None,
-            # the mean includes the first scan's one-off loading of the EKF's compiled kernels
-            "median_processing_ms": 1e3 * float(np.median(self.processing))
-            if self.processing
-            else None,
-            "latency_ms_median": 1e3 * float(np.median(self.latency)) if self.latency else None,
-            "pose": ekf.pose.tolist(),
-            "map": ekf.landmarks().tolist(),
-        }
-
-    def _result(self):
-        from slam.run import RunResult
-
-        ekf = self.backend.ekf
-        L = ekf.n_landmarks
-        lo, hi = self.backend.extents.arrays()
-        estimate = np.array(self.history["pose"])
-        return RunResult(
-            stamps=np.array(self.history["stamp"]),
-            estimate=estimate,
-            estimate_cov=np.array(self.history["cov"]),
-            truth=None,
-            odometry_poses=estimate,
-            nis=np.array(self.history["nis"], dtype=float),
-            nis_dof=np.array(self.history["dof"]),
-            landmarks=ekf.landmarks(),
-            landmark_covs=np.array([ekf.landmark_cov(j) for j in range(L)]).reshape(L, 2, 2),
-            extents=np.column_stack((lo, hi)) if L else np.zeros((0, 2)),
-            landmark_labels=np.full(L, -1),
-            association_correct=0,
-            association_total=0,
-            association_possible=0,
-            runtime_s=0.0,
-            lines_per_step=0.0,
-        )
+    def finish(self, slam) -> None:
+        pass
 
 
-def map_scans(scans, backend, extraction: ExtractionConfig, status=None, **options) -> dict:
-    """Feed every scan of ``scans`` to ``backend`` (``options``: see :class:`LiveMapper`);
-    returns the session's statistics, with ``result`` (a RunResult without truth). Ctrl-C ends
-    the session and keeps what was mapped."""
-    mapper = LiveMapper(backend, extraction, **options)
-    start = time.perf_counter()
-    interrupted = False
-    try:
-        for scan in scans:
-            mapper.step(scan)
-            if status is not None:
-                status(mapper.received, backend)
-    except KeyboardInterrupt:
-        interrupted = True
-    return mapper.statistics(time.perf_counter() - start, interrupted)
+class StatusObserver:
+    """A live status line (``write(text)``) at most once every ``every_s`` seconds; ``extra()``
+    adds the caller's counters (for example the telegrams the driver dropped)."""
+
+    def __init__(self, write, extra=lambda: "", every_s: float = 1.0):
+        self.write, self.extra, self.every_s = write, extra, every_s
+        self.last = time.monotonic()
+
+    def on_step(self, k, step, record, slam) -> None:
+        if time.monotonic() - self.last > self.every_s:
+            self.last = time.monotonic()
+            self.write(f"{k + 1} scans, {slam.estimator.n_landmarks} landmarks{self.extra()}")
+
+    def finish(self, slam) -> None:
+        pass
 
 
-class _Step:
-    """What an observer reads of a live step: its scan (there is no truth)."""
+def warm_up(extraction: ExtractionConfig) -> None:
+    """Load the compiled kernels now, not inside the first scan's processing time."""
+    angles = np.linspace(-np.pi / 2, np.pi / 2, 361)
+    extract_lines(Scan(angles, 2.0 / np.maximum(np.cos(angles), 0.2)), extraction)
 
-    def __init__(self, scan):
-        self.scan = scan
-        self.truth_pose = None
-        self.wall_ids = None
+
+def map_live(
+    scans,
+    slam: LineSlam,
+    follower=None,
+    odometry_model=None,
+    observer=None,
+    arrival=None,
+) -> tuple[RunResult, dict]:
+    """Map every scan of ``scans`` (an iterable of :class:`~features.Scan`) with ``slam``;
+    ``follower`` (with ``pose_at(stamp)``) gives odometry, ``arrival()`` each scan's arrival
+    time. Returns the finished result and the session's statistics."""
+    warm_up(slam.extraction)
+    latency = LatencyObserver(arrival) if arrival is not None else None
+    source = LiveSource(scans, follower, odometry_model)
+    result = run(source, slam, Observers(latency, observer), interruptible=True)
+    return result, session_statistics(result, latency)
+
+
+def session_statistics(result: RunResult, latency: LatencyObserver | None = None) -> dict:
+    """The numbers of a live session's ``summary.json``."""
+    received = len(result.stamps)
+    seconds = result.step_seconds
+    return {
+        "scans_received": received,
+        "interrupted": result.interrupted,
+        "landmarks": int(result.landmarks.shape[0]),
+        "runtime_s": result.runtime_s,
+        # the mean includes the first scan's one-off loading of the EKF's compiled kernels
+        "mean_processing_ms": 1e3 * float(np.mean(seconds)) if received else None,
+        "median_processing_ms": 1e3 * float(np.median(seconds)) if received else None,
+        "latency_ms_median": 1e3 * float(np.median(latency.latency))
+        if latency is not None and latency.latency
+        else None,
+        "pose": result.estimate[-1].tolist() if received else [0.0, 0.0, 0.0],
+        "map": result.landmarks.tolist(),
+    }

@@ -1,33 +1,23 @@
-"""Mapping a recorded CARMEN log: the log as a source of steps, and the replay of a whole log.
+"""Replaying a recorded CARMEN log: the log's scanner profile, the odometry-noise option, and
+:func:`replay_log`, the whole-log replay of ``lineslam replay``.
 
-Two odometry modes:
-
-- ``log`` — the robot poses logged on the laser lines are wheel odometry (raw logs): each step's
-  increment is the relative pose between consecutive laser lines, with the covariance of the
-  configured :class:`~sensors.odometry.OdometryModel`. There is no reference trajectory (score
-  with the relations metric instead).
-- ``synthetic`` — the logged poses are a SLAM result (the "corrected" logs): they become the
-  reference trajectory, and the odometry is simulated from consecutive reference poses with the
-  odometry model and a seed (:func:`sensors.odometry.simulate_odometry`); the summary's ATE is
-  against the reference.
-
-The scanners of these logs are SICK LMS 2xx reporting centimetres; :func:`lms_extraction` is
-their extraction profile.
+The scanners of the shipped logs are SICK LMS 2xx reporting centimetres; :func:`lms_extraction`
+is their extraction profile. The odometry modes are those of
+:class:`slam.sources.LogSource`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import fields, replace
 
-import numpy as np
-
-from features import ExtractionConfig, LineslamError, NoisePolicy, Pose2, SystematicParams
+from features import ExtractionConfig, LineslamError, NoisePolicy, SystematicParams
 from sensors.carmen import CarmenLog
-from sensors.odometry import Odometry, OdometryModel, relative_pose, simulate_odometry
-from slam.run import StepInput
-
-ODOMETRY_MODES = ("log", "synthetic")
+from sensors.odometry import OdometryModel
+from slam.evaluation import summarize
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.pipeline import run
+from slam.result import RunResult
+from slam.sources import REPLAY_ODOMETRY, LogSource
 
 #: Systematic range errors of a SICK LMS 2xx in centimetre mode (b = 0, q_r = 1 cm: it truncates
 #: to whole centimetres). r_b, k and w were set so that, mapping with the logged reference poses
@@ -39,10 +29,6 @@ LMS_SYSTEMATIC = SystematicParams(r_b=0.03, k=0.02, w=0.014, b=0.0, q_r=0.01)
 #: Range noise (m) of an LMS 2xx in centimetre mode: 5 mm (1 sigma, data sheet) and the 1 cm
 #: quantum's 2.9 mm, with margin for the clutter of real rooms.
 LMS_SIGMA_R = 0.01
-#: The odometry noise model of replays (sub-sampled logs move about 1 m and turn up to 80° per
-#: scan): rotation sigma 2.2 % of the rotation and 0.26°/m, translation sigma 1.4 % of the
-#: distance.
-REPLAY_ODOMETRY = OdometryModel(alpha1=0.0005, alpha2=2e-5, alpha3=0.0002, alpha4=2e-5)
 
 
 class ReplayError(LineslamError):
@@ -94,51 +80,41 @@ def parse_odometry_noise(text: str | None) -> OdometryModel:
         raise ReplayError(f"--odometry-noise: {exc}") from None
 
 
-class LogSource:
-    """Steps of a CARMEN log (see the module docstring for the odometry modes)."""
-
-    def __init__(
-        self,
-        log: CarmenLog,
-        odometry: str = "log",
-        model: OdometryModel | None = None,
-        seed: int = 0,
-        steps: int | None = None,
-    ):
-        if odometry not in ODOMETRY_MODES:
-            raise ReplayError(f"odometry must be one of {', '.join(ODOMETRY_MODES)}: {odometry!r}")
-        self.log, self.mode = log, odometry
-        self.model = REPLAY_ODOMETRY if model is None else model
-        self.readings = log.readings[:steps] if steps is not None else log.readings
-        if len(self.readings) < 2:
-            raise ReplayError(f"{log.path}: a replay needs at least 2 scans")
-        self.stamps = np.array([r.scan.stamp for r in self.readings])
-        self.reference = np.array([r.T_world_robot for r in self.readings])
-        poses = [Pose2(*p) for p in self.reference]
-        if odometry == "synthetic":
-            rng = np.random.default_rng(seed)
-            self.odometry = simulate_odometry(poses, self.stamps, self.model, rng)
-        else:
-            self.odometry = []
-            for k in range(1, len(poses)):
-                delta = relative_pose(poses[k - 1], poses[k])
-                self.odometry.append(
-                    Odometry(float(self.stamps[k]), delta, self.model.increment_covariance(delta))
-                )
-        self.T_robot_laser = log.T_robot_laser
-        self.pose0 = self.reference[0]
-        self.true_lines = None  # a real world has no known lines
-        self.wall_line_ids = None
-
-    def __len__(self) -> int:
-        return len(self.readings)
-
-    def __iter__(self) -> Iterator[StepInput]:
-        with_truth = self.mode == "synthetic"
-        for k, reading in enumerate(self.readings):
-            yield StepInput(
-                float(self.stamps[k]),
-                self.odometry[k - 1] if k else None,
-                reading.scan,
-                self.reference[k] if with_truth else None,
-            )
+def replay_log(
+    log: CarmenLog,
+    config: SlamConfig,
+    odometry: str = "log",
+    model: OdometryModel | None = None,
+    seed: int = 0,
+    steps: int | None = None,
+    observer=None,
+    provenance: dict | None = None,
+) -> tuple[RunResult, dict, LogSource]:
+    """Map ``log`` (its first ``steps`` scans) with ``config``; returns the result, its
+    summary (provenance, the reader's report, the log's duration and the real-time factor) and
+    the source."""
+    model = REPLAY_ODOMETRY if model is None else model
+    source = LogSource(log, odometry, model, seed=seed, steps=steps)
+    extraction, scanner = log_extraction(log, config.noise)
+    slam = build_line_slam(config, source.pose0, source.T_robot_laser, extraction)
+    result = run(source, slam, observer)
+    duration = log.duration_s
+    if duration is not None and steps is not None:
+        duration = float(source.stamps[-1] - source.stamps[0])
+    meta = {
+        "log": str(log.path),
+        **config.summary(),
+        "scanner": scanner,
+        "odometry": odometry,
+        "odometry_noise": model.describe(),
+        "reference": "the poses logged on the laser lines" if odometry == "synthetic" else None,
+        "seed": seed,
+        **(provenance or {}),
+        "read": log.report(),
+    }
+    summary = summarize(result, meta)
+    summary["log_duration_s"] = duration
+    summary["real_time_factor"] = (
+        duration / result.runtime_s if duration is not None and result.runtime_s > 0 else None
+    )
+    return result, summary, source

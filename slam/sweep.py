@@ -4,8 +4,8 @@ Run i draws its own scanner (systematic parameters within the bounds the inflate
 assumes), odometry noise and measurement noise, all from the seed ``S + i``; the same simulated
 data goes through every back end x policy pair (the data are regenerated from the same seed, so
 they are identical). Runs execute on any ``concurrent.futures``-style executor: a local process
-pool, or a Dask cluster's executor. A run that raises inside a back end is recorded as a
-failure; a task whose *worker* died is resubmitted.
+pool, or a Dask cluster's executor (:func:`make_executor`). A run that raises inside a back end
+is recorded as a failure; a task whose *worker* died is resubmitted.
 """
 
 from __future__ import annotations
@@ -17,7 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from features import LineslamError
+from features import LineslamError, SystematicParams
+from scenarios.library import build_scenario
+from sensors.pls_model import ScannerErrorModel
+from slam.evaluation import chi2_band, per_step_metrics, summarize
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.pipeline import run
+from slam.sources import SimulatedSource
 
 VERDICTS = ("consistent", "optimistic", "conservative")
 
@@ -30,24 +36,12 @@ class RunTask:
     seed: int
     pairs: tuple  # ((backend, noise), ...)
     steps: int | None = None
+    ekf_engine: str = "sparse"
 
 
 def run_task(task: RunTask) -> dict:
     """One Monte Carlo run: a drawn scanner and noise from ``task.seed``, every pair on the
     same data. Never raises for a back end's failure: it is recorded per pair."""
-    from features import SystematicParams
-    from scenarios.library import build_scenario
-    from sensors.pls_model import ScannerErrorModel
-    from slam.metrics import per_step_metrics
-    from slam.run import (
-        SimulatedSource,
-        default_extraction,
-        finish_backend,
-        make_backend,
-        run_slam,
-        summarize,
-    )
-
     scenario = build_scenario(task.scenario)
     scanner = ScannerErrorModel.draw(np.random.default_rng([task.seed, 1]), SystematicParams())
     out = {
@@ -65,14 +59,9 @@ def run_task(task: RunTask) -> dict:
         key = f"{backend_name}/{noise}"
         try:
             source = SimulatedSource(scenario, seed=task.seed, steps=task.steps, scanner=scanner)
-            extraction = default_extraction(noise)
-            backend = make_backend(
-                backend_name, source.poses[0].as_array(), scenario.T_robot_laser, extraction
-            )
-            result = finish_backend(run_slam(source, backend, extraction), backend, backend_name)
-            summary = summarize(
-                result, {"backend": backend_name, "noise": noise}, source.true_lines
-            )
+            config = SlamConfig(backend=backend_name, noise=noise, ekf_engine=task.ekf_engine)
+            result = run(source, build_line_slam(config, source.pose0, source.T_robot_laser))
+            summary = summarize(result, config.summary(), source.true_lines)
             steps = per_step_metrics(result)
             nees = [float(v) if math.isfinite(v) else None for v in steps["nees_pose"]]
             out["pairs"][key] = {"ok": True, "summary": summary, "nees_pose": nees}
@@ -127,9 +116,7 @@ def verdict(anees_mean: float, band) -> str:
 
 def aggregate(results: list[dict], pairs) -> dict:
     """Per pair: ANEES per step with the chi2 band for the runs that succeeded, and the
-    accuracy, consistency and failure statistics of issue 7."""
-    from slam.metrics import chi2_band
-
+    accuracy, consistency and failure statistics."""
     out = []
     for backend, noise in pairs:
         key = f"{backend}/{noise}"
@@ -209,74 +196,41 @@ def bias_statistics(biases: list[dict]) -> dict:
     return out
 
 
-def compare_markdown(summary: dict, meta: dict) -> str:
-    lines = [
-        "# lineslam compare",
-        "",
-        f"Scenario `{meta['scenario']}`, {summary['runs']} runs (seeds {meta['seed']}–"
-        f"{meta['seed'] + summary['runs'] - 1}), each with its own scanner drawn within the "
-        "inflated policy's bounds, its own odometry and measurement noise; the same data for "
-        "every pair.",
-        "",
-        "| back end | noise | ANEES (95 % band) | steps in band | first step above | NIS/dof |"
-        " ATE mean / p90 [m] | final err. [m] | map d median [cm] | failures | verdict |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for p in summary["pairs"]:
-        if not p["runs_ok"]:
-            lines.append(
-                f"| {p['backend']} | {p['noise']} | — | — | — | — | — | — | — | "
-                f"{len(p['failures'])} | all runs failed |"
-            )
-            continue
-        nis = "n/a" if p["nis_per_dof_mean"] is None else f"{p['nis_per_dof_mean']:.2f}"
-        lines.append(
-            f"| {p['backend']} | {p['noise']} | {p['anees_pose_mean']:.2f} ({p['band'][0]:.2f}–"
-            f"{p['band'][1]:.2f}) | {p['in_band_fraction']:.0%} | {p['first_exceed_step']} | "
-            f"{nis} | {p['ate_rmse_m_mean']:.3f} / {p['ate_rmse_m_p90']:.3f} | "
-            f"{p['final_position_error_m_mean']:.3f} | {100 * p['map_d_median_m_mean']:.1f} | "
-            f"{len(p['failures'])} | {p['verdict']} |"
-        )
-    biased = [p for p in summary["pairs"] if p.get("bias")]
-    if biased:
-        lines += [
-            "",
-            "Scanner parameters estimated as states (bias-state), over the runs: the mean "
-            "estimate ± the mean sd, the true mean, the mean squared error in sigmas (1 when "
-            "the sd is honest), and the runs within 3σ. The truth of k is the global slope of "
-            "the range error: 0 for the banded scanners drawn here.",
-            "",
-            "| back end | parameter | estimate ± sd | truth | error² [σ²] | within 3σ |",
-            "|---|---|---|---|---|---|",
-        ]
-        for p in biased:
-            for name, b in p["bias"].items():
-                scale, unit = (1.0, "") if name == "k" else (100.0, " cm")
-                sq = (
-                    "n/a"
-                    if b["error_sigmas_sq_mean"] is None
-                    else f"{b['error_sigmas_sq_mean']:.1f}"
+def make_executor(workers: int = 1, scheduler: str | None = None, dask_local: int | None = None):
+    """The executor of a sweep and a function that shuts it down: a Dask client's executor
+    (``scheduler`` ``tcp://HOST:PORT``, or a local cluster of ``dask_local`` workers on
+    127.0.0.1), else ``workers`` local processes (None: run in this process for 1)."""
+    if scheduler or dask_local:
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise LineslamError(
+                "Dask is not installed: pip install 'lineslam[dask]' (or use --workers)"
+            ) from None
+        try:
+            if scheduler:
+                client = Client(scheduler, timeout="10s")
+                cluster = None
+            else:
+                cluster = LocalCluster(
+                    n_workers=dask_local,
+                    threads_per_worker=1,
+                    host="127.0.0.1",
+                    dashboard_address=None,
                 )
-                within = "n/a" if b["within_3_sigma"] is None else f"{b['within_3_sigma']:.0%}"
-                lines.append(
-                    f"| {p['backend']} | {name} | {scale * b['estimate_mean']:.4f} ± "
-                    f"{scale * b['std_mean']:.4f}{unit} | {scale * b['truth_mean']:.4f}{unit} | "
-                    f"{sq} | {within} |"
-                )
-    lines += ["", "![ANEES](anees.png)", "", "![ATE](ate.png)", "", "## Verdicts", ""]
-    for p in summary["pairs"]:
-        if not p["runs_ok"]:
-            continue
-        words = {
-            "consistent": "its mean ANEES lies inside the band: its covariance matches its errors",
-            "optimistic": "its mean ANEES lies above the band: it believes itself more accurate "
-            "than it is",
-            "conservative": "its mean ANEES lies below the band: it is more accurate than it "
-            "believes",
-        }[p["verdict"]]
-        lines.append(
-            f"- **{p['backend']} / {p['noise']}: {p['verdict']}** — {words} (ANEES "
-            f"{p['anees_pose_mean']:.2f} against {p['band'][0]:.2f}–{p['band'][1]:.2f}; "
-            f"{p['in_band_fraction']:.0%} of the steps inside)."
-        )
-    return "\n".join(lines) + "\n"
+                client = Client(cluster)
+        except (OSError, TimeoutError) as exc:
+            raise LineslamError(f"cannot reach the Dask scheduler: {exc}") from None
+
+        def close():
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+        return client.get_executor(pure=False), close
+    if workers == 1:
+        return None, lambda: None
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=workers)
+    return pool, pool.shutdown

@@ -1,0 +1,219 @@
+"""The estimator interface of the per-scan recipe, and the values that cross it.
+
+An estimator holds the robot pose, the line landmarks (world-frame ``(alpha, d)``) and, under
+the ``bias-state`` policy, the scanner parameters. :class:`slam.line_slam.LineSlam` calls it in
+this order every scan::
+
+    predict(odometry)        # move the pose (not at the first scan)
+    view()                   # the Gaussian the gate and JCBB read
+    correct(observations)    # matched lines update, new lines become landmarks
+    landmark(j)              # the landmarks' current estimates (for their extents)
+
+and once at the end ``finish(result)``. The EKF, the FEJ EKF (:mod:`slam.ekf`), iSAM2 and
+batch Levenberg-Marquardt (:mod:`slam.graph`) implement it; :mod:`slam.registry` names them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from features import LineslamError, Pose2
+from sensors.odometry import Odometry
+from slam.models import line_residual, observe_lines
+from slam.result import RunResult
+
+#: The start pose's covariance (x, y in m², theta in rad²): the start defines the world frame,
+#: so it is known to 1 mm and 0.006°.
+INITIAL_POSE_COV = np.diag([1e-6, 1e-6, 1e-8])
+
+
+class EstimatorError(LineslamError):
+    """An estimator cannot do what it was asked; its state is left as it was."""
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One extracted line handed to :meth:`Estimator.correct`.
+
+    ``z`` (2,) is the sensor-frame line ``(alpha, d)``, ``R`` (2, 2) its covariance under the
+    noise policy, ``sensitivity`` (2, B) its Jacobian w.r.t. the bias states (None without
+    any), and ``landmark`` the index of the landmark it observes, or None for a new one.
+    """
+
+    z: np.ndarray
+    R: np.ndarray
+    sensitivity: np.ndarray | None = None
+    landmark: int | None = None
+
+
+@dataclass(frozen=True)
+class Correction:
+    """What :meth:`Estimator.correct` did with k observations.
+
+    ``landmarks`` (k,) the landmark each observation updated or created; ``created`` (k,) which
+    of them it created; ``initial_lines`` (k, 2) the world line each created landmark started
+    from (nan rows for the others); ``nis`` and ``dof`` the normalised innovation squared of
+    the update and its degrees of freedom (nan and 0 where the estimator has none).
+    """
+
+    landmarks: np.ndarray
+    created: np.ndarray
+    initial_lines: np.ndarray
+    nis: float
+    dof: int
+
+
+class GaussianMap:
+    """A Gaussian over ``[x, y, theta, b_1..b_B, alpha_1, d_1, ..., alpha_L, d_L]`` (world
+    frame): the state layout of the EKF and what the association's gate reads of any
+    estimator.
+
+    Parameters
+    ----------
+    x : (3 + B + 2L,) array
+        Mean.
+    P : (n, n) array
+        Covariance (the EKF's full joint covariance; the graph's marginals, block-diagonal).
+    offset : int
+        Where the landmarks start in ``x`` (3 + B).
+    T_robot_laser : Pose2
+        The laser's mounting pose on the robot.
+    """
+
+    def __init__(self, x, P, offset: int, T_robot_laser: Pose2):
+        self.x, self.P, self.offset, self.T_robot_laser = x, P, int(offset), T_robot_laser
+        #: each landmark's first estimate; the measurement Jacobians are taken there when set
+        #: (first-estimates Jacobians), else at the current estimate
+        self.first_landmarks: np.ndarray | None = None
+
+    @property
+    def n_bias(self) -> int:
+        return self.offset - 3
+
+    @property
+    def n_landmarks(self) -> int:
+        return (self.x.size - self.offset) // 2
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.x[:3].copy()
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        return self.P[:3, :3].copy()
+
+    @property
+    def bias(self) -> np.ndarray:
+        return self.x[3 : self.offset].copy()
+
+    @property
+    def bias_cov(self) -> np.ndarray:
+        return self.P[3 : self.offset, 3 : self.offset].copy()
+
+    def landmark(self, j: int) -> np.ndarray:
+        k = self.offset + 2 * j
+        return self.x[k : k + 2].copy()
+
+    def landmarks(self) -> np.ndarray:
+        return self.x[self.offset :].reshape(-1, 2).copy()
+
+    def landmark_cov(self, j: int) -> np.ndarray:
+        k = self.offset + 2 * j
+        return self.P[k : k + 2, k : k + 2].copy()
+
+    def landmark_covs(self) -> np.ndarray:
+        o, L = self.offset, self.n_landmarks
+        return np.array(
+            [self.P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] for j in range(L)]
+        ).reshape(L, 2, 2)
+
+    def linearise(self, pairs, sensitivities=None):
+        """The stacked observation of ``pairs = [(landmark j, z (2,), R (2, 2)), ...]``:
+        innovation (2k,), the non-zero columns of H, H restricted to them (2k, c), R (2k, 2k)
+        and the prediction (2k,). ``sensitivities`` (k, 2, B): each observation's Jacobian
+        w.r.t. the bias states (required when B > 0)."""
+        k = len(pairs)
+        o, nb = self.offset, self.n_bias
+        ids = np.array([int(j) for j, _, _ in pairs])
+        if np.any(ids < 0) or np.any(ids >= self.n_landmarks):
+            raise EstimatorError("an observation refers to a landmark that does not exist")
+        landmarks, slot = np.unique(ids, return_inverse=True)
+        cols = np.concatenate((np.arange(o), (o + 2 * landmarks[:, None] + np.arange(2)).ravel()))
+        lines = self.landmarks()[ids]
+        z_hat, H_pose, H_line = observe_lines(self.x[:3], lines, self.T_robot_laser)
+        if self.first_landmarks is not None:  # Jacobians at each landmark's first estimate
+            _, H_pose, H_line = observe_lines(
+                self.x[:3], self.first_landmarks[ids], self.T_robot_laser
+            )
+        H = np.zeros((k, 2, cols.size))
+        H[:, :, :3] = H_pose
+        if nb:
+            if sensitivities is None or np.shape(sensitivities) != (k, 2, nb):
+                raise EstimatorError(
+                    f"an update with {nb} bias states needs (k, 2, {nb}) sensitivities"
+                )
+            J_b = np.asarray(sensitivities, dtype=float)
+            H[:, :, 3:o] = J_b
+            z_hat = z_hat + J_b @ self.x[3:o]
+        rows = np.arange(k)
+        H[rows, :, o + 2 * slot] = H_line[:, :, 0]
+        H[rows, :, o + 1 + 2 * slot] = H_line[:, :, 1]
+        z = np.array([z for _, z, _ in pairs], dtype=float)
+        nu = line_residual(z, z_hat).ravel()
+        R = np.zeros((2 * k, 2 * k))
+        for i, (_, _, R_i) in enumerate(pairs):
+            R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_i
+        return nu, cols, H.reshape(2 * k, cols.size), R, z_hat.ravel()
+
+    def innovation(self, pairs, sensitivities=None):
+        """``(nu, S)`` of a stacked observation, without changing anything (for gating)."""
+        nu, cols, H, R, _ = self.linearise(pairs, sensitivities)
+        S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
+        return nu, S
+
+
+class Estimator(Protocol):
+    """What the per-scan recipe needs of a SLAM estimator (see the module docstring)."""
+
+    T_robot_laser: Pose2
+
+    @property
+    def n_landmarks(self) -> int: ...
+
+    @property
+    def pose(self) -> np.ndarray: ...
+
+    @property
+    def pose_cov(self) -> np.ndarray: ...
+
+    @property
+    def bias(self) -> np.ndarray: ...
+
+    @property
+    def bias_cov(self) -> np.ndarray: ...
+
+    def predict(self, odometry: Odometry) -> None:
+        """Move the robot by one odometry increment."""
+
+    def view(self) -> GaussianMap:
+        """The Gaussian the gate reads: pose, bias states and landmarks with covariance."""
+
+    def correct(self, observations: Sequence[Observation]) -> Correction:
+        """Update with the matched observations and add the new ones as landmarks; raises
+        :class:`EstimatorError` (state unchanged) if that is not possible."""
+
+    def landmark(self, j: int) -> np.ndarray:
+        """Landmark j's current estimate (2,)."""
+
+    def landmarks(self) -> np.ndarray:
+        """(L, 2) every landmark's current estimate."""
+
+    def landmark_covs(self) -> np.ndarray:
+        """(L, 2, 2) every landmark's current marginal covariance."""
+
+    def finish(self, result: RunResult) -> RunResult:
+        """The reported result of a finished run (a smoother's own trajectory and marginals)."""

@@ -1,0 +1,200 @@
+"""Scoring a run: NEES, NIS, chi-square bands, ATE, association against the truth, map errors,
+and the numbers of ``summary.json``.
+
+There is one NEES (:func:`nees`); the back ends differ only in the error they hand it (the
+EKF's world-frame error, the graph's body-frame error: see :attr:`RunResult.nees_pose`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from features import BIAS_PARAMETERS, wrap_angle
+from slam.result import RunResult
+
+
+def chi2_band(dof: int, runs: int = 1, probability: float = 0.95) -> tuple[float, float]:
+    """Two-sided ``probability`` interval of the mean of ``runs`` chi-square(dof) values
+    (``runs * mean ~ chi2(runs * dof)``)."""
+    from scipy.stats import chi2
+
+    tail = 0.5 * (1.0 - probability)
+    low, high = chi2.ppf([tail, 1.0 - tail], runs * dof) / runs
+    return float(low), float(high)
+
+
+def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(N, 3) world-frame pose errors with the heading wrapped."""
+    e = np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float)
+    e[:, 2] = wrap_angle(e[:, 2])
+    return e
+
+
+def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
+    """(N,) normalised estimation error squared of (N, k) errors with (N, k, k) covariances."""
+    return np.einsum("ni,ni->n", errors, np.linalg.solve(covariances, errors[..., None])[..., 0])
+
+
+def pose_nees(result: RunResult) -> np.ndarray:
+    """(K - 1,) pose NEES of every step after the first (the known start): the back end's own
+    (:attr:`RunResult.nees_pose`) where it has one, else the world-frame error against the
+    world-frame covariance."""
+    if result.nees_pose is not None:
+        return np.asarray(result.nees_pose)[1:]
+    e = pose_errors(result.estimate, result.truth)
+    return nees(e[1:], result.estimate_cov[1:])
+
+
+def ate_rmse(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """RMS position error without alignment (both start at the same pose)."""
+    d = np.asarray(estimate)[:, :2] - np.asarray(truth)[:, :2]
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def per_step_metrics(result) -> dict:
+    """Per-step pose NEES (nan at the known start), NIS per dof (nan without an update) and
+    position error of a run, with the 95 % chi2(3) band."""
+    n_steps = len(result.stamps)
+    out = {"nees_band": list(chi2_band(3))}
+    if result.truth is not None:
+        e = pose_errors(result.estimate, result.truth)
+        nees_all = np.full(n_steps, np.nan)
+        nees_all[1:] = pose_nees(result)
+        out["nees_pose"] = nees_all
+        out["position_error_m"] = np.hypot(e[:, 0], e[:, 1])
+    else:
+        out["nees_pose"] = np.full(n_steps, np.nan)
+        out["position_error_m"] = np.full(n_steps, np.nan)
+    from scipy.stats import chi2
+
+    dof = np.asarray(result.nis_dof)
+    used = dof > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out["nis_per_dof"] = np.where(used, result.nis / np.maximum(dof, 1), np.nan)
+    # the 95 % band of NIS / dof for each step's own number of dof
+    out["nis_band_low"] = np.where(
+        used, chi2.ppf(0.025, np.maximum(dof, 1)) / np.maximum(dof, 1), np.nan
+    )
+    out["nis_band_high"] = np.where(
+        used, chi2.ppf(0.975, np.maximum(dof, 1)) / np.maximum(dof, 1), np.nan
+    )
+    return out
+
+
+def score_association(
+    record, wall_ids, wall_line_ids, labels: dict, min_length: float = 0.0
+) -> tuple[int, int, int]:
+    """(correct, made, possible) for one step (a :class:`slam.line_slam.StepRecord`);
+    ``wall_ids`` (beams,) the wall each beam hit, ``wall_line_ids`` the true line of each wall;
+    ``labels`` maps landmark -> true line id and is filled when a landmark is created. A
+    pairing is correct when the line and the landmark lie on the same true infinite line; it
+    was possible when the line is long enough to be used (``min_length``) and some landmark
+    already had its label. Precision = correct / made,
+    recall = correct / possible."""
+    correct = made = possible = 0
+    known = set(labels.values())
+    for i, line in enumerate(record.lines):
+        hits = wall_ids[line.indices]
+        hits = hits[hits >= 0]
+        if hits.size == 0:
+            continue
+        values, counts = np.unique(hits, return_counts=True)
+        true_line = int(wall_line_ids[values[np.argmax(counts)]])
+        if record.created[i]:
+            labels[int(record.landmarks[i])] = true_line
+        if true_line in known and line.length >= min_length:
+            possible += 1
+        if record.assignment[i] >= 0:
+            made += 1
+            correct += labels.get(int(record.assignment[i]), -2) == true_line
+    return correct, made, possible
+
+
+def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = None) -> dict:
+    """The numbers of ``summary.json`` from a finished run, after the provenance ``meta``;
+    ``true_lines`` (K, 2) are the true lines that landmark labels index."""
+    out = dict(meta)
+    steps = len(result.stamps)
+    out.update(
+        steps=steps,
+        landmarks=int(result.landmarks.shape[0]),
+        runtime_s=result.runtime_s,
+        steps_per_s=steps / result.runtime_s if result.runtime_s > 0 else float("inf"),
+        lines_per_step=result.lines_per_step,
+    )
+    if result.bias is not None:
+        out["bias"] = bias_summary(result)
+    used = result.nis_dof > 0
+    out["nis_per_dof_mean"] = (
+        float(np.mean(result.nis[used] / result.nis_dof[used])) if used.any() else None
+    )
+    if result.truth is not None:
+        e = pose_errors(result.estimate, result.truth)
+        n = pose_nees(result)
+        low, high = chi2_band(3)
+        out.update(
+            association_precision=(
+                result.association_correct / result.association_total
+                if result.association_total
+                else None
+            ),
+            association_recall=(
+                result.association_correct / result.association_possible
+                if result.association_possible
+                else None
+            ),
+            associations=result.association_total,
+            ate_rmse_m=ate_rmse(result.estimate, result.truth),
+            odometry_ate_rmse_m=ate_rmse(result.odometry_poses, result.truth),
+            final_position_error_m=float(np.hypot(*e[-1, :2])),
+            final_heading_error_deg=float(np.degrees(e[-1, 2])),
+            nees_pose_mean=float(np.mean(n)),
+            nees_pose_in_band_fraction=float(np.mean((n >= low) & (n <= high))),
+            nees_band=[low, high],
+        )
+        out.update(map_errors(result, true_lines))
+    return out
+
+
+def bias_summary(result: RunResult) -> dict:
+    """The bias states at the end of a run: estimate and standard deviation per parameter, and
+    in simulation the true value and its distance in sigmas."""
+    est, cov = result.bias[-1], result.bias_cov[-1]
+    out = {}
+    for i, name in enumerate(BIAS_PARAMETERS[: est.size]):
+        sd = float(np.sqrt(cov[i, i]))
+        entry = {
+            "estimate": float(est[i]),
+            "std": sd,
+            "prior_std": float(np.sqrt(result.bias_cov[0][i, i])),
+        }
+        if result.bias_truth is not None and name in result.bias_truth:
+            truth = float(result.bias_truth[name])
+            entry["truth"] = truth
+            entry["error_sigmas"] = (float(est[i]) - truth) / sd if sd > 0 else None
+        out[name] = entry
+    return out
+
+
+def map_errors(result: RunResult, world_lines) -> dict:
+    """RMS errors of the landmarks against the true line each was created from."""
+    if world_lines is None or result.landmarks.shape[0] == 0:
+        return {"map_alpha_rmse_deg": None, "map_d_rmse_m": None, "nees_landmark_mean": None}
+    labelled = result.landmark_labels >= 0
+    est = result.landmarks[labelled]
+    true = np.asarray(world_lines)[result.landmark_labels[labelled]]
+    signed = np.column_stack((wrap_angle(est[:, 0] - true[:, 0]), est[:, 1] - true[:, 1]))
+    landmark_nees = nees(signed, result.landmark_covs[labelled])
+    da, dd = np.abs(signed[:, 0]), np.abs(signed[:, 1])
+    # RMS errors are dominated by the odd phantom line (a segment across recess corners seen at
+    # grazing incidence): the medians and the count of such outliers are reported beside them
+    return {
+        "map_alpha_rmse_deg": float(np.degrees(np.sqrt(np.mean(da**2)))),
+        "map_d_rmse_m": float(np.sqrt(np.mean(dd**2))),
+        "map_alpha_median_deg": float(np.degrees(np.median(da))),
+        "map_d_median_m": float(np.median(dd)),
+        "map_outliers": int(np.sum((dd > 0.5) | (da > np.radians(5.0)))),
+        # landmark NEES against the true line each landmark was created from (2 dof)
+        "nees_landmark_mean": float(np.mean(landmark_nees)),
+        "nees_landmark_median": float(np.median(landmark_nees)),
+    }

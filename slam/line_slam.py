@@ -1,0 +1,204 @@
+"""The per-scan recipe of line SLAM: :class:`LineSlam` and the small factories that build it.
+
+Every command (``run``, ``replay``, ``online``, ``demo``, ``compare``) maps through
+:meth:`LineSlam.register_scan`::
+
+    extract -> predict -> associate -> correct (update, add landmarks) -> extents
+
+The estimator behind it is any :class:`~slam.estimator.Estimator` of :mod:`slam.registry`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from features import (
+    BIAS_PARAMETERS,
+    ExtractionConfig,
+    LineFeature,
+    NoisePolicy,
+    Pose2,
+    Scan,
+    extract_lines,
+)
+from sensors.odometry import Odometry
+from slam.association import (
+    NEW,
+    AssociationConfig,
+    Extents,
+    associate,
+    endpoints_to_world,
+    project_on_lines,
+)
+from slam.estimator import Estimator, Observation
+from slam.models import line_to_world
+from slam.registry import EstimatorOptions, build_estimator, estimator_spec
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What one scan did. ``lines`` are the extracted lines; per line, ``assignment`` is the
+    association's verdict (a landmark index, :data:`~slam.association.NEW` or
+    :data:`~slam.association.SKIP`), ``landmarks`` the landmark it updated or created (-1 for
+    none) and ``created`` whether it created it. ``pose`` (3,) and ``pose_cov`` (3, 3) after
+    the correction; ``nis`` with ``nis_dof`` degrees of freedom (0 without an update or for an
+    estimator without one); ``bias`` (B,) and ``bias_cov`` (B, B) the bias states."""
+
+    lines: list[LineFeature]
+    assignment: np.ndarray
+    landmarks: np.ndarray
+    created: np.ndarray
+    pose: np.ndarray
+    pose_cov: np.ndarray
+    nis: float
+    nis_dof: int
+    bias: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    bias_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+    @property
+    def n_lines(self) -> int:
+        return len(self.lines)
+
+    @property
+    def n_matched(self) -> int:
+        return int(np.sum((self.landmarks >= 0) & ~self.created))
+
+    @property
+    def n_new(self) -> int:
+        return int(np.sum(self.created))
+
+
+class LineSlam:
+    """Line SLAM, one scan at a time: an estimator, the extraction profile, the association
+    and the map's extents (the interval of each landmark's wall seen so far)."""
+
+    def __init__(
+        self,
+        estimator: Estimator,
+        extraction: ExtractionConfig,
+        association: AssociationConfig,
+        extents: Extents,
+    ):
+        self.estimator, self.extraction, self.association = estimator, extraction, association
+        self.extents = extents
+        self.T_robot_laser = estimator.T_robot_laser
+
+    def register_scan(self, odometry: Odometry | None, scan: Scan) -> StepRecord:
+        """Map one scan; ``odometry`` is the motion since the previous scan (None at the
+        first)."""
+        lines = extract_lines(scan, self.extraction)  # extract
+        if odometry is not None:
+            self.estimator.predict(odometry)  # predict
+        ends_world = endpoints_to_world(  # associate, against the predicted pose
+            [ln.endpoints for ln in lines], self.estimator.pose, self.T_robot_laser
+        )
+        assoc = associate(self.estimator.view(), lines, ends_world, self.extents, self.association)
+        used = np.flatnonzero((assoc.assignment >= 0) | (assoc.assignment == NEW))
+        correction = self.estimator.correct(  # correct: update with matches, add new landmarks
+            [_observation(lines[i], assoc, i) for i in used]
+        )
+        landmarks = np.full(len(lines), -1)
+        created = np.zeros(len(lines), dtype=bool)
+        landmarks[used], created[used] = correction.landmarks, correction.created
+        for m, i in enumerate(used):  # extents: a new wall starts, a known one grows
+            j = int(correction.landmarks[m])
+            if correction.created[m]:  # ids are given in line order: extents stay aligned
+                self.extents.add(self._interval(ends_world[i], correction.initial_lines[m]))
+            else:
+                self.extents.extend(j, self._interval(ends_world[i], self.estimator.landmark(j)))
+        return StepRecord(
+            lines,
+            assoc.assignment,
+            landmarks,
+            created,
+            self.estimator.pose,
+            self.estimator.pose_cov,
+            correction.nis,
+            correction.dof,
+            self.estimator.bias,
+            self.estimator.bias_cov,
+        )
+
+    @staticmethod
+    def _interval(ends_world: np.ndarray, line_world) -> np.ndarray:
+        return project_on_lines(ends_world[None], np.asarray(line_world)[None])[0, 0]
+
+    def lines_in_world(self, lines: list[LineFeature], pose) -> tuple[list, list]:
+        """The lines (sensor frame) seen from robot ``pose`` as world lines with their
+        covariances (for display)."""
+        world, covs = [], []
+        for ln in lines:
+            line_w, _, G_z = line_to_world(pose, [ln.alpha, ln.d], self.T_robot_laser)
+            world.append(line_w)
+            covs.append(G_z @ ln.cov @ G_z.T)
+        return world, covs
+
+
+def _observation(line: LineFeature, assoc, i: int) -> Observation:
+    j = int(assoc.assignment[i])
+    return Observation(
+        np.array([line.alpha, line.d]),
+        line.cov,
+        None if assoc.sensitivities is None else assoc.sensitivities[i],
+        None if j == NEW else j,
+    )
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """How a run maps: the estimator (``backend``, a name of :mod:`slam.registry`), the noise
+    policy, the association method, the EKF's update mode and engine, and the graph's robust
+    kernel. Written into every ``summary.json``."""
+
+    backend: str = "ekf"
+    noise: str = "inflated"
+    association: str = "jcbb"
+    update: str = "stacked"
+    robust: str = "none"
+    ekf_engine: str = "sparse"
+
+    def __post_init__(self) -> None:
+        estimator_spec(self.backend)  # a clear error for an unknown name
+        NoisePolicy.parse(self.noise)
+
+    def summary(self) -> dict:
+        """The keys of ``summary.json``: an option the estimator does not read is None."""
+        kind = estimator_spec(self.backend).kind
+        out = asdict(self)
+        out["robust"] = self.robust if kind == "graph" else None
+        out["ekf_engine"] = self.ekf_engine if kind == "ekf" else None
+        return out
+
+
+def bias_prior(extraction: ExtractionConfig):
+    """The prior of the bias states (:data:`features.BIAS_PARAMETERS`) under the extraction's
+    policy: zero mean and the configured bounds as standard deviations (the bound read as one
+    sigma, as the inflated policy reads it); None unless the policy is ``bias-state``."""
+    if extraction.policy is not NoisePolicy.BIAS_STATE:
+        return None
+    bounds = np.array([getattr(extraction.systematic, name) for name in BIAS_PARAMETERS])
+    return np.zeros(bounds.size), np.diag(bounds**2)
+
+
+def default_extraction(policy: str | NoisePolicy) -> ExtractionConfig:
+    """The PLS extraction profile with the noise policy ``policy``."""
+    return ExtractionConfig(policy=NoisePolicy.parse(policy))
+
+
+def build_line_slam(
+    config: SlamConfig,
+    pose0,
+    T_robot_laser: Pose2,
+    extraction: ExtractionConfig | None = None,
+) -> LineSlam:
+    """The recipe for ``config`` starting at ``pose0``: ``extraction`` defaults to the PLS
+    profile with the config's noise policy."""
+    extraction = default_extraction(config.noise) if extraction is None else extraction
+    extents = Extents()
+    options = EstimatorOptions(config.ekf_engine, config.update, config.robust)
+    estimator = build_estimator(
+        config.backend, pose0, T_robot_laser, bias_prior(extraction), options, extents
+    )
+    return LineSlam(estimator, extraction, AssociationConfig(method=config.association), extents)

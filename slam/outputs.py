@@ -1,0 +1,101 @@
+"""The files of a run: TUM trajectories (read and written), ``map.json``, ``summary.json``,
+and the trace a rerun recording is made from."""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from features import BIAS_PARAMETERS, LineslamError, wrap_angle
+from slam.evaluation import per_step_metrics
+from slam.result import RunResult
+
+
+def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """TUM trajectory file: ``t x y z qx qy qz qw`` per line, 2-D poses (z = 0, yaw only)."""
+    with open(path, "w") as fh:
+        for t, (x, y, th) in zip(stamps, poses, strict=True):
+            fh.write(
+                f"{t:.6f} {x:.6f} {y:.6f} 0 0 0 {math.sin(0.5 * th):.9f} {math.cos(0.5 * th):.9f}\n"
+            )
+
+
+class TrajectoryError(LineslamError):
+    """A trajectory file that cannot be read."""
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a (2-D) TUM trajectory: stamps (N,) and poses (N, 3); ``#`` lines are comments."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an empty file is reported below, not warned
+            data = np.loadtxt(path, ndmin=2, comments="#")
+    except OSError as exc:
+        raise TrajectoryError(f"cannot read trajectory {path}: {exc}") from None
+    except ValueError as exc:
+        raise TrajectoryError(
+            f"{path} is not a TUM trajectory (t x y z qx qy qz qw per line): {exc}"
+        ) from None
+    if data.shape[0] == 0 or data.shape[1] != 8 or not np.all(np.isfinite(data)):
+        raise TrajectoryError(
+            f"{path} is not a TUM trajectory: need 8 finite numbers per line (t x y z qx qy qz "
+            f"qw), got {data.shape[1] if data.size else 0} columns in {data.shape[0]} lines"
+        )
+    yaw = 2.0 * np.arctan2(data[:, 6], data[:, 7])
+    return data[:, 0], np.column_stack((data[:, 1], data[:, 2], wrap_angle(yaw)))
+
+
+def write_run_outputs(result: RunResult, summary: dict, out) -> list[str]:
+    """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum and map.json
+    under ``out``; returns the file names."""
+    out = Path(out)
+    files = ["summary.json", "trajectory.tum", "odometry.tum", "map.json"]
+    write_tum(out / "trajectory.tum", result.stamps, result.estimate)
+    write_tum(out / "odometry.tum", result.stamps, result.odometry_poses)
+    if result.truth is not None:
+        write_tum(out / "truth.tum", result.stamps, result.truth)
+        files.insert(2, "truth.tum")
+    landmarks = [
+        {
+            "id": j,
+            "alpha": float(result.landmarks[j, 0]),
+            "d": float(result.landmarks[j, 1]),
+            "cov": result.landmark_covs[j].tolist(),
+            "extent": result.extents[j].tolist(),
+        }
+        for j in range(result.landmarks.shape[0])
+    ]
+    (out / "map.json").write_text(json.dumps({"frame": "world", "landmarks": landmarks}, indent=1))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return files
+
+
+def write_json(path: Path, value, indent: int = 2) -> None:
+    """``value`` as JSON (with a final newline)."""
+    Path(path).write_text(json.dumps(value, indent=indent) + "\n")
+
+
+def run_trace(trace: dict, result: RunResult) -> dict:
+    """What :meth:`viz.rerun_log.Recording.log_run` logs of a run: the per-step values a
+    :class:`viz.trace.TraceObserver` kept (``trace``) with the run's trajectories and per-step
+    metrics."""
+    out = dict(trace)
+    out.update(per_step_metrics(result))
+    out["pose"], out["pose_cov"] = result.estimate, result.estimate_cov
+    out["trajectory_estimate"] = result.estimate
+    out["trajectory_truth"] = result.truth
+    out["trajectory_odometry"] = result.odometry_poses
+    if result.bias is not None:  # per parameter: estimate and sd after each step
+        out["bias"] = {
+            name: {
+                "estimate": result.bias[:, i],
+                "std": np.sqrt(result.bias_cov[:, i, i]),
+                "truth": (result.bias_truth or {}).get(name),
+            }
+            for i, name in enumerate(BIAS_PARAMETERS[: result.bias.shape[1]])
+        }
+    return out

@@ -1,0 +1,147 @@
+"""The loop over a source: every step through the recipe, watched by an observer, into a
+:class:`~slam.result.RunResult`.
+
+Observers see each finished step (``on_step(k, step, record, slam)``) and the end
+(``finish(slam)``); the loop always calls one (:class:`NullObserver` when nothing watches), so
+it never asks "is anything watching".
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from sensors.odometry import Odometry
+from slam.evaluation import score_association
+from slam.line_slam import LineSlam
+from slam.models import motion
+from slam.result import RunResult
+
+
+class NullObserver:
+    """Watches nothing."""
+
+    def on_step(self, k, step, record, slam) -> None:
+        pass
+
+    def finish(self, slam) -> None:
+        pass
+
+
+class Observers:
+    """Several observers watched as one, in order."""
+
+    def __init__(self, *observers):
+        self.observers = [o for o in observers if o is not None]
+
+    def on_step(self, k, step, record, slam) -> None:
+        for o in self.observers:
+            o.on_step(k, step, record, slam)
+
+    def finish(self, slam) -> None:
+        for o in self.observers:
+            o.finish(slam)
+
+
+class ProgressObserver:
+    """A tqdm progress bar over the steps of a run (silent with ``quiet``)."""
+
+    def __init__(self, total: int | None, label: str, quiet: bool = False):
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            total=total, desc=label, unit="step", disable=quiet, file=sys.stderr, leave=False
+        )
+
+    def on_step(self, k, step, record, slam) -> None:
+        self.bar.update(1)
+
+    def finish(self, slam) -> None:
+        self.bar.close()
+
+
+def dead_reckoning(pose0: np.ndarray, odometry: list[Odometry]) -> np.ndarray:
+    """(K + 1, 3) odometry integrated from the start pose."""
+    poses = [np.asarray(pose0, dtype=float)]
+    for o in odometry:
+        poses.append(motion(poses[-1], o.delta)[0])
+    return np.array(poses)
+
+
+def run(source, slam: LineSlam, observer=None, interruptible: bool = False) -> RunResult:
+    """Map every step of ``source`` (a :mod:`slam.sources` source) with ``slam`` and finish
+    its estimator; scores association against the truth where the source knows each beam's
+    wall. With ``interruptible``, Ctrl-C ends the loop and what was mapped is kept (the
+    result's ``interrupted`` says so). The run time includes the finishing."""
+    observer = NullObserver() if observer is None else observer
+    stamps, est, cov, nis, dof, truth, bias, bias_cov, seconds = ([] for _ in range(9))
+    labels: dict[int, int] = {}
+    correct = total = possible = 0
+    n_lines = 0
+    interrupted = False
+    start = time.perf_counter()
+    try:
+        for k, step in enumerate(source):
+            t0 = time.perf_counter()
+            record = slam.register_scan(step.odometry, step.scan)  # the recipe
+            seconds.append(time.perf_counter() - t0)
+            observer.on_step(k, step, record, slam)  # show
+            stamps.append(step.stamp)  # record
+            est.append(record.pose)
+            cov.append(record.pose_cov)
+            nis.append(record.nis)
+            dof.append(record.nis_dof)
+            bias.append(record.bias)
+            bias_cov.append(record.bias_cov)
+            n_lines += record.n_lines
+            if step.truth_pose is not None:
+                truth.append(step.truth_pose)
+            if step.wall_ids is not None:  # simulation: the true wall of every beam is known
+                c, t, p = score_association(
+                    record,
+                    step.wall_ids,
+                    source.wall_line_ids,
+                    labels,
+                    slam.association.min_match_length,
+                )
+                correct, total, possible = correct + c, total + t, possible + p
+    except KeyboardInterrupt:
+        if not interruptible:
+            raise
+        interrupted = True
+    if stamps:
+        observer.finish(slam)
+    estimator = slam.estimator
+    L = estimator.n_landmarks
+    lo, hi = slam.extents.arrays()
+    n = len(stamps)
+    result = RunResult(
+        stamps=np.array(stamps),
+        estimate=np.array(est).reshape(n, 3),
+        estimate_cov=np.array(cov).reshape(n, 3, 3),
+        truth=np.array(truth) if truth else None,
+        odometry_poses=dead_reckoning(est[0], source.odometry[: max(0, n - 1)])
+        if n
+        else np.zeros((0, 3)),
+        nis=np.array(nis, dtype=float),
+        nis_dof=np.array(dof, dtype=int),
+        landmarks=estimator.landmarks(),
+        landmark_covs=estimator.landmark_covs(),
+        extents=np.column_stack((lo, hi)) if L else np.zeros((0, 2)),
+        landmark_labels=np.array([labels.get(j, -1) for j in range(L)], dtype=int),
+        association_correct=correct,
+        association_total=total,
+        association_possible=possible,
+        runtime_s=0.0,
+        lines_per_step=n_lines / max(1, n),
+        bias=np.array(bias) if bias and bias[0].size else None,
+        bias_cov=np.array(bias_cov) if bias and bias[0].size else None,
+        bias_truth=getattr(source, "bias_truth", None),
+        step_seconds=np.array(seconds),
+    )
+    if n:
+        result = estimator.finish(result)
+    return replace(result, runtime_s=time.perf_counter() - start, interrupted=interrupted)

@@ -1,0 +1,121 @@
+"""The estimators by name: the one list that the CLI, the sweep and the tests read.
+
+Each :class:`EstimatorSpec` names an :class:`~slam.estimator.Estimator`, says what it is, and
+builds it from plain arguments. Nothing outside this module dispatches on an estimator's name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from features import LineslamError, Pose2
+from slam.association import Extents
+from slam.ekf import EKFEstimator
+from slam.estimator import INITIAL_POSE_COV, Estimator
+from slam.graph import GraphEstimator
+
+
+@dataclass(frozen=True)
+class EstimatorOptions:
+    """The options an estimator may read: the EKF's engine and update mode, the graph's
+    robust kernel (each estimator ignores the others)."""
+
+    ekf_engine: str = "sparse"
+    update_mode: str = "stacked"
+    robust: str = "none"
+
+
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """A named estimator. ``kind`` is ``"ekf"`` (reads ``ekf_engine`` and ``update_mode``) or
+    ``"graph"`` (reads ``robust``); ``live`` says whether ``lineslam online`` offers it."""
+
+    name: str
+    description: str
+    kind: str
+    live: bool
+    build: Callable[..., Estimator]
+
+
+def _ekf(fej: bool):
+    def build(pose0, T_robot_laser, bias_prior, options: EstimatorOptions, extents) -> Estimator:
+        return EKFEstimator(
+            pose0,
+            INITIAL_POSE_COV,
+            T_robot_laser,
+            bias_prior=bias_prior,
+            fej=fej,
+            engine=options.ekf_engine,
+            update_mode=options.update_mode,
+        )
+
+    return build
+
+
+def _graph(mode: str):
+    def build(pose0, T_robot_laser, bias_prior, options: EstimatorOptions, extents) -> Estimator:
+        return GraphEstimator(
+            pose0,
+            T_robot_laser,
+            robust=options.robust,
+            bias_prior=bias_prior,
+            mode=mode,
+            extents=extents,
+        )
+
+    return build
+
+
+ESTIMATORS: dict[str, EstimatorSpec] = {
+    spec.name: spec
+    for spec in (
+        EstimatorSpec("ekf", "the EKF", "ekf", True, _ekf(False)),
+        EstimatorSpec("ekf-fej", "the EKF with first-estimates Jacobians", "ekf", True, _ekf(True)),
+        EstimatorSpec("isam2", "gtsam iSAM2 (online)", "graph", True, _graph("isam2")),
+        EstimatorSpec(
+            "batch",
+            "gtsam iSAM2, then the whole graph by batch LM",
+            "graph",
+            False,
+            _graph("batch"),
+        ),
+    )
+}
+#: every estimator's name, in the order of :data:`ESTIMATORS`
+ESTIMATOR_NAMES = tuple(ESTIMATORS)
+#: the estimators that can map live
+LIVE_ESTIMATORS = tuple(name for name, spec in ESTIMATORS.items() if spec.live)
+
+
+def estimator_spec(name: str) -> EstimatorSpec:
+    """The spec named ``name``; a :class:`~features.LineslamError` for an unknown name."""
+    try:
+        return ESTIMATORS[name]
+    except KeyError:
+        raise LineslamError(
+            f"unknown back end {name!r}; choose one of {', '.join(ESTIMATOR_NAMES)}"
+        ) from None
+
+
+def build_estimator(
+    name: str,
+    pose0,
+    T_robot_laser: Pose2,
+    bias_prior: tuple | None = None,
+    options: EstimatorOptions | None = None,
+    extents: Extents | None = None,
+) -> Estimator:
+    """The estimator ``name`` starting at ``pose0`` (its covariance
+    :data:`~slam.estimator.INITIAL_POSE_COV`); ``extents`` is the map's, which the graph
+    reads to choose the marginals it refreshes."""
+    spec = estimator_spec(name)
+    return spec.build(
+        np.asarray(pose0, dtype=float),
+        T_robot_laser,
+        bias_prior,
+        EstimatorOptions() if options is None else options,
+        Extents() if extents is None else extents,
+    )

@@ -1,0 +1,268 @@
+"""Every human-readable text of lineslam: the commands' summaries and the markdown reports.
+
+Each function takes the finished numbers (a ``summary.json`` dict) and returns text; none
+computes an estimate or prints.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _fmt(value, spec: str, scale: float = 1.0, unit: str = "") -> str:
+    return "n/a" if value is None else format(value * scale, spec) + unit
+
+
+def describe_run(summary: dict, out) -> str:
+    """The human summary of ``lineslam run`` (n/a where a number is undefined)."""
+    s = summary
+    text = (
+        f"lineslam run: {s['scenario']}, {s['backend']}, noise {s['noise']}, seed {s['seed']}: "
+        f"{s['steps']} steps, {s['landmarks']} landmarks in {s['runtime_s']:.1f} s "
+        f"({s['steps_per_s']:.0f} steps/s)\n"
+        f"  final position error {_fmt(s.get('final_position_error_m'), '.3f', 1, ' m')}, heading "
+        f"{_fmt(s.get('final_heading_error_deg'), '+.2f', 1, '°')}, ATE "
+        f"{_fmt(s.get('ate_rmse_m'), '.3f', 1, ' m')} (odometry alone "
+        f"{_fmt(s.get('odometry_ate_rmse_m'), '.2f', 1, ' m')})\n"
+        f"  association precision {_fmt(s.get('association_precision'), '.1f', 100, ' %')}, "
+        f"recall {_fmt(s.get('association_recall'), '.1f', 100, ' %')}\n"
+        f"  pose NEES mean {_fmt(s.get('nees_pose_mean'), '.2f')} (3 if consistent), "
+        f"{_fmt(s.get('nees_pose_in_band_fraction'), '.0f', 100, ' %')} of steps in the 95 % band; "
+        f"NIS/dof {_fmt(s.get('nis_per_dof_mean'), '.2f')}"
+    )
+    if s.get("bias"):
+        text += "\n" + describe_bias(s["bias"])
+    if out is not None:
+        text += f"\n  wrote {', '.join(s['files'])} to {out}/"
+    return text
+
+
+def describe_bias(bias: dict) -> str:
+    """One line: each estimated scanner parameter ± its sd (and the truth in simulation)."""
+    parts = []
+    for name, b in bias.items():
+        unit, scale = ("", 1.0) if name == "k" else (" cm", 100.0)
+        part = f"{name} = {b['estimate'] * scale:.4g} ± {b['std'] * scale:.2g}{unit}"
+        if b.get("truth") is not None:
+            part += f" (true {b['truth'] * scale:.4g}{unit})"
+        parts.append(part)
+    return "  scanner parameters (bias states): " + ", ".join(parts)
+
+
+def describe_replay(summary: dict, out) -> str:
+    s = summary
+    read = s["read"]
+    rt = s["real_time_factor"]
+    lines = [
+        f"lineslam replay: {Path(s['log']).name} ({read['scans']} scans, clock {read['clock']}, "
+        f"{read['malformed_lines']} malformed lines), {s['backend']}, noise {s['noise']}, "
+        f"odometry {s['odometry']}",
+        f"  {s['steps']} steps, {s['landmarks']} landmarks in {s['runtime_s']:.1f} s "
+        + (f"({rt:.0f}x real time)" if rt is not None else "(the log's duration is unknown)"),
+    ]
+    if s.get("ate_rmse_m") is not None:
+        lines.append(
+            f"  ATE against the logged reference {s['ate_rmse_m']:.3f} m (odometry alone "
+            f"{s['odometry_ate_rmse_m']:.2f} m), final position error "
+            f"{s['final_position_error_m']:.3f} m"
+        )
+    if s.get("bias"):
+        lines.append(describe_bias(s["bias"]))
+    if "relations" in s:
+        r = s["relations"]
+        lines.append(
+            f"  relations: {r['matched']}/{r['total']} matched, translation "
+            f"{r['trans_abs_mean_m']:.3f} ± {r['trans_abs_std_m']:.3f} m, rotation "
+            f"{r['rot_abs_mean_deg']:.2f} ± {r['rot_abs_std_deg']:.2f}°"
+        )
+    if out is not None:
+        lines.append(f"  wrote {', '.join(s['files'])} to {out}/")
+    return "\n".join(lines)
+
+
+def describe_eval(r: dict) -> str:
+    """The human summary of ``lineslam eval`` (a ``relations`` dict)."""
+    return (
+        f"lineslam eval: {r['matched']} of {r['total']} relations matched "
+        f"(tolerance {r['tolerance_s']:g} s)\n"
+        f"  translation  {r['trans_abs_mean_m']:.4f} ± {r['trans_abs_std_m']:.4f} m   "
+        f"squared {r['trans_sq_mean_m2']:.5f} ± {r['trans_sq_std_m2']:.5f} m²   "
+        f"max {r['trans_abs_max_m']:.3f} m\n"
+        f"  rotation     {r['rot_abs_mean_deg']:.3f} ± {r['rot_abs_std_deg']:.3f}°   "
+        f"squared {r['rot_sq_mean_deg2']:.3f} ± {r['rot_sq_std_deg2']:.3f} deg²"
+    )
+
+
+def describe_compare(
+    summary: dict, runs: int, scenario: str, elapsed: float, engine: str, out
+) -> str:
+    """The human summary of ``lineslam compare``."""
+    lines = [f"lineslam compare: {runs} runs of {scenario} in {elapsed:.0f} s ({engine})"]
+    for p in summary["pairs"]:
+        if p["runs_ok"]:
+            lines.append(
+                f"  {p['backend']:>5} / {p['noise']:<16} ANEES {p['anees_pose_mean']:8.2f}"
+                f" (band {p['band'][0]:.2f}-{p['band'][1]:.2f}), {p['in_band_fraction']:.0%}"
+                f" of steps in band, ATE {p['ate_rmse_m_mean']:.3f} m, "
+                f"{len(p['failures'])} failures: {p['verdict']}"
+            )
+        else:
+            lines.append(
+                f"  {p['backend']:>5} / {p['noise']:<16} all {len(p['failures'])} runs failed"
+            )
+    lines.append(f"  wrote summary.json, report.md, anees.png, ate.png to {out}/")
+    return "\n".join(lines)
+
+
+def describe_session(stats: dict) -> str:
+    """The one-line summary of a live session (``lineslam online``, a recording's replay)."""
+    ms = stats["mean_processing_ms"]
+    return (
+        f"{stats['scans_received']} scans, {stats['landmarks']} landmarks, "
+        + ("no scan mapped" if ms is None else f"{ms:.1f} ms per scan")
+        + (f", dropped {stats['telegrams_dropped']}" if "telegrams_dropped" in stats else "")
+    )
+
+
+def demo_table(summaries: list[dict]) -> str:
+    def f(v, spec, scale=1.0):
+        return "n/a" if v is None else format(v * scale, spec)
+
+    head = (
+        "| back end | noise | final pos. err [m] | ATE [m] | NEES mean (band) | in band |"
+        " landmarks | assoc. precision | runtime [s] |\n|---|---|---|---|---|---|---|---|---|\n"
+    )
+    rows = "".join(
+        f"| {s['backend']} | {s['noise']} | {f(s.get('final_position_error_m'), '.3f')} | "
+        f"{f(s.get('ate_rmse_m'), '.3f')} | {f(s.get('nees_pose_mean'), '.1f')} "
+        f"({s['nees_band'][0]:.2f}–{s['nees_band'][1]:.2f}) | "
+        f"{f(s.get('nees_pose_in_band_fraction'), '.0f', 100)} % | {s['landmarks']} | "
+        f"{f(s.get('association_precision'), '.1f', 100)} % | {s['runtime_s']:.1f} |\n"
+        for s in summaries
+    )
+    return head + rows
+
+
+def demo_report(summaries: list[dict], overhead: float) -> str:
+    """``report.md`` of ``lineslam demo``."""
+    by = {s["noise"]: s for s in summaries if s["backend"] == "ekf"}
+    naive, inflated, bias = by.get("naive"), by.get("inflated"), by.get("bias-state")
+    lines = [
+        "# lineslam demo",
+        "",
+        f"Scenario `{summaries[0]['scenario']}`, seed {summaries[0]['seed']}, "
+        f"{summaries[0]['steps']} steps; the same simulated data (a PLS with systematic range "
+        "errors) run through the EKF with each noise policy.",
+        "",
+        demo_table(summaries),
+        "![maps](maps.png)",
+        "",
+        "![NEES](nees.png)",
+        "",
+        "## Reading",
+        "",
+    ]
+    if naive and inflated and naive.get("nees_pose_mean") is not None:
+        lines.append(
+            f"The naive filter (line covariance from eq. 11 only) is over-confident: its pose "
+            f"NEES averages {naive['nees_pose_mean']:.0f} against 3 for a consistent filter, and "
+            f"only {naive['nees_pose_in_band_fraction']:.0%} of its steps lie in the 95 % band. "
+            f"Inflating every line's covariance by its systematic bound brings the mean NEES to "
+            f"{inflated['nees_pose_mean']:.1f} with {inflated['nees_pose_in_band_fraction']:.0%} "
+            f"of the steps in the band. The tight naive gate also fails to recognise walls seen "
+            f"again: it builds {naive['landmarks']} landmarks where the inflated filter needs "
+            f"{inflated['landmarks']}. Final position errors: naive "
+            f"{naive['final_position_error_m']:.3f} m, inflated "
+            f"{inflated['final_position_error_m']:.3f} m (ATE {naive['ate_rmse_m']:.3f} vs "
+            f"{inflated['ate_rmse_m']:.3f} m)."
+        )
+    if bias and bias.get("nees_pose_mean") is not None and bias.get("bias"):
+        k, w = bias["bias"]["k"], bias["bias"]["w"]
+        lines += [
+            "",
+            f"The bias-state filter estimates the scanner's range slope and incidence "
+            f"coefficient as states instead of inflating for them (k = {k['estimate']:.4f} ± "
+            f"{k['std']:.4f}, w = {100 * w['estimate']:.2f} ± {100 * w['std']:.2f} cm): mean NEES "
+            f"{bias['nees_pose_mean']:.1f} with {bias['nees_pose_in_band_fraction']:.0%} of the "
+            f"steps in the band, ATE {bias['ate_rmse_m']:.3f} m, {bias['landmarks']} landmarks.",
+        ]
+    lines += [
+        "",
+        f"Logging the recording took {overhead:.0%} of the runs' time. Open it with "
+        "`rerun demo.rrd`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def compare_markdown(summary: dict, meta: dict) -> str:
+    lines = [
+        "# lineslam compare",
+        "",
+        f"Scenario `{meta['scenario']}`, {summary['runs']} runs (seeds {meta['seed']}–"
+        f"{meta['seed'] + summary['runs'] - 1}), each with its own scanner drawn within the "
+        "inflated policy's bounds, its own odometry and measurement noise; the same data for "
+        "every pair.",
+        "",
+        "| back end | noise | ANEES (95 % band) | steps in band | first step above | NIS/dof |"
+        " ATE mean / p90 [m] | final err. [m] | map d median [cm] | failures | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for p in summary["pairs"]:
+        if not p["runs_ok"]:
+            lines.append(
+                f"| {p['backend']} | {p['noise']} | — | — | — | — | — | — | — | "
+                f"{len(p['failures'])} | all runs failed |"
+            )
+            continue
+        nis = "n/a" if p["nis_per_dof_mean"] is None else f"{p['nis_per_dof_mean']:.2f}"
+        lines.append(
+            f"| {p['backend']} | {p['noise']} | {p['anees_pose_mean']:.2f} ({p['band'][0]:.2f}–"
+            f"{p['band'][1]:.2f}) | {p['in_band_fraction']:.0%} | {p['first_exceed_step']} | "
+            f"{nis} | {p['ate_rmse_m_mean']:.3f} / {p['ate_rmse_m_p90']:.3f} | "
+            f"{p['final_position_error_m_mean']:.3f} | {100 * p['map_d_median_m_mean']:.1f} | "
+            f"{len(p['failures'])} | {p['verdict']} |"
+        )
+    biased = [p for p in summary["pairs"] if p.get("bias")]
+    if biased:
+        lines += [
+            "",
+            "Scanner parameters estimated as states (bias-state), over the runs: the mean "
+            "estimate ± the mean sd, the true mean, the mean squared error in sigmas (1 when "
+            "the sd is honest), and the runs within 3σ. The truth of k is the global slope of "
+            "the range error: 0 for the banded scanners drawn here.",
+            "",
+            "| back end | parameter | estimate ± sd | truth | error² [σ²] | within 3σ |",
+            "|---|---|---|---|---|---|",
+        ]
+        for p in biased:
+            for name, b in p["bias"].items():
+                scale, unit = (1.0, "") if name == "k" else (100.0, " cm")
+                sq = (
+                    "n/a"
+                    if b["error_sigmas_sq_mean"] is None
+                    else f"{b['error_sigmas_sq_mean']:.1f}"
+                )
+                within = "n/a" if b["within_3_sigma"] is None else f"{b['within_3_sigma']:.0%}"
+                lines.append(
+                    f"| {p['backend']} | {name} | {scale * b['estimate_mean']:.4f} ± "
+                    f"{scale * b['std_mean']:.4f}{unit} | {scale * b['truth_mean']:.4f}{unit} | "
+                    f"{sq} | {within} |"
+                )
+    lines += ["", "![ANEES](anees.png)", "", "![ATE](ate.png)", "", "## Verdicts", ""]
+    for p in summary["pairs"]:
+        if not p["runs_ok"]:
+            continue
+        words = {
+            "consistent": "its mean ANEES lies inside the band: its covariance matches its errors",
+            "optimistic": "its mean ANEES lies above the band: it believes itself more accurate "
+            "than it is",
+            "conservative": "its mean ANEES lies below the band: it is more accurate than it "
+            "believes",
+        }[p["verdict"]]
+        lines.append(
+            f"- **{p['backend']} / {p['noise']}: {p['verdict']}** — {words} (ANEES "
+            f"{p['anees_pose_mean']:.2f} against {p['band'][0]:.2f}–{p['band'][1]:.2f}; "
+            f"{p['in_band_fraction']:.0%} of the steps inside)."
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,224 @@
+"""Sources of steps: each yields :class:`StepInput` (a scan and the odometry since the last).
+
+- :class:`SimulatedSource` — a scenario: true poses, noisy odometry, simulated PLS scans.
+- :class:`LogSource` — a CARMEN log, its logged poses as odometry (``log``) or as the
+  reference from which odometry is simulated (``synthetic``).
+- :class:`LiveSource` — scans as they come (a scanner, or a recording of one), with odometry
+  from a pose follower or, without one, a random walk.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from features import LineslamError, Pose2, Scan, wrap_angle
+from scenarios.library import Scenario
+from sensors.carmen import CarmenLog
+from sensors.odometry import Odometry, OdometryModel, relative_pose, simulate_odometry
+from sensors.simulated_pls import SimulatedPLS
+
+#: the odometry of a log: the logged poses as odometry, or simulated from them as the reference
+ODOMETRY_MODES = ("log", "synthetic")
+#: The odometry noise model of replays (sub-sampled logs move about 1 m and turn up to 80° per
+#: scan): rotation sigma 2.2 % of the rotation and 0.26°/m, translation sigma 1.4 % of the
+#: distance.
+REPLAY_ODOMETRY = OdometryModel(alpha1=0.0005, alpha2=2e-5, alpha3=0.0002, alpha4=2e-5)
+#: Random-walk process noise per scan (x, y in m^2, theta in rad^2): 10 cm and 3° per scan.
+RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
+
+
+class SourceError(LineslamError):
+    """A source that cannot produce steps as asked."""
+
+
+@dataclass(frozen=True)
+class StepInput:
+    """One step of data. ``odometry`` is None at the first step; ``truth_pose`` (the robot's
+    true pose) and ``wall_ids`` (the wall each beam hit, -1 for none) exist only in simulation
+    (``truth_pose`` also for a log with a reference)."""
+
+    stamp: float
+    odometry: Odometry | None
+    scan: Scan
+    truth_pose: np.ndarray | None = None
+    wall_ids: np.ndarray | None = None
+
+
+def true_line_ids(lines_world: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Label walls that lie on the same infinite line with the same id."""
+    ids = np.full(lines_world.shape[0], -1)
+    reps: list[np.ndarray] = []
+    for w, line in enumerate(lines_world):
+        for k, rep in enumerate(reps):
+            if abs(wrap_angle(line[0] - rep[0])) < tol and abs(line[1] - rep[1]) < tol:
+                ids[w] = k
+                break
+        else:
+            ids[w] = len(reps)
+            reps.append(line)
+    return ids
+
+
+class SimulatedSource:
+    """Steps of a scenario: true poses, noisy odometry and simulated PLS scans (seeded)."""
+
+    def __init__(self, scenario: Scenario, seed: int, steps: int | None = None, scanner=None):
+        self.scenario = scenario
+        self.rng = np.random.default_rng(seed)
+        stamps, poses = scenario.timeline()
+        if steps is not None:
+            stamps, poses = stamps[:steps], poses[:steps]
+        self.stamps, self.poses = stamps, poses
+        self.odometry = simulate_odometry(poses, stamps, scenario.odometry, self.rng)
+        self.pls = SimulatedPLS(scenario.scanner if scanner is None else scanner)
+        self.T_robot_laser = scenario.T_robot_laser
+        self.pose0 = poses[0].as_array()
+        #: the simulated scanner's values of the bias-state parameters: w, and the global slope
+        #: of its range error — k for a single-band scanner; 0 for a banded one, whose slope k
+        #: resets at every band edge (a sawtooth without a global slope)
+        errors = self.pls.errors
+        self.bias_truth = {
+            "k": errors.k if np.isinf(errors.band_width) else 0.0,
+            "w": errors.w,
+        }
+        lines = scenario.world.lines_world()
+        self.wall_line_ids = true_line_ids(lines)
+        #: (K, 2) the true (alpha, d) of each true-line id (landmark labels are these ids)
+        self.true_lines = np.array(
+            [
+                lines[np.flatnonzero(self.wall_line_ids == k)[0]]
+                for k in range(self.wall_line_ids.max() + 1)
+            ]
+        )
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def __iter__(self) -> Iterator[StepInput]:
+        walls = self.scenario.world.walls
+        for k, pose in enumerate(self.poses):
+            T_world_laser = pose.compose(self.T_robot_laser)
+            sim = self.pls.measure(
+                walls,
+                T_world_laser,
+                self.rng,
+                float(self.stamps[k]),
+                self.scenario.world.reflectivity,
+            )
+            yield StepInput(
+                float(self.stamps[k]),
+                self.odometry[k - 1] if k else None,
+                sim.scan,
+                pose.as_array(),
+                sim.wall_ids,
+            )
+
+
+class LogSource:
+    """Steps of a CARMEN log.
+
+    ``odometry="log"`` — the robot poses logged on the laser lines are wheel odometry (raw
+    logs): each increment is the relative pose between consecutive laser lines, with the
+    covariance of ``model`` (default :data:`REPLAY_ODOMETRY`); there is no reference.
+    ``"synthetic"`` — the logged poses are a SLAM result (the "corrected" logs): they become
+    the reference (``truth_pose``), and the odometry is simulated from them with ``model`` and
+    ``seed``.
+    """
+
+    def __init__(
+        self,
+        log: CarmenLog,
+        odometry: str = "log",
+        model: OdometryModel | None = None,
+        seed: int = 0,
+        steps: int | None = None,
+    ):
+        if odometry not in ODOMETRY_MODES:
+            raise SourceError(f"odometry must be one of {', '.join(ODOMETRY_MODES)}: {odometry!r}")
+        self.log, self.mode = log, odometry
+        self.model = REPLAY_ODOMETRY if model is None else model
+        self.readings = log.readings[:steps] if steps is not None else log.readings
+        if len(self.readings) < 2:
+            raise SourceError(f"{log.path}: a replay needs at least 2 scans")
+        self.stamps = np.array([r.scan.stamp for r in self.readings])
+        self.reference = np.array([r.T_world_robot for r in self.readings])
+        poses = [Pose2(*p) for p in self.reference]
+        if odometry == "synthetic":
+            rng = np.random.default_rng(seed)
+            self.odometry = simulate_odometry(poses, self.stamps, self.model, rng)
+        else:
+            self.odometry = []
+            for k in range(1, len(poses)):
+                delta = relative_pose(poses[k - 1], poses[k])
+                self.odometry.append(
+                    Odometry(float(self.stamps[k]), delta, self.model.increment_covariance(delta))
+                )
+        self.T_robot_laser = log.T_robot_laser
+        self.pose0 = self.reference[0]
+        self.true_lines = None  # a real world has no known lines
+        self.wall_line_ids = None
+
+    def __len__(self) -> int:
+        return len(self.readings)
+
+    def __iter__(self) -> Iterator[StepInput]:
+        with_truth = self.mode == "synthetic"
+        for k, reading in enumerate(self.readings):
+            yield StepInput(
+                float(self.stamps[k]),
+                self.odometry[k - 1] if k else None,
+                reading.scan,
+                self.reference[k] if with_truth else None,
+            )
+
+
+def recording_scans(path) -> tuple[list[Scan], bool]:
+    """The scans of a ``lineslam online`` recording (its PLS telegrams decoded, 361 beams over
+    180°), and whether its last record was truncated."""
+    from sensors import pls
+    from sensors.recording import read_recording
+
+    records, truncated = read_recording(path)
+    bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
+    scans = [
+        Scan(bearings, pls.decode_measured_values(r.payload).ranges, r.stamp)
+        for r in records
+        if r.kind == "T"
+    ]
+    return scans, truncated
+
+
+class LiveSource:
+    """Scans as they come, with no truth. The odometry of a scan is the relative pose
+    between the follower's poses at this scan and the last one that had a pose (covariance from
+    ``model``); without a follower, or before its first pose, a zero increment with the
+    :data:`RANDOM_WALK` process noise (line-only SLAM). The pose frame is the scanner's: it
+    sits at the robot's origin. ``odometry`` lists the increments handed out so far."""
+
+    def __init__(self, scans: Iterable[Scan], follower=None, model: OdometryModel | None = None):
+        self.scans, self.follower = scans, follower
+        self.model = OdometryModel() if model is None else model
+        self.T_robot_laser = Pose2(0.0, 0.0, 0.0)
+        self.pose0 = np.zeros(3)
+        self.true_lines = None
+        self.wall_line_ids = None
+        self.odometry: list[Odometry] = []
+
+    def __iter__(self) -> Iterator[StepInput]:
+        previous = None
+        for k, scan in enumerate(self.scans):
+            pose = None if self.follower is None else self.follower.pose_at(scan.stamp)
+            odometry = None
+            if k and pose is not None and previous is not None:
+                delta = relative_pose(Pose2(*previous), Pose2(*pose))
+                odometry = Odometry(scan.stamp, delta, self.model.increment_covariance(delta))
+            elif k:
+                odometry = Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
+            if pose is not None:
+                previous = pose
+            if odometry is not None:
+                self.odometry.append(odometry)
+            yield StepInput(float(scan.stamp), odometry, scan)
