@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 
 export MPLBACKEND := Agg
 
-.PHONY: venv test demo bench lint format clean
+.PHONY: venv test test-fast demo bench lint format clean
 
 venv: $(STAMP)
 
@@ -19,6 +19,10 @@ $(STAMP): pyproject.toml
 
 test: venv
 	$(BIN)/python -m pytest
+
+# everything but the tests marked slow (Monte Carlo statistics, whole-scenario runs)
+test-fast: venv
+	$(BIN)/python -m pytest -m "not slow"
 
 demo: venv
 	$(BIN)/lineslam demo

@@ -1,7 +1,8 @@
 """Benchmarks of the gtsam back end.
 
 - iSAM2: the corridor loop driven three times (1,216 poses); the median time of the iSAM2
-  update per scan over poses 900-1,100, and of the marginals the association gate needs.
+  update per scan over poses 900-1,100, and of the marginals the association gate needs; and
+  the loop's steps/s (the run's time without its finish, the renewal of every marginal).
   Target: update <= 5 ms per scan at 1,000 poses.
 - Batch Levenberg-Marquardt over the whole corridor-loop graph (811 poses). Target: <= 2 s.
 - Stacked vs per-line CustomFactor: time to linearise 8 lines as one factor or as 8 factors.
@@ -20,8 +21,10 @@ from bench_features import RESULTS, pin_to_one_core, write_section
 from features import Pose2
 from scenarios.library import build_scenario
 from scenarios.world import WaypointPath
-from slam.graph import GraphBackend, Pose2_, finish_run, scan_factor
-from slam.run import SimulatedSource, default_extraction, run_slam
+from slam.graph import Pose2_, scan_factor
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.pipeline import run
+from slam.sources import SimulatedSource
 
 
 def three_laps():
@@ -32,6 +35,33 @@ def three_laps():
     return replace(
         scenario, path=WaypointPath(waypoints, scenario.path.speed, scenario.path.turn_radius)
     )
+
+
+def graph_slam(mode: str, source: SimulatedSource):
+    """The recipe with the graph estimator in ``mode`` (``isam2`` or ``batch``)."""
+    return build_line_slam(
+        SlamConfig(backend=mode, noise="inflated"), source.pose0, source.T_robot_laser
+    )
+
+
+def run_loop_only(source: SimulatedSource, slam) -> tuple:
+    """``run``, and the seconds of the loop alone: the run's time without the estimator's
+    finish (for iSAM2, renewing every landmark's marginal), which ``run`` counts in it."""
+    estimator = slam.estimator
+    finish, spent = estimator.finish, []
+
+    def timed_finish(result):
+        start = time.perf_counter()
+        out = finish(result)
+        spent.append(time.perf_counter() - start)
+        return out
+
+    estimator.finish = timed_finish
+    try:
+        result = run(source, slam)
+    finally:
+        del estimator.finish
+    return result, result.runtime_s - sum(spent)
 
 
 def factor_linearisation() -> dict:
@@ -66,19 +96,18 @@ def main() -> None:
     section = {"affinity": pinning, "targets": {"isam2_update_ms": 5.0, "batch_lm_s": 2.0}}
     scenario = three_laps()
     source = SimulatedSource(scenario, seed=0)
-    backend = GraphBackend(source.poses[0].as_array(), scenario.T_robot_laser)
-    result = run_slam(source, backend, default_extraction("inflated"))
-    window = backend.timings[900:1100]
+    slam = graph_slam("isam2", source)
+    _, loop_seconds = run_loop_only(source, slam)
+    window = slam.estimator.timings[900:1100]
     section["poses"] = len(source)
     section["isam2_update_ms_median_900_1100"] = 1e3 * statistics.median(t[0] for t in window)
     section["isam2_marginals_ms_median_900_1100"] = 1e3 * statistics.median(t[1] for t in window)
-    section["isam2_steps_per_s"] = len(source) / result.runtime_s
-    loop = build_scenario("corridor-loop")
-    source = SimulatedSource(loop, seed=0)
-    backend = GraphBackend(source.poses[0].as_array(), loop.T_robot_laser)
-    finish_run(run_slam(source, backend, default_extraction("inflated")), backend, "batch")
-    section["batch_lm_s_corridor_loop"] = backend.batch_seconds["lm"]
-    section["batch_marginals_s_corridor_loop"] = backend.batch_seconds["marginals"]
+    section["isam2_steps_per_s"] = len(source) / loop_seconds
+    source = SimulatedSource(build_scenario("corridor-loop"), seed=0)
+    slam = graph_slam("batch", source)
+    run(source, slam)  # finishing a batch run solves the whole graph by LM
+    section["batch_lm_s_corridor_loop"] = slam.estimator.batch_seconds["lm"]
+    section["batch_marginals_s_corridor_loop"] = slam.estimator.batch_seconds["marginals"]
     section.update(factor_linearisation())
     print(
         f"iSAM2 at {section['poses']} poses: update "

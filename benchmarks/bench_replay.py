@@ -95,7 +95,7 @@ def main() -> None:
         RESULTS,
         "slam.replay",
         {
-            "odometry": "synthetic, the replay's default model (slam.replay.REPLAY_ODOMETRY), "
+            "odometry": "synthetic, the replay's default model (slam.sources.REPLAY_ODOMETRY), "
             "seed 0",
             "fr079_ekf_inflated_real_time_factor_median_of_3": factor,
             "fr079_ekf_inflated_runtime_s": [h["runtime_s"] for h in headline],

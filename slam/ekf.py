@@ -40,7 +40,13 @@ import numpy as np
 
 from features import Pose2, wrap_angle
 from sensors.odometry import Odometry
-from slam.estimator import Correction, EstimatorError, GaussianMap, Observation
+from slam.estimator import (
+    Correction,
+    EstimatorError,
+    GaussianMap,
+    Observation,
+    check_observations,
+)
 from slam.models import line_to_world, motion
 from slam.result import RunResult
 
@@ -351,6 +357,7 @@ class EKFEstimator:
 
     def correct(self, observations: Sequence[Observation]) -> Correction:
         ekf = self.filter
+        check_observations(observations, ekf.n_landmarks, ekf.n_bias)
         k = len(observations)
         landmarks = np.full(k, -1)
         created = np.zeros(k, dtype=bool)

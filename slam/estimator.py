@@ -67,6 +67,30 @@ class Correction:
     dof: int
 
 
+def check_observations(observations: Sequence[Observation], n_landmarks: int, n_bias: int):
+    """Refuse, before anything changes, a correction no estimator can make: a line or
+    covariance of the wrong shape or not finite, a covariance that is not symmetric positive
+    definite, a landmark index that does not exist, a sensitivity missing or of the wrong
+    shape for ``n_bias`` bias states. Raises :class:`EstimatorError`."""
+    for i, o in enumerate(observations):
+        z, R = np.asarray(o.z, dtype=float), np.asarray(o.R, dtype=float)
+        if z.shape != (2,) or R.shape != (2, 2):
+            raise EstimatorError(f"observation {i} needs a (2,) line and a (2, 2) covariance")
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+            raise EstimatorError(f"observation {i} has a non-finite line or covariance")
+        if R[0, 1] != R[1, 0] or R[0, 0] <= 0.0 or np.linalg.det(R) <= 0.0:
+            raise EstimatorError(f"observation {i}'s covariance is not symmetric positive definite")
+        if o.landmark is not None and not 0 <= int(o.landmark) < n_landmarks:
+            raise EstimatorError(
+                f"observation {i} refers to landmark {o.landmark}, which does not exist "
+                f"({n_landmarks} landmarks)"
+            )
+        if n_bias and np.shape(o.sensitivity) != (2, n_bias):
+            raise EstimatorError(
+                f"observation {i} needs a (2, {n_bias}) sensitivity to the bias states"
+            )
+
+
 class GaussianMap:
     """A Gaussian over ``[x, y, theta, b_1..b_B, alpha_1, d_1, ..., alpha_L, d_L]`` (world
     frame): the state layout of the EKF and what the association's gate reads of any

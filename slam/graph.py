@@ -30,6 +30,7 @@ from slam.estimator import (
     Correction,
     EstimatorError,
     GaussianMap,
+    check_observations,
 )
 from slam.evaluation import nees
 from slam.models import line_to_world, motion, observe_lines
@@ -255,6 +256,7 @@ class GraphEstimator:
         line's landmark starts from the line as a bias-free scanner would have seen it from
         the predicted pose. Then one iSAM2 update."""
         L = self.L
+        check_observations(observations, self.n_landmarks, self._bias.size)
         k = len(observations)
         landmarks = np.full(k, -1)
         created = np.zeros(k, dtype=bool)
@@ -440,6 +442,9 @@ def finish_graph(result: RunResult, estimator: GraphEstimator) -> RunResult:
             bias, bias_cov = result.bias.copy(), result.bias_cov.copy()
             bias[-1], bias_cov[-1] = estimator.bias, estimator.bias_cov
             result = replace(result, bias=bias, bias_cov=bias_cov)
+        # the estimator now holds the smoothed map and last pose too
+        estimator.lines, estimator.line_covs = list(lines), list(covs)
+        estimator._pose, estimator._pose_cov = poses[-1].copy(), world[-1].copy()
     else:
         estimator.refresh_marginals()
         result = replace(result, landmark_covs=estimator.landmark_covs())
@@ -453,4 +458,3 @@ def finish_graph(result: RunResult, estimator: GraphEstimator) -> RunResult:
         errors = body_errors(result.estimate, result.truth)
         result = replace(result, nees_pose=nees(errors, body))
     return result
-

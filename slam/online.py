@@ -92,4 +92,6 @@ def session_statistics(result: RunResult, latency: LatencyObserver | None = None
         else None,
         "pose": result.estimate[-1].tolist() if received else [0.0, 0.0, 0.0],
         "map": result.landmarks.tolist(),
+        # each landmark's marginal covariance as the finished estimator reports it
+        "map_covs": result.landmark_covs.tolist(),
     }

@@ -1,0 +1,134 @@
+"""The estimator contract: the same behavioural tests on every estimator of the registry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from features import Pose2, wrap_angle
+from scenarios.library import Scenario, build_scenario
+from scenarios.world import WaypointPath, World, polyline
+from sensors.odometry import OdometryModel
+from slam.estimator import EstimatorError, Observation
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.online import map_live
+from slam.pipeline import run
+from slam.registry import ESTIMATOR_NAMES, LIVE_ESTIMATORS, build_estimator
+from slam.sources import SimulatedSource
+
+MOUNT = Pose2(0.2, -0.05, 0.1)
+
+
+def noise_free(steps: int):
+    """A 12 m x 6 m room driven round once, with exact odometry and exact ranges."""
+    room = World(polyline([(-2, -1), (10, -1), (10, 5), (-2, 5)], closed=True))
+    path = WaypointPath([(0, 0), (8, 0), (8, 3.5), (0, 3.5), (0, 0.5)])
+    scenario = Scenario("room", "test room", room, path, odometry=OdometryModel(0, 0, 0, 0))
+    scanner = scenario.scanner.ideal().noiseless()
+    return SimulatedSource(scenario, seed=0, steps=steps, scanner=scanner)
+
+
+@pytest.mark.parametrize("name", ESTIMATOR_NAMES)
+def test_a_noise_free_room_is_recovered_exactly(name):
+    source = noise_free(60)
+    slam = build_line_slam(SlamConfig(backend=name), source.pose0, source.T_robot_laser)
+    result = run(source, slam)
+    assert len(result.landmarks) == 4  # the room's four walls, each once
+    # exact ranges, exact odometry: only the round-off of the fits remains (1e-6 m, 1e-7 rad)
+    np.testing.assert_allclose(result.estimate[:, :2], result.truth[:, :2], atol=1e-6)
+    np.testing.assert_allclose(wrap_angle(result.estimate[:, 2] - result.truth[:, 2]), 0, atol=1e-7)
+    truth = source.true_lines[result.landmark_labels]
+    np.testing.assert_allclose(wrap_angle(result.landmarks[:, 0] - truth[:, 0]), 0, atol=1e-7)
+    np.testing.assert_allclose(result.landmarks[:, 1], truth[:, 1], atol=1e-6)
+
+
+def _state(estimator):
+    return (
+        estimator.pose,
+        estimator.pose_cov,
+        estimator.landmarks(),
+        estimator.landmark_covs(),
+        estimator.n_landmarks,
+    )
+
+
+@pytest.mark.parametrize("name", ESTIMATOR_NAMES)
+@pytest.mark.parametrize(
+    "bad",
+    [
+        Observation(np.array([0.1, 2.0]), 1e-4 * np.eye(2), landmark=7),  # no landmark 7
+        Observation(np.array([np.nan, 2.0]), 1e-4 * np.eye(2), landmark=0),
+        Observation(np.array([0.1, 2.0]), -1e-4 * np.eye(2)),  # not a covariance
+    ],
+    ids=["unknown landmark", "non-finite line", "negative covariance"],
+)
+def test_a_failed_correction_leaves_the_estimator_untouched(name, bad):
+    estimator = build_estimator(name, np.zeros(3), MOUNT)
+    good = Observation(np.array([0.3, 3.0]), np.diag([1e-4, 4e-4]))
+    estimator.correct([good])  # one landmark
+    before = _state(estimator)
+    with pytest.raises(EstimatorError):
+        estimator.correct([Observation(good.z, good.R, landmark=0), bad])
+    after = _state(estimator)
+    for a, b in zip(before, after, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_an_unconstrained_graph_variable_is_a_clear_error():
+    """A landmark variable without a factor leaves the batch system singular: GraphError."""
+    import gtsam
+    from gtsam.symbol_shorthand import L
+
+    from slam.graph import GraphError
+
+    estimator = build_estimator("batch", np.zeros(3), MOUNT)
+    estimator.correct([Observation(np.array([0.3, 3.0]), np.diag([1e-4, 4e-4]))])
+    estimator.graph.add(  # a second landmark tied to nothing but a free scale
+        gtsam.PriorFactorVector(L(1), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
+    )
+    estimator.graph.add(
+        gtsam.BetweenFactorVector(L(1), L(2), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 1))
+    )
+    with pytest.raises(GraphError, match="batch solve failed"):
+        estimator.batch()
+
+
+@pytest.mark.parametrize("name", LIVE_ESTIMATORS)
+def test_a_live_session_reports_the_finished_estimator(name):
+    """Mapping live (scans without truth) finishes the estimator: the session's landmark
+    covariances are the estimator's final marginals (for iSAM2: every one renewed, none
+    stale), and equal to what the pipeline reports for the same scans."""
+    scenario = build_scenario("corridor")
+    source = SimulatedSource(scenario, seed=3, steps=70)
+    scans = [step.scan for step in source]
+    config = SlamConfig(backend=name)
+    slam = build_line_slam(config, np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    result, stats = map_live(iter(scans), slam)
+    assert stats["scans_received"] == 70 and stats["landmarks"] == len(result.landmarks) >= 3
+    covs = np.array(stats["map_covs"])
+    if name == "isam2":
+        from gtsam.symbol_shorthand import L
+
+        fresh = np.array([slam.estimator.isam.marginalCovariance(L(j)) for j in range(len(covs))])
+    else:
+        fresh = slam.estimator.landmark_covs()
+    np.testing.assert_allclose(covs, fresh, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(stats["pose"], result.estimate[-1], rtol=0, atol=0)
+
+
+def test_the_filterpy_engine_gives_the_same_run():
+    """filterpy's ExtendedKalmanFilter end to end (dense predict, Joseph update) and the
+    block-sparse engine agree to 1e-9 on a corridor-loop run: the same estimates, covariances,
+    map (both are the same algebra; only round-off differs)."""
+    scenario = build_scenario("corridor-loop")
+    results = {}
+    for engine in ("sparse", "filterpy"):
+        source = SimulatedSource(scenario, seed=2, steps=120)
+        config = SlamConfig(noise="bias-state", ekf_engine=engine)
+        results[engine] = run(source, build_line_slam(config, source.pose0, source.T_robot_laser))
+    a, b = results["sparse"], results["filterpy"]
+    np.testing.assert_allclose(b.estimate, a.estimate, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.estimate_cov, a.estimate_cov, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.landmarks, a.landmarks, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.bias, a.bias, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(b.nis_dof, a.nis_dof)
