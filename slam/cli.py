@@ -38,25 +38,24 @@ def package_version() -> str:
 # --- argument types ----------------------------------------------------------------------------
 
 
-def non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be non-negative, got {value}")
-    return value
+def bounded_int(low: int, high: int | None = None):
+    """An argparse type: an integer of at least ``low`` (and at most ``high``)."""
+
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low or (high is not None and value > high):
+            span = f"between {low} and {high}" if high is not None else f"at least {low}"
+            raise argparse.ArgumentTypeError(f"must be {span}, got {value}")
+        return value
+
+    parse.__name__ = "integer"  # argparse names the type in its message
+    return parse
 
 
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def step_count(text: str) -> int:
-    value = int(text)
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"must be at least 2, got {value}")
-    return value
+non_negative_int = bounded_int(0)
+positive_int = bounded_int(1)
+step_count = bounded_int(2)  # a run of fewer than two steps has no motion to estimate
+scan_count = bounded_int(10, 100_000)
 
 
 def probability(text: str) -> float:
@@ -644,6 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lineslam {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     P = _parents()
+    # the options of the commands that map: run (a scenario) and replay (a log)
+    mapping_command = [P[k] for k in ("noise", "mapping", "engine", "seeded", "viewer", "output")]
 
     demo = sub.add_parser(
         "demo",
@@ -670,7 +671,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser(
         "run",
-        parents=[P["noise"], P["mapping"], P["engine"], P["seeded"], P["viewer"], P["output"]],
+        parents=mapping_command,
         help="run SLAM on a simulated scenario",
         description="Simulate a scenario (seeded), run the SLAM back end on it, and report "
         "accuracy and consistency; with --out, write summary.json, TUM trajectories and the map.",
@@ -770,7 +771,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rep = sub.add_parser(
         "replay",
-        parents=[P["noise"], P["mapping"], P["engine"], P["seeded"], P["viewer"], P["output"]],
+        parents=mapping_command,
         help="map a recorded log: a CARMEN log, or a recording of lineslam online",
         description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM, plain or .gz) with any back "
         "end. --odometry log uses the poses logged on the laser lines as odometry (raw logs); "
@@ -833,13 +834,6 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--json", action="store_true", help="print the summary as JSON")
     paper.set_defaults(func=_cmd_paper)
     return parser
-
-
-def scan_count(text: str) -> int:
-    value = int(text)
-    if not 10 <= value <= 100_000:
-        raise argparse.ArgumentTypeError(f"must be between 10 and 100000, got {value}")
-    return value
 
 
 def main(argv: list[str] | None = None) -> int:

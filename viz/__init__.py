@@ -1,1 +1,3 @@
-"""Visualisation: rerun logging and matplotlib figures (see issue 5)."""
+"""Visualisation of finished values: the trace observer (:mod:`viz.trace`), rerun recordings
+(:mod:`viz.rerun_log`, the one module that calls ``rr.*``) and matplotlib figures of the demo,
+the Monte Carlo comparison and the paper's experiments."""

@@ -132,7 +132,7 @@ class Recording:
         )
 
     def log_run(self, prefix: str, trace: dict) -> None:
-        """Log one finished run (see :meth:`slam.run.TraceObserver.trace` for the keys)."""
+        """Log one finished run (the keys of :func:`slam.outputs.run_trace`)."""
         rr = self.rr
         steps = np.asarray(trace["step"])
         colour = RUN_COLOURS.get(prefix.split("/")[-1], [60, 120, 230])
