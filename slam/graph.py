@@ -359,7 +359,7 @@ class GraphEstimator:
         try:
             for j in range(self.n_landmarks):
                 self.line_covs[j] = self.isam.marginalCovariance(self.L(j))
-        except RuntimeError as exc:
+        except (RuntimeError, IndexError) as exc:  # e.g. a variable iSAM2 does not hold
             raise GraphError(f"iSAM2 marginals failed: {one_line(exc)}") from None
 
     def batch(self):
@@ -377,28 +377,29 @@ class GraphEstimator:
             ).optimize()
             solved = time.perf_counter()
             marginals = gtsam.Marginals(self.graph, result)
-        except RuntimeError as exc:
+            poses, world, body = [], [], []
+            for k in range(self.k + 1):
+                p = result.atPose2(X(k))
+                poses.append([p.x(), p.y(), p.theta()])
+                b = marginals.marginalCovariance(X(k))
+                body.append(b)
+                world.append(world_cov(p.theta(), b))
+            lines = np.array(
+                [
+                    [wrap_angle(result.atVector(L(j))[0]), result.atVector(L(j))[1]]
+                    for j in range(self.n_landmarks)
+                ]
+            ).reshape(-1, 2)
+            covs = np.array(
+                [marginals.marginalCovariance(L(j)) for j in range(self.n_landmarks)]
+            ).reshape(-1, 2, 2)
+            bias_cov = marginals.marginalCovariance(self.B) if self.B is not None else None
+        except (RuntimeError, IndexError) as exc:  # an ill-posed or unconstrained system
             raise GraphError(f"batch solve failed: {one_line(exc)}") from None
         self.batch_seconds = {"lm": solved - start, "marginals": time.perf_counter() - solved}
-        poses, world, body = [], [], []
-        for k in range(self.k + 1):
-            p = result.atPose2(X(k))
-            poses.append([p.x(), p.y(), p.theta()])
-            b = marginals.marginalCovariance(X(k))
-            body.append(b)
-            world.append(world_cov(p.theta(), b))
-        lines = np.array(
-            [
-                [wrap_angle(result.atVector(L(j))[0]), result.atVector(L(j))[1]]
-                for j in range(self.n_landmarks)
-            ]
-        ).reshape(-1, 2)
-        covs = np.array(
-            [marginals.marginalCovariance(L(j)) for j in range(self.n_landmarks)]
-        ).reshape(-1, 2, 2)
         if self.B is not None:  # the smoothed scanner parameters
             self._bias = np.asarray(result.atVector(self.B), dtype=float)
-            self._bias_cov = marginals.marginalCovariance(self.B)
+            self._bias_cov = bias_cov
         return np.array(poses), np.array(world), np.array(body), lines, covs
 
 

@@ -108,7 +108,8 @@ def test_jcbb_rejects_a_set_that_is_only_individually_compatible():
 
 
 def test_association_scoring_counts_correct_made_and_possible():
-    from slam.run import score_association
+    from slam.evaluation import score_association
+    from slam.line_slam import StepRecord
 
     wall_ids = np.array([0] * 30 + [1] * 30 + [2] * 30)
     wall_line_ids = np.array([0, 1, 0])  # walls 0 and 2 lie on one infinite line
@@ -128,20 +129,30 @@ def test_association_scoring_counts_correct_made_and_possible():
             "naive",
         )
 
+    def record(lines, assignment, landmarks, created):
+        return StepRecord(
+            lines,
+            np.array(assignment),
+            np.array(landmarks),
+            np.array(created, dtype=bool),
+            np.zeros(3),
+            np.eye(3),
+            0.0,
+            0,
+        )
+
     labels = {}
-    # step 1: wall 0 creates landmark 0 (code -10), wall 1 creates landmark 1 (code -11)
-    assert score_association(
-        [line(0), line(30)], np.array([-10, -11]), wall_ids, wall_line_ids, labels, 0.6
-    ) == (0, 0, 0)
+    # step 1: wall 0 creates landmark 0, wall 1 creates landmark 1
+    step1 = record([line(0), line(30)], [NEW, NEW], [0, 1], [True, True])
+    assert step1.n_new == 2 and step1.n_matched == 0
+    assert score_association(step1, wall_ids, wall_line_ids, labels, 0.6) == (0, 0, 0)
     assert labels == {0: 0, 1: 1}
     # step 2: wall 2 (same infinite line as wall 0) -> landmark 0: correct; wall 1 -> landmark 0:
     # wrong; a short line of wall 1, skipped: not possible (too short to be used)
-    got = score_association(
-        [line(60), line(30), line(30, 0.3)],
-        np.array([0, 0, -2]),
-        wall_ids,
-        wall_line_ids,
-        labels,
-        0.6,
+    step2 = record(
+        [line(60), line(30), line(30, 0.3)], [0, 0, SKIP], [0, 0, -1], [False, False, False]
     )
+    assert step2.n_new == 0 and step2.n_matched == 2
+    got = score_association(step2, wall_ids, wall_line_ids, labels, 0.6)
     assert got == (1, 2, 2)
+    assert labels == {0: 0, 1: 1}  # matching creates no label

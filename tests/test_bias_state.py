@@ -16,12 +16,16 @@ from features import (
     Scan,
     SystematicParams,
     extract_lines,
+    wrap_angle,
 )
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
 from slam.ekf import LineEKF
+from slam.evaluation import summarize
+from slam.line_slam import SlamConfig, build_line_slam
 from slam.models import line_to_world, observe_line
-from slam.run import SimulatedSource, make_backend, run_slam, summarize
+from slam.pipeline import run
+from slam.sources import SimulatedSource
 
 NOISE_FREE = ExtractionConfig(sigma_r=0.01, policy="bias-state", min_length=0.3)
 
@@ -47,9 +51,7 @@ def test_sensitivities_predict_the_refitted_line(alpha, d, first, last):
     J = base[0].sensitivity
     for column, dr in enumerate((lambda r, b: 1e-3 * r, lambda r, b: 1e-3 * np.abs(np.tan(b)))):
         moved = extract_lines(wall_scan(alpha, d, first, last, dr), NOISE_FREE)[0]
-        change = np.array(
-            [np.angle(np.exp(1j * (moved.alpha - base[0].alpha))), moved.d - base[0].d]
-        )
+        change = np.array([wrap_angle(moved.alpha - base[0].alpha), moved.d - base[0].d])
         predicted = 1e-3 * J[:, column]
         assert np.allclose(change, predicted, rtol=0.01, atol=1e-7), (column, change, predicted)
 
@@ -102,8 +104,9 @@ def test_bias_state_with_a_bias_free_scanner_reduces_to_the_naive_filter():
     for policy in ("naive", "bias-state"):
         source = SimulatedSource(scenario, seed=3, steps=150, scanner=ideal)
         ex = ExtractionConfig(systematic=zero, policy=policy)
-        backend = make_backend("ekf", source.poses[0].as_array(), scenario.T_robot_laser, ex)
-        results[policy] = run_slam(source, backend, ex)
+        config = SlamConfig(backend="ekf", noise=policy)
+        slam = build_line_slam(config, source.pose0, source.T_robot_laser, ex)
+        results[policy] = run(source, slam)
     naive, bias = results["naive"], results["bias-state"]
     assert bias.bias is not None and np.all(bias.bias == 0.0)
     assert np.allclose(naive.estimate, bias.estimate, atol=1e-9)
@@ -121,8 +124,8 @@ def test_bias_states_converge_to_a_single_band_scanners_parameters(backend):
     scanner = ScannerErrorModel(r_b=0.0, k=0.02, w=0.015, band_width=math.inf, warmup_drift=0.0)
     source = SimulatedSource(scenario, seed=0, scanner=scanner)
     ex = ExtractionConfig(policy="bias-state")
-    be = make_backend(backend, source.poses[0].as_array(), scenario.T_robot_laser, ex)
-    result = run_slam(source, be, ex)
+    config = SlamConfig(backend=backend, noise="bias-state")
+    result = run(source, build_line_slam(config, source.pose0, source.T_robot_laser, ex))
     bias = summarize(result, {}, source.true_lines)["bias"]
     for name, truth in (("k", 0.02), ("w", 0.015)):
         b = bias[name]
@@ -157,7 +160,7 @@ def observability_singular_values(fej: bool) -> np.ndarray:
             (j, observe_line(truth, w, mount)[0] + rng.normal(0, 0.01, 2), R)
             for j, w in enumerate(walls)
         ]
-        _, cols, H, _, _ = ekf._linearise(pairs)
+        _, cols, H, _, _ = ekf.linearise(pairs)
         H_full = np.zeros((H.shape[0], n))
         H_full[:, cols] = H
         rows.append(H_full @ Phi)
@@ -185,7 +188,7 @@ def test_fej_linearises_each_landmark_at_its_first_estimate():
     ekf.update([(0, np.array([0.13, 1.9]), np.diag([1e-4, 1e-4]))])
     assert not np.allclose(ekf.landmark(0), first)  # the estimate moved...
     pairs = [(0, np.array([0.12, 1.95]), np.diag([1e-4, 1e-4]))]
-    nu, cols, H, _, z_hat = ekf._linearise(pairs)
+    nu, cols, H, _, z_hat = ekf.linearise(pairs)
     z_first, H_pose, H_line = observe_line(ekf.pose, first, mount)
     assert np.allclose(H[:, :3], H_pose) and np.allclose(H[:, 3:], H_line)  # ...H did not
     z_now = observe_line(ekf.pose, ekf.landmark(0), mount)[0]

@@ -34,6 +34,7 @@ def in_process():
     return tasks, run_sweep(tasks)
 
 
+@pytest.mark.slow
 def test_the_same_seeds_give_identical_numbers_on_every_engine(in_process):
     from concurrent.futures import ProcessPoolExecutor
 
@@ -149,4 +150,45 @@ def test_compare_command_writes_its_files(tmp_path, capsys):
     for name in ("summary.json", "report.md", "anees.png", "ate.png"):
         assert (out / name).stat().st_size > 0
     assert "verdict" in (out / "report.md").read_text().lower()
-    assert main(["compare", "--noise", "optimistic", "--out", str(out)]) == 1
+    # summary.json is what was printed; the numbers are finite and agree with each other
+    assert json.loads((out / "summary.json").read_text()) == summary
+    from scipy.stats import chi2
+
+    np.testing.assert_allclose(summary["band"], chi2.ppf([0.025, 0.975], 6) / 2)  # 2 runs
+    assert [(p["backend"], p["noise"]) for p in summary["pairs"]] == [
+        ("ekf", "naive"),
+        ("ekf", "inflated"),
+    ]
+    for p in summary["pairs"]:
+        assert p["runs_ok"] == 2 and p["failures"] == [] and p["band"] == summary["band"]
+        anees = p["anees_pose"]
+        assert len(anees) == 30 and anees[0] is None  # step 0 is the known start
+        assert np.all(np.isfinite(anees[1:])) and min(anees[1:]) > 0
+        assert p["anees_pose_mean"] == pytest.approx(np.mean(anees[1:]))
+        assert p["verdict"] == verdict(p["anees_pose_mean"], p["band"])
+        assert len(p["ate_rmse_m"]) == 2 and np.all(np.isfinite(p["ate_rmse_m"]))
+        assert p["ate_rmse_m_mean"] == pytest.approx(np.mean(p["ate_rmse_m"]))
+        assert 0.0 <= p["in_band_fraction"] <= 1.0 and np.isfinite(p["nis_per_dof_mean"])
+    # the report's table says what summary.json says
+    report = (out / "report.md").read_text()
+    for p in summary["pairs"]:
+        row = next(r for r in report.splitlines() if r.startswith(f"| ekf | {p['noise']} |"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert float(cells[2].split()[0]) == pytest.approx(p["anees_pose_mean"], abs=5e-3)
+        assert float(cells[6].split("/")[0]) == pytest.approx(p["ate_rmse_m_mean"], abs=5e-4)
+        assert cells[-1] == p["verdict"]
+    # the figures: images of the drawn runs, not blank
+    import matplotlib.image as mpimg
+
+    for name in ("anees.png", "ate.png"):
+        image = mpimg.imread(out / name)
+        assert image.ndim == 3 and image.shape[1] > image.shape[0], name  # landscape
+        assert np.unique(image.reshape(-1, image.shape[2]), axis=0).shape[0] > 50, name
+        assert np.mean(np.all(image[:, :, :3] > 0.99, axis=2)) < 0.99, name
+    # a malformed argument is argparse's one-line error (exit code 2)
+    assert main(["compare", "--noise", "optimistic", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--noise: unknown: optimistic" in err and err.count("\n") == 1
+    # an error the library raises (an unknown scenario) is exit code 1
+    assert main(["compare", "--scenario", "moon-base", "--out", str(out)]) == 1
+    assert "unknown scenario" in capsys.readouterr().err

@@ -1,4 +1,6 @@
-"""The estimator contract: the same behavioural tests on every estimator of the registry."""
+"""The estimator contract: the same behavioural tests on every estimator of the registry.
+
+(An unconstrained variable — a graph notion — is tested on the graph in ``test_graph.py``.)"""
 
 from __future__ import annotations
 
@@ -72,25 +74,6 @@ def test_a_failed_correction_leaves_the_estimator_untouched(name, bad):
     after = _state(estimator)
     for a, b in zip(before, after, strict=True):
         np.testing.assert_array_equal(a, b)
-
-
-def test_an_unconstrained_graph_variable_is_a_clear_error():
-    """A landmark variable without a factor leaves the batch system singular: GraphError."""
-    import gtsam
-    from gtsam.symbol_shorthand import L
-
-    from slam.graph import GraphError
-
-    estimator = build_estimator("batch", np.zeros(3), MOUNT)
-    estimator.correct([Observation(np.array([0.3, 3.0]), np.diag([1e-4, 4e-4]))])
-    estimator.graph.add(  # a second landmark tied to nothing but a free scale
-        gtsam.PriorFactorVector(L(1), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
-    )
-    estimator.graph.add(
-        gtsam.BetweenFactorVector(L(1), L(2), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 1))
-    )
-    with pytest.raises(GraphError, match="batch solve failed"):
-        estimator.batch()
 
 
 @pytest.mark.parametrize("name", LIVE_ESTIMATORS)

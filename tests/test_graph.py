@@ -7,10 +7,13 @@ import pytest
 
 from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
-from sensors.odometry import OdometryModel
-from slam.association import AssociationConfig
-from slam.graph import GraphBackend, GraphError, Pose2_, finish_run, scan_factor
-from slam.run import EKFBackend, SimulatedSource, default_extraction, run_slam
+from sensors.odometry import Odometry, OdometryModel
+from slam.estimator import EstimatorError
+from slam.evaluation import ate_rmse
+from slam.graph import GraphError, GraphEstimator, Pose2_, scan_factor
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.pipeline import run
+from slam.sources import SimulatedSource
 
 gtsam = pytest.importorskip("gtsam")
 from gtsam.symbol_shorthand import L, X  # noqa: E402
@@ -63,11 +66,14 @@ def noise_free(steps: int):
     return scenario, SimulatedSource(scenario, seed=0, steps=steps, scanner=scanner)
 
 
+def line_slam(backend: str, source):
+    """The recipe with ``backend`` and the default (inflated) profile, at the source's start."""
+    return build_line_slam(SlamConfig(backend=backend), source.pose0, source.T_robot_laser)
+
+
 def test_noise_free_data_gives_the_exact_trajectory_and_map():
-    scenario, source = noise_free(60)
-    backend = GraphBackend(source.poses[0].as_array(), scenario.T_robot_laser)
-    result = run_slam(source, backend, default_extraction("inflated"))
-    result = finish_run(result, backend, "batch")
+    _, source = noise_free(60)
+    result = run(source, line_slam("batch", source))  # finished: the batch re-solve
     assert len(result.landmarks) == 4
     # exact ranges, exact odometry: only the round-off of the fits remains
     np.testing.assert_allclose(result.estimate[:, :2], result.truth[:, :2], atol=1e-6)
@@ -80,8 +86,10 @@ def test_noise_free_data_gives_the_exact_trajectory_and_map():
 def test_isam2_after_full_relinearisation_equals_batch():
     scenario = build_scenario("corridor")
     source = SimulatedSource(scenario, seed=4, steps=80)
-    backend = GraphBackend(source.poses[0].as_array(), scenario.T_robot_laser)
-    run_slam(source, backend, default_extraction("inflated"))
+    slam = line_slam("isam2", source)
+    run(source, slam)
+    backend = slam.estimator
+    assert isinstance(backend, GraphEstimator)
     for _ in range(5):  # relinearise everything at the current estimate
         backend.isam.update()
     params = gtsam.ISAM2Params()
@@ -99,23 +107,41 @@ def test_isam2_after_full_relinearisation_equals_batch():
         np.testing.assert_allclose(isam_est.atVector(L(j)), lines[j], atol=1e-6)
 
 
-def test_an_unconstrained_graph_is_a_clear_error():
-    backend = GraphBackend(np.zeros(3), MOUNT)
-    # a landmark variable with no factor: the batch solve must fail with GraphError
-    backend.graph.add(
-        gtsam.PriorFactorPose2(X(0), Pose2_([0, 0, 0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.1))
-    )
-    backend.isam.update(backend._new_graph, backend._new_values)
-    backend._new_graph, backend._new_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    backend.lines.append(np.array([0.0, 1.0]))
-    backend.line_covs.append(np.eye(2))
-    backend.graph.add(
-        gtsam.BetweenFactorPose2(
-            X(0), X(1), Pose2_([1, 0, 0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+def well_posed_graph() -> GraphEstimator:
+    """Two poses through the estimator's interface: X(0) with its prior, the odometry to X(1)."""
+    estimator = GraphEstimator(np.zeros(3), MOUNT)
+    estimator.predict(Odometry(0.1, np.array([1.0, 0.0, 0.0]), np.diag([1e-2, 1e-2, 1e-3])))
+    correction = estimator.correct([])  # no line: just the iSAM2 update
+    assert correction.landmarks.size == 0 and estimator.k == 1
+    return estimator
+
+
+@pytest.mark.parametrize("defect", ["a landmark with no factor", "a pose with no estimate"])
+def test_an_unconstrained_graph_is_a_clear_error(defect):
+    estimator = well_posed_graph()
+    poses, _, _, lines, _ = estimator.batch()  # well posed: solves
+    np.testing.assert_allclose(poses, [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], atol=1e-9)
+    assert lines.shape == (0, 2)
+    if defect == "a landmark with no factor":
+        # a landmark variable with an estimate and no factor: nothing constrains it
+        values = gtsam.Values()
+        values.insert(L(0), np.array([0.0, 1.0]))
+        estimator.isam.update(gtsam.NonlinearFactorGraph(), values)
+        estimator.lines.append(np.array([0.0, 1.0]))
+        estimator.line_covs.append(np.eye(2))
+        assert estimator.n_landmarks == 1
+    else:
+        # a factor on a pose the estimate does not hold
+        estimator.graph.add(
+            gtsam.BetweenFactorPose2(
+                X(1), X(2), Pose2_([1, 0, 0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+            )
         )
-    )
-    with pytest.raises(GraphError):
-        backend.batch()
+    # the batch solve must fail with GraphError, an EstimatorError (one line in the CLI)
+    assert issubclass(GraphError, EstimatorError)
+    with pytest.raises(GraphError) as error:
+        estimator.batch()
+    assert "\n" not in str(error.value)
 
 
 @pytest.mark.slow
@@ -124,15 +150,7 @@ def test_ekf_map_lies_within_3_sigma_of_batch_and_batch_is_as_accurate():
     results = {}
     for name in ("ekf", "batch"):
         source = SimulatedSource(scenario, seed=0)
-        if name == "ekf":
-            backend = EKFBackend(source.poses[0].as_array(), scenario.T_robot_laser)
-            results[name] = run_slam(source, backend, default_extraction("inflated"))
-        else:
-            backend = GraphBackend(
-                source.poses[0].as_array(), scenario.T_robot_laser, AssociationConfig()
-            )
-            result = run_slam(source, backend, default_extraction("inflated"))
-            results[name] = finish_run(result, backend, "batch")
+        results[name] = run(source, line_slam(name, source))  # batch: finished by LM
     ekf, batch = results["ekf"], results["batch"]
     # the two maps need not have the same landmarks (association runs on each back end's own
     # estimates): pair each batch landmark with the EKF landmark of the same true line closest
@@ -148,6 +166,4 @@ def test_ekf_map_lies_within_3_sigma_of_batch_and_batch_is_as_accurate():
         d2 = np.einsum("ni,nij,nj->n", diff, np.linalg.inv(cov), diff)
         inside.append(d2.min() <= 11.8)  # 3 sigma in 2-D: chi2(2) at 0.997
     assert len(inside) >= 30 and np.mean(inside) >= 0.9
-    from slam.metrics import ate_rmse
-
     assert ate_rmse(batch.estimate, batch.truth) <= ate_rmse(ekf.estimate, ekf.truth)

@@ -32,6 +32,7 @@ def same(a, b):
     )
 
 
+@pytest.mark.slow
 def test_received_scans_equal_the_emulators():
     emulator, driver = link(0.0)
     try:
@@ -47,6 +48,7 @@ def test_received_scans_equal_the_emulators():
     assert np.all(np.diff([g.stamp for g in got]) > 0)
 
 
+@pytest.mark.slow
 def test_with_faults_no_corrupted_scan_is_accepted_and_drops_are_counted():
     emulator, driver = link(0.1, n=300, seed=5)
     try:
@@ -244,7 +246,7 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
     from sensors.odometry import OdometryModel, relative_pose, simulate_odometry
     from sensors.simulated_pls import SimulatedPLS
     from slam.cli import main
-    from slam.run import dead_reckoning
+    from slam.pipeline import dead_reckoning
 
     scenario = build_scenario("corridor")
     stamps, poses = scenario.path.sample(0.04)
@@ -293,6 +295,7 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
     assert travelled[0] > 7.0  # the robot did move: 80 x 0.1 m
 
 
+@pytest.mark.slow
 def test_the_driver_recovers_from_scanner_resets_during_a_stream():
     emulator = Emulator(
         scan_source(400, 9), baud=500000, faults=0.3, seed=9, scan_period=0.002, boot_time=0.05

@@ -168,20 +168,21 @@ def test_reply_decoders():
 
 
 def test_a_session_interrupted_by_ctrl_c_keeps_what_was_mapped():
-    from features import Pose2
-    from slam.association import AssociationConfig
-    from slam.online import map_scans
-    from slam.run import EKFBackend, default_extraction
+    from features import Pose2, Scan
+    from slam.line_slam import SlamConfig, build_line_slam
+    from slam.online import map_live
     from tests.helpers import segment
 
     def scans():
         for k in range(5):
             phi, r = segment(0.0, 3.0, -30.0, 30.0)
-            from features import Scan
-
             yield Scan(phi, r, float(k))
         raise KeyboardInterrupt
 
-    backend = EKFBackend(np.zeros(3), Pose2(0, 0, 0), AssociationConfig())
-    stats = map_scans(scans(), backend, default_extraction("inflated"))
+    slam = build_line_slam(SlamConfig(backend="ekf"), np.zeros(3), Pose2(0, 0, 0))
+    result, stats = map_live(scans(), slam)
     assert stats["interrupted"] and stats["scans_received"] == 5 and stats["landmarks"] == 1
+    assert result.interrupted and len(result.stamps) == 5 and result.landmarks.shape == (1, 2)
+    # the one wall, seen noise-free from a robot that stood still: mapped where it is
+    np.testing.assert_allclose(stats["map"], [[0.0, 3.0]], atol=1e-6)
+    np.testing.assert_allclose(stats["pose"], [0.0, 0.0, 0.0], atol=1e-6)

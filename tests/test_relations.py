@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from features import wrap_angle
 from slam.cli import main
-from slam.metrics import read_tum, write_tum
+from slam.outputs import read_tum, write_tum
 from slam.relations import (
     Relations,
     RelationsError,
@@ -31,7 +32,7 @@ def random_trajectory(n: int, seed: int, t0: float = 100.0):
     rng = np.random.default_rng(seed)
     stamps = t0 + np.cumsum(rng.uniform(0.1, 0.3, n))
     poses = np.cumsum(rng.normal(0.0, [0.3, 0.3, 0.2], (n, 3)), axis=0)
-    poses[:, 2] = np.angle(np.exp(1j * poses[:, 2]))
+    poses[:, 2] = wrap_angle(poses[:, 2])
     return stamps, poses
 
 
@@ -51,7 +52,7 @@ def test_relative_poses_invert_composition():
     _, b = random_trajectory(50, 2)
     back = compose(a, relative_poses(a, b))
     assert np.allclose(back[:, :2], b[:, :2], atol=1e-12)
-    assert np.allclose(np.angle(np.exp(1j * (back[:, 2] - b[:, 2]))), 0.0, atol=1e-12)
+    assert np.allclose(wrap_angle(back[:, 2] - b[:, 2]), 0.0, atol=1e-12)
 
 
 def test_a_perfect_trajectory_scores_zero_and_a_known_error_scores_exactly():

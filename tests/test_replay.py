@@ -10,14 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from features import Pose2
+from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.carmen import read_carmen
 from sensors.odometry import OdometryModel
 from slam.cli import main
-from slam.metrics import ate_rmse, read_tum
-from slam.replay import LogSource, ReplayError, parse_odometry_noise
-from slam.run import SimulatedSource, dead_reckoning
+from slam.evaluation import ate_rmse
+from slam.outputs import read_tum
+from slam.pipeline import dead_reckoning
+from slam.replay import ReplayError, parse_odometry_noise
+from slam.sources import REPLAY_ODOMETRY, LogSource, SimulatedSource, SourceError
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen"
 STEPS = 250  # the corridor-loop's first 250 steps: 100 m with loop-free corridor driving
@@ -66,14 +68,16 @@ def test_log_source_odometry_modes(tmp_path):
     raw = LogSource(log, "log")
     assert np.allclose(dead_reckoning(raw.pose0, raw.odometry), raw.reference, atol=1e-9)
     assert all(s.truth_pose is None for s in raw)
-    with pytest.raises(ReplayError, match="odometry must be one of"):
+    assert raw.model is REPLAY_ODOMETRY  # the replay model unless told otherwise
+    with pytest.raises(SourceError, match="odometry must be one of"):
         LogSource(log, "gps")
 
 
 def test_odometry_noise_option():
     m = parse_odometry_noise("alpha1=0.01, wheel_base_error=0.02")
     assert m.alpha1 == 0.01 and m.wheel_base_error == 0.02
-    assert m.alpha3 == parse_odometry_noise(None).alpha3  # the rest keep the replay defaults
+    assert m.alpha3 == REPLAY_ODOMETRY.alpha3  # the rest keep the replay defaults
+    assert parse_odometry_noise(None) is parse_odometry_noise("") is REPLAY_ODOMETRY
     for bad, match in (
         ("alpha9=1", "NAME=VALUE"),
         ("alpha1", "NAME=VALUE"),
@@ -157,15 +161,16 @@ def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
 def test_replay_errors_are_one_line(tmp_path, capsys):
     garbage = tmp_path / "garbage.log"
     garbage.write_bytes(b"\x00\x01 not a log at all\n" * 20)
+    # errors the library raises: exit code 1; a malformed argument (argparse): exit code 2
     cases = [
-        (["replay", str(tmp_path / "missing.log")], "no such file"),
-        (["replay", str(garbage)], "no usable FLASER"),
-        (["replay", str(garbage), "--odometry-noise", "alpha1=x"], "not a number"),
-        (["replay", str(garbage), "--relations", str(tmp_path / "none")], "cannot read"),
-        (["replay", str(garbage), "--seed", "-1"], "non-negative"),
+        (["replay", str(tmp_path / "missing.log")], 1, "no such file"),
+        (["replay", str(garbage)], 1, "no usable FLASER"),
+        (["replay", str(garbage), "--odometry-noise", "alpha1=x"], 1, "not a number"),
+        (["replay", str(garbage), "--relations", str(tmp_path / "none")], 1, "cannot read"),
+        (["replay", str(garbage), "--seed", "-1"], 2, "--seed: must be at least 0"),
     ]
-    for argv, message in cases:
-        assert main(argv) == 1
+    for argv, code, message in cases:
+        assert main(argv) == code, argv
         err = capsys.readouterr().err.strip()
         assert message in err and "\n" not in err, (argv, err)
 
@@ -194,12 +199,13 @@ def test_a_stretch_of_the_aces_log_beats_its_synthetic_odometry(capsys):
 def test_replay_records_to_rerun_and_writes_evo_readable_tum(tmp_path, capsys):
     """--rrd records the replay (trajectory estimate and reference, one scan per step); the TUM
     files keep the rules of evo's reader: 8 single-space-separated numbers per line, no
-    trailing delimiter, a unit quaternion about z."""
+    trailing delimiter, a unit quaternion about z — and evo's own reader reads back the poses
+    and stamps that were written."""
     pytest.importorskip("rerun")
     from rerun.chunk import RrdReader
 
     path = tmp_path / "sim.log"
-    write_simulated_log(path, "truth", steps=60)
+    source, truth = write_simulated_log(path, "truth", steps=60)
     rrd, out = tmp_path / "replay.rrd", tmp_path / "out"
     argv = ["replay", str(path), "--odometry", "synthetic", "--rrd", str(rrd)]
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
@@ -220,3 +226,25 @@ def test_replay_records_to_rerun_and_writes_evo_readable_tum(tmp_path, capsys):
             assert len(fields) == 8 and all(fields) and row == row.strip()
             t, x, y, z, qx, qy, qz, qw = (float(v) for v in fields)
             assert z == qx == qy == 0.0 and qz**2 + qw**2 == pytest.approx(1.0, abs=1e-8)
+    # what was written: the log's stamps; the reference is the simulator's truth (the log's
+    # poses); the odometry is the replay's synthetic odometry (seed 0) dead-reckoned from the
+    # start, which is the reference's first pose
+    stamps = 1000.0 + np.asarray(source.stamps)
+    replayed = LogSource(read_carmen(path), "synthetic", seed=0)
+    written = {
+        "truth.tum": truth,
+        "odometry.tum": dead_reckoning(replayed.pose0, replayed.odometry),
+        "trajectory.tum": read_tum(out / "trajectory.tum")[1],
+    }
+    evo = pytest.importorskip("evo.tools.file_interface")
+    for name, poses in written.items():
+        trajectory = evo.read_tum_trajectory_file(str(out / name))
+        assert trajectory.num_poses == 60
+        np.testing.assert_allclose(trajectory.timestamps, stamps, rtol=0, atol=1e-6)
+        xyz = trajectory.positions_xyz
+        np.testing.assert_allclose(xyz[:, :2], poses[:, :2], rtol=0, atol=2e-6)
+        assert np.all(xyz[:, 2] == 0.0)
+        w, qx, qy, qz = trajectory.orientations_quat_wxyz.T
+        assert np.all(qx == 0.0) and np.all(qy == 0.0)
+        yaw = 2.0 * np.arctan2(qz, w)
+        np.testing.assert_allclose(wrap_angle(yaw - poses[:, 2]), 0.0, atol=2e-6)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from slam.cli import main
-from slam.metrics import read_tum
+from slam.outputs import read_tum
 
 SUMMARY_KEYS = {
     "scenario",
@@ -85,13 +85,21 @@ def test_bad_run_arguments_are_one_line_errors(capsys):
     assert main(["run", "--scenario", "moon-base"]) == 1
     err = capsys.readouterr().err
     assert "unknown scenario" in err and err.count("\n") == 1
-    assert main(["run", "--steps", "1"]) == 1
-    assert "--steps" in capsys.readouterr().err
+    # a malformed argument is argparse's: one line and exit code 2
+    for argv, message in (
+        (["run", "--steps", "1"], "--steps: must be at least 2, got 1"),
+        (["run", "--seed", "-1"], "--seed: must be at least 0, got -1"),
+        (["run", "--backend", "kalman"], "--backend: invalid choice"),
+        (["demo", "--backends", "foo"], "--backends: unknown: foo"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
 
 
 @pytest.mark.slow
 def test_corridor_loop_targets_and_naive_vs_inflated(capsys):
-    """Issue 4's targets on the default scenario: after two laps the inflated filter is within
+    """The run targets on the default scenario: after two laps the inflated filter is within
     0.3 m of the truth with >= 99 % correct associations; and it is far more consistent than
     the naive one, which ignores the scanner's systematic errors (NEES reported honestly)."""
     results = {}

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from features import wrap_angle
 from scenarios.library import DEFAULT_SCENARIO, SCENARIOS, build_scenario, list_scenarios
 from scenarios.world import ScenarioError, WaypointPath
 from sensors.simulated_pls import SimulatedPLS
@@ -42,7 +43,7 @@ def test_paths_are_continuous_at_the_set_speed_and_face_forward():
     assert np.all(steps <= 0.5 * 0.2 + 1e-9) and np.all(steps[:-1] > 0.095)
     heading = np.array([p.theta for p in poses])
     motion = np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0]))
-    assert np.all(np.abs(np.angle(np.exp(1j * (motion - heading[:-1])))) < 0.2)
+    assert np.all(np.abs(wrap_angle(motion - heading[:-1])) < 0.2)
     assert path.length == pytest.approx(5 + 4 + 4 - 2 * 2 * 0.6 + 2 * np.pi / 2 * 0.6, rel=1e-9)
     np.testing.assert_allclose(xy[-1], [1, 4], atol=1e-9)
 
@@ -64,6 +65,7 @@ def test_unknown_scenario_is_a_clear_error(capsys):
     assert [r["name"] for r in rows] == list(SCENARIOS) and all(r["length_m"] > 0 for r in rows)
 
 
+@pytest.mark.slow
 def test_paper_command_writes_every_file(tmp_path, capsys):
     out = tmp_path / "paper"
     assert main(["paper", "--out", str(out), "--scans", "60", "--json"]) == 0
@@ -106,6 +108,31 @@ def test_paper_command_writes_every_file(tmp_path, capsys):
     exp2 = data["experiments"][1]
     assert len(exp2["positions"]) == 10  # R = 2 m every 10° over 90°, as in the paper
     assert "exp2" in (out / "paper.md").read_text()
+    # the printed fractions are paper.json's, and each is the share of positions in the bound
+    assert data["scans"] == 60 and data["seed"] == 2003
+    assert summary["fraction_inside"] == {
+        e["name"]: e["fraction_inside"] for e in data["experiments"]
+    }
+    markdown = (out / "paper.md").read_text()
+    for e in data["experiments"]:
+        scored = [p for p in e["positions"] if p["opening_error_deg"] is not None]
+        inside = [abs(p["opening_error_deg"]) <= p["bound_deg"] for p in scored]
+        assert scored and e["fraction_inside"] == pytest.approx(np.mean(inside))
+        # paper.md: one table row per position, "yes"/"no" as in paper.json
+        section = markdown.split(f"## {e['name']}:")[1].split("\n## ")[0]
+        rows = [r for r in section.splitlines() if r[:2] == "| " and r[2:3].isdigit()]
+        assert len(rows) == len(e["positions"])
+        verdicts = [r.rstrip(" |").rsplit("| ", 1)[1] for r in rows]
+        assert [v for v in verdicts if v in ("yes", "no")] == ["yes" if i else "no" for i in inside]
+        assert f"at {e['fraction_inside']:.0%} of the positions" in section
+    # the figures: images with something drawn on them
+    import matplotlib.image as mpimg
+
+    for name in sorted(f for f in expected if f.endswith(".png")):
+        image = mpimg.imread(out / name)
+        assert image.ndim == 3 and min(image.shape[:2]) > 100, name
+        assert np.unique(image.reshape(-1, image.shape[2]), axis=0).shape[0] > 50, name
+        assert np.mean(np.all(image[:, :, :3] > 0.99, axis=2)) < 0.97, name  # not blank
 
 
 def test_paper_reproduces_fig5_slope_and_the_band_jump():

@@ -62,15 +62,58 @@ def test_demo_writes_every_file(demo):
     assert all(s["steps"] == 60 and "nees_pose_mean" in s for s in summaries)
     report = (demo / "report.md").read_text()
     assert "maps.png" in report and "| ekf | inflated |" in report and "| isam2 | naive |" in report
+    # the numbers: finite and in their ranges, with a band around 3 for the pose NEES
+    for s in summaries:
+        for key in ("ate_rmse_m", "final_position_error_m", "nees_pose_mean", "runtime_s"):
+            assert np.isfinite(s[key]) and s[key] >= 0, (s["backend"], s["noise"], key)
+        assert 0.0 <= s["nees_pose_in_band_fraction"] <= 1.0
+        assert 0.0 <= s["association_precision"] <= 1.0 and s["associations"] > 0
+        assert s["nees_band"][0] < 3.0 < s["nees_band"][1] and s["landmarks"] > 0
+        # an EKF has a NIS; a graph reports none
+        assert (s["nis_per_dof_mean"] is None) == (s["backend"] == "isam2")
+    for name, b in summaries[2]["bias"].items():  # ekf / bias-state: the states were learnt
+        assert np.isfinite(b["estimate"]) and 0 < b["std"] < b["prior_std"], (name, b)
+    # the report's table says what summary.json says, row by row
+    table = {}
+    for row in report.splitlines():
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        if len(cells) == 9 and cells[0] in ("ekf", "isam2"):
+            table[(cells[0], cells[1])] = cells
+    assert list(table) == [(s["backend"], s["noise"]) for s in summaries]
+    for s in summaries:
+        cells = table[(s["backend"], s["noise"])]
+        assert float(cells[2]) == pytest.approx(s["final_position_error_m"], abs=5e-4)
+        assert float(cells[3]) == pytest.approx(s["ate_rmse_m"], abs=5e-4)
+        assert float(cells[4].split()[0]) == pytest.approx(s["nees_pose_mean"], abs=0.05)
+        assert int(cells[6]) == s["landmarks"]
 
 
 def test_demo_figures_are_images_of_the_expected_size(demo):
     import matplotlib.image as mpimg
 
+    from viz.rerun_log import RUN_COLOURS
+
     maps, nees = mpimg.imread(demo / "maps.png"), mpimg.imread(demo / "nees.png")
     assert maps.shape[:2] == (495, 2310) and nees.shape[:2] == (440, 880)  # 3 maps
     # not blank: many distinct colours were drawn
     assert np.unique(maps.reshape(-1, maps.shape[2]), axis=0).shape[0] > 50
+    assert np.unique(nees.reshape(-1, nees.shape[2]), axis=0).shape[0] > 50
+    for image in (maps, nees):
+        assert np.mean(np.all(image[:, :, :3] > 0.99, axis=2)) < 0.99  # not all white
+
+    def pixels_of(image, run):  # pixels drawn in the run's colour
+        colour = np.array(RUN_COLOURS[run]) / 255.0
+        return int(np.sum(np.all(np.abs(image[:, :, :3] - colour) < 2 / 255, axis=2)))
+
+    # one map per policy, side by side, each drawn in its own run's colour and no other's
+    runs = ("naive", "inflated", "bias-state")
+    width = maps.shape[1] // 3
+    for k, run in enumerate(runs):
+        panel = maps[:, k * width : (k + 1) * width]
+        assert pixels_of(panel, run) > 200, run
+        assert all(pixels_of(panel, other) == 0 for other in runs if other != run), run
+    # the NEES figure draws every run
+    assert all(pixels_of(nees, run) > 50 for run in runs)
 
 
 def test_demo_recording_has_the_entities_and_the_summary_numbers(demo):
@@ -145,20 +188,20 @@ def test_lines_are_coloured_by_their_association_class(tmp_path):
     from rerun.chunk import RrdReader  # noqa: F401  (read_chunks uses it)
 
     from scenarios.library import build_scenario
-    from slam.run import EKFBackend, SimulatedSource, TraceObserver, default_extraction, run_slam
+    from slam.line_slam import SlamConfig, build_line_slam
+    from slam.outputs import run_trace
+    from slam.pipeline import run
+    from slam.sources import SimulatedSource
     from viz.rerun_log import LINE_COLOURS, Recording, blueprint
+    from viz.trace import MATCHED, NEW_LANDMARK, TraceObserver
 
     scenario = build_scenario("corridor")
     source = SimulatedSource(scenario, seed=3, steps=25)
     trace = TraceObserver()
-    result = run_slam(
-        source,
-        EKFBackend(source.poses[0].as_array(), scenario.T_robot_laser),
-        default_extraction("inflated"),
-        trace,
-    )
+    slam = build_line_slam(SlamConfig(backend="ekf"), source.pose0, source.T_robot_laser)
+    result = run(source, slam, trace)
     recording = Recording(rrd_path=tmp_path / "c.rrd", blueprint=blueprint(["inflated"]))
-    recording.log_run("inflated", trace.trace(result))
+    recording.log_run("inflated", run_trace(trace.data, result))
     recording.close()
     colours = []
     for c in read_chunks(tmp_path / "c.rrd"):
@@ -169,7 +212,9 @@ def test_lines_are_coloured_by_their_association_class(tmp_path):
     classes = np.concatenate(trace.data["line_classes"])
     packed = [int.from_bytes(bytes([*rgb, 255]), "big") for rgb in LINE_COLOURS[classes]]
     assert colours == packed
-    assert set(classes) >= {0, 1}  # matched and new lines both occur
+    assert set(classes) >= {MATCHED, NEW_LANDMARK}  # matched and new lines both occur
+    # every landmark of the map was created by exactly one line drawn as new
+    assert np.sum(classes == NEW_LANDMARK) == result.landmarks.shape[0]
 
 
 def test_a_run_without_landmarks_still_records(tmp_path, capsys):
