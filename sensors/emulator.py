@@ -207,3 +207,28 @@ class Emulator:
                 os.close(fd)
             except OSError:
                 pass
+
+
+def serve_until_stopped(emulator: Emulator, link: str | None = None) -> None:
+    """Serve ``emulator`` until Ctrl-C or SIGTERM, with ``link`` (if given) a symlink to its
+    pty for that long; the pty is closed and the link removed however it ends. An existing
+    file at ``link`` is replaced; a link that cannot be made raises OSError."""
+    import signal
+
+    if link:
+        if os.path.lexists(link):
+            os.remove(link)
+        os.symlink(emulator.path, link)
+
+    def interrupted(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupted)  # stop cleanly on Ctrl-C and on kill
+    try:
+        emulator.serve()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.close()
+        if link and os.path.islink(link):
+            os.remove(link)

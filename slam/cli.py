@@ -343,13 +343,10 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_emulate(args) -> int:
-    import os
-    import signal
-
     import numpy as np
 
     from scenarios.library import build_scenario
-    from sensors.emulator import Emulator
+    from sensors.emulator import Emulator, serve_until_stopped
     from sensors.simulated_pls import SimulatedPLS
 
     scenario = build_scenario(args.scenario)
@@ -361,35 +358,41 @@ def _cmd_emulate(args) -> int:
         for stamp, pose in zip(stamps, scenario.laser_poses(poses), strict=True):
             yield pls_sim.measure(scenario.world.walls, pose, rng, float(stamp)).scan.ranges
 
-    emulator = Emulator(
-        scans(), baud=args.baud, model=args.model, faults=args.faults, seed=args.seed
-    )
-    if args.link:
+    odometry = odometry_out = None
+    if args.odometry_out:  # the laser's noisy dead reckoning: online puts it at the robot's origin
+        from sensors.odometry import simulate_odometry
+        from slam.pipeline import dead_reckoning
+
+        laser_poses = scenario.laser_poses(poses)
+        increments = simulate_odometry(laser_poses, stamps, scenario.odometry, rng)
+        odometry = iter(map(tuple, dead_reckoning(laser_poses[0].as_array(), increments)))
         try:
-            if os.path.lexists(args.link):
-                os.remove(args.link)
-            os.symlink(emulator.path, args.link)
+            odometry_out = open(args.odometry_out, "w", encoding="utf-8")  # noqa: SIM115
         except OSError as exc:
-            raise LineslamError(f"cannot create the link {args.link}: {exc.strerror}") from None
+            raise LineslamError(f"cannot write to {args.odometry_out}: {exc.strerror}") from None
+    emulator = Emulator(
+        scans(),
+        baud=args.baud,
+        model=args.model,
+        faults=args.faults,
+        seed=args.seed,
+        odometry=odometry,
+        odometry_out=odometry_out,
+    )
     print(
         f"lineslam emulate: a {args.model.upper()} on {args.link or emulator.path} "
         f"({emulator.path}), {args.baud} baud, scenario {scenario.name}, faults {args.faults}"
         " — Ctrl-C to stop",
         flush=True,
     )
-
-    def interrupted(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, interrupted)  # stop cleanly on Ctrl-C and on kill
     try:
-        emulator.serve()
-    except KeyboardInterrupt:
-        pass
+        serve_until_stopped(emulator, args.link)
+    except OSError as exc:
+        where = args.link or emulator.path
+        raise LineslamError(f"cannot serve on {where}: {exc.strerror}") from None
     finally:
-        emulator.close()
-        if args.link and os.path.islink(args.link):
-            os.remove(args.link)
+        if odometry_out is not None:
+            odometry_out.close()
     print(f"sent {len(emulator.sent)} scans; injected {emulator.injected}")
     return 0
 

@@ -86,6 +86,8 @@ def test_emulate_command_serves_a_driver_through_its_link(tmp_path):
         "38400",
         "--link",
         str(link),
+        "--odometry-out",
+        str(tmp_path / "odom.log"),
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:
@@ -104,6 +106,16 @@ def test_emulate_command_serves_a_driver_through_its_link(tmp_path):
     # the corridor's walls are within 50 m: most beams return
     assert np.mean(np.isfinite(scans[0].ranges)) > 0.5
     assert "sent" in out and not link.exists()
+    # one CARMEN ODOM line per scan sent: the laser's dead reckoning from its true start pose
+    from scenarios.library import build_scenario
+
+    odom = [ln.split() for ln in (tmp_path / "odom.log").read_text().splitlines()]
+    assert len(odom) >= 5 and all(f[0] == "ODOM" and len(f) == 10 for f in odom)
+    xyt = np.array([[float(v) for v in f[1:4]] for f in odom])
+    start = build_scenario("corridor").laser_poses(build_scenario("corridor").path.sample(0.04)[1])
+    np.testing.assert_allclose(xyt[0], start[0].as_array(), atol=1e-6)  # printed to 1e-6
+    # 40 ms apart at walking speed: a few cm per scan, never a jump
+    assert np.all(np.hypot(*np.diff(xyt[:, :2], axis=0).T) < 0.1)
 
 
 def test_online_mapping_with_a_recording_that_replays_bit_for_bit(tmp_path, capsys):
