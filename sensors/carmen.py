@@ -1,4 +1,4 @@
-"""CARMEN text logs (plain or gzip): ``FLASER``, ``ROBOTLASER1``, ``ODOM`` and ``PARAM`` lines.
+"""CARMEN text logs (plain, gzip, bzip2 or xz): ``FLASER``, ``ROBOTLASER1``, ``ODOM``, ``PARAM``.
 
 Line formats (whitespace separated, ``#`` starts a comment):
 
@@ -19,16 +19,24 @@ robot_front_laser_max``, else 50 m) is "no return" and becomes ``nan``. Malforme
 kept as ``(line number, reason)`` in :attr:`CarmenLog.malformed` and never stop the reader; a file
 with no usable scan raises :class:`CarmenError`.
 
-Timestamps: the ipc timestamps when they increase over the laser lines; else the logger
-timestamps when those do; else (broken clocks) the ipc timestamps with each stamp that does
-not increase moved to just after its predecessor — or, when too many are broken, the line order
-itself.
+A compressed log is recognised by its magic bytes (not its name) and decompressed as it is
+read, line by line; a truncated or corrupt file is a :class:`CarmenError`.
+
+Order and timestamps (:func:`choose_clock`): the scans keep their ipc timestamps whenever those
+are usable, because relations files are keyed by them. In line order if the ipc stamps
+increase (clock ``ipc``); else, if at most 5 % of them repeat an earlier value, the scans are
+put in the order of their ipc stamps (a stable sort, so equal stamps keep their line order, and
+each repeated stamp is moved 1 ms after its predecessor; clock ``ipc-sorted``: raw Intel's laser
+lines step back in time 631 times); else the logger stamps if they increase (``logger``); else
+the line order itself, one second per scan (``line-order``: the duration is then unknown).
 :attr:`CarmenLog.clock` says which was used.
 """
 
 from __future__ import annotations
 
+import bz2
 import gzip
+import lzma
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -197,59 +205,89 @@ def _count(fields: list[str], i: int, what: str) -> int:
     return n
 
 
+#: compressed formats by their magic bytes: the opener of each
+COMPRESSIONS = (
+    (b"\x1f\x8b", "gzip", gzip.open),
+    (b"BZh", "bzip2", bz2.open),
+    (b"\xfd7zXZ\x00", "xz", lzma.open),
+)
+#: what a failed read of a (compressed) text file raises
+READ_ERRORS = (OSError, EOFError, lzma.LZMAError, UnicodeError)
+
+
+def open_text(path: str | Path):
+    """``path`` as a stream of text lines, decompressed as it is read when its magic bytes say
+    gzip, bzip2 or xz; invalid UTF-8 is replaced, not fatal."""
+    with open(path, "rb") as fh:
+        head = fh.read(6)
+    for magic, _, opener in COMPRESSIONS:
+        if head.startswith(magic):
+            return opener(path, "rt", encoding="utf-8", errors="replace")
+    return open(path, encoding="utf-8", errors="replace")  # noqa: SIM115
+
+
 def read_carmen(path: str | Path) -> CarmenLog:
-    """Read a CARMEN log (``.gz`` by its magic bytes, else plain text); see the module doc."""
+    """Read a CARMEN log (plain, or compressed by gzip, bzip2 or xz); see the module doc."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            gz = fh.read(2) == b"\x1f\x8b"
-        opener = gzip.open if gz else open
-        with opener(path, "rt", encoding="utf-8", errors="replace") as fh:
-            text_lines = fh.readlines()
-    except (OSError, EOFError) as exc:
-        reason = getattr(exc, "strerror", None) or str(exc)
-        raise CarmenError(f"cannot read CARMEN log {path}: {reason}") from None
     params: dict[str, str] = {}
     raw, odom, malformed = [], [], []
     ignored: dict[str, int] = {}
-    for line_no, line in enumerate(text_lines, start=1):
-        fields = line.split()
-        if not fields or fields[0].startswith("#"):
-            continue
-        kind = fields[0]
-        try:
-            if kind == "PARAM":
-                if len(fields) < 3:
-                    raise _Malformed("PARAM needs a name and a value")
-                params[fields[1]] = fields[2]
-            elif kind == "ODOM":
-                v = _floats(fields, 1, 7, "ODOM")
-                odom.append((v[6], *_check_pose(v[0:3], "ODOM pose")))
-            elif kind == "FLASER":
-                raw.append((line_no, kind, *_parse_flaser(fields)))
-            elif kind == "ROBOTLASER1":
-                raw.append((line_no, kind, *_parse_robotlaser(fields)))
-            else:
-                ignored[kind] = ignored.get(kind, 0) + 1
-        except _Malformed as exc:
-            malformed.append((line_no, str(exc)))
+    n_lines = 0
+    try:
+        with open_text(path) as fh:
+            for line_no, line in enumerate(fh, start=1):
+                n_lines = line_no
+                _read_line(line_no, line, params, raw, odom, malformed, ignored)
+    except READ_ERRORS as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        where = f" after line {n_lines}" if n_lines else ""
+        raise CarmenError(f"cannot read CARMEN log {path}{where}: {reason}") from None
+    return _assemble(path, params, raw, odom, malformed, ignored, n_lines)
+
+
+def _read_line(line_no, line, params, raw, odom, malformed, ignored) -> None:
+    """Parse one line into the reader's lists (a malformed line is kept with its reason)."""
+    fields = line.split()
+    if not fields or fields[0].startswith("#"):
+        return
+    kind = fields[0]
+    try:
+        if kind == "PARAM":
+            if len(fields) < 3:
+                raise _Malformed("PARAM needs a name and a value")
+            params[fields[1]] = fields[2]
+        elif kind == "ODOM":
+            v = _floats(fields, 1, 7, "ODOM")
+            odom.append((v[6], *_check_pose(v[0:3], "ODOM pose")))
+        elif kind == "FLASER":
+            raw.append((line_no, kind, *_parse_flaser(fields)))
+        elif kind == "ROBOTLASER1":
+            raw.append((line_no, kind, *_parse_robotlaser(fields)))
+        else:
+            ignored[kind] = ignored.get(kind, 0) + 1
+    except _Malformed as exc:
+        malformed.append((line_no, str(exc)))
+
+
+def _assemble(path, params, raw, odom, malformed, ignored, n_lines) -> CarmenLog:
+    """The log from its parsed lines: scans in the order and with the stamps of
+    :func:`choose_clock`, no-return ranges masked."""
     if not raw:
         if malformed:
             first = f"line {malformed[0][0]}: {malformed[0][1]}"
             detail = f"; {len(malformed)} malformed lines, the first {first}"
         else:
-            detail = f" ({len(text_lines)} lines read)"
+            detail = f" ({n_lines} lines read)"
         raise CarmenError(f"{path} holds no usable FLASER or ROBOTLASER1 scan{detail}")
     default_max = DEFAULT_MAX_RANGE
     for name in MAX_RANGE_PARAMS:
         default_max = _param_float(params, name, default_max)
     ipc = np.array([r[7] for r in raw])
     logger = np.array([r[8] for r in raw])
-    stamps, clock, repaired = choose_clock(ipc, logger)
+    order, stamps, clock, repaired = choose_clock(ipc, logger)
     readings = []
-    for (line_no, kind, bearings, ranges, max_range, laser, robot, t_ipc, t_log, mount), t in zip(
-        raw, stamps, strict=True
-    ):
+    for k, t in zip(order, stamps, strict=True):
+        line_no, kind, bearings, ranges, max_range, laser, robot, t_ipc, t_log, mount = raw[k]
         limit = max_range if max_range is not None and max_range > 0 else default_max
         with np.errstate(invalid="ignore"):
             ranges = np.where(np.isfinite(ranges) & (ranges > 0) & (ranges < limit), ranges, np.nan)
@@ -260,43 +298,39 @@ def read_carmen(path: str | Path) -> CarmenLog:
         )
     odometry = np.array(odom, dtype=float).reshape(-1, 4)
     return CarmenLog(
-        str(path), readings, odometry, params, malformed, clock, repaired, len(text_lines), ignored
+        str(path), readings, odometry, params, malformed, clock, repaired, n_lines, ignored
     )
 
 
-def choose_clock(ipc: np.ndarray, logger: np.ndarray) -> tuple[np.ndarray, str, int]:
-    """The stamps to use (see the module docstring), the clock's name, and how many stamps were
-    repaired. A repair moves only a stamp that does not increase, to 1 ms after the one before,
-    so every other stamp keeps its value (and still matches relations files). When more than
-    5 % of the stamps would need repair the clock is useless (e.g. every stamp printed as
-    4.29497e+09) and the stamps become the line order, one second per scan (clock
-    ``line-order``: the log's real duration is then unknown)."""
-    for stamps, name in ((ipc, "ipc"), (logger, "logger")):
-        if stamps.size < 2 or np.all(np.diff(stamps) > 0):
-            return stamps.astype(float), name, 0
-    out = ipc.astype(float).copy()
-    repaired = 0
-    for i in range(1, out.size):
-        if not out[i] > out[i - 1]:
-            out[i] = out[i - 1] + 1e-3
-            repaired += 1
-    if repaired > 0.05 * (out.size - 1):
-        return np.arange(ipc.size, dtype=float), "line-order", repaired
-    return out, "ipc-repaired", repaired
+def choose_clock(ipc: np.ndarray, logger: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, int]:
+    """The order of the scans (indices into the lines), their stamps in that order, the clock's
+    name and how many stamps were moved (see the module docstring for the rule)."""
+    n = ipc.size
+    line_order = np.arange(n)
+    if n < 2 or np.all(np.diff(ipc) > 0):
+        return line_order, ipc.astype(float), "ipc", 0
+    order = np.argsort(ipc, kind="stable")
+    stamps = ipc[order].astype(float)
+    repeated = int(np.sum(np.diff(stamps) <= 0))
+    if np.all(np.isfinite(stamps)) and repeated <= 0.05 * (n - 1):
+        for i in range(1, n):  # a repeated stamp moves just after its predecessor
+            if not stamps[i] > stamps[i - 1]:
+                stamps[i] = stamps[i - 1] + 1e-3
+        return order, stamps, "ipc-sorted", repeated
+    if np.all(np.diff(logger) > 0):
+        return line_order, logger.astype(float), "logger", 0
+    return line_order, line_order.astype(float), "line-order", 0
 
 
 def is_carmen(path: str | Path) -> bool:
     """Whether ``path`` looks like a CARMEN log (its first non-comment line is a known message)."""
     try:
-        with open(path, "rb") as fh:
-            gz = fh.read(2) == b"\x1f\x8b"
-        opener = gzip.open if gz else open
-        with opener(path, "rt", encoding="utf-8", errors="replace") as fh:
+        with open_text(path) as fh:
             for _, line in zip(range(200), fh, strict=False):
                 fields = line.split()
                 if fields and not fields[0].startswith("#"):
                     return fields[0] in KNOWN_MESSAGES
-    except (OSError, EOFError, UnicodeError):
+    except READ_ERRORS:
         return False
     return False
 

@@ -129,20 +129,51 @@ def test_a_log_without_usable_scans_is_a_clear_error(tmp_path):
         read_carmen(bad_gzip)
 
 
-def test_clocks_are_repaired_or_replaced_by_line_order():
+def test_scans_are_ordered_by_their_ipc_stamps_which_they_keep():
     t = np.arange(10.0)
-    assert choose_clock(t, t)[1] == "ipc"
-    stamps, clock, repaired = choose_clock(np.r_[t[:5], t[5:] - 1.5], t + 100)
-    assert clock == "logger" and repaired == 0 and stamps[0] == 100
-    ipc = np.r_[np.arange(0.0, 50.0), 48.9, np.arange(50.0, 100.0)]  # one stamp back
-    stamps, clock, repaired = choose_clock(ipc, ipc)
-    assert clock == "ipc-repaired" and repaired == 1 and np.all(np.diff(stamps) > 0)
-    assert stamps[50] == pytest.approx(49.001)  # moved to just after its predecessor...
-    keep = np.arange(ipc.size) != 50
-    assert np.array_equal(stamps[keep], ipc[keep])  # ...and every other stamp kept exactly
-    wrapped = np.r_[-0.4, -0.9, np.full(30, 4.29497e9)]
-    stamps, clock, _ = choose_clock(wrapped, wrapped)
+    order, stamps, clock, moved = choose_clock(t, t)
+    assert clock == "ipc" and moved == 0 and order.tolist() == list(range(10))
+    # lines out of time order (as raw Intel's): sorted by ipc stamp, every stamp kept exactly
+    ipc = np.r_[np.arange(0.0, 50.0), 48.9, np.arange(50.0, 100.0)]
+    order, stamps, clock, moved = choose_clock(ipc, ipc + 100)
+    assert clock == "ipc-sorted" and moved == 0
+    assert order[49] == 50 and order[50] == 49  # the early line moves before its neighbour
+    np.testing.assert_array_equal(stamps, np.sort(ipc))
+    # a repeated stamp keeps its line order and moves 1 ms after its predecessor
+    ipc = np.r_[np.arange(0.0, 50.0), 20.0, np.arange(50.0, 60.0)]
+    order, stamps, clock, moved = choose_clock(ipc, ipc)
+    assert clock == "ipc-sorted" and moved == 1 and np.all(np.diff(stamps) > 0)
+    assert order[20] == 20 and order[21] == 50 and stamps[21] == pytest.approx(20.001)
+    # an unusable ipc clock (every stamp printed alike): the logger's if it increases ...
+    broken = np.r_[-0.4, -0.9, np.full(30, 4.29497e9)]
+    order, stamps, clock, _ = choose_clock(broken, np.arange(32.0) + 100)
+    assert clock == "logger" and stamps[0] == 100 and order.tolist() == list(range(32))
+    # ... else the line order, one second a scan
+    order, stamps, clock, _ = choose_clock(broken, broken)
     assert clock == "line-order" and stamps.tolist() == list(range(32))
+
+
+@pytest.mark.parametrize("compress", ["bz2", "xz", "gz"])
+def test_compressed_logs_are_read_by_their_magic_bytes(tmp_path, compress):
+    import bz2
+    import lzma
+
+    text = "".join(flaser([1.0 + 0.1 * k] * 5, t=float(k)) for k in range(40))
+    pack = {"bz2": bz2.compress, "xz": lzma.compress, "gz": gzip.compress}[compress]
+    packed = tmp_path / "log.dat"  # the name says nothing: the bytes decide
+    packed.write_bytes(pack(text.encode()))
+    plain = tmp_path / "log.txt"
+    plain.write_text(text)
+    a, b = read_carmen(packed), read_carmen(plain)
+    assert len(a) == len(b) == 40 and a.lines == 40 and is_carmen(packed)
+    for ra, rb in zip(a.readings, b.readings, strict=True):
+        np.testing.assert_array_equal(ra.scan.ranges, rb.scan.ranges)
+        assert ra.scan.stamp == rb.scan.stamp
+    truncated = tmp_path / "cut.dat"
+    truncated.write_bytes(packed.read_bytes()[: len(packed.read_bytes()) // 2])
+    with pytest.raises(CarmenError, match="cannot read CARMEN log") as info:
+        read_carmen(truncated)
+    assert "\n" not in str(info.value)
 
 
 @needs_datasets
@@ -151,7 +182,7 @@ def test_clocks_are_repaired_or_replaced_by_line_order():
     [
         ("aces", 440, 180, "ipc", 0.0),
         ("fr079", 4791, 360, "ipc", -0.04),
-        ("intel", 910, 180, "ipc-repaired", 0.0),
+        ("intel", 910, 180, "ipc-sorted", 0.0),
         ("infinite-corridor", 1941, 180, "line-order", 0.0),
     ],
 )
@@ -191,3 +222,32 @@ def test_the_bearing_convention_makes_consecutive_aces_scans_coincide():
     right = spread(0.0, False)
     assert right < 0.06  # measured 4.3 cm: 1° beams a few metres away are ~5 cm apart
     assert spread(0.0, True) > 5 * right  # measured 49 cm
+
+
+RAW = DATASETS / "carmen-raw"
+
+
+@pytest.mark.skipif(
+    not RAW.is_dir(), reason="../shared/datasets/carmen-raw is not beside the project"
+)
+@pytest.mark.parametrize(
+    ("name", "scans", "clock", "relations"),
+    [
+        ("aces", 7374, "ipc", 1279),
+        ("fr079", 4934, "ipc", 1685),
+        ("intel", 13631, "ipc-sorted", 2984),
+    ],
+)
+def test_the_raw_logs_as_distributed_match_every_relation(name, scans, clock, relations):
+    """The raw .clf.bz2 logs read as they are; every relation stamp is a scan's stamp (Intel
+    too: its lines are put in stamp order, and no stamp changes)."""
+    from slam.relations import read_relations
+
+    log = read_carmen(RAW / f"{name}.clf.bz2")
+    assert len(log) == scans and log.clock == clock and not log.malformed
+    stamps = log.stamps
+    assert np.all(np.diff(stamps) > 0)
+    rel = read_relations(DATASETS / "relations" / f"{name}.relations")
+    wanted = np.unique(np.r_[rel.t1, rel.t2])
+    assert len(rel) == relations
+    assert np.all(np.isin(wanted, stamps))
