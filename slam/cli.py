@@ -21,6 +21,7 @@ from features.noise import NoisePolicy
 from slam.association import ASSOCIATION_METHODS
 from slam.ekf import EKF_ENGINES, UPDATE_MODES
 from slam.graph import ROBUST_KERNELS
+from slam.line_slam import FRONT_ENDS
 from slam.registry import ESTIMATOR_NAMES, LIVE_ESTIMATORS
 from slam.sources import ODOMETRY_MODES
 
@@ -129,6 +130,7 @@ def _config(args, backend=None, noise=None):
         update=getattr(args, "update", "stacked"),
         robust=getattr(args, "robust", "none"),
         ekf_engine=args.ekf_engine,
+        front_end=getattr(args, "front_end", "none"),
     )
 
 
@@ -610,6 +612,13 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         default="stacked",
         choices=UPDATE_MODES,
         help="EKF: one stacked update per scan, or one update per line",
+    )
+    mapping.add_argument(
+        "--front-end",
+        default="none",
+        choices=FRONT_ENDS,
+        help="icp: the motion between scans from point-to-line ICP, fused with the odometry; "
+        "none: the odometry as it is",
     )
     mapping.add_argument(
         "--robust",

@@ -124,6 +124,8 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
     )
     if result.bias is not None:
         out["bias"] = bias_summary(result)
+    if result.front_end is not None:
+        out["front_end"] = result.front_end
     used = result.nis_dof > 0
     out["nis_per_dof_mean"] = (
         float(np.mean(result.nis[used] / result.nis_dof[used])) if used.any() else None

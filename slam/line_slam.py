@@ -3,7 +3,7 @@
 Every command (``run``, ``replay``, ``online``, ``demo``, ``compare``) maps through
 :meth:`LineSlam.register_scan`::
 
-    extract -> predict -> associate -> correct (update, add landmarks) -> extents
+    extract -> (match scans) -> predict -> associate -> correct (update, add landmarks) -> extents
 
 The estimator behind it is any :class:`~slam.estimator.Estimator` of :mod:`slam.registry`.
 """
@@ -18,6 +18,7 @@ from features import (
     BIAS_PARAMETERS,
     ExtractionConfig,
     LineFeature,
+    LineslamError,
     NoisePolicy,
     Pose2,
     Scan,
@@ -35,6 +36,10 @@ from slam.association import (
 from slam.estimator import Estimator, Observation
 from slam.models import line_to_world
 from slam.registry import EstimatorOptions, build_estimator, estimator_spec
+from slam.scan_matching import ScanMatcher
+
+#: the front ends: none (the odometry as it is) or point-to-line ICP fused with the odometry
+FRONT_ENDS = ("none", "icp")
 
 
 @dataclass(frozen=True)
@@ -80,15 +85,19 @@ class LineSlam:
         extraction: ExtractionConfig,
         association: AssociationConfig,
         extents: Extents,
+        front_end: ScanMatcher | None = None,
     ):
         self.estimator, self.extraction, self.association = estimator, extraction, association
         self.extents = extents
+        self.front_end = front_end
         self.T_robot_laser = estimator.T_robot_laser
 
     def register_scan(self, odometry: Odometry | None, scan: Scan) -> StepRecord:
         """Map one scan; ``odometry`` is the motion since the previous scan (None at the
         first)."""
         lines = extract_lines(scan, self.extraction)  # extract
+        if self.front_end is not None:  # the motion from the scans, fused with the odometry
+            odometry = self.front_end.increment(odometry, scan)
         if odometry is not None:
             self.estimator.predict(odometry)  # predict
         ends_world = endpoints_to_world(  # associate, against the predicted pose
@@ -149,8 +158,8 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
 @dataclass(frozen=True)
 class SlamConfig:
     """How a run maps: the estimator (``backend``, a name of :mod:`slam.registry`), the noise
-    policy, the association method, the EKF's update mode and engine, and the graph's robust
-    kernel. Written into every ``summary.json``."""
+    policy, the association method, the EKF's update mode and engine, the graph's robust
+    kernel, and the front end. Written into every ``summary.json``."""
 
     backend: str = "ekf"
     noise: str = "inflated"
@@ -158,10 +167,15 @@ class SlamConfig:
     update: str = "stacked"
     robust: str = "none"
     ekf_engine: str = "sparse"
+    front_end: str = "none"
 
     def __post_init__(self) -> None:
         estimator_spec(self.backend)  # a clear error for an unknown name
         NoisePolicy.parse(self.noise)
+        if self.front_end not in FRONT_ENDS:
+            raise LineslamError(
+                f"unknown front end {self.front_end!r}; choose one of {', '.join(FRONT_ENDS)}"
+            )
 
     def summary(self) -> dict:
         """The keys of ``summary.json``: an option the estimator does not read is None."""
@@ -201,4 +215,7 @@ def build_line_slam(
     estimator = build_estimator(
         config.backend, pose0, T_robot_laser, bias_prior(extraction), options, extents
     )
-    return LineSlam(estimator, extraction, AssociationConfig(method=config.association), extents)
+    front_end = ScanMatcher(T_robot_laser) if config.front_end == "icp" else None
+    return LineSlam(
+        estimator, extraction, AssociationConfig(method=config.association), extents, front_end
+    )

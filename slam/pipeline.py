@@ -141,6 +141,7 @@ def run(source, slam: LineSlam, observer=None, interruptible: bool = False) -> R
         bias_cov=np.array(bias_cov) if bias and bias[0].size else None,
         bias_truth=getattr(source, "bias_truth", None),
         step_seconds=np.array(seconds),
+        front_end=None if slam.front_end is None else slam.front_end.report(),
     )
     if n:
         result = estimator.finish(result)

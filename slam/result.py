@@ -45,5 +45,7 @@ class RunResult:
     #: the true values of the bias parameters (simulation), by name
     bias_truth: dict | None = None
     step_seconds: np.ndarray | None = None
+    #: what the scan-matching front end did (None without one)
+    front_end: dict | None = None
     #: the run was ended by Ctrl-C (a live session) and holds what was mapped until then
     interrupted: bool = False

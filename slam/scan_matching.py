@@ -1,0 +1,275 @@
+"""The scan-matching front end: the motion between consecutive scans from the scans themselves,
+fused with the wheel odometry.
+
+:func:`pl_icp` is a point-to-line ICP after Censi ("An ICP variant using a point-to-line
+metric", ICRA 2008): each point of the new scan, carried into the previous scan's frame by the
+current guess, is paired with its nearest point of the previous scan and that point's closer
+neighbour in beam order, and the signed distance to the line through them is minimised by
+Gauss-Newton over the pose (x, y, theta). Pairs farther than ``max_distance``, lines across a
+gap wider than ``max_gap``, and the worst ``1 - trim`` of the pairs are left out. Its
+covariance is the least-squares ``sigma^2 H^-1`` (H the Gauss-Newton normal matrix, sigma^2 the
+residual variance) plus a floor for what the least-squares form does not see (pairing errors,
+the scanner's systematic error shared by both scans): without the floor, the NEES of matched
+increments over short relations of the raw logs was 27-300; with a floor of 1 cm and 0.25°
+per match it was 0.3-3.1.
+
+:class:`ScanMatcher` seeds the match twice — with the odometry increment and with the last
+increment (constant velocity: raw odometry stalls and then jumps) — and keeps the better by
+the matcher's own score. A good match is fused with the odometry (information-weighted) when
+the two agree within a chi-square gate; when they disagree the match alone is used (the wheels
+slipped, stalled or jumped); without a good match the odometry is used as it is.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from features import LineslamError, Pose2, Scan, wrap_angle
+from sensors.odometry import Odometry
+
+
+class ScanMatchError(LineslamError):
+    """A scan matcher configured with impossible parameters."""
+
+
+@njit(cache=True)
+def _pair(src, ref, x, max_distance, max_gap, residual, normal):
+    """Pair each point of ``src`` moved by pose ``x`` with a line of ``ref``: fills the signed
+    point-to-line ``residual`` (inf where unpaired) and the line's unit ``normal``."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    n, m = src.shape[0], ref.shape[0]
+    limit = max_distance * max_distance
+    for i in range(n):
+        residual[i] = np.inf
+        qx = c * src[i, 0] - s * src[i, 1] + x[0]
+        qy = s * src[i, 0] + c * src[i, 1] + x[1]
+        best, j = limit, -1
+        for k in range(m):
+            d2 = (ref[k, 0] - qx) ** 2 + (ref[k, 1] - qy) ** 2
+            if d2 < best:
+                best, j = d2, k
+        if j < 0:
+            continue
+        k2, best2 = -1, np.inf
+        for k in (j - 1, j + 1):
+            if 0 <= k < m:
+                d2 = (ref[k, 0] - qx) ** 2 + (ref[k, 1] - qy) ** 2
+                if d2 < best2:
+                    best2, k2 = d2, k
+        if k2 < 0:
+            continue
+        ex, ey = ref[k2, 0] - ref[j, 0], ref[k2, 1] - ref[j, 1]
+        length = math.sqrt(ex * ex + ey * ey)
+        if length < 1e-6 or length > max_gap:
+            continue  # no line across a gap
+        normal[i, 0], normal[i, 1] = -ey / length, ex / length
+        residual[i] = normal[i, 0] * (qx - ref[j, 0]) + normal[i, 1] * (qy - ref[j, 1])
+
+
+@njit(cache=True)
+def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip):
+    """Point-to-line ICP of ``src`` (N, 2) against ``ref`` (M, 2, in beam order), from the
+    guess ``x0`` (the pose of src's frame in ref's frame). Returns ``(x, H, sigma2, pairs,
+    score)``: the pose, the Gauss-Newton normal matrix and residual variance at it, the number
+    of pairs used, and the score (the mean of min(residual², score_clip²) over all of src,
+    unpaired points counting score_clip²: lower is better)."""
+    x = x0.copy()
+    n = src.shape[0]
+    residual = np.empty(n)
+    normal = np.zeros((n, 2))
+    H = np.zeros((3, 3))
+    sigma2 = 0.0
+    pairs = 0
+    for _ in range(max_iterations):
+        _pair(src, ref, x, max_distance, max_gap, residual, normal)
+        a = np.abs(residual)
+        finite = a[np.isfinite(a)]
+        if finite.size < 10:
+            pairs = 0
+            break
+        threshold = np.sort(finite)[min(finite.size - 1, int(trim * finite.size))]
+        c, s = math.cos(x[2]), math.sin(x[2])
+        H[:] = 0.0
+        g = np.zeros(3)
+        sse = 0.0
+        pairs = 0
+        for i in range(n):
+            if not a[i] <= threshold:
+                continue
+            dpx = -s * src[i, 0] - c * src[i, 1]  # d(R p)/d theta
+            dpy = c * src[i, 0] - s * src[i, 1]
+            J0, J1, J2 = normal[i, 0], normal[i, 1], normal[i, 0] * dpx + normal[i, 1] * dpy
+            g[0] += J0 * residual[i]
+            g[1] += J1 * residual[i]
+            g[2] += J2 * residual[i]
+            H[0, 0] += J0 * J0
+            H[0, 1] += J0 * J1
+            H[0, 2] += J0 * J2
+            H[1, 1] += J1 * J1
+            H[1, 2] += J1 * J2
+            H[2, 2] += J2 * J2
+            sse += residual[i] * residual[i]
+            pairs += 1
+        H[1, 0], H[2, 0], H[2, 1] = H[0, 1], H[0, 2], H[1, 2]
+        if pairs < 10 or abs(np.linalg.det(H)) < 1e-12:
+            pairs = 0
+            break
+        dx = -np.linalg.solve(H, g)
+        x += dx
+        x[2] = (x[2] + math.pi) % (2.0 * math.pi) - math.pi
+        sigma2 = sse / max(pairs - 3, 1)
+        if abs(dx[0]) + abs(dx[1]) < 1e-5 and abs(dx[2]) < 1e-6:
+            break
+    _pair(src, ref, x, max_distance, max_gap, residual, normal)
+    score = 0.0
+    clip2 = score_clip * score_clip
+    for i in range(n):
+        r2 = residual[i] * residual[i]
+        score += r2 if np.isfinite(residual[i]) and r2 < clip2 else clip2
+    return x, H, sigma2, pairs, score / max(n, 1)
+
+
+@dataclass(frozen=True)
+class ScanMatchConfig:
+    """Parameters of the front end (SI units). The covariance floor ``floor_sd`` (x, y in m,
+    theta in rad) is added to each match's least-squares covariance (see the module
+    docstring)."""
+
+    max_distance: float = 0.5
+    max_gap: float = 0.5
+    trim: float = 0.9
+    max_iterations: int = 40
+    score_clip: float = 0.1
+    #: fewer pairs than this (or a score above ``max_score``) is no match
+    min_pairs: int = 40
+    max_score: float = 0.004
+    floor_sd: tuple[float, float, float] = (0.01, 0.01, math.radians(0.25))
+    #: the gate of the odometry against the match (chi-square with 3 dof)
+    gate_probability: float = 0.999
+    #: added to the odometry's covariance in the fusion (x, y in m, theta in rad)
+    odometry_floor_sd: tuple[float, float, float] = (0.02, 0.02, 0.02)
+    min_range: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not (self.max_distance > 0 and self.max_gap > 0 and 0 < self.trim <= 1):
+            raise ScanMatchError("scan matching needs positive distances and 0 < trim <= 1")
+        if not 0 < self.gate_probability < 1 or min(self.floor_sd) <= 0:
+            raise ScanMatchError("scan matching needs a gate in (0, 1) and a positive floor")
+
+
+def laser_points(scan: Scan, min_range: float) -> np.ndarray:
+    """(N, 2) the scan's returns in the laser frame, in beam order."""
+    ok = np.isfinite(scan.ranges) & (scan.ranges > min_range)
+    r, a = scan.ranges[ok], scan.angles[ok]
+    return np.ascontiguousarray(np.column_stack((r * np.cos(a), r * np.sin(a))))
+
+
+def conjugate(T: Pose2, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``T ⊕ delta ⊕ T⁻¹`` — a motion of the child frame of ``T`` seen as a motion of its
+    parent — and its Jacobian w.r.t. ``delta`` (3, 3): translation ``R_T t + (I - R_θ) t_T``,
+    rotation θ."""
+    x, y, th = delta
+    c, s = math.cos(T.theta), math.sin(T.theta)
+    ct, st = math.cos(th), math.sin(th)
+    tx, ty = T.x, T.y
+    out = np.array(
+        [c * x - s * y + (1 - ct) * tx + st * ty, s * x + c * y - st * tx + (1 - ct) * ty, th]
+    )
+    J = np.array([[c, -s, st * tx + ct * ty], [s, c, -ct * tx + st * ty], [0.0, 0.0, 1.0]])
+    return out, J
+
+
+class ScanMatcher:
+    """The front end: turns (odometry since the last scan, scan) into the increment the
+    estimator predicts with (see the module docstring). ``counts`` says how often each source
+    was used; ``seconds`` is the time spent matching."""
+
+    def __init__(self, T_robot_laser: Pose2, config: ScanMatchConfig | None = None):
+        self.config = ScanMatchConfig() if config is None else config
+        self.T_robot_laser = T_robot_laser
+        self.T_laser_robot = T_robot_laser.inverse()
+        self.previous: np.ndarray | None = None
+        self.last = np.zeros(3)  # the last increment, laser frame
+        self.counts = {"fused": 0, "match": 0, "odometry": 0}
+        self.seconds = 0.0
+        from scipy.stats import chi2
+
+        self._gate = float(chi2.ppf(self.config.gate_probability, 3))
+
+    def increment(self, odometry: Odometry | None, scan: Scan) -> Odometry | None:
+        """The increment from the last scan to ``scan`` (robot frame), or ``odometry`` itself
+        where there is nothing to match (the first scan, a scan without a good match)."""
+        start = time.perf_counter()
+        cfg = self.config
+        points = laser_points(scan, cfg.min_range)
+        previous, self.previous = self.previous, points
+        if previous is None or odometry is None:
+            self.seconds += time.perf_counter() - start
+            return odometry
+        u_laser, _ = conjugate(self.T_laser_robot, odometry.delta)
+        best = None
+        for seed in (u_laser, self.last):
+            x, H, sigma2, pairs, score = pl_icp(
+                points,
+                previous,
+                np.asarray(seed, dtype=float),
+                cfg.max_distance,
+                cfg.max_gap,
+                cfg.trim,
+                cfg.max_iterations,
+                cfg.score_clip,
+            )
+            if (
+                pairs >= cfg.min_pairs
+                and score <= cfg.max_score
+                and (best is None or score < best[4])
+            ):
+                best = (x, H, sigma2, pairs, score)
+        if best is None:
+            self.counts["odometry"] += 1
+            self.last = u_laser
+            self.seconds += time.perf_counter() - start
+            return odometry
+        x, H, sigma2, _, _ = best
+        C_laser = sigma2 * np.linalg.inv(H) + np.diag(np.square(cfg.floor_sd))
+        z, J = conjugate(self.T_robot_laser, x)  # the match as a motion of the robot
+        C = J @ C_laser @ J.T
+        delta, cov = self._fuse(z, C, odometry)
+        self.last, _ = conjugate(self.T_laser_robot, delta)
+        self.seconds += time.perf_counter() - start
+        return Odometry(odometry.stamp, delta, cov)
+
+    def _fuse(self, z, C, odometry: Odometry):
+        """The match fused with the odometry if they agree (chi-square gate), else alone."""
+        Q = odometry.cov + np.diag(np.square(self.config.odometry_floor_sd))
+        diff = z - odometry.delta
+        diff[2] = wrap_angle(diff[2])
+        try:
+            d2 = float(diff @ np.linalg.solve(C + Q, diff))
+            Ci, Qi = np.linalg.inv(C), np.linalg.inv(Q)
+        except np.linalg.LinAlgError:
+            d2 = np.inf
+        if not d2 <= self._gate:
+            self.counts["match"] += 1
+            return z, C
+        cov = np.linalg.inv(Ci + Qi)
+        cov = 0.5 * (cov + cov.T)
+        # the information-weighted mean, taken about the match so the angle stays unwrapped
+        delta = z - cov @ (Qi @ diff)
+        delta[2] = wrap_angle(delta[2])
+        self.counts["fused"] += 1
+        return delta, cov
+
+    def report(self) -> dict:
+        """What the front end did: how often each source was used, and its time per scan."""
+        n = sum(self.counts.values())
+        return {
+            "engine": "pl-icp",
+            **self.counts,
+            "ms_per_scan": 1e3 * self.seconds / max(n, 1),
+        }

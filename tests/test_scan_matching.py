@@ -1,0 +1,156 @@
+"""The scan-matching front end: the frame change, PL-ICP on simulated scans (exact motion,
+honest covariance), and the fusion with odometry (stalls, jumps, agreement)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from features import Pose2
+from scenarios.library import build_scenario
+from scenarios.world import polyline
+from sensors.odometry import Odometry, relative_pose
+from sensors.pls_model import ScannerErrorModel
+from sensors.simulated_pls import SimulatedPLS
+from slam.scan_matching import (
+    ScanMatchConfig,
+    ScanMatcher,
+    ScanMatchError,
+    conjugate,
+    laser_points,
+    pl_icp,
+)
+
+MOUNT = Pose2(0.25, -0.04, 0.05)
+
+
+def test_conjugation_is_the_composition_and_its_jacobian_the_derivative():
+    delta = np.array([0.3, -0.1, 0.2])
+    out, J = conjugate(MOUNT, delta)
+    expected = MOUNT.compose(Pose2(*delta)).compose(MOUNT.inverse()).as_array()
+    np.testing.assert_allclose(out, expected, atol=1e-12)
+    h = 1e-6  # central differences: error O(h²) ≈ 1e-12, well below the 1e-8 asked
+    numeric = np.column_stack(
+        [
+            (conjugate(MOUNT, delta + h * e)[0] - conjugate(MOUNT, delta - h * e)[0]) / (2 * h)
+            for e in np.eye(3)
+        ]
+    )
+    np.testing.assert_allclose(J, numeric, atol=1e-8)
+
+
+#: a 12 m x 6 m room with a 1 m x 0.5 m pillar
+ROOM = np.concatenate(
+    (
+        polyline([(-2, -1), (10, -1), (10, 5), (-2, 5)], closed=True),
+        polyline([(6, 3), (7, 3), (7, 3.5), (6, 3.5)], closed=True),
+    )
+)
+
+
+def scans_of_a_room(scanner: ScannerErrorModel, T_a: Pose2, T_b: Pose2, rng):
+    """Two PLS scans of :data:`ROOM` from the laser poses T_a and T_b."""
+    walls = ROOM
+    pls = SimulatedPLS(scanner)
+    return pls.measure(walls, T_a, rng).scan, pls.measure(walls, T_b, rng).scan
+
+
+def match(scan_a, scan_b, seed):
+    cfg = ScanMatchConfig()
+    return pl_icp(
+        laser_points(scan_b, cfg.min_range),
+        laser_points(scan_a, cfg.min_range),
+        np.asarray(seed, dtype=float),
+        cfg.max_distance,
+        cfg.max_gap,
+        cfg.trim,
+        cfg.max_iterations,
+        cfg.score_clip,
+    )
+
+
+def test_exact_ranges_give_the_exact_motion():
+    scanner = build_scenario("office").scanner.ideal().noiseless()
+    T_a, T_b = Pose2(2.0, 1.0, 0.1), Pose2(2.3, 1.12, 0.16)
+    scan_a, scan_b = scans_of_a_room(scanner, T_a, T_b, np.random.default_rng(0))
+    truth = relative_pose(T_a, T_b)
+    x, H, sigma2, pairs, score = match(scan_a, scan_b, truth + [0.05, -0.04, 0.02])
+    # flat walls, exact ranges: the chords between neighbouring beams are the walls, so the
+    # motion is exact; only points paired across a corner keep a residual (rms 0.2 mm)
+    np.testing.assert_allclose(x[:2], truth[:2], atol=1e-6)
+    assert abs(x[2] - truth[2]) < 1e-7
+    assert pairs > 200 and score < 1e-6
+
+
+def test_the_match_covariance_with_its_floor_is_not_optimistic():
+    """200 pairs of noisy, quantized PLS scans (random motions of up to 20 cm and 6°): the mean
+    NEES of the match against the true motion, with the covariance the front end reports,
+    lies below the upper end of the 95 % chi-square band of a mean of 200 chi2(3) values (a
+    conservative covariance is allowed; an optimistic one is not)."""
+    from scipy.stats import chi2
+
+    scanner = build_scenario("office").scanner.ideal()  # noise and 5 cm quanta, no bias
+    rng = np.random.default_rng(11)
+    floor = np.diag(np.square(ScanMatchConfig().floor_sd))
+    values = []
+    for _ in range(200):
+        T_a = Pose2(rng.uniform(0.0, 5.0), rng.uniform(0.0, 2.0), rng.uniform(-np.pi, np.pi))
+        step = np.r_[rng.uniform(-0.2, 0.2, 2), rng.uniform(-0.1, 0.1)]
+        T_b = T_a.compose(Pose2(*step))
+        scan_a, scan_b = scans_of_a_room(scanner, T_a, T_b, rng)
+        x, H, sigma2, pairs, _ = match(scan_a, scan_b, np.zeros(3))
+        assert pairs >= ScanMatchConfig().min_pairs
+        e = x - step
+        e[2] = math.remainder(e[2], 2 * math.pi)
+        values.append(e @ np.linalg.solve(sigma2 * np.linalg.inv(H) + floor, e))
+    assert np.mean(values) < chi2.ppf(0.975, 3 * 200) / 200
+
+
+def front_end_pair(rng):
+    scanner = build_scenario("office").scanner.ideal()
+    T_world_robot_a, step = Pose2(2.0, 1.0, 0.3), np.array([0.15, 0.02, 0.05])
+    T_world_robot_b = T_world_robot_a.compose(Pose2(*step))
+    scan_a, scan_b = scans_of_a_room(
+        scanner, T_world_robot_a.compose(MOUNT), T_world_robot_b.compose(MOUNT), rng
+    )
+    return scan_a, scan_b, step
+
+
+@pytest.mark.parametrize(
+    ("odometry", "used"),
+    [(np.zeros(3), "match"), (np.array([0.9, 0.3, 0.8]), "match"), (None, "fused")],
+    ids=["stalled wheels", "a jump", "agreeing wheels"],
+)
+def test_the_front_end_recovers_the_motion_whatever_the_wheels_say(odometry, used):
+    """Stalled or jumping wheel odometry is gated out and the match alone gives the motion;
+    odometry that agrees is fused with it. Either way the robot's motion is recovered to the
+    match's accuracy (2 cm, 0.5°: a few times its floor)."""
+    scan_a, scan_b, step = front_end_pair(np.random.default_rng(5))
+    odometry = step + [0.005, -0.004, 0.002] if odometry is None else odometry
+    cov = np.diag([1e-4, 1e-4, 1e-4])
+    front = ScanMatcher(MOUNT)
+    assert front.increment(None, scan_a) is None
+    out = front.increment(Odometry(1.0, odometry, cov), scan_b)
+    assert front.counts[used] == 1
+    np.testing.assert_allclose(out.delta[:2], step[:2], atol=0.02)
+    assert abs(out.delta[2] - step[2]) < math.radians(0.5)
+    assert np.all(np.linalg.eigvalsh(out.cov) > 0)
+
+
+def test_fusion_is_the_information_weighted_mean():
+    front = ScanMatcher(MOUNT, ScanMatchConfig(odometry_floor_sd=(1e-9, 1e-9, 1e-9)))
+    z, C = np.array([1.0, 0.0, 0.1]), np.diag([0.01, 0.04, 0.01])
+    u, Q = np.array([1.1, 0.1, 0.1]), np.diag([0.01, 0.01, 0.04])
+    delta, cov = front._fuse(z.copy(), C, Odometry(0.0, u, Q))
+    # per axis (diagonal covariances): (z/c + u/q) / (1/c + 1/q)
+    np.testing.assert_allclose(delta, [1.05, 0.08, 0.1], atol=1e-9)
+    np.testing.assert_allclose(np.diag(cov), [0.005, 0.008, 0.008], atol=1e-9)
+
+
+def test_impossible_parameters_are_refused():
+    with pytest.raises(ScanMatchError):
+        ScanMatchConfig(trim=0.0)
+    with pytest.raises(ScanMatchError):
+        ScanMatchConfig(floor_sd=(0.0, 0.01, 0.01))
