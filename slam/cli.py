@@ -130,7 +130,7 @@ def _config(args, backend=None, noise=None):
         update=getattr(args, "update", "stacked"),
         robust=getattr(args, "robust", "none"),
         ekf_engine=args.ekf_engine,
-        front_end=getattr(args, "front_end", "none"),
+        front_end=args.front_end,
     )
 
 
@@ -600,6 +600,15 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "--noise", default="inflated", choices=NOISE_CHOICES, help="line noise policy (inflated)"
     )
 
+    front = parent()
+    front.add_argument(
+        "--front-end",
+        default="none",
+        choices=FRONT_ENDS,
+        help="icp: the motion between scans from point-to-line ICP, fused with the odometry; "
+        "none (default): the odometry as it is",
+    )
+
     mapping = parent()
     mapping.add_argument(
         "--association",
@@ -614,13 +623,6 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         help="EKF: one stacked update per scan, or one update per line",
     )
     mapping.add_argument(
-        "--front-end",
-        default="none",
-        choices=FRONT_ENDS,
-        help="icp: the motion between scans from point-to-line ICP, fused with the odometry; "
-        "none: the odometry as it is",
-    )
-    mapping.add_argument(
         "--robust",
         default="none",
         choices=ROBUST_KERNELS,
@@ -633,6 +635,7 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "engine": engine,
         "noise": noise,
         "mapping": mapping,
+        "front": front,
     }
 
 
@@ -656,7 +659,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     P = _parents()
     # the options of the commands that map: run (a scenario) and replay (a log)
-    mapping_command = [P[k] for k in ("noise", "mapping", "engine", "seeded", "viewer", "output")]
+    mapping_command = [
+        P[k] for k in ("noise", "mapping", "front", "engine", "seeded", "viewer", "output")
+    ]
 
     demo = sub.add_parser(
         "demo",
@@ -762,7 +767,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     onl = sub.add_parser(
         "online",
-        parents=[P["noise"], P["engine"], P["viewer"], P["output"]],
+        parents=[P["noise"], P["front"], P["engine"], P["viewer"], P["output"]],
         help="map live from a PLS/LMS on a serial port (or an emulator's pty)",
         description="Map live; without odometry the motion model is a random walk "
         "(line-only SLAM). --record keeps every telegram for lineslam replay.",
