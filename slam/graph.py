@@ -155,6 +155,9 @@ class GraphEstimator:
     bias_prior: tuple | None = None
     mode: str = "isam2"
     extents: Extents = field(default_factory=Extents)
+    #: the gate reads the joint marginal of the pose and the nearby landmarks (their
+    #: cross-covariances); without it, each block's own marginal
+    joint_gate: bool = True
 
     def __post_init__(self) -> None:
         import gtsam
@@ -203,6 +206,10 @@ class GraphEstimator:
             self._new_values.insert(self.B, mean)
         self.timings: list[tuple[float, float]] = []  # per step: (iSAM2 update, marginals) s
         self.batch_seconds: dict = {}
+        #: the last estimated pose's step and heading, and the Jacobian of the prediction
+        #: made from it since (the identity when none is pending)
+        self._anchor = (0, float(self._pose[2]))
+        self._F_pending = np.eye(3)
 
     n_landmarks = property(lambda self: len(self.lines))
     pose = property(lambda self: self._pose.copy())
@@ -224,8 +231,11 @@ class GraphEstimator:
         return finish_graph(result, self)
 
     def view(self) -> GaussianMap:
-        """Pose, bias and landmarks with their marginals (block-diagonal: the graph's
-        cross-covariances are not formed)."""
+        """Pose, bias and landmarks with their marginals. With ``joint_gate`` the pose, the
+        bias and the landmarks near the robot carry their joint covariance — iSAM2's joint
+        marginal at the last estimated pose, carried through the pending prediction
+        (``P_xl <- F P_xl``) — so the gate sees how the pose and the map it was built from
+        are correlated; the other landmarks keep their own marginals."""
         nb = self._bias.size
         o = 3 + nb
         x = np.concatenate((self._pose, self._bias, np.ravel(self.lines)))
@@ -234,13 +244,43 @@ class GraphEstimator:
         P[3:o, 3:o] = self._bias_cov
         for j, c in enumerate(self.line_covs):
             P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] = c
+        if self.joint_gate and len(self.extents):
+            nearby = self._nearby_landmarks()
+            if nearby.size:
+                self._joint_block(P, o, nearby)
         return GaussianMap(x, P, o, self.T_robot_laser)
+
+    def _joint_block(self, P: np.ndarray, o: int, nearby: np.ndarray) -> None:
+        """Write into ``P`` the joint covariance of the (predicted) pose, the bias and the
+        ``nearby`` landmarks."""
+        step, theta = self._anchor
+        keys = (
+            [self.X(step)]
+            + ([self.B] if self.B is not None else [])
+            + [self.L(int(j)) for j in nearby]
+        )
+        try:
+            joint = self.isam.jointMarginalCovariance(keys).fullMatrix()
+        except (RuntimeError, IndexError) as exc:
+            raise GraphError(f"iSAM2 joint marginal failed: {one_line(exc)}") from None
+        # the pose block is in the body frame: carry it into the world, then the prediction
+        T = np.eye(joint.shape[0])
+        T[:3, :3] = self._F_pending @ body_jacobian(theta)
+        joint = T @ joint @ T.T
+        idx = np.concatenate(
+            (np.arange(3, o), (o + 2 * nearby[:, None] + np.arange(2)).ravel())
+        ).astype(int)
+        cross = joint[:3, 3:]
+        P[np.ix_(idx, idx)] = joint[3:, 3:]
+        P[:3, idx] = cross
+        P[idx, :3] = cross.T
 
     def predict(self, odometry: Odometry) -> None:
         """Predict the pose and its marginal (for the gate) and add the odometry factor."""
         gtsam, X = self.gtsam, self.X
         self._pose, F, Fu = motion(self._pose, odometry.delta)
         self._pose_cov = F @ self._pose_cov @ F.T + Fu @ odometry.cov @ Fu.T
+        self._F_pending = F @ self._F_pending
         self.k += 1
         between = gtsam.BetweenFactorPose2(
             X(self.k - 1),
@@ -317,6 +357,7 @@ class GraphEstimator:
         estimate = self.isam.calculateEstimate()
         pose = estimate.atPose2(X(self.k))
         self._pose = np.array([pose.x(), pose.y(), pose.theta()])
+        self._anchor, self._F_pending = (self.k, pose.theta()), np.eye(3)
         if self.B is not None:
             self._bias = np.asarray(estimate.atVector(self.B), dtype=float)
             self._bias_cov = self.isam.marginalCovariance(self.B)

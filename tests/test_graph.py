@@ -167,3 +167,17 @@ def test_ekf_map_lies_within_3_sigma_of_batch_and_batch_is_as_accurate():
         inside.append(d2.min() <= 11.8)  # 3 sigma in 2-D: chi2(2) at 0.997
     assert len(inside) >= 30 and np.mean(inside) >= 0.9
     assert ate_rmse(batch.estimate, batch.truth) <= ate_rmse(ekf.estimate, ekf.truth)
+
+
+@pytest.mark.slow
+def test_isam2_gates_with_joint_marginals_and_keeps_to_the_ekf_on_office_seed_126():
+    """A run whose iSAM2 diverged (ATE 41 m, ANEES 37,234, while the EKF on the same data ends
+    at 0.18 m) when its gate read block-diagonal marginals: a wrong joint association at step
+    60 flipped the heading. With the joint marginal of the pose and the nearby landmarks the
+    gate refuses it, and iSAM2 ends as accurate as the EKF (within 50 %)."""
+    from slam.sweep import RunTask, run_task
+
+    out = run_task(RunTask("office", 126, (("isam2", "inflated"), ("ekf", "inflated"))))
+    isam2, ekf = (out["pairs"][f"{b}/inflated"]["summary"] for b in ("isam2", "ekf"))
+    assert isam2["ate_rmse_m"] < 1.5 * ekf["ate_rmse_m"] < 0.5
+    assert isam2["nees_pose_mean"] < 10.0
