@@ -131,6 +131,7 @@ def _config(args, backend=None, noise=None):
         robust=getattr(args, "robust", "none"),
         ekf_engine=args.ekf_engine,
         front_end=args.front_end,
+        loop_closure=args.loop_closure,
     )
 
 
@@ -607,6 +608,12 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         choices=FRONT_ENDS,
         help="icp: the motion between scans from point-to-line ICP, fused with the odometry; "
         "none (default): the odometry as it is",
+    )
+    front.add_argument(
+        "--loop-closure",
+        action="store_true",
+        help="recognise revisited places by scan matching and add them to the graph as robust "
+        "pose constraints (isam2 and batch back ends)",
     )
 
     mapping = parent()

@@ -210,6 +210,8 @@ class GraphEstimator:
         #: made from it since (the identity when none is pending)
         self._anchor = (0, float(self._pose[2]))
         self._F_pending = np.eye(3)
+        self._estimate = None
+        self.closures = 0  # loop constraints added
 
     n_landmarks = property(lambda self: len(self.lines))
     pose = property(lambda self: self._pose.copy())
@@ -225,6 +227,29 @@ class GraphEstimator:
 
     def landmark_covs(self) -> np.ndarray:
         return np.array(self.line_covs).reshape(-1, 2, 2)
+
+    def pose_at(self, k: int) -> np.ndarray:
+        """The current estimate (x, y, theta) of step k's pose."""
+        if k == self.k:
+            return self._pose.copy()
+        p = self._estimate.atPose2(self.X(k))
+        return np.array([p.x(), p.y(), p.theta()])
+
+    def add_constraints(self, constraints) -> None:
+        """Add loop constraints (:class:`slam.loop_closure.LoopConstraint`: the pose of step
+        ``k_to`` seen from ``k_from``) as between factors under a Cauchy kernel (k = 1 on the
+        whitened error), and update with every variable relinearised where it moved."""
+        gtsam, X = self.gtsam, self.X
+        for c in constraints:
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Cauchy.Create(1.0),
+                gtsam.noiseModel.Gaussian.Covariance(np.asarray(c.cov, dtype=float)),
+            )
+            self._new_graph.add(
+                gtsam.BetweenFactorPose2(X(c.k_from), X(c.k_to), Pose2_(c.delta), noise)
+            )
+        self.closures += len(constraints)
+        self._update(observed=[], relinearize=True)
 
     def finish(self, result: RunResult) -> RunResult:
         """See :func:`finish_graph`."""
@@ -339,22 +364,28 @@ class GraphEstimator:
         self._update(observed=[int(j) for j in landmarks])
         return Correction(landmarks, created, initial, float("nan"), 0)
 
-    def _update(self, observed=()) -> None:
+    def _update(self, observed=(), relinearize: bool = False) -> None:
         try:
-            self._update_estimates(observed)
+            self._update_estimates(observed, relinearize)
         except RuntimeError as exc:  # gtsam's errors (an ill-posed system) in one line
             raise GraphError(f"iSAM2 update failed: {one_line(exc)}") from None
 
-    def _update_estimates(self, observed) -> None:
+    def _update_estimates(self, observed, relinearize: bool = False) -> None:
         gtsam, X, L = self.gtsam, self.X, self.L
         self.graph.push_back(self._new_graph)
         self.initial.insert(self._new_values)
         start = time.perf_counter()
         self.isam.update(self._new_graph, self._new_values)
+        if relinearize:  # a loop closure moves much of the graph: iterate to the new optimum
+            for _ in range(3):
+                self.isam.update(
+                    gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True
+                )
         updated = time.perf_counter()
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         estimate = self.isam.calculateEstimate()
+        self._estimate = estimate
         pose = estimate.atPose2(X(self.k))
         self._pose = np.array([pose.x(), pose.y(), pose.theta()])
         self._anchor, self._F_pending = (self.k, pose.theta()), np.eye(3)

@@ -3,7 +3,8 @@
 Every command (``run``, ``replay``, ``online``, ``demo``, ``compare``) maps through
 :meth:`LineSlam.register_scan`::
 
-    extract -> (match scans) -> predict -> associate -> correct (update, add landmarks) -> extents
+    extract -> (match scans) -> predict -> associate -> correct (update, add landmarks)
+    -> extents -> (close loops)
 
 The estimator behind it is any :class:`~slam.estimator.Estimator` of :mod:`slam.registry`.
 """
@@ -34,6 +35,7 @@ from slam.association import (
     project_on_lines,
 )
 from slam.estimator import Estimator, Observation
+from slam.loop_closure import LoopCloser
 from slam.models import line_to_world
 from slam.registry import EstimatorOptions, build_estimator, estimator_spec
 from slam.scan_matching import ScanMatcher
@@ -86,10 +88,13 @@ class LineSlam:
         association: AssociationConfig,
         extents: Extents,
         front_end: ScanMatcher | None = None,
+        loop_closer: LoopCloser | None = None,
     ):
         self.estimator, self.extraction, self.association = estimator, extraction, association
         self.extents = extents
         self.front_end = front_end
+        self.loop_closer = loop_closer
+        self.steps = 0
         self.T_robot_laser = estimator.T_robot_laser
 
     def register_scan(self, odometry: Odometry | None, scan: Scan) -> StepRecord:
@@ -117,6 +122,11 @@ class LineSlam:
                 self.extents.add(self._interval(ends_world[i], correction.initial_lines[m]))
             else:
                 self.extents.extend(j, self._interval(ends_world[i], self.estimator.landmark(j)))
+        if self.loop_closer is not None:  # close loops: constraints to places seen before
+            closures = self.loop_closer.observe(self.steps, scan, self.estimator)
+            if closures:
+                self.estimator.add_constraints(closures)
+        self.steps += 1
         return StepRecord(
             lines,
             assoc.assignment,
@@ -159,7 +169,7 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
 class SlamConfig:
     """How a run maps: the estimator (``backend``, a name of :mod:`slam.registry`), the noise
     policy, the association method, the EKF's update mode and engine, the graph's robust
-    kernel, and the front end. Written into every ``summary.json``."""
+    kernel, the front end and loop closure. Written into every ``summary.json``."""
 
     backend: str = "ekf"
     noise: str = "inflated"
@@ -168,10 +178,16 @@ class SlamConfig:
     robust: str = "none"
     ekf_engine: str = "sparse"
     front_end: str = "none"
+    loop_closure: bool = False
 
     def __post_init__(self) -> None:
         estimator_spec(self.backend)  # a clear error for an unknown name
         NoisePolicy.parse(self.noise)
+        if self.loop_closure and estimator_spec(self.backend).kind != "graph":
+            raise LineslamError(
+                f"loop closure adds pose constraints, which the {self.backend} back end cannot "
+                "hold: use isam2 or batch"
+            )
         if self.front_end not in FRONT_ENDS:
             raise LineslamError(
                 f"unknown front end {self.front_end!r}; choose one of {', '.join(FRONT_ENDS)}"
@@ -216,6 +232,12 @@ def build_line_slam(
         config.backend, pose0, T_robot_laser, bias_prior(extraction), options, extents
     )
     front_end = ScanMatcher(T_robot_laser) if config.front_end == "icp" else None
+    closer = LoopCloser(T_robot_laser) if config.loop_closure else None
     return LineSlam(
-        estimator, extraction, AssociationConfig(method=config.association), extents, front_end
+        estimator,
+        extraction,
+        AssociationConfig(method=config.association),
+        extents,
+        front_end,
+        closer,
     )

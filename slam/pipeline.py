@@ -142,6 +142,7 @@ def run(source, slam: LineSlam, observer=None, interruptible: bool = False) -> R
         bias_truth=getattr(source, "bias_truth", None),
         step_seconds=np.array(seconds),
         front_end=None if slam.front_end is None else slam.front_end.report(),
+        loop_closure=None if slam.loop_closer is None else slam.loop_closer.report(),
     )
     if n:
         result = estimator.finish(result)

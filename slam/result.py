@@ -47,5 +47,7 @@ class RunResult:
     step_seconds: np.ndarray | None = None
     #: what the scan-matching front end did (None without one)
     front_end: dict | None = None
+    #: what the loop closer did (None without one)
+    loop_closure: dict | None = None
     #: the run was ended by Ctrl-C (a live session) and holds what was mapped until then
     interrupted: bool = False

@@ -1,0 +1,175 @@
+"""Loop closure: recognising a place seen before, and the pose constraint it gives.
+
+The closer keeps *keyframes* — the laser points of a scan every ``keyframe_distance`` of travel
+(or ``keyframe_angle`` of turn), with the step they were taken at. At every ``every``-th scan it
+looks for keyframes that are old (at least ``min_travel`` of travel ago, so not the scans the
+front end just matched) and near: within ``search_radius`` plus three standard deviations of
+the current position. It matches the current scan against the nearest few by point-to-line ICP
+(:func:`slam.scan_matching.pl_icp`) from the estimated relative pose and from that pose turned
+by ±``seed_turn`` (drift is mostly heading), and accepts a match only if it is good (enough
+pairs, a low score) and well constrained in every direction (the matched covariance's largest
+standard deviation at most ``max_sd``: a corridor's walls alone do not say where along it the
+robot is). An accepted match is a constraint between the keyframe's pose and the current one,
+with the match's covariance; the estimator adds it under a robust kernel, so that one false
+closure cannot wreck the map.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from features import LineslamError, Pose2, Scan
+from sensors.odometry import relative_pose
+from slam.scan_matching import ScanMatchConfig, conjugate, laser_points, pl_icp
+
+
+class LoopClosureError(LineslamError):
+    """A loop closer configured with impossible parameters."""
+
+
+@dataclass(frozen=True)
+class LoopClosureConfig:
+    """Parameters of the loop closer (SI units, radians)."""
+
+    keyframe_distance: float = 0.5
+    keyframe_angle: float = math.radians(20.0)
+    every: int = 5
+    min_travel: float = 8.0
+    search_radius: float = 3.0
+    candidates: int = 3
+    seed_turn: float = math.radians(8.0)
+    max_distance: float = 0.6
+    min_pairs: int = 80
+    max_score: float = 0.004
+    max_sd: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.keyframe_distance <= 0 or self.search_radius <= 0 or self.every < 1:
+            raise LoopClosureError("loop closure needs positive distances and every >= 1")
+
+
+@dataclass(frozen=True)
+class LoopConstraint:
+    """The pose of step ``k_to`` seen from step ``k_from`` (robot frame), with covariance."""
+
+    k_from: int
+    k_to: int
+    delta: np.ndarray
+    cov: np.ndarray
+    score: float
+
+
+class LoopCloser:
+    """Keyframes and the search for revisits (see the module docstring). ``attempts`` counts
+    the matches tried, ``accepted`` the constraints found."""
+
+    def __init__(
+        self,
+        T_robot_laser: Pose2,
+        config: LoopClosureConfig | None = None,
+        match: ScanMatchConfig | None = None,
+    ):
+        self.config = LoopClosureConfig() if config is None else config
+        self.match = ScanMatchConfig() if match is None else match
+        self.T_robot_laser = T_robot_laser
+        self.T_laser_robot = T_robot_laser.inverse()
+        self.keyframes: list[tuple[int, float, np.ndarray]] = []  # (step, travel, points)
+        self.travel = 0.0
+        self._last_pose: np.ndarray | None = None
+        self._last_key_pose: np.ndarray | None = None
+        self.attempts = 0
+        self.accepted = 0
+
+    def observe(self, k: int, scan: Scan, estimator) -> list[LoopConstraint]:
+        """Keep ``scan`` (step ``k``) as a keyframe if due, and return the loop constraints
+        found for it. ``estimator`` gives the current pose, its covariance and the estimated
+        pose of any earlier step (``pose_at(k)``)."""
+        cfg = self.config
+        pose = estimator.pose
+        if self._last_pose is not None:
+            self.travel += float(np.hypot(*(pose[:2] - self._last_pose[:2])))
+        self._last_pose = pose
+        points = laser_points(scan, self.match.min_range)
+        found: list[LoopConstraint] = []
+        if k % cfg.every == 0 and len(points) >= cfg.min_pairs:
+            found = self._search(k, pose, estimator, points)
+        if self._due(pose):
+            self.keyframes.append((k, self.travel, points))
+            self._last_key_pose = pose
+        return found
+
+    def _due(self, pose) -> bool:
+        if self._last_key_pose is None:
+            return True
+        step = pose - self._last_key_pose
+        turn = abs(math.remainder(step[2], 2 * math.pi))
+        return bool(
+            np.hypot(*step[:2]) >= self.config.keyframe_distance
+            or turn >= self.config.keyframe_angle
+        )
+
+    def _search(self, k, pose, estimator, points) -> list[LoopConstraint]:
+        cfg = self.config
+        sd = math.sqrt(max(float(np.max(np.linalg.eigvalsh(estimator.pose_cov[:2, :2]))), 0.0))
+        radius = cfg.search_radius + 3.0 * sd
+        near = []
+        for step, travel, key_points in self.keyframes:
+            if self.travel - travel < cfg.min_travel:
+                break  # keyframes are in order of travel: the rest are recent
+            key_pose = estimator.pose_at(step)
+            distance = float(np.hypot(*(key_pose[:2] - pose[:2])))
+            if distance <= radius:
+                near.append((distance, step, key_pose, key_points))
+        near.sort(key=lambda item: item[0])
+        found = []
+        for _, step, key_pose, key_points in near[: cfg.candidates]:
+            constraint = self._verify(step, k, key_pose, pose, key_points, points)
+            if constraint is not None:
+                found.append(constraint)
+        return found
+
+    def _verify(self, k_from, k_to, pose_from, pose_to, ref, src) -> LoopConstraint | None:
+        """Match the current scan ``src`` against the keyframe ``ref``; the constraint, or
+        None if no seed gives a good, well-constrained match."""
+        cfg, m = self.config, self.match
+        guess_robot = relative_pose(Pose2(*pose_from), Pose2(*pose_to))
+        guess, _ = conjugate(self.T_laser_robot, guess_robot)
+        best = None
+        for turn in (0.0, cfg.seed_turn, -cfg.seed_turn):
+            self.attempts += 1
+            seed = Pose2(0.0, 0.0, turn).compose(Pose2(*guess)).as_array()
+            x, H, sigma2, pairs, score = pl_icp(
+                src,
+                ref,
+                seed,
+                cfg.max_distance,
+                m.max_gap,
+                m.trim,
+                m.max_iterations,
+                m.score_clip,
+            )
+            if (
+                pairs >= cfg.min_pairs
+                and score <= cfg.max_score
+                and (best is None or score < best[4])
+            ):
+                best = (x, H, sigma2, pairs, score)
+        if best is None:
+            return None
+        x, H, sigma2, _, score = best
+        C_laser = sigma2 * np.linalg.inv(H) + np.diag(np.square(m.floor_sd))
+        if math.sqrt(float(np.max(np.linalg.eigvalsh(C_laser[:2, :2])))) > cfg.max_sd:
+            return None  # not constrained in every direction (a corridor)
+        delta, J = conjugate(self.T_robot_laser, x)
+        self.accepted += 1
+        return LoopConstraint(k_from, k_to, delta, J @ C_laser @ J.T, float(score))
+
+    def report(self) -> dict:
+        return {
+            "keyframes": len(self.keyframes),
+            "attempts": self.attempts,
+            "closures": self.accepted,
+        }
