@@ -209,22 +209,24 @@ class Emulator:
                 pass
 
 
-def serve_until_stopped(emulator: Emulator, link: str | None = None) -> None:
+def serve_until_stopped(emulator: Emulator, link: str | None = None, ready=None) -> None:
     """Serve ``emulator`` until Ctrl-C or SIGTERM, with ``link`` (if given) a symlink to its
-    pty for that long; the pty is closed and the link removed however it ends. An existing
-    file at ``link`` is replaced; a link that cannot be made raises OSError."""
+    pty for that long; ``ready()`` is called once the link exists, before serving. The pty is
+    closed and the link removed however it ends. An existing file at ``link`` is replaced; a
+    link that cannot be made raises OSError."""
     import signal
-
-    if link:
-        if os.path.lexists(link):
-            os.remove(link)
-        os.symlink(emulator.path, link)
 
     def interrupted(signum, frame):
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, interrupted)  # stop cleanly on Ctrl-C and on kill
     try:
+        if link:
+            if os.path.lexists(link):
+                os.remove(link)
+            os.symlink(emulator.path, link)
+        if ready is not None:
+            ready()
         emulator.serve()
     except KeyboardInterrupt:
         pass

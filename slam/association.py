@@ -68,7 +68,10 @@ class AssociationConfig:
 
     def __post_init__(self) -> None:
         if self.method not in ASSOCIATION_METHODS:
-            raise FeatureError(f"unknown association method {self.method!r}; choose nn or jcbb")
+            raise FeatureError(
+                f"unknown association method {self.method!r}; "
+                f"choose one of {', '.join(ASSOCIATION_METHODS)}"
+            )
         for p in (self.gate_probability, self.novelty_probability):
             if not 0.0 < p < 1.0:
                 raise FeatureError("association probabilities must be in (0, 1)")

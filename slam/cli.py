@@ -1,8 +1,8 @@
-"""The ``lineslam`` command: argument parsing and nothing else.
+"""The ``lineslam`` command: the argument parsers and the thin commands behind them.
 
 Each subcommand parses its arguments (shared options come from parent parsers, values are
 checked by ``type=`` validators), calls the library, writes the files, and prints a summary
-from :mod:`slam.report` (or JSON with ``--json``). Deliberate errors
+(the mapping commands' from :mod:`slam.report`; JSON with ``--json``). Deliberate errors
 (:class:`features.LineslamError`) become one line on stderr and exit code 1; a malformed
 argument is one line and exit code 2.
 """
@@ -22,7 +22,7 @@ from slam.association import ASSOCIATION_METHODS
 from slam.ekf import EKF_ENGINES, UPDATE_MODES
 from slam.graph import ROBUST_KERNELS
 from slam.line_slam import FRONT_ENDS
-from slam.registry import ESTIMATOR_NAMES, LIVE_ESTIMATORS
+from slam.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
 from slam.sources import ODOMETRY_MODES
 
 #: the --noise choices: the noise policies of features.noise
@@ -367,7 +367,8 @@ def _cmd_emulate(args) -> int:
         from slam.pipeline import dead_reckoning
 
         laser_poses = scenario.laser_poses(poses)
-        increments = simulate_odometry(laser_poses, stamps, scenario.odometry, rng)
+        odometry_rng = np.random.default_rng([args.seed, 2])  # the scans' draws stay the same
+        increments = simulate_odometry(laser_poses, stamps, scenario.odometry, odometry_rng)
         odometry = iter(map(tuple, dead_reckoning(laser_poses[0].as_array(), increments)))
         try:
             odometry_out = open(args.odometry_out, "w", encoding="utf-8")  # noqa: SIM115
@@ -382,14 +383,17 @@ def _cmd_emulate(args) -> int:
         odometry=odometry,
         odometry_out=odometry_out,
     )
-    print(
-        f"lineslam emulate: a {args.model.upper()} on {args.link or emulator.path} "
-        f"({emulator.path}), {args.baud} baud, scenario {scenario.name}, faults {args.faults}"
-        " — Ctrl-C to stop",
-        flush=True,
-    )
+
+    def ready():
+        print(
+            f"lineslam emulate: a {args.model.upper()} on {args.link or emulator.path} "
+            f"({emulator.path}), {args.baud} baud, scenario {scenario.name}, faults "
+            f"{args.faults} — Ctrl-C to stop",
+            flush=True,
+        )
+
     try:
-        serve_until_stopped(emulator, args.link)
+        serve_until_stopped(emulator, args.link, ready)
     except OSError as exc:
         where = args.link or emulator.path
         raise LineslamError(f"cannot serve on {where}: {exc.strerror}") from None
@@ -437,8 +441,7 @@ def _cmd_online(args) -> int:
         if not args.odometry.startswith("carmen:"):
             raise LineslamError("--odometry takes none or carmen:PATH")
         follower = OdometryFollower(args.odometry.split(":", 1)[1])
-    if args.rrd is not None:
-        writable_file(args.rrd)
+    _outputs(args)  # before the session: an unwritable --out or --rrd would lose it
     config = _config(args)
     recorder = Recorder(args.record) if args.record else None
     driver = PLSDriver(args.port, model=args.model, baud=args.baud)
@@ -489,21 +492,26 @@ def _replay_recording(path: Path, args) -> int:
     from slam.online import map_live
     from slam.sources import recording_scans
 
-    for option in ("odometry", "relations"):
+    for option in ("odometry", "relations", "odometry_noise", "tolerance"):
         if getattr(args, option) is not None:
-            raise LineslamError(
-                f"--{option} applies to CARMEN logs; {path} is a lineslam recording"
-            )
+            flag = option.replace("_", "-")
+            raise LineslamError(f"--{flag} applies to CARMEN logs; {path} is a lineslam recording")
     if args.backend not in LIVE_ESTIMATORS:
         raise LineslamError(
             f"a recording maps with a live back end ({', '.join(LIVE_ESTIMATORS)}), "
             f"not {args.backend}"
         )
+    from viz.trace import TraceObserver
+
+    _outputs(args)
     scans, truncated = recording_scans(path)
+    if args.steps is not None:
+        scans = scans[: args.steps]
     config = _config(args)
-    result, stats = map_live(iter(scans), _live_slam(config))
+    trace = TraceObserver() if (args.rrd or args.spawn) else None
+    result, stats = map_live(iter(scans), _live_slam(config), observer=trace)
     extra = {"log": str(path), "truncated_last_record": truncated, **config.summary()}
-    return _finish_session(stats, extra, args)
+    return _finish_session(stats, extra, args, result, trace)
 
 
 def _replay_carmen(path: Path, args) -> int:
@@ -585,7 +593,9 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
 
     viewer = parent()
     viewer.add_argument("--rrd", default=None, help="write a rerun recording to this .rrd file")
-    viewer.add_argument("--spawn", action="store_true", help="open the rerun viewer live")
+    viewer.add_argument(
+        "--spawn", action="store_true", help="open the rerun viewer with the run's recording"
+    )
 
     engine = parent()
     engine.add_argument(
@@ -651,8 +661,8 @@ def _backend_option(p, choices=ESTIMATOR_NAMES) -> None:
         "--backend",
         default="ekf",
         choices=choices,
-        help="SLAM back end: the EKF, the EKF with first-estimates Jacobians (ekf-fej), gtsam "
-        "iSAM2 (online), or batch LM",
+        help="SLAM back end (default ekf): "
+        + "; ".join(f"{name}: {ESTIMATORS[name].description}" for name in choices),
     )
 
 

@@ -1,10 +1,10 @@
 """The main job, ``lineslam demo``: the noise policies side by side on the default scenario.
 
-The same simulated data (scenario, seed) is run through the EKF — and every other back end
-asked for — with each noise policy (naive, inflated and bias-state by default); the demo
-writes ``demo.rrd`` (the EKF runs, one prefix per policy, one blueprint), ``summary.json``
-(one object per run, the keys of ``lineslam run``), ``report.md`` with the table, and PNG
-figures (maps with 2σ bands and trajectories, NEES over time with the χ² band).
+The same simulated data (scenario, seed) is run through each back end asked for (the EKF and
+iSAM2 by default) with each noise policy (naive, inflated and bias-state by default); the demo
+writes ``demo.rrd`` (the first back end's runs, one prefix per policy, one blueprint),
+``summary.json`` (one object per run, the keys of ``lineslam run``), ``report.md`` with the
+table, and PNG figures (maps with 2σ bands and trajectories, NEES over time with the χ² band).
 """
 
 from __future__ import annotations
@@ -80,19 +80,20 @@ def run_demo(
     ekf_engine: str = "sparse",
 ) -> dict:
     """Run the demo and write every file; returns a summary for the CLI. The recording and the
-    figures show the EKF runs; the other back ends add rows to the table and summary.json."""
+    figures show the runs of the first back end (the EKF by default); the others add rows to
+    the table and summary.json."""
     from viz.slam_figures import write_demo_figures
 
+    shown, *rest = backends
     scenario, runs = run_policies(
-        DEFAULT_SCENARIO, seed, steps, policies, quiet, version, "ekf", ekf_engine
+        DEFAULT_SCENARIO, seed, steps, policies, quiet, version, shown, ekf_engine
     )
     others = []
-    for name in backends:
-        if name != "ekf":
-            _, extra = run_policies(
-                DEFAULT_SCENARIO, seed, steps, policies, quiet, version, name, ekf_engine
-            )
-            others += [s for s, _ in extra.values()]
+    for name in rest:
+        _, extra = run_policies(
+            DEFAULT_SCENARIO, seed, steps, policies, quiet, version, name, ekf_engine
+        )
+        others += [s for s, _ in extra.values()]
     log_s = log_recording(out_dir / "demo.rrd", scenario, runs)
     run_s = sum(s["runtime_s"] - s["trace_s"] for s, _ in runs.values())
     trace_s = sum(s["trace_s"] for s, _ in runs.values())

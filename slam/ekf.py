@@ -107,7 +107,9 @@ class LineEKF(GaussianMap):
         if nb:
             _check_covariance(bias_cov0, "the bias prior")
         if engine not in EKF_ENGINES:
-            raise FilterError(f"unknown EKF engine {engine!r}; choose sparse or filterpy")
+            raise FilterError(
+                f"unknown EKF engine {engine!r}; choose one of {', '.join(EKF_ENGINES)}"
+            )
         if psd_check not in ("cheap", "full", "off"):
             raise FilterError(f"unknown psd_check {psd_check!r}; choose cheap, full or off")
         P = np.zeros((3 + nb, 3 + nb))
@@ -335,7 +337,9 @@ class EKFEstimator:
         update_mode: str = "stacked",
     ):
         if update_mode not in UPDATE_MODES:
-            raise FilterError(f"unknown update mode {update_mode!r}; choose stacked or sequential")
+            raise FilterError(
+                f"unknown update mode {update_mode!r}; choose one of {', '.join(UPDATE_MODES)}"
+            )
         b0, B0 = (None, None) if bias_prior is None else bias_prior
         self.filter = LineEKF(
             pose0, P0, T_robot_laser, engine=engine, bias0=b0, bias_cov0=B0, fej=fej
@@ -373,10 +377,15 @@ class EKFEstimator:
         if pairs:
             if self.update_mode == "stacked":
                 nis, dof = ekf.update(pairs, sens), 2 * len(pairs)
-            else:
-                for m, pair in enumerate(pairs):
-                    nis += ekf.update([pair], None if sens is None else sens[m : m + 1])
-                    dof += 2
+            else:  # line by line, all or nothing: a failed line undoes the ones before it
+                x0, P0 = ekf.x.copy(), ekf.P.copy()
+                try:
+                    for m, pair in enumerate(pairs):
+                        nis += ekf.update([pair], None if sens is None else sens[m : m + 1])
+                        dof += 2
+                except FilterError:
+                    ekf.x, ekf.P = x0, P0
+                    raise
         for i in used:
             landmarks[i] = observations[i].landmark
         for i, o in enumerate(observations):

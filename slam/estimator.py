@@ -32,7 +32,9 @@ INITIAL_POSE_COV = np.diag([1e-6, 1e-6, 1e-8])
 
 
 class EstimatorError(LineslamError):
-    """An estimator cannot do what it was asked; its state is left as it was."""
+    """An estimator cannot do what it was asked. Refused observations (see
+    :func:`check_observations`) leave every estimator as it was, and so does an EKF update that
+    fails numerically; a graph whose iSAM2 update fails cannot go on."""
 
 
 @dataclass(frozen=True)
@@ -228,7 +230,7 @@ class Estimator(Protocol):
 
     def correct(self, observations: Sequence[Observation]) -> Correction:
         """Update with the matched observations and add the new ones as landmarks; raises
-        :class:`EstimatorError` (state unchanged) if that is not possible."""
+        :class:`EstimatorError` if that is not possible (see there for what is left)."""
 
     def landmark(self, j: int) -> np.ndarray:
         """Landmark j's current estimate (2,)."""

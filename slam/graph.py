@@ -11,8 +11,8 @@ policy.
 :class:`GraphEstimator` is an :class:`~slam.estimator.Estimator`: the recipe's association
 runs on its Gaussian view (:meth:`GraphEstimator.view`): the predicted pose with its marginal
 (carried forward through the odometry like an EKF prediction) and each landmark's iSAM2
-marginal, block-diagonal. ``finish`` reports iSAM2's online estimates (``mode="isam2"``) or
-the whole graph re-solved by Levenberg-Marquardt (``mode="batch"``).
+marginal (jointly for the landmarks near the robot). ``finish`` reports iSAM2's online
+estimates, or with ``smooth`` the whole graph re-solved by Levenberg-Marquardt.
 """
 
 from __future__ import annotations
@@ -38,8 +38,6 @@ from slam.result import RunResult
 
 #: robust kernels on the whitened line errors: none, Huber (k = 1.345), Cauchy (k = 2.3849)
 ROBUST_KERNELS = ("none", "huber", "cauchy")
-#: what :meth:`GraphEstimator.finish` reports: iSAM2's online estimates, or a batch re-solve
-GRAPH_MODES = ("isam2", "batch")
 
 
 class GraphError(EstimatorError):
@@ -153,7 +151,9 @@ class GraphEstimator:
     marginal_every: int = 20
     #: (mean, covariance) of the scanner-parameter variable B(0), or None for none
     bias_prior: tuple | None = None
-    mode: str = "isam2"
+    #: finish by re-solving the whole graph (batch Levenberg-Marquardt) instead of reporting
+    #: iSAM2's online estimates
+    smooth: bool = False
     extents: Extents = field(default_factory=Extents)
     #: the gate reads the joint marginal of the pose and the nearby landmarks (their
     #: cross-covariances); without it, each block's own marginal
@@ -167,8 +167,6 @@ class GraphEstimator:
             raise GraphError(
                 f"unknown robust kernel {self.robust!r}; choose one of {', '.join(ROBUST_KERNELS)}"
             )
-        if self.mode not in GRAPH_MODES:
-            raise GraphError(f"unknown graph mode {self.mode!r}; choose isam2 or batch")
         self.gtsam, self.X, self.L = gtsam, X, L
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
@@ -436,7 +434,8 @@ class GraphEstimator:
 
     def batch(self):
         """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns
-        (poses (K, 3), pose marginals (K, 3, 3) world frame, body-frame marginals, lines)."""
+        (poses (K, 3), pose marginals (K, 3, 3) world frame, the same body frame, lines (L, 2),
+        line marginals (L, 2, 2))."""
         gtsam, X, L = self.gtsam, self.X, self.L
         params = gtsam.LevenbergMarquardtParams()
         params.setRelativeErrorTol(1e-12)  # converge to the optimum, not to gtsam's 1e-5
@@ -499,14 +498,14 @@ def body_errors(estimate_xyt: np.ndarray, truth_xyt: np.ndarray) -> np.ndarray:
 def finish_graph(result: RunResult, estimator: GraphEstimator) -> RunResult:
     """Turn a run of the graph estimator into its reported result.
 
-    ``isam2``: the online estimates (each pose as iSAM2 had it at its own step, like a filter),
-    every landmark's marginal renewed. ``batch``: the whole graph re-solved by
+    Without ``smooth``: the online estimates (each pose as iSAM2 had it at its own step, like a
+    filter), every landmark's marginal renewed. With it: the whole graph re-solved by
     Levenberg-Marquardt — the smoothed trajectory and map with their marginals. Either way the
     pose NEES is the body-frame error against the body-frame marginal.
     """
     from dataclasses import replace
 
-    if estimator.mode == "batch":
+    if estimator.smooth:
         poses, world, body, lines, covs = estimator.batch()
         result = replace(
             result, estimate=poses, estimate_cov=world, landmarks=lines, landmark_covs=covs

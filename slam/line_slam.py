@@ -50,8 +50,9 @@ class StepRecord:
     association's verdict (a landmark index, :data:`~slam.association.NEW` or
     :data:`~slam.association.SKIP`), ``landmarks`` the landmark it updated or created (-1 for
     none) and ``created`` whether it created it. ``pose`` (3,) and ``pose_cov`` (3, 3) after
-    the correction; ``nis`` with ``nis_dof`` degrees of freedom (0 without an update or for an
-    estimator without one); ``bias`` (B,) and ``bias_cov`` (B, B) the bias states."""
+    the correction; ``nis`` with ``nis_dof`` degrees of freedom (``nis_dof`` 0 without an
+    update; ``nis`` nan for an estimator that has none); ``bias`` (B,) and ``bias_cov`` (B, B)
+    the bias states."""
 
     lines: list[LineFeature]
     assignment: np.ndarray
@@ -183,7 +184,7 @@ class SlamConfig:
     def __post_init__(self) -> None:
         estimator_spec(self.backend)  # a clear error for an unknown name
         NoisePolicy.parse(self.noise)
-        if self.loop_closure and estimator_spec(self.backend).kind != "graph":
+        if self.loop_closure and not estimator_spec(self.backend).pose_constraints:
             raise LineslamError(
                 f"loop closure adds pose constraints, which the {self.backend} back end cannot "
                 "hold: use isam2 or batch"
@@ -194,11 +195,12 @@ class SlamConfig:
             )
 
     def summary(self) -> dict:
-        """The keys of ``summary.json``: an option the estimator does not read is None."""
-        kind = estimator_spec(self.backend).kind
+        """The keys of ``summary.json``: ``robust`` and ``ekf_engine`` are None for an
+        estimator that does not read them (``update`` is reported as given)."""
+        reads = estimator_spec(self.backend).reads
         out = asdict(self)
-        out["robust"] = self.robust if kind == "graph" else None
-        out["ekf_engine"] = self.ekf_engine if kind == "ekf" else None
+        out["robust"] = self.robust if "robust" in reads else None
+        out["ekf_engine"] = self.ekf_engine if "ekf_engine" in reads else None
         return out
 
 

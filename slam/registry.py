@@ -30,13 +30,15 @@ class EstimatorOptions:
 
 @dataclass(frozen=True)
 class EstimatorSpec:
-    """A named estimator. ``kind`` is ``"ekf"`` (reads ``ekf_engine`` and ``update_mode``) or
-    ``"graph"`` (reads ``robust``); ``live`` says whether ``lineslam online`` offers it."""
+    """A named estimator: what it is, which :class:`EstimatorOptions` it reads, whether
+    ``lineslam online`` offers it (``live``), whether it holds past poses and so takes loop
+    constraints (``pose_constraints``), and how it is built."""
 
     name: str
     description: str
-    kind: str
+    reads: frozenset[str]
     live: bool
+    pose_constraints: bool
     build: Callable[..., Estimator]
 
 
@@ -55,32 +57,42 @@ def _ekf(fej: bool):
     return build
 
 
-def _graph(mode: str):
+def _graph(smooth: bool):
     def build(pose0, T_robot_laser, bias_prior, options: EstimatorOptions, extents) -> Estimator:
         return GraphEstimator(
             pose0,
             T_robot_laser,
             robust=options.robust,
             bias_prior=bias_prior,
-            mode=mode,
+            smooth=smooth,
             extents=extents,
         )
 
     return build
 
 
+_EKF_OPTIONS = frozenset({"ekf_engine", "update_mode"})
+_GRAPH_OPTIONS = frozenset({"robust"})
 ESTIMATORS: dict[str, EstimatorSpec] = {
     spec.name: spec
     for spec in (
-        EstimatorSpec("ekf", "the EKF", "ekf", True, _ekf(False)),
-        EstimatorSpec("ekf-fej", "the EKF with first-estimates Jacobians", "ekf", True, _ekf(True)),
-        EstimatorSpec("isam2", "gtsam iSAM2 (online)", "graph", True, _graph("isam2")),
+        EstimatorSpec("ekf", "the EKF", _EKF_OPTIONS, True, False, _ekf(False)),
+        EstimatorSpec(
+            "ekf-fej",
+            "the EKF with first-estimates Jacobians",
+            _EKF_OPTIONS,
+            True,
+            False,
+            _ekf(True),
+        ),
+        EstimatorSpec("isam2", "gtsam iSAM2 (online)", _GRAPH_OPTIONS, True, True, _graph(False)),
         EstimatorSpec(
             "batch",
-            "gtsam iSAM2, then the whole graph by batch LM",
-            "graph",
+            "gtsam iSAM2, then the whole graph by batch Levenberg-Marquardt",
+            _GRAPH_OPTIONS,
             False,
-            _graph("batch"),
+            True,
+            _graph(True),
         ),
     )
 }

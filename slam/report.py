@@ -1,4 +1,5 @@
-"""Every human-readable text of lineslam: the commands' summaries and the markdown reports.
+"""The human-readable texts of the mapping commands: the summaries of run, replay, eval,
+compare and live sessions, and the markdown reports of demo and compare.
 
 Each function takes the finished numbers (a ``summary.json`` dict) and returns text; none
 computes an estimate or prints.
@@ -145,14 +146,15 @@ def demo_table(summaries: list[dict]) -> str:
 
 def demo_report(summaries: list[dict], overhead: float) -> str:
     """``report.md`` of ``lineslam demo``."""
-    by = {s["noise"]: s for s in summaries if s["backend"] == "ekf"}
+    shown = summaries[0]["backend"]  # the back end whose runs the recording shows
+    by = {s["noise"]: s for s in summaries if s["backend"] == shown}
     naive, inflated, bias = by.get("naive"), by.get("inflated"), by.get("bias-state")
     lines = [
         "# lineslam demo",
         "",
         f"Scenario `{summaries[0]['scenario']}`, seed {summaries[0]['seed']}, "
         f"{summaries[0]['steps']} steps; the same simulated data (a PLS with systematic range "
-        "errors) run through the EKF with each noise policy.",
+        "errors) run through each back end with each noise policy.",
         "",
         demo_table(summaries),
         "![maps](maps.png)",

@@ -197,9 +197,10 @@ def bias_statistics(biases: list[dict]) -> dict:
 
 
 def make_executor(workers: int = 1, scheduler: str | None = None, dask_local: int | None = None):
-    """The executor of a sweep and a function that shuts it down: a Dask client's executor
-    (``scheduler`` ``tcp://HOST:PORT``, or a local cluster of ``dask_local`` workers on
-    127.0.0.1), else ``workers`` local processes (None: run in this process for 1)."""
+    """The executor of a sweep and a function that shuts it down. With ``scheduler``
+    (``tcp://HOST:PORT``) or ``dask_local`` (a local cluster of that many workers on
+    127.0.0.1): a Dask client's executor. Else ``workers`` local processes, or no executor at
+    all (the runs in this process) for ``workers == 1``."""
     if scheduler or dask_local:
         try:
             from dask.distributed import Client, LocalCluster

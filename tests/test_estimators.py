@@ -115,3 +115,26 @@ def test_the_filterpy_engine_gives_the_same_run():
     np.testing.assert_allclose(b.landmarks, a.landmarks, rtol=0, atol=1e-9)
     np.testing.assert_allclose(b.bias, a.bias, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(b.nis_dof, a.nis_dof)
+
+
+@pytest.mark.parametrize("name", LIVE_ESTIMATORS)
+def test_ctrl_c_inside_a_step_ends_the_session_after_that_step(name):
+    """SIGINT while a scan is being mapped (here: from the observer, inside the step) is held
+    until the step is done; the session then ends, finished, with every scan it mapped."""
+    import os
+    import signal
+
+    class CtrlC:
+        def on_step(self, k, step, record, slam):
+            if k == 12:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        def finish(self, slam):
+            pass
+
+    source = SimulatedSource(build_scenario("corridor"), seed=3, steps=40)
+    slam = build_line_slam(SlamConfig(backend=name), np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    result, stats = map_live(iter([s.scan for s in source]), slam, observer=CtrlC())
+    assert stats["interrupted"] and stats["scans_received"] == 13
+    assert np.all(np.isfinite(np.array(stats["map_covs"]))) and stats["landmarks"] >= 1
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored

@@ -10,13 +10,16 @@ from viz.rerun_log import RUN_COLOURS
 
 
 def plot_anees(ax, pairs: list[dict]) -> None:
-    """ANEES of every pair over the steps, with the two-sided 95 % band for its run count."""
+    """ANEES of every pair over the steps, with the two-sided 95 % band for its run count; one
+    colour per noise policy, one line style per back end (in order of appearance)."""
+    backends = list(dict.fromkeys(p["backend"] for p in pairs))
+    styles = ["-", "--", ":", "-."]
     for k, p in enumerate(pairs):
         if not p.get("runs_ok"):
             continue
         anees = np.array([np.nan if v is None else v for v in p["anees_pose"]], dtype=float)
         colour = np.array(RUN_COLOURS.get(p["noise"], [60, 120, 230])) / 255.0
-        style = "-" if p["backend"] == "ekf" else ("--" if p["backend"] == "isam2" else ":")
+        style = styles[backends.index(p["backend"]) % len(styles)]
         ax.semilogy(anees, style, color=colour, lw=0.9, label=f"{p['backend']}/{p['noise']}")
         if k == 0:
             ax.axhspan(*p["band"], color="0.85", zorder=0, label=f"95 % band ({p['runs_ok']} runs)")
