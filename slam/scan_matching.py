@@ -38,9 +38,25 @@ class ScanMatchError(LineslamError):
 
 
 @njit(cache=True)
-def _pair(src, ref, x, max_distance, max_gap, residual, normal):
+def _window(bearings, qx, qy, max_distance):
+    """The index range of the reference points (``bearings`` ascending, as seen from the
+    reference origin) that can lie within ``max_distance`` of the point (qx, qy): those within
+    ``asin(max_distance / |q|)`` of its bearing (all of them when |q| <= max_distance)."""
+    m = bearings.shape[0]
+    rq = math.sqrt(qx * qx + qy * qy)
+    if rq <= max_distance:
+        return 0, m
+    half = math.asin(max_distance / rq)
+    b = math.atan2(qy, qx)
+    return np.searchsorted(bearings, b - half), np.searchsorted(bearings, b + half, "right")
+
+
+@njit(cache=True)
+def _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal):
     """Pair each point of ``src`` moved by pose ``x`` with a line of ``ref``: fills the signed
-    point-to-line ``residual`` (inf where unpaired) and the line's unit ``normal``."""
+    point-to-line ``residual`` (inf where unpaired) and the line's unit ``normal``. The nearest
+    point is searched among the reference points within the bearing window of
+    :func:`_window` (exactly the candidates within ``max_distance``)."""
     c, s = math.cos(x[2]), math.sin(x[2])
     n, m = src.shape[0], ref.shape[0]
     limit = max_distance * max_distance
@@ -49,7 +65,8 @@ def _pair(src, ref, x, max_distance, max_gap, residual, normal):
         qx = c * src[i, 0] - s * src[i, 1] + x[0]
         qy = s * src[i, 0] + c * src[i, 1] + x[1]
         best, j = limit, -1
-        for k in range(m):
+        lo, hi = _window(bearings, qx, qy, max_distance)
+        for k in range(lo, hi):
             d2 = (ref[k, 0] - qx) ** 2 + (ref[k, 1] - qy) ** 2
             if d2 < best:
                 best, j = d2, k
@@ -73,20 +90,25 @@ def _pair(src, ref, x, max_distance, max_gap, residual, normal):
 
 @njit(cache=True)
 def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip):
-    """Point-to-line ICP of ``src`` (N, 2) against ``ref`` (M, 2, in beam order), from the
-    guess ``x0`` (the pose of src's frame in ref's frame). Returns ``(x, H, sigma2, pairs,
+    """Point-to-line ICP of ``src`` (N, 2) against ``ref`` (M, 2, in beam order: bearings
+    ascending, as :func:`laser_points` gives them), from the guess ``x0`` (the pose of src's
+    frame in ref's frame). Returns ``(x, H, sigma2, pairs,
     score)``: the pose, the Gauss-Newton normal matrix and residual variance at it, the number
     of pairs used, and the score (the mean of min(residual², score_clip²) over all of src,
     unpaired points counting score_clip²: lower is better)."""
     x = x0.copy()
     n = src.shape[0]
+    bearings = np.arctan2(ref[:, 1], ref[:, 0])
+    for k in range(1, bearings.shape[0]):  # keep the search windows valid for any input
+        if bearings[k] < bearings[k - 1]:
+            bearings[k] = bearings[k - 1]
     residual = np.empty(n)
     normal = np.zeros((n, 2))
     H = np.zeros((3, 3))
     sigma2 = 0.0
     pairs = 0
     for _ in range(max_iterations):
-        _pair(src, ref, x, max_distance, max_gap, residual, normal)
+        _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal)
         a = np.abs(residual)
         finite = a[np.isfinite(a)]
         if finite.size < 10:
@@ -125,7 +147,7 @@ def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip
         sigma2 = sse / max(pairs - 3, 1)
         if abs(dx[0]) + abs(dx[1]) < 1e-5 and abs(dx[2]) < 1e-6:
             break
-    _pair(src, ref, x, max_distance, max_gap, residual, normal)
+    _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal)
     score = 0.0
     clip2 = score_clip * score_clip
     for i in range(n):
