@@ -233,6 +233,22 @@ class GraphEstimator:
         p = self._estimate.atPose2(self.X(k))
         return np.array([p.x(), p.y(), p.theta()])
 
+    def relative_pose(self, k_from: int, k_to: int) -> tuple[np.ndarray, np.ndarray]:
+        """The estimated pose of step ``k_to`` seen from step ``k_from`` (robot frame) and its
+        covariance, from iSAM2's joint marginal of the two poses (both in the graph)."""
+        X = self.X
+        try:
+            joint = self.isam.jointMarginalCovariance([X(k_from), X(k_to)]).fullMatrix()
+        except (RuntimeError, IndexError) as exc:
+            raise GraphError(f"iSAM2 joint marginal failed: {one_line(exc)}") from None
+        a, b = self._estimate.atPose2(X(k_from)), self._estimate.atPose2(X(k_to))
+        # body-frame tangents: between(a, b) moves by -Ad(b^-1 a) for a, by identity for b
+        J = np.hstack((-b.between(a).AdjointMap(), np.eye(3)))
+        rel = a.between(b)
+        body = J @ joint @ J.T  # the relative pose's covariance in its own body frame
+        G = body_jacobian(rel.theta())  # ... as (x, y, theta) of the relative pose
+        return np.array([rel.x(), rel.y(), rel.theta()]), G @ body @ G.T
+
     def add_constraints(self, constraints) -> None:
         """Add loop constraints (:class:`slam.loop_closure.LoopConstraint`: the pose of step
         ``k_to`` seen from ``k_from``) as between factors under a Cauchy kernel (k = 1 on the

@@ -9,9 +9,11 @@ the current position. It matches the current scan against the nearest few by poi
 by ±``seed_turn`` (drift is mostly heading), and accepts a match only if it is good (enough
 pairs, a low score) and well constrained in every direction (the matched covariance's largest
 standard deviation at most ``max_sd``: a corridor's walls alone do not say where along it the
-robot is). An accepted match is a constraint between the keyframe's pose and the current one,
-with the match's covariance; the estimator adds it under a robust kernel, so that one false
-closure cannot wreck the map.
+robot is), and only if it agrees with the estimated relative pose of the two steps within a
+chi-square gate that includes the estimate's own joint uncertainty (a corridor's next door
+looks like this one). An accepted match is a constraint between the keyframe's pose and the
+current one, with the match's covariance; the estimator adds it under a robust kernel, so that
+one false closure cannot wreck the map.
 """
 
 from __future__ import annotations
@@ -45,6 +47,13 @@ class LoopClosureConfig:
     min_pairs: int = 80
     max_score: float = 0.004
     max_sd: float = 0.05
+    #: the gate of a match against the estimated relative pose (chi-square with 3 dof)
+    gate_probability: float = 0.999
+    #: added to a closing match's least-squares covariance (x, y in m, theta in rad): between
+    #: scans taken from different viewpoints the scanner's systematic range errors (incidence,
+    #: range) do not cancel as between consecutive scans, so the floor is three times the
+    #: front end's
+    floor_sd: tuple[float, float, float] = (0.03, 0.03, math.radians(0.5))
 
     def __post_init__(self) -> None:
         if self.keyframe_distance <= 0 or self.search_radius <= 0 or self.every < 1:
@@ -64,7 +73,7 @@ class LoopConstraint:
 
 class LoopCloser:
     """Keyframes and the search for revisits (see the module docstring). ``attempts`` counts
-    the matches tried, ``accepted`` the constraints found."""
+    the matches tried, ``accepted`` the constraints found (kept in ``constraints``)."""
 
     def __init__(
         self,
@@ -82,6 +91,10 @@ class LoopCloser:
         self._last_key_pose: np.ndarray | None = None
         self.attempts = 0
         self.accepted = 0
+        self.constraints: list[LoopConstraint] = []  # every constraint found
+        from scipy.stats import chi2
+
+        self._gate = float(chi2.ppf(self.config.gate_probability, 3))
 
     def observe(self, k: int, scan: Scan, estimator) -> list[LoopConstraint]:
         """Keep ``scan`` (step ``k``) as a keyframe if due, and return the loop constraints
@@ -127,9 +140,24 @@ class LoopCloser:
         found = []
         for _, step, key_pose, key_points in near[: cfg.candidates]:
             constraint = self._verify(step, k, key_pose, pose, key_points, points)
-            if constraint is not None:
+            if constraint is not None and self._consistent(constraint, estimator):
+                self.accepted += 1
+                self.constraints.append(constraint)
                 found.append(constraint)
         return found
+
+    def _consistent(self, c: LoopConstraint, estimator) -> bool:
+        """The match agrees with the estimate of the same relative pose within the chi-square
+        gate, the estimate's own (joint-marginal) uncertainty included: a match that jumps to
+        the next door of a corridor is refused while the drift cannot explain it."""
+        estimate, cov = estimator.relative_pose(c.k_from, c.k_to)
+        e = c.delta - estimate
+        e[2] = math.remainder(e[2], 2 * math.pi)
+        try:
+            d2 = float(e @ np.linalg.solve(cov + c.cov, e))
+        except np.linalg.LinAlgError:
+            return False
+        return d2 <= self._gate
 
     def _verify(self, k_from, k_to, pose_from, pose_to, ref, src) -> LoopConstraint | None:
         """Match the current scan ``src`` against the keyframe ``ref``; the constraint, or
@@ -160,11 +188,10 @@ class LoopCloser:
         if best is None:
             return None
         x, H, sigma2, _, score = best
-        C_laser = sigma2 * np.linalg.inv(H) + np.diag(np.square(m.floor_sd))
+        C_laser = sigma2 * np.linalg.inv(H) + np.diag(np.square(cfg.floor_sd))
         if math.sqrt(float(np.max(np.linalg.eigvalsh(C_laser[:2, :2])))) > cfg.max_sd:
             return None  # not constrained in every direction (a corridor)
         delta, J = conjugate(self.T_robot_laser, x)
-        self.accepted += 1
         return LoopConstraint(k_from, k_to, delta, J @ C_laser @ J.T, float(score))
 
     def report(self) -> dict:

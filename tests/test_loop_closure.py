@@ -1,0 +1,97 @@
+"""Loop closure: the constraints it finds agree with the truth, and a false one injected into
+the graph (in simulation and on a real log) leaves the map intact."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from features import Pose2, wrap_angle
+from scenarios.library import build_scenario
+from sensors.odometry import relative_pose
+from slam.evaluation import ate_rmse
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.loop_closure import LoopClosureConfig, LoopClosureError, LoopConstraint
+from slam.pipeline import run
+from slam.sources import SimulatedSource
+
+RAW = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen-raw"
+
+
+class FalseClosure:
+    """An observer that, at step ``at``, adds a constraint claiming the robot is back where it
+    was at step ``to`` (it is not), with a confident covariance (1 cm, 0.5°)."""
+
+    def __init__(self, at: int, to: int):
+        self.at, self.to = at, to
+
+    def on_step(self, k, step, record, slam):
+        if k == self.at:
+            cov = np.diag([1e-4, 1e-4, np.radians(0.5) ** 2])
+            slam.estimator.add_constraints([LoopConstraint(self.to, k, np.zeros(3), cov, 0.0)])
+
+    def finish(self, slam):
+        pass
+
+
+@pytest.mark.slow
+def test_closures_found_in_simulation_agree_with_the_truth_and_a_false_one_does_no_harm():
+    scenario = build_scenario("corridor-loop")
+    config = SlamConfig(backend="isam2", front_end="icp", loop_closure=True)
+    results, closers = {}, {}
+    for name, observer in (("clean", None), ("false", FalseClosure(at=500, to=150))):
+        source = SimulatedSource(scenario, seed=1, steps=600)
+        slam = build_line_slam(config, source.pose0, source.T_robot_laser)
+        results[name] = run(source, slam, observer)
+        closers[name] = slam.loop_closer
+    truth = results["clean"].truth
+    found = closers["clean"].constraints
+    assert len(found) >= 20  # the second lap revisits the first
+    # each closure against the true relative pose, with its own covariance: at most the
+    # chi2(3) 99.9 % quantile for 95 % of them (a few may be off: the kernel is robust)
+    nees = []
+    for c in found:
+        e = c.delta - relative_pose(Pose2(*truth[c.k_from]), Pose2(*truth[c.k_to]))
+        e[2] = wrap_angle(e[2])
+        nees.append(e @ np.linalg.solve(c.cov, e))
+    assert np.mean(np.array(nees) <= chi2.ppf(0.999, 3)) >= 0.95
+    clean, false = (ate_rmse(results[k].estimate, truth) for k in ("clean", "false"))
+    # steps 150 and 500 are 12 m apart: a Gaussian constraint would pull them together; under
+    # the Cauchy kernel the map stays within 20 % (and 3 cm) of the clean run's accuracy
+    assert false < max(1.2 * clean, clean + 0.03), (clean, false)
+    np.testing.assert_array_less(
+        np.hypot(*(truth[150, :2] - truth[500, :2])), 20.0
+    )  # the claim is false by far more than the tolerance above
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not RAW.is_dir(), reason="../shared/datasets/carmen-raw is not beside")
+def test_a_false_closure_on_a_real_log_leaves_the_map_intact():
+    """ACES, its first 900 scans with loop closure: a false constraint (scan 800 "is" scan 100,
+    several metres away) changes the trajectory by less than 5 cm anywhere."""
+    from sensors.carmen import read_carmen
+    from slam.replay import replay_log
+
+    log = read_carmen(RAW / "aces.clf.bz2")
+    config = SlamConfig(backend="isam2", front_end="icp", loop_closure=True)
+    clean, _, _ = replay_log(log, config, "log", steps=900)
+    false, _, _ = replay_log(log, config, "log", steps=900, observer=FalseClosure(800, 100))
+    apart = np.hypot(*(clean.estimate[800, :2] - clean.estimate[100, :2]))
+    assert apart > 2.0  # the claim is false
+    moved = np.hypot(*(false.estimate[:, :2] - clean.estimate[:, :2]).T)
+    assert moved.max() < 0.05, moved.max()
+
+
+def test_impossible_parameters_are_refused():
+    with pytest.raises(LoopClosureError):
+        LoopClosureConfig(search_radius=0.0)
+
+
+def test_loop_closure_needs_a_back_end_that_holds_past_poses():
+    from features import LineslamError
+
+    with pytest.raises(LineslamError, match="cannot hold"):
+        SlamConfig(backend="ekf", loop_closure=True)
