@@ -35,6 +35,7 @@ bench: venv
 	$(BIN)/python benchmarks/bench_slam.py
 	$(BIN)/python benchmarks/bench_graph.py
 	$(BIN)/python benchmarks/bench_replay.py
+	$(BIN)/python benchmarks/bench_raw_logs.py
 	$(BIN)/python benchmarks/bench_compare.py
 
 lint: venv

@@ -158,6 +158,9 @@ class GraphEstimator:
     #: the gate reads the joint marginal of the pose and the nearby landmarks (their
     #: cross-covariances); without it, each block's own marginal
     joint_gate: bool = True
+    #: a loop constraint that disagrees with the estimate by more than this (x, y in m, theta
+    #: in rad) relinearises the graph at once
+    relinearize_beyond: tuple = (0.05, 0.05, 0.02)
 
     def __post_init__(self) -> None:
         import gtsam
@@ -252,9 +255,16 @@ class GraphEstimator:
     def add_constraints(self, constraints) -> None:
         """Add loop constraints (:class:`slam.loop_closure.LoopConstraint`: the pose of step
         ``k_to`` seen from ``k_from``) as between factors under a Cauchy kernel (k = 1 on the
-        whitened error), and update with every variable relinearised where it moved."""
+        whitened error), and update; where a constraint moves the graph by more than
+        ``relinearize_beyond`` (m, rad) every variable that moved is relinearised at once."""
         gtsam, X = self.gtsam, self.X
+        large = False
         for c in constraints:
+            a, b = self._estimate.atPose2(X(c.k_from)), self._estimate.atPose2(X(c.k_to))
+            rel = a.between(b)
+            error = np.abs(np.asarray(c.delta) - [rel.x(), rel.y(), rel.theta()])
+            error[2] = abs(wrap_angle(error[2]))
+            large |= bool(np.any(error > self.relinearize_beyond))
             noise = gtsam.noiseModel.Robust.Create(
                 gtsam.noiseModel.mEstimator.Cauchy.Create(1.0),
                 gtsam.noiseModel.Gaussian.Covariance(np.asarray(c.cov, dtype=float)),
@@ -263,7 +273,7 @@ class GraphEstimator:
                 gtsam.BetweenFactorPose2(X(c.k_from), X(c.k_to), Pose2_(c.delta), noise)
             )
         self.closures += len(constraints)
-        self._update(observed=[], relinearize=True)
+        self._update(observed=[], relinearize=large)
 
     def finish(self, result: RunResult) -> RunResult:
         """See :func:`finish_graph`."""
