@@ -616,8 +616,8 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "--front-end",
         default="none",
         choices=FRONT_ENDS,
-        help="icp: the motion between scans from point-to-line ICP, fused with the odometry; "
-        "none (default): the odometry as it is",
+        help="icp: the motion between scans from point-to-line ICP, fused with the odometry "
+        "(the default of replay and online); none: the odometry as it is (the default of run)",
     )
     front.add_argument(
         "--loop-closure",
@@ -801,7 +801,7 @@ def build_parser() -> argparse.ArgumentParser:
     onl.add_argument("--record", default=None, help="append every telegram to this file")
     onl.add_argument("--scans", type=positive_int, default=100, help="stop after N scans (100)")
     onl.add_argument("--out", default=None, help="write summary.json here")
-    onl.set_defaults(func=_cmd_online)
+    onl.set_defaults(func=_cmd_online, front_end="icp")
 
     rep = sub.add_parser(
         "replay",
@@ -834,7 +834,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--tolerance", type=float, default=None, help="stamp tolerance for --relations (s)"
     )
     rep.add_argument("--out", default=None, help="write summary.json, TUM files and map.json")
-    rep.set_defaults(func=_cmd_replay)
+    rep.set_defaults(func=_cmd_replay, front_end="icp")
 
     ev = sub.add_parser(
         "eval",

@@ -38,7 +38,7 @@ from slam.estimator import Estimator, Observation
 from slam.loop_closure import LoopCloser
 from slam.models import line_to_world
 from slam.registry import EstimatorOptions, build_estimator, estimator_spec
-from slam.scan_matching import ScanMatcher
+from slam.scan_matching import ScanMatchConfig, ScanMatcher
 
 #: the front ends: none (the odometry as it is) or point-to-line ICP fused with the odometry
 FRONT_ENDS = ("none", "icp")
@@ -233,7 +233,10 @@ def build_line_slam(
     estimator = build_estimator(
         config.backend, pose0, T_robot_laser, bias_prior(extraction), options, extents
     )
-    front_end = ScanMatcher(T_robot_laser) if config.front_end == "icp" else None
+    front_end = None
+    if config.front_end == "icp":
+        matching = ScanMatchConfig.for_scanner(extraction.systematic.q_r)
+        front_end = ScanMatcher(T_robot_laser, matching)
     closer = LoopCloser(T_robot_laser) if config.loop_closure else None
     return LineSlam(
         estimator,

@@ -17,7 +17,9 @@ per match it was 0.3-3.1.
 increment (constant velocity: raw odometry stalls and then jumps) — and keeps the better by
 the matcher's own score. A good match is fused with the odometry (information-weighted) when
 the two agree within a chi-square gate; when they disagree the match alone is used (the wheels
-slipped, stalled or jumped); without a good match the odometry is used as it is.
+slipped, stalled or jumped) if it is constrained in every direction, else the odometry (a
+corridor's walls alone do not say how far the robot went along it); without a good match the
+odometry is used as it is.
 """
 
 from __future__ import annotations
@@ -173,9 +175,21 @@ class ScanMatchConfig:
     floor_sd: tuple[float, float, float] = (0.01, 0.01, math.radians(0.25))
     #: the gate of the odometry against the match (chi-square with 3 dof)
     gate_probability: float = 0.999
+    #: a match that disagrees with the odometry replaces it only if it is constrained in every
+    #: direction: its largest position sd and its heading sd at most these (m, rad)
+    max_sd: tuple[float, float] = (0.05, math.radians(1.0))
     #: added to the odometry's covariance in the fusion (x, y in m, theta in rad)
     odometry_floor_sd: tuple[float, float, float] = (0.02, 0.02, 0.02)
     min_range: float = 0.05
+
+    @classmethod
+    def for_scanner(cls, quantum: float, **overrides) -> ScanMatchConfig:
+        """The configuration for a scanner whose ranges come in steps of ``quantum`` (m): the
+        position floor is the quantum, and at least 1 cm (the LMS's 1 cm quanta gave the
+        honest covariances quoted in the module docstring; a PLS's 5 cm quanta move a match
+        by up to a few cm)."""
+        floor = max(0.01, float(quantum))
+        return cls(floor_sd=(floor, floor, math.radians(0.25)), **overrides)
 
     def __post_init__(self) -> None:
         if not (self.max_distance > 0 and self.max_gap > 0 and 0 < self.trim <= 1):
@@ -276,9 +290,13 @@ class ScanMatcher:
             Ci, Qi = np.linalg.inv(C), np.linalg.inv(Q)
         except np.linalg.LinAlgError:
             d2 = np.inf
-        if not d2 <= self._gate:
-            self.counts["match"] += 1
-            return z, C
+        if not d2 <= self._gate:  # they disagree: the match, if it is sure in every direction
+            sd_xy = math.sqrt(float(np.max(np.linalg.eigvalsh(C[:2, :2]))))
+            if sd_xy <= self.config.max_sd[0] and math.sqrt(C[2, 2]) <= self.config.max_sd[1]:
+                self.counts["match"] += 1
+                return z, C
+            self.counts["odometry"] += 1
+            return odometry.delta.copy(), odometry.cov
         cov = np.linalg.inv(Ci + Qi)
         cov = 0.5 * (cov + cov.T)
         # the information-weighted mean, taken about the match so the angle stays unwrapped

@@ -101,7 +101,8 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
     assert s["read"]["malformed_lines"] == 0 and s["read"]["clock"] == "ipc"
     # the EKF on the simulated corridor: ~3 cm; the synthetic odometry alone drifts ~1 m
     assert s["ate_rmse_m"] < 0.15 and s["ate_rmse_m"] < 0.3 * s["odometry_ate_rmse_m"]
-    assert s["real_time_factor"] > 10.0  # the target (measured in make bench)
+    # the log's duration over the run time (its speed is measured in make bench, not here)
+    assert s["real_time_factor"] == pytest.approx(s["log_duration_s"] / s["runtime_s"])
     assert set(s["files"]) == {
         "summary.json",
         "trajectory.tum",
