@@ -611,21 +611,6 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "--noise", default="inflated", choices=NOISE_CHOICES, help="line noise policy (inflated)"
     )
 
-    front = parent()
-    front.add_argument(
-        "--front-end",
-        default="none",
-        choices=FRONT_ENDS,
-        help="icp: the motion between scans from point-to-line ICP, fused with the odometry "
-        "(the default of replay and online); none: the odometry as it is (the default of run)",
-    )
-    front.add_argument(
-        "--loop-closure",
-        action="store_true",
-        help="recognise revisited places by scan matching and add them to the graph as robust "
-        "pose constraints (isam2 and batch back ends)",
-    )
-
     mapping = parent()
     mapping.add_argument(
         "--association",
@@ -652,8 +637,29 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "engine": engine,
         "noise": noise,
         "mapping": mapping,
-        "front": front,
+        "front": _front_parent("none"),
+        "front-live": _front_parent("icp"),
     }
+
+
+def _front_parent(default: str) -> argparse.ArgumentParser:
+    """The front-end options with the command's own default (a fresh parser each time: the
+    actions of a parent are shared by every child, and so would be its defaults)."""
+    front = argparse.ArgumentParser(add_help=False)
+    front.add_argument(
+        "--front-end",
+        default=default,
+        choices=FRONT_ENDS,
+        help="icp: the motion between scans from point-to-line ICP, fused with the odometry; "
+        f"none: the odometry as it is (default {default})",
+    )
+    front.add_argument(
+        "--loop-closure",
+        action="store_true",
+        help="recognise revisited places by scan matching and add them to the graph as robust "
+        "pose constraints (isam2 and batch back ends)",
+    )
+    return front
 
 
 def _backend_option(p, choices=ESTIMATOR_NAMES) -> None:
@@ -675,10 +681,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lineslam {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     P = _parents()
+
     # the options of the commands that map: run (a scenario) and replay (a log)
-    mapping_command = [
-        P[k] for k in ("noise", "mapping", "front", "engine", "seeded", "viewer", "output")
-    ]
+    def mapping_command(front: str):
+        return [P[k] for k in ("noise", "mapping", front, "engine", "seeded", "viewer", "output")]
 
     demo = sub.add_parser(
         "demo",
@@ -705,7 +711,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser(
         "run",
-        parents=mapping_command,
+        parents=mapping_command("front"),
         help="run SLAM on a simulated scenario",
         description="Simulate a scenario (seeded), run the SLAM back end on it, and report "
         "accuracy and consistency; with --out, write summary.json, TUM trajectories and the map.",
@@ -784,7 +790,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     onl = sub.add_parser(
         "online",
-        parents=[P["noise"], P["front"], P["engine"], P["viewer"], P["output"]],
+        parents=[P["noise"], P["front-live"], P["engine"], P["viewer"], P["output"]],
         help="map live from a PLS/LMS on a serial port (or an emulator's pty)",
         description="Map live; without odometry the motion model is a random walk "
         "(line-only SLAM). --record keeps every telegram for lineslam replay.",
@@ -801,11 +807,11 @@ def build_parser() -> argparse.ArgumentParser:
     onl.add_argument("--record", default=None, help="append every telegram to this file")
     onl.add_argument("--scans", type=positive_int, default=100, help="stop after N scans (100)")
     onl.add_argument("--out", default=None, help="write summary.json here")
-    onl.set_defaults(func=_cmd_online, front_end="icp")
+    onl.set_defaults(func=_cmd_online)
 
     rep = sub.add_parser(
         "replay",
-        parents=mapping_command,
+        parents=mapping_command("front-live"),
         help="map a recorded log: a CARMEN log, or a recording of lineslam online",
         description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM, plain or .gz) with any back "
         "end. --odometry log uses the poses logged on the laser lines as odometry (raw logs); "
@@ -834,7 +840,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--tolerance", type=float, default=None, help="stamp tolerance for --relations (s)"
     )
     rep.add_argument("--out", default=None, help="write summary.json, TUM files and map.json")
-    rep.set_defaults(func=_cmd_replay, front_end="icp")
+    rep.set_defaults(func=_cmd_replay)
 
     ev = sub.add_parser(
         "eval",

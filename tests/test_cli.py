@@ -44,3 +44,15 @@ def test_installed_console_script_and_bad_arguments():
     bad = subprocess.run([*exe, "run", "--noise", "optimistic"], capture_output=True, text=True)
     assert bad.returncode == 2
     assert "invalid choice" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_each_command_has_its_own_front_end_default():
+    """run keeps the odometry as it is (the figures of the simulation); replay and online match
+    scans. (Parent parsers share their actions, so one command's default must not leak.)"""
+    from slam.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["run"]).front_end == "none"
+    assert parser.parse_args(["replay", "x.log"]).front_end == "icp"
+    assert parser.parse_args(["online", "--port", "/dev/null"]).front_end == "icp"
+    assert parser.parse_args(["run"]).front_end == "none"  # still, after the others
