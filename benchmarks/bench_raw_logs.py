@@ -11,13 +11,11 @@ and ``--logs`` widen or narrow it. Writes the ``slam.raw_logs`` section of
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 from bench_features import RESULTS, write_section
+from bench_replay import run_cli
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 LOGS = ("aces", "fr079", "intel")
@@ -52,20 +50,9 @@ def replay(name: str, backend: str, noise: str, front_end: str, loop_closure: bo
         "front_end": front_end,
         "loop_closure": loop_closure,
     }
-    try:
-        run = subprocess.run(
-            argv,
-            capture_output=True,
-            text=True,
-            timeout=TIME_LIMIT,
-            env=os.environ,
-            cwd=Path(__file__).resolve().parents[1],
-        )
-    except subprocess.TimeoutExpired:
-        return {**row, "timed_out_after_s": TIME_LIMIT}
-    if run.returncode != 0:
-        return {**row, "error": run.stderr.strip().splitlines()[-1:]}
-    s = json.loads(run.stdout)
+    s = run_cli(argv, TIME_LIMIT)
+    if "error" in s or "timed_out_after_s" in s:
+        return {**row, **s}
     r = s["relations"]
     return {
         **row,

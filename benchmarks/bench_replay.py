@@ -25,26 +25,35 @@ LOGS = ("fr079", "aces", "infinite-corridor")
 TIME_LIMIT = 900.0
 
 
+def run_cli(argv: list[str], time_limit: float) -> dict:
+    """Run a lineslam command (``--json``) in its own process from the project root; its JSON
+    summary, or ``{"error": [last stderr line]}``, or ``{"timed_out_after_s": ...}``."""
+    try:
+        run = subprocess.run(
+            argv,
+            capture_output=True,
+            text=True,
+            timeout=time_limit,
+            env=os.environ,
+            cwd=Path(__file__).resolve().parents[1],
+        )
+    except subprocess.TimeoutExpired:
+        return {"timed_out_after_s": time_limit}
+    if run.returncode != 0:
+        return {"error": run.stderr.strip().splitlines()[-1:]}
+    return json.loads(run.stdout)
+
+
 def replay(name: str, backend: str, noise: str) -> dict:
     """One replay in its own process (stopped after TIME_LIMIT seconds)."""
     argv = [sys.executable, "-m", "slam.cli", "replay", str(CARMEN / f"{name}-corrected.log.gz")]
     argv += ["--odometry", "synthetic", "--backend", backend, "--noise", noise, "--seed", "0"]
     argv += ["--json", "--quiet"]
     row = {"log": name, "backend": backend, "noise": noise}
-    try:
-        run = subprocess.run(
-            argv,
-            capture_output=True,
-            text=True,
-            timeout=TIME_LIMIT,
-            env=os.environ,
-            cwd=Path(__file__).resolve().parents[1],
-        )
-    except subprocess.TimeoutExpired:
-        return {**row, "timed_out_after_s": TIME_LIMIT}
-    if run.returncode != 0:
-        return {**row, "error": run.stderr.strip().splitlines()[-1:]}
-    s = json.loads(run.stdout)
+    outcome = run_cli(argv, TIME_LIMIT)
+    if "error" in outcome or "timed_out_after_s" in outcome:
+        return {**row, **outcome}
+    s = outcome
     return {
         **row,
         "steps": s["steps"],

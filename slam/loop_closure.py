@@ -25,7 +25,7 @@ import numpy as np
 
 from features import LineslamError, Pose2, Scan
 from sensors.odometry import relative_pose
-from slam.scan_matching import ScanMatchConfig, conjugate, laser_points, pl_icp
+from slam.scan_matching import ScanMatchConfig, conjugate, laser_points
 
 
 class LoopClosureError(LineslamError):
@@ -169,16 +169,7 @@ class LoopCloser:
         for turn in (0.0, cfg.seed_turn, -cfg.seed_turn):
             self.attempts += 1
             seed = Pose2(0.0, 0.0, turn).compose(Pose2(*guess)).as_array()
-            x, H, sigma2, pairs, score = pl_icp(
-                src,
-                ref,
-                seed,
-                cfg.max_distance,
-                m.max_gap,
-                m.trim,
-                m.max_iterations,
-                m.score_clip,
-            )
+            x, H, sigma2, pairs, score = m.match(src, ref, seed, cfg.max_distance)
             if (
                 pairs >= cfg.min_pairs
                 and score <= cfg.max_score

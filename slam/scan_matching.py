@@ -191,6 +191,20 @@ class ScanMatchConfig:
         floor = max(0.01, float(quantum))
         return cls(floor_sd=(floor, floor, math.radians(0.25)), **overrides)
 
+    def match(self, src, ref, seed, max_distance: float | None = None):
+        """:func:`pl_icp` of ``src`` against ``ref`` from ``seed`` with these parameters
+        (``max_distance`` overrides the pairing distance)."""
+        return pl_icp(
+            src,
+            ref,
+            np.asarray(seed, dtype=float),
+            self.max_distance if max_distance is None else max_distance,
+            self.max_gap,
+            self.trim,
+            self.max_iterations,
+            self.score_clip,
+        )
+
     def __post_init__(self) -> None:
         if not (self.max_distance > 0 and self.max_gap > 0 and 0 < self.trim <= 1):
             raise ScanMatchError("scan matching needs positive distances and 0 < trim <= 1")
@@ -250,16 +264,7 @@ class ScanMatcher:
         u_laser, _ = conjugate(self.T_laser_robot, odometry.delta)
         best = None
         for seed in (u_laser, self.last):
-            x, H, sigma2, pairs, score = pl_icp(
-                points,
-                previous,
-                np.asarray(seed, dtype=float),
-                cfg.max_distance,
-                cfg.max_gap,
-                cfg.trim,
-                cfg.max_iterations,
-                cfg.score_clip,
-            )
+            x, H, sigma2, pairs, score = cfg.match(points, previous, seed)
             if (
                 pairs >= cfg.min_pairs
                 and score <= cfg.max_score

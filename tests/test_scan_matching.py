@@ -20,7 +20,6 @@ from slam.scan_matching import (
     ScanMatchError,
     conjugate,
     laser_points,
-    pl_icp,
 )
 
 MOUNT = Pose2(0.25, -0.04, 0.05)
@@ -59,16 +58,7 @@ def scans_of_a_room(scanner: ScannerErrorModel, T_a: Pose2, T_b: Pose2, rng):
 
 def match(scan_a, scan_b, seed):
     cfg = ScanMatchConfig()
-    return pl_icp(
-        laser_points(scan_b, cfg.min_range),
-        laser_points(scan_a, cfg.min_range),
-        np.asarray(seed, dtype=float),
-        cfg.max_distance,
-        cfg.max_gap,
-        cfg.trim,
-        cfg.max_iterations,
-        cfg.score_clip,
-    )
+    return cfg.match(laser_points(scan_b, cfg.min_range), laser_points(scan_a, cfg.min_range), seed)
 
 
 def test_exact_ranges_give_the_exact_motion():
