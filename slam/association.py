@@ -189,7 +189,9 @@ def associate(view, lines, endpoints_world, extents: Extents, config: Associatio
     d2[short] = np.inf  # too short to tell a wall from a parallel one a recess behind it
     gate = config.gate
     if config.method == "jcbb" and view.n_landmarks:
-        assignment = _jcbb(view, z, R, d2, gate, config, J_b)
+        # the joint test needs the cross-covariances of the pose and the candidates
+        candidates = np.flatnonzero(np.any(d2 <= gate, axis=0))
+        assignment = _jcbb(view.joint(candidates), z, R, d2, gate, config, J_b)
     else:
         assignment = np.full(m, SKIP)
         for i in range(m):

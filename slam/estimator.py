@@ -157,6 +157,11 @@ class GaussianMap:
             [self.P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] for j in range(L)]
         ).reshape(L, 2, 2)
 
+    def joint(self, landmarks) -> GaussianMap:
+        """The view with the joint covariance of the pose, the bias and ``landmarks`` where
+        it holds less (the graph's marginals); this one already holds it all."""
+        return self
+
     def linearise(self, pairs, sensitivities=None):
         """The stacked observation of ``pairs = [(landmark j, z (2,), R (2, 2)), ...]``:
         innovation (2k,), the non-zero columns of H, H restricted to them (2k, c), R (2k, 2k)

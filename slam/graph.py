@@ -155,8 +155,8 @@ class GraphEstimator:
     #: iSAM2's online estimates
     smooth: bool = False
     extents: Extents = field(default_factory=Extents)
-    #: the gate reads the joint marginal of the pose and the nearby landmarks (their
-    #: cross-covariances); without it, each block's own marginal
+    #: the joint test of the gate reads the joint marginal of the pose and the candidate
+    #: landmarks (their cross-covariances); without it, each block's own marginal
     joint_gate: bool = True
     #: a loop constraint that disagrees with the estimate by more than this (x, y in m, theta
     #: in rad) relinearises the graph at once
@@ -280,11 +280,11 @@ class GraphEstimator:
         return finish_graph(result, self)
 
     def view(self) -> GaussianMap:
-        """Pose, bias and landmarks with their marginals. With ``joint_gate`` the pose, the
-        bias and the landmarks near the robot carry their joint covariance — iSAM2's joint
-        marginal at the last estimated pose, carried through the pending prediction
-        (``P_xl <- F P_xl``) — so the gate sees how the pose and the map it was built from
-        are correlated; the other landmarks keep their own marginals."""
+        """Pose, bias and landmarks with their own marginals (block-diagonal); its
+        :meth:`~slam.estimator.GaussianMap.joint` gives, for the gate's candidates, iSAM2's
+        joint marginal of the pose, the bias and those landmarks at the last estimated pose,
+        carried through the pending prediction (``P_xl <- F P_xl``), so that the joint test
+        sees how the pose and the map it was built from are correlated."""
         nb = self._bias.size
         o = 3 + nb
         x = np.concatenate((self._pose, self._bias, np.ravel(self.lines)))
@@ -293,10 +293,17 @@ class GraphEstimator:
         P[3:o, 3:o] = self._bias_cov
         for j, c in enumerate(self.line_covs):
             P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] = c
-        if self.joint_gate and len(self.extents):
-            nearby = self._nearby_landmarks()
-            if nearby.size:
-                self._joint_block(P, o, nearby)
+        view = GaussianMap(x, P, o, self.T_robot_laser)
+        if self.joint_gate:
+            view.joint = lambda landmarks: self._joint_view(x, P, o, landmarks)
+        return view
+
+    def _joint_view(self, x, P, o: int, landmarks) -> GaussianMap:
+        landmarks = np.asarray(landmarks, dtype=int)
+        if landmarks.size == 0:
+            return GaussianMap(x, P, o, self.T_robot_laser)
+        P = P.copy()
+        self._joint_block(P, o, landmarks)
         return GaussianMap(x, P, o, self.T_robot_laser)
 
     def _joint_block(self, P: np.ndarray, o: int, nearby: np.ndarray) -> None:
