@@ -132,6 +132,22 @@ def world_cov(pose_theta: float, body_cov: np.ndarray) -> np.ndarray:
     return J @ body_cov @ J.T
 
 
+class _GraphView(GaussianMap):
+    """The graph's marginals, whose :meth:`joint` asks iSAM2 for the joint marginal."""
+
+    def __init__(self, x, P, offset, T_robot_laser, estimator: GraphEstimator):
+        super().__init__(x, P, offset, T_robot_laser)
+        self.estimator = estimator
+
+    def joint(self, landmarks) -> GaussianMap:
+        landmarks = np.asarray(landmarks, dtype=int)
+        if landmarks.size == 0:
+            return self
+        P = self.P.copy()
+        self.estimator._joint_block(P, self.offset, landmarks)
+        return GaussianMap(self.x, P, self.offset, self.T_robot_laser)
+
+
 @dataclass
 class GraphEstimator:
     """iSAM2 over the poses, the line landmarks and the optional bias variable ``B(0)``.
@@ -293,18 +309,9 @@ class GraphEstimator:
         P[3:o, 3:o] = self._bias_cov
         for j, c in enumerate(self.line_covs):
             P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] = c
-        view = GaussianMap(x, P, o, self.T_robot_laser)
-        if self.joint_gate:
-            view.joint = lambda landmarks: self._joint_view(x, P, o, landmarks)
-        return view
-
-    def _joint_view(self, x, P, o: int, landmarks) -> GaussianMap:
-        landmarks = np.asarray(landmarks, dtype=int)
-        if landmarks.size == 0:
+        if not self.joint_gate:
             return GaussianMap(x, P, o, self.T_robot_laser)
-        P = P.copy()
-        self._joint_block(P, o, landmarks)
-        return GaussianMap(x, P, o, self.T_robot_laser)
+        return _GraphView(x, P, o, self.T_robot_laser, self)
 
     def _joint_block(self, P: np.ndarray, o: int, nearby: np.ndarray) -> None:
         """Write into ``P`` the joint covariance of the (predicted) pose, the bias and the
