@@ -19,7 +19,7 @@ one false closure cannot wreck the map.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,17 +43,22 @@ class LoopClosureConfig:
     search_radius: float = 3.0
     candidates: int = 3
     seed_turn: float = math.radians(8.0)
-    max_distance: float = 0.6
-    min_pairs: int = 80
-    max_score: float = 0.004
-    max_sd: float = 0.05
-    #: the gate of a match against the estimated relative pose (chi-square with 3 dof)
-    gate_probability: float = 0.999
-    #: added to a closing match's least-squares covariance (x, y in m, theta in rad): between
-    #: scans taken from different viewpoints the scanner's systematic range errors (incidence,
-    #: range) do not cancel as between consecutive scans, so the floor is three times the
-    #: front end's
-    floor_sd: tuple[float, float, float] = (0.03, 0.03, math.radians(0.5))
+    #: how a closing match is made and judged: a wider pairing distance and more pairs than
+    #: the front end's; ``max_sd`` (position) refuses a match not constrained in every
+    #: direction; ``gate_probability`` is the gate against the estimated relative pose; and the
+    #: covariance floor is three times the front end's, because between scans taken from
+    #: different viewpoints the scanner's systematic range errors (incidence, range) do not
+    #: cancel as between consecutive scans
+    match: ScanMatchConfig = field(
+        default_factory=lambda: ScanMatchConfig(
+            max_distance=0.6,
+            min_pairs=80,
+            max_score=0.004,
+            max_sd=(0.05, math.pi),
+            floor_sd=(0.03, 0.03, math.radians(0.5)),
+            gate_probability=0.999,
+        )
+    )
 
     def __post_init__(self) -> None:
         if self.keyframe_distance <= 0 or self.search_radius <= 0 or self.every < 1:
@@ -75,14 +80,9 @@ class LoopCloser:
     """Keyframes and the search for revisits (see the module docstring). ``attempts`` counts
     the matches tried, ``accepted`` the constraints found (kept in ``constraints``)."""
 
-    def __init__(
-        self,
-        T_robot_laser: Pose2,
-        config: LoopClosureConfig | None = None,
-        match: ScanMatchConfig | None = None,
-    ):
+    def __init__(self, T_robot_laser: Pose2, config: LoopClosureConfig | None = None):
         self.config = LoopClosureConfig() if config is None else config
-        self.match = ScanMatchConfig() if match is None else match
+        self.match = self.config.match
         self.T_robot_laser = T_robot_laser
         self.T_laser_robot = T_robot_laser.inverse()
         self.keyframes: list[tuple[int, float, np.ndarray]] = []  # (step, travel, points)
@@ -94,7 +94,7 @@ class LoopCloser:
         self.constraints: list[LoopConstraint] = []  # every constraint found
         from scipy.stats import chi2
 
-        self._gate = float(chi2.ppf(self.config.gate_probability, 3))
+        self._gate = float(chi2.ppf(self.match.gate_probability, 3))
 
     def observe(self, k: int, scan: Scan, estimator) -> list[LoopConstraint]:
         """Keep ``scan`` (step ``k``) as a keyframe if due, and return the loop constraints
@@ -107,7 +107,7 @@ class LoopCloser:
         self._last_pose = pose
         points = laser_points(scan, self.match.min_range)
         found: list[LoopConstraint] = []
-        if k % cfg.every == 0 and len(points) >= cfg.min_pairs:
+        if k % cfg.every == 0 and len(points) >= self.match.min_pairs:
             found = self._search(k, pose, estimator, points)
         if self._due(pose):
             self.keyframes.append((k, self.travel, points))
@@ -169,18 +169,14 @@ class LoopCloser:
         for turn in (0.0, cfg.seed_turn, -cfg.seed_turn):
             self.attempts += 1
             seed = Pose2(0.0, 0.0, turn).compose(Pose2(*guess)).as_array()
-            x, H, sigma2, pairs, score = m.match(src, ref, seed, cfg.max_distance)
-            if (
-                pairs >= cfg.min_pairs
-                and score <= cfg.max_score
-                and (best is None or score < best[4])
-            ):
+            x, H, sigma2, pairs, score = m.match(src, ref, seed)
+            if pairs >= m.min_pairs and score <= m.max_score and (best is None or score < best[4]):
                 best = (x, H, sigma2, pairs, score)
         if best is None:
             return None
         x, H, sigma2, _, score = best
-        C_laser = sigma2 * np.linalg.inv(H) + np.diag(np.square(cfg.floor_sd))
-        if math.sqrt(float(np.max(np.linalg.eigvalsh(C_laser[:2, :2])))) > cfg.max_sd:
+        C_laser = sigma2 * np.linalg.inv(H) + np.diag(np.square(m.floor_sd))
+        if math.sqrt(float(np.max(np.linalg.eigvalsh(C_laser[:2, :2])))) > m.max_sd[0]:
             return None  # not constrained in every direction (a corridor)
         delta, J = conjugate(self.T_robot_laser, x)
         return LoopConstraint(k_from, k_to, delta, J @ C_laser @ J.T, float(score))
