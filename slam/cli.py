@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from importlib.metadata import PackageNotFoundError, version
@@ -21,7 +22,7 @@ from features.noise import NoisePolicy
 from slam.association import ASSOCIATION_METHODS
 from slam.ekf import EKF_ENGINES, UPDATE_MODES
 from slam.graph import ROBUST_KERNELS
-from slam.line_slam import FRONT_ENDS
+from slam.line_slam import FRONT_ENDS, REAL_KEYFRAMES
 from slam.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
 from slam.sources import ODOMETRY_MODES
 
@@ -64,6 +65,20 @@ def probability(text: str) -> float:
     if not 0.0 <= value < 1.0:
         raise argparse.ArgumentTypeError(f"must be a probability in [0, 1), got {value}")
     return value
+
+
+def keyframe_rule(text: str) -> tuple[float, float] | None:
+    """``every`` (every scan updates the map) or ``D,DEG``: a keyframe after D metres of travel
+    or DEG degrees of turn -> (D, radians) or None."""
+    if text.strip() == "every":
+        return None
+    try:
+        distance, degrees = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be 'every' or D,DEG (e.g. 0.5,20), got {text!r}")
+    if not (distance >= 0 and 0 <= degrees <= 360):
+        raise argparse.ArgumentTypeError(f"needs D >= 0 m and 0 <= DEG <= 360, got {text!r}")
+    return distance, math.radians(degrees)
 
 
 def choice_list(choices):
@@ -132,6 +147,7 @@ def _config(args, backend=None, noise=None):
         ekf_engine=args.ekf_engine,
         front_end=args.front_end,
         loop_closure=args.loop_closure,
+        keyframes=args.keyframes,
     )
 
 
@@ -637,13 +653,13 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "engine": engine,
         "noise": noise,
         "mapping": mapping,
-        "front": _front_parent("none"),
-        "front-live": _front_parent("icp"),
+        "front": _front_parent("none", None),
+        "front-live": _front_parent("icp", REAL_KEYFRAMES),
     }
 
 
-def _front_parent(default: str) -> argparse.ArgumentParser:
-    """The front-end options with the command's own default (a fresh parser each time: the
+def _front_parent(default: str, keyframes) -> argparse.ArgumentParser:
+    """The front-end options with the command's own defaults (a fresh parser each time: the
     actions of a parent are shared by every child, and so would be its defaults)."""
     front = argparse.ArgumentParser(add_help=False)
     front.add_argument(
@@ -658,6 +674,17 @@ def _front_parent(default: str) -> argparse.ArgumentParser:
         action="store_true",
         help="recognise revisited places by scan matching and add them to the graph as robust "
         "pose constraints (isam2 and batch back ends)",
+    )
+    shown = "every" if keyframes is None else (
+        f"{keyframes[0]:g},{math.degrees(keyframes[1]):g}"
+    )
+    front.add_argument(
+        "--keyframes",
+        type=keyframe_rule,
+        default=keyframes,
+        metavar="D,DEG|every",
+        help="only a scan D m of travel or DEG degrees of turn after the last keyframe updates "
+        f"the map (the others are matched and predicted); every: each scan (default {shown})",
     )
     return front
 

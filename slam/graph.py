@@ -1,10 +1,11 @@
 """The gtsam factor-graph back end: iSAM2 online, and batch Levenberg-Marquardt.
 
-Variables: ``X(k)`` a Pose2 per step, ``L(j)`` a line landmark (alpha, d) in the world frame,
-stored in a 2-vector (gtsam has no 2-D line type; retraction is additive, so alpha is wrapped in
-the error and when read). Factors: a prior on ``X(0)``, a ``BetweenFactorPose2`` per odometry
-increment with the odometry model's covariance, and one stacked line factor per scan over the
-scan's pose and all the landmarks it observes (a ``CustomFactor`` costs ~12 µs a call, so one
+Variables: ``X(k)`` a Pose2 per step that updates the map (every step, or the recipe's
+keyframes), ``L(j)`` a line landmark (alpha, d) in the world frame, stored in a 2-vector (gtsam
+has no 2-D line type; retraction is additive, so alpha is wrapped in the error and when read).
+Factors: a prior on ``X(0)``, a ``BetweenFactorPose2`` from each such pose to the next with the
+odometry increments between them composed (mean and first-order covariance), and one stacked
+line factor per scan over the scan's pose and all the landmarks it observes (a ``CustomFactor`` costs ~12 µs a call, so one
 per scan instead of one per line), whitened by the block-diagonal line covariances of the noise
 policy.
 
@@ -12,7 +13,8 @@ policy.
 runs on its Gaussian view (:meth:`GraphEstimator.view`): the predicted pose with its marginal
 (carried forward through the odometry like an EKF prediction) and each landmark's iSAM2
 marginal (jointly for the landmarks near the robot). ``finish`` reports iSAM2's online
-estimates, or with ``smooth`` the whole graph re-solved by Levenberg-Marquardt.
+estimates, or with ``smooth`` the whole graph re-solved by Levenberg-Marquardt (a step between
+keyframes as its keyframe's pose composed with the odometry since).
 """
 
 from __future__ import annotations
@@ -229,6 +231,13 @@ class GraphEstimator:
         self._F_pending = np.eye(3)
         self._estimate = None
         self.closures = 0  # loop constraints added
+        #: the step of the newest pose variable, and the odometry composed since (mean,
+        #: covariance), None when the newest step has its variable
+        self._key = 0
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+        #: per step: the step of its pose variable and the odometry composed from it to the
+        #: step (mean, covariance; zero at a variable's own step)
+        self._chain: list[tuple[int, np.ndarray, np.ndarray]] = [(0, np.zeros(3), np.zeros((3, 3)))]
 
     n_landmarks = property(lambda self: len(self.lines))
     pose = property(lambda self: self._pose.copy())
@@ -246,11 +255,14 @@ class GraphEstimator:
         return np.array(self.line_covs).reshape(-1, 2, 2)
 
     def pose_at(self, k: int) -> np.ndarray:
-        """The current estimate (x, y, theta) of step k's pose."""
+        """The current estimate (x, y, theta) of step k's pose (a step between keyframes: its
+        keyframe's estimate composed with the odometry since)."""
         if k == self.k:
             return self._pose.copy()
-        p = self._estimate.atPose2(self.X(k))
-        return np.array([p.x(), p.y(), p.theta()])
+        key, delta, _ = self._chain[k]
+        p = self._estimate.atPose2(self.X(key))
+        xyt = np.array([p.x(), p.y(), p.theta()])
+        return xyt if key == k else motion(xyt, delta)[0]
 
     def relative_pose(self, k_from: int, k_to: int) -> tuple[np.ndarray, np.ndarray]:
         """The estimated pose of step ``k_to`` seen from step ``k_from`` (robot frame) and its
@@ -274,8 +286,12 @@ class GraphEstimator:
         whitened error), and update; where a constraint moves the graph by more than
         ``relinearize_beyond`` (m, rad) every variable that moved is relinearised at once."""
         gtsam, X = self.gtsam, self.X
+        self._materialise()
         large = False
         for c in constraints:
+            for k in (c.k_from, c.k_to):
+                if not self.isam.valueExists(X(k)) and not self._new_values.exists(X(k)):
+                    raise GraphError(f"a loop constraint names step {k}, which has no pose variable")
             a, b = self._estimate.atPose2(X(c.k_from)), self._estimate.atPose2(X(c.k_to))
             rel = a.between(b)
             error = np.abs(np.asarray(c.delta) - [rel.x(), rel.y(), rel.theta()])
@@ -345,14 +361,30 @@ class GraphEstimator:
         self._pose_cov = F @ self._pose_cov @ F.T + Fu @ odometry.cov @ Fu.T
         self._F_pending = F @ self._F_pending
         self.k += 1
-        between = gtsam.BetweenFactorPose2(
-            X(self.k - 1),
-            X(self.k),
-            Pose2_(odometry.delta),
-            gtsam.noiseModel.Gaussian.Covariance(odometry.cov),
+        delta, cov = np.asarray(odometry.delta, dtype=float), np.asarray(odometry.cov, dtype=float)
+        if self._pending is None:
+            self._pending = (delta.copy(), cov.copy())
+        else:  # compose: (a ⊕ u) and its covariance to first order
+            a, C = self._pending
+            composed, Fa, Fu_ = motion(a, delta)
+            self._pending = (composed, Fa @ C @ Fa.T + Fu_ @ cov @ Fu_.T)
+        self._chain.append((self._key, *self._pending))
+
+    def _materialise(self) -> None:
+        """Give the current step its pose variable: a between factor from the newest pose
+        variable carrying the odometry composed since."""
+        if self._pending is None:
+            return
+        gtsam, X = self.gtsam, self.X
+        delta, cov = self._pending
+        self._new_graph.add(
+            gtsam.BetweenFactorPose2(
+                X(self._key), X(self.k), Pose2_(delta), gtsam.noiseModel.Gaussian.Covariance(cov)
+            )
         )
-        self._new_graph.add(between)
         self._new_values.insert(X(self.k), Pose2_(self._pose))
+        self._key, self._pending = self.k, None
+        self._chain[self.k] = (self.k, np.zeros(3), np.zeros((3, 3)))
 
     def correct(self, observations) -> Correction:
         """One stacked line factor over this scan's pose and every landmark it sees; a new
@@ -360,6 +392,7 @@ class GraphEstimator:
         the predicted pose. Then one iSAM2 update."""
         L = self.L
         check_observations(observations, self.n_landmarks, self._bias.size)
+        self._materialise()
         k = len(observations)
         landmarks = np.full(k, -1)
         created = np.zeros(k, dtype=bool)
@@ -489,12 +522,22 @@ class GraphEstimator:
             solved = time.perf_counter()
             marginals = gtsam.Marginals(self.graph, result)
             poses, world, body = [], [], []
-            for k in range(self.k + 1):
-                p = result.atPose2(X(k))
-                poses.append([p.x(), p.y(), p.theta()])
-                b = marginals.marginalCovariance(X(k))
+            keyed: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+            for k, (key, delta, cov) in enumerate(self._chain):
+                if key not in keyed:
+                    p = result.atPose2(X(key))
+                    b = marginals.marginalCovariance(X(key))
+                    keyed[key] = (np.array([p.x(), p.y(), p.theta()]), b)
+                xyt, b = keyed[key]
+                P = world_cov(xyt[2], b)
+                if key != k:  # between keyframes: the keyframe composed with the odometry
+                    xyt, Fa, Fu = motion(xyt, delta)
+                    P = Fa @ P @ Fa.T + Fu @ cov @ Fu.T
+                    G = body_jacobian(xyt[2])
+                    b = G.T @ P @ G
+                poses.append(list(xyt))
+                world.append(P)
                 body.append(b)
-                world.append(world_cov(p.theta(), b))
             lines = np.array(
                 [
                     [wrap_angle(result.atVector(L(j))[0]), result.atVector(L(j))[1]]

@@ -6,11 +6,19 @@ Every command (``run``, ``replay``, ``online``, ``demo``, ``compare``) maps thro
     extract -> (match scans) -> predict -> associate -> correct (update, add landmarks)
     -> extents -> (close loops)
 
+With a keyframe rule (:attr:`SlamConfig.keyframes`) only a *keyframe* — a scan taken at least
+that distance or turn after the last keyframe — goes on from predict to the map update; the
+scans between are matched by the front end and predicted (each still has its pose), but their
+lines do not update the map. Consecutive scans of one wall share their systematic error, so
+updating with every scan of a slow robot counts the same error many times over as if it were
+independent; and a graph of keyframes is a fraction of the size.
+
 The estimator behind it is any :class:`~slam.estimator.Estimator` of :mod:`slam.registry`.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -28,6 +36,7 @@ from features import (
 from sensors.odometry import Odometry
 from slam.association import (
     NEW,
+    SKIP,
     AssociationConfig,
     Extents,
     associate,
@@ -42,6 +51,8 @@ from slam.scan_matching import ScanMatchConfig, ScanMatcher
 
 #: the front ends: none (the odometry as it is) or point-to-line ICP fused with the odometry
 FRONT_ENDS = ("none", "icp")
+#: the keyframe rule of ``replay`` and ``online`` (m, rad): see :class:`LineSlam`
+REAL_KEYFRAMES = (0.5, math.radians(20.0))
 
 
 @dataclass(frozen=True)
@@ -90,13 +101,29 @@ class LineSlam:
         extents: Extents,
         front_end: ScanMatcher | None = None,
         loop_closer: LoopCloser | None = None,
+        keyframes: tuple[float, float] | None = None,
     ):
         self.estimator, self.extraction, self.association = estimator, extraction, association
         self.extents = extents
         self.front_end = front_end
         self.loop_closer = loop_closer
+        self.keyframes = keyframes
         self.steps = 0
+        self.n_keyframes = 0
+        self._key_pose: np.ndarray | None = None  # the estimated pose of the last keyframe
         self.T_robot_laser = estimator.T_robot_laser
+
+    def _keyframe_due(self) -> bool:
+        """Every scan is a keyframe without a rule; with one, the first scan and then each
+        scan at least its distance or its turn from the last keyframe's (estimated) pose."""
+        if self.keyframes is None or self._key_pose is None:
+            return True
+        step = self.estimator.pose - self._key_pose
+        distance, angle = self.keyframes
+        return bool(
+            np.hypot(step[0], step[1]) >= distance
+            or abs(float(np.remainder(step[2] + np.pi, 2 * np.pi) - np.pi)) >= angle
+        )
 
     def register_scan(self, odometry: Odometry | None, scan: Scan) -> StepRecord:
         """Map one scan; ``odometry`` is the motion since the previous scan (None at the
@@ -106,6 +133,10 @@ class LineSlam:
             odometry = self.front_end.increment(odometry, scan)
         if odometry is not None:
             self.estimator.predict(odometry)  # predict
+        if not self._keyframe_due():  # between keyframes: the prediction is the step
+            self.steps += 1
+            return self._record(lines, np.full(len(lines), SKIP), np.full(len(lines), -1),
+                                np.zeros(len(lines), dtype=bool), float("nan"), 0)
         ends_world = endpoints_to_world(  # associate, against the predicted pose
             [ln.endpoints for ln in lines], self.estimator.pose, self.T_robot_laser
         )
@@ -128,17 +159,16 @@ class LineSlam:
             if closures:
                 self.estimator.add_constraints(closures)
         self.steps += 1
+        self.n_keyframes += 1
+        self._key_pose = self.estimator.pose
+        return self._record(
+            lines, assoc.assignment, landmarks, created, correction.nis, correction.dof
+        )
+
+    def _record(self, lines, assignment, landmarks, created, nis, dof) -> StepRecord:
+        e = self.estimator
         return StepRecord(
-            lines,
-            assoc.assignment,
-            landmarks,
-            created,
-            self.estimator.pose,
-            self.estimator.pose_cov,
-            correction.nis,
-            correction.dof,
-            self.estimator.bias,
-            self.estimator.bias_cov,
+            lines, assignment, landmarks, created, e.pose, e.pose_cov, nis, dof, e.bias, e.bias_cov
         )
 
     @staticmethod
@@ -170,7 +200,9 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
 class SlamConfig:
     """How a run maps: the estimator (``backend``, a name of :mod:`slam.registry`), the noise
     policy, the association method, the EKF's update mode and engine, the graph's robust
-    kernel, the front end and loop closure. Written into every ``summary.json``."""
+    kernel, the front end, loop closure and the keyframe rule (``keyframes``: the distance in
+    m and the turn in rad after which a scan updates the map; None: every scan does). Written
+    into every ``summary.json``."""
 
     backend: str = "ekf"
     noise: str = "inflated"
@@ -180,8 +212,15 @@ class SlamConfig:
     ekf_engine: str = "sparse"
     front_end: str = "none"
     loop_closure: bool = False
+    keyframes: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
+        if self.keyframes is not None:
+            distance, angle = self.keyframes
+            if not (distance >= 0 and angle >= 0 and np.isfinite(distance + angle)):
+                raise LineslamError(
+                    f"a keyframe rule needs a distance and a turn >= 0, got {self.keyframes}"
+                )
         estimator_spec(self.backend)  # a clear error for an unknown name
         NoisePolicy.parse(self.noise)
         if self.loop_closure and not estimator_spec(self.backend).pose_constraints:
@@ -245,4 +284,5 @@ def build_line_slam(
         extents,
         front_end,
         closer,
+        config.keyframes,
     )

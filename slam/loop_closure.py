@@ -1,8 +1,9 @@
 """Loop closure: recognising a place seen before, and the pose constraint it gives.
 
-The closer keeps *keyframes* — the laser points of a scan every ``keyframe_distance`` of travel
+The closer sees the scans that update the map (every scan, or the recipe's keyframes) and keeps
+its own *keyframes* among them — the laser points of a scan every ``keyframe_distance`` of travel
 (or ``keyframe_angle`` of turn), with the step they were taken at. At every ``every``-th scan it
-looks for keyframes that are old (at least ``min_travel`` of travel ago, so not the scans the
+sees it looks for keyframes that are old (at least ``min_travel`` of travel ago, so not the scans the
 front end just matched) and near: within ``search_radius`` plus three standard deviations of
 the current position. It matches the current scan against the nearest few by point-to-line ICP
 (:func:`slam.scan_matching.pl_icp`) from the estimated relative pose and from that pose turned
@@ -90,6 +91,7 @@ class LoopCloser:
         self._last_pose: np.ndarray | None = None
         self._last_key_pose: np.ndarray | None = None
         self.attempts = 0
+        self.calls = 0
         self.accepted = 0
         self.constraints: list[LoopConstraint] = []  # every constraint found
         from scipy.stats import chi2
@@ -107,8 +109,9 @@ class LoopCloser:
         self._last_pose = pose
         points = laser_points(scan, self.match.min_range)
         found: list[LoopConstraint] = []
-        if k % cfg.every == 0 and len(points) >= self.match.min_pairs:
+        if self.calls % cfg.every == 0 and len(points) >= self.match.min_pairs:
             found = self._search(k, pose, estimator, points)
+        self.calls += 1
         if self._due(pose):
             self.keyframes.append((k, self.travel, points))
             self._last_key_pose = pose
