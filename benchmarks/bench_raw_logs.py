@@ -2,11 +2,12 @@
 odometry): each log x configuration is replayed in its own process with ``lineslam replay
 --relations`` and scored by the relations metric (mean ± std of the translational and
 rotational error, relations matched), with the landmarks, the run time and the real-time
-factor. A configuration is back end / noise policy / front end / loop closure; the default
-matrix is the EKF and iSAM2 with the point-to-line ICP front end (iSAM2 also with loop
-closure), inflated noise, and the odometry-only EKF for reference. ``--backends``, ``--noise``
-and ``--logs`` widen or narrow it. Writes the ``slam.raw_logs`` section of
-``benchmarks/results.json``; skips when ../shared/datasets is absent."""
+factor. The matrix is every back end x noise policy with replay's defaults otherwise (the ICP
+front end, keyframes, loop closure where the back end holds it), and the EKF on the odometry
+alone (no front end, every scan) for reference; ``--backends``, ``--noise`` and ``--logs``
+narrow it, ``--workers`` replays that many at once (the times are then pessimistic). Writes
+the ``slam.raw_logs`` section of ``benchmarks/results.json``; skips when ../shared/datasets is
+absent."""
 
 from __future__ import annotations
 
@@ -21,17 +22,16 @@ DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 LOGS = ("aces", "fr079", "intel")
 #: a replay that takes longer than this is stopped and reported as such (seconds)
 TIME_LIMIT = 3600.0
-#: (back end, front end, loop closure) of the default matrix
-DEFAULT = (
-    ("ekf", "none", False),
-    ("ekf", "icp", False),
-    ("isam2", "icp", False),
-    ("isam2", "icp", True),
-)
+BACKENDS = ("ekf", "isam2", "batch")
+NOISE = ("naive", "inflated", "bias-state")
 
 
-def replay(name: str, backend: str, noise: str, front_end: str, loop_closure: bool) -> dict:
-    """One replay of a raw log in its own process (stopped after TIME_LIMIT seconds)."""
+def replay(
+    name: str, backend: str, noise: str, reference: bool = False, limit: float = TIME_LIMIT
+) -> dict:
+    """One replay of a raw log in its own process (stopped after TIME_LIMIT seconds): with
+    replay's defaults, or with ``reference`` on the odometry alone (no front end, no
+    keyframes)."""
     argv = [
         sys.executable,
         "-m",
@@ -40,17 +40,11 @@ def replay(name: str, backend: str, noise: str, front_end: str, loop_closure: bo
         str(DATASETS / "carmen-raw" / f"{name}.clf.bz2"),
     ]
     argv += ["--relations", str(DATASETS / "relations" / f"{name}.relations")]
-    argv += ["--backend", backend, "--noise", noise, "--front-end", front_end]
-    argv += ["--loop-closure"] if loop_closure else []
+    argv += ["--backend", backend, "--noise", noise]
+    argv += ["--front-end", "none", "--keyframes", "every"] if reference else []
     argv += ["--json", "--quiet"]
-    row = {
-        "log": name,
-        "backend": backend,
-        "noise": noise,
-        "front_end": front_end,
-        "loop_closure": loop_closure,
-    }
-    s = run_cli(argv, TIME_LIMIT)
+    row = {"log": name, "backend": backend, "noise": noise, "reference": reference}
+    s = run_cli(argv, limit)
     if "error" in s or "timed_out_after_s" in s:
         return {**row, **s}
     r = s["relations"]
@@ -66,15 +60,15 @@ def replay(name: str, backend: str, noise: str, front_end: str, loop_closure: bo
         "rot_abs_std_deg": r["rot_abs_std_deg"],
         "runtime_s": s["runtime_s"],
         "real_time_factor": s["real_time_factor"],
-        "front_end_report": s.get("front_end"),
-        "loop_closure_report": s.get("loop_closure"),
+        "front_end": s.get("front_end"),
+        "keyframes": s.get("keyframes"),
+        "loop_closure": s.get("loop_closure"),
     }
 
 
 def describe(r: dict) -> str:
-    head = (
-        f"{r['log']:6s} {r['backend']:6s} {r['noise']:9s} front end {r['front_end']:4s} "
-        f"loops {'yes' if r['loop_closure'] else 'no ':3s}"
+    head = f"{r['log']:6s} {r['backend']:6s} {r['noise']:10s}" + (
+        " odometry alone" if r["reference"] else ""
     )
     if "timed_out_after_s" in r:
         return f"{head} stopped after {r['timed_out_after_s']:.0f} s"
@@ -89,39 +83,40 @@ def describe(r: dict) -> str:
 
 
 def main() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", default=",".join(LOGS))
-    parser.add_argument("--noise", default="inflated", help="comma-separated noise policies")
-    parser.add_argument(
-        "--backends",
-        default=None,
-        help="comma-separated back ends, each with the ICP front end (and loop closure for "
-        "isam2 and batch); default: the matrix of DEFAULT",
-    )
+    parser.add_argument("--noise", default=",".join(NOISE), help="comma-separated policies")
+    parser.add_argument("--backends", default=",".join(BACKENDS), help="comma-separated")
+    parser.add_argument("--workers", type=int, default=1, help="replays at once (1)")
+    parser.add_argument("--time-limit", type=float, default=TIME_LIMIT, help="s per replay")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     if not (DATASETS / "carmen-raw").is_dir():
         print(f"bench_raw_logs: skipped, {DATASETS / 'carmen-raw'} is absent", file=sys.stderr)
         return
-    if args.backends:
-        from slam.registry import ESTIMATORS
-
-        matrix = [(b, "icp", ESTIMATORS[b].pose_constraints) for b in args.backends.split(",")]
-    else:
-        matrix = list(DEFAULT)
-    rows = []
+    jobs = []
     for name in args.logs.split(","):
+        jobs.append((name, "ekf", "inflated", True, args.time_limit))
         for noise in args.noise.split(","):
-            for backend, front_end, loops in matrix:
-                r = replay(name, backend, noise, front_end, loops)
-                rows.append(r)
-                print(describe(r), flush=True)
+            jobs += [
+                (name, backend, noise, False, args.time_limit)
+                for backend in args.backends.split(",")
+            ]
+    with ThreadPoolExecutor(args.workers) as pool:  # each replay is its own process
+        rows = []
+        for r in pool.map(lambda job: replay(*job), jobs):
+            rows.append(r)
+            print(describe(r), flush=True)
     write_section(
         args.out,
         "slam.raw_logs",
         {
             "logs": "../shared/datasets/carmen-raw (raw wheel odometry), scored by "
             "../shared/datasets/relations",
+            "measured_with": "lineslam replay LOG.clf.bz2 --relations R --backend B --noise N "
+            f"--json (replay's defaults otherwise); {args.workers} replays at once",
             "runs": rows,
         },
     )

@@ -22,7 +22,7 @@ from features.noise import NoisePolicy
 from slam.association import ASSOCIATION_METHODS
 from slam.ekf import EKF_ENGINES, UPDATE_MODES
 from slam.graph import ROBUST_KERNELS
-from slam.line_slam import FRONT_ENDS, REAL_KEYFRAMES
+from slam.line_slam import FRONT_ENDS, REAL_BACKENDS, REAL_KEYFRAMES
 from slam.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
 from slam.sources import ODOMETRY_MODES
 
@@ -146,9 +146,19 @@ def _config(args, backend=None, noise=None):
         robust=getattr(args, "robust", "none"),
         ekf_engine=args.ekf_engine,
         front_end=args.front_end,
-        loop_closure=args.loop_closure,
+        loop_closure=_loop_closure(args, backend or args.backend),
         keyframes=args.keyframes,
     )
+
+
+def _loop_closure(args, backend: str) -> bool:
+    """--loop-closure as given; unset, on for the real-data commands (those whose front end
+    defaults to icp) where the back end holds pose constraints, else off."""
+    from slam.registry import estimator_spec
+
+    if args.loop_closure is not None:
+        return args.loop_closure
+    return args.real_defaults and estimator_spec(backend).pose_constraints
 
 
 def _record(args, prefix: str, trace, result, walls=None, bias=False) -> float:
@@ -671,10 +681,13 @@ def _front_parent(default: str, keyframes) -> argparse.ArgumentParser:
     )
     front.add_argument(
         "--loop-closure",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="recognise revisited places by scan matching and add them to the graph as robust "
-        "pose constraints (isam2 and batch back ends)",
+        "pose constraints (isam2 and batch back ends; default: "
+        + ("on where the back end holds them)" if default == "icp" else "off)"),
     )
+    front.set_defaults(real_defaults=default == "icp")
     shown = "every" if keyframes is None else (
         f"{keyframes[0]:g},{math.degrees(keyframes[1]):g}"
     )
@@ -689,12 +702,12 @@ def _front_parent(default: str, keyframes) -> argparse.ArgumentParser:
     return front
 
 
-def _backend_option(p, choices=ESTIMATOR_NAMES) -> None:
+def _backend_option(p, choices=ESTIMATOR_NAMES, default="ekf") -> None:
     p.add_argument(
         "--backend",
-        default="ekf",
+        default=default,
         choices=choices,
-        help="SLAM back end (default ekf): "
+        help=f"SLAM back end (default {default}): "
         + "; ".join(f"{name}: {ESTIMATORS[name].description}" for name in choices),
     )
 
@@ -830,7 +843,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="none",
         help="none (random walk) or carmen:PATH (ODOM lines from a file/FIFO/pty)",
     )
-    _backend_option(onl, LIVE_ESTIMATORS)
+    _backend_option(onl, LIVE_ESTIMATORS, REAL_BACKENDS["online"])
     onl.add_argument("--record", default=None, help="append every telegram to this file")
     onl.add_argument("--scans", type=positive_int, default=100, help="stop after N scans (100)")
     onl.add_argument("--out", default=None, help="write summary.json here")
@@ -847,7 +860,7 @@ def build_parser() -> argparse.ArgumentParser:
         "again bit for bit.",
     )
     rep.add_argument("log", help="a CARMEN log, or a recording (lineslam online --record)")
-    _backend_option(rep)
+    _backend_option(rep, default=REAL_BACKENDS["replay"])
     rep.add_argument(
         "--odometry",
         default=None,

@@ -191,6 +191,10 @@ class GraphEstimator:
         self.gtsam, self.X, self.L = gtsam, X, L
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
+        # check every update for variables to relinearise (gtsam's default is every 10th):
+        # with the default, the ACES log's graph diverged (poses 30 km off) at a keyframe
+        # whose only new factor was an odometry between; checked at every update it does not
+        params.relinearizeSkip = 1
         params.setFactorization("QR")
         self.isam = gtsam.ISAM2(params)
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the batch solve

@@ -53,6 +53,9 @@ from slam.scan_matching import ScanMatchConfig, ScanMatcher
 FRONT_ENDS = ("none", "icp")
 #: the keyframe rule of ``replay`` and ``online`` (m, rad): see :class:`LineSlam`
 REAL_KEYFRAMES = (0.5, math.radians(20.0))
+#: the back ends of ``replay`` (the whole graph re-solved at the end) and ``online`` (iSAM2:
+#: the map as it stands at each scan); both with the icp front end and loop closure
+REAL_BACKENDS = {"replay": "batch", "online": "isam2"}
 
 
 @dataclass(frozen=True)

@@ -11,10 +11,11 @@ by ±``seed_turn`` (drift is mostly heading), and accepts a match only if it is 
 pairs, a low score) and well constrained in every direction (the matched covariance's largest
 standard deviation at most ``max_sd``: a corridor's walls alone do not say where along it the
 robot is), and only if it agrees with the estimated relative pose of the two steps within a
-chi-square gate that includes the estimate's own joint uncertainty (a corridor's next door
-looks like this one). An accepted match is a constraint between the keyframe's pose and the
-current one, with the match's covariance; the estimator adds it under a robust kernel, so that
-one false closure cannot wreck the map.
+chi-square gate that includes the estimate's own joint uncertainty and an allowance for drift
+that grows with the travel between the two scans (a corridor's next door looks like this one).
+An accepted match is a constraint between the keyframe's pose and the current one, with the
+match's covariance; the estimator adds it under a robust kernel, so that one false closure
+cannot wreck the map.
 """
 
 from __future__ import annotations
@@ -44,6 +45,16 @@ class LoopClosureConfig:
     search_radius: float = 3.0
     candidates: int = 3
     seed_turn: float = math.radians(8.0)
+    #: the gate's allowance for drift the estimate's covariance does not hold, per metre of
+    #: travel between the two scans (position sd as a fraction of it, heading sd in rad/m):
+    #: line updates of a building's walls share their systematic error, so the estimate's
+    #: relative covariance over a long loop is optimistic (on the raw logs its difference from
+    #: true revisits was 0.3-1.3 m where it claimed 3-10 cm)
+    drift: tuple[float, float] = (0.02, math.radians(0.1))
+    #: ... and a match that needs it is accepted once a match within the next
+    #: ``confirm_searches`` searches implies the same correction within ``confirm`` (m, rad)
+    confirm_searches: int = 3
+    confirm: tuple[float, float] = (0.1, math.radians(1.0))
     #: how a closing match is made and judged: a wider pairing distance and more pairs than
     #: the front end's; ``max_sd`` (position) refuses a match not constrained in every
     #: direction; ``gate_probability`` is the gate against the estimated relative pose; and the
@@ -92,6 +103,10 @@ class LoopCloser:
         self._last_key_pose: np.ndarray | None = None
         self.attempts = 0
         self.calls = 0
+        self.searches = 0
+        #: matches that need the drift allowance, held for confirmation: (search, correction,
+        #: constraint)
+        self._held: list[tuple[int, Pose2, LoopConstraint]] = []
         self.accepted = 0
         self.constraints: list[LoopConstraint] = []  # every constraint found
         from scipy.stats import chi2
@@ -138,29 +153,64 @@ class LoopCloser:
             key_pose = estimator.pose_at(step)
             distance = float(np.hypot(*(key_pose[:2] - pose[:2])))
             if distance <= radius:
-                near.append((distance, step, key_pose, key_points))
+                near.append((distance, step, key_pose, key_points, self.travel - travel))
         near.sort(key=lambda item: item[0])
         found = []
-        for _, step, key_pose, key_points in near[: cfg.candidates]:
-            constraint = self._verify(step, k, key_pose, pose, key_points, points)
-            if constraint is not None and self._consistent(constraint, estimator):
-                self.accepted += 1
-                self.constraints.append(constraint)
-                found.append(constraint)
+        for _, step, key_pose, key_points, travel in near[: cfg.candidates]:
+            c = self._verify(step, k, key_pose, pose, key_points, points)
+            if c is None:
+                continue
+            if self._distance(c, estimator, 0.0) <= self._gate:
+                found.append(c)  # explained by the estimate's own uncertainty
+            elif self._distance(c, estimator, travel) <= self._gate:
+                found.extend(self._confirmed(c, estimator, pose))  # needs the drift allowance
+        self.searches += 1
+        self.accepted += len(found)
+        self.constraints.extend(found)
         return found
 
-    def _consistent(self, c: LoopConstraint, estimator) -> bool:
-        """The match agrees with the estimate of the same relative pose within the chi-square
-        gate, the estimate's own (joint-marginal) uncertainty included: a match that jumps to
-        the next door of a corridor is refused while the drift cannot explain it."""
+    def _confirmed(self, c: LoopConstraint, estimator, pose) -> list[LoopConstraint]:
+        """A match that only the drift allowance explains is held until a match of a later
+        scan (within ``confirm_searches`` searches) implies the same correction of the map:
+        the rigid motion that takes the estimated current pose to where the match puts it,
+        compared at the current pose within ``confirm`` (m, rad). Returns the pair when
+        confirmed (each once), else nothing. Aliasing (the next door) rarely repeats with
+        the same correction from another viewpoint; true drift does."""
+        cfg = self.config
+        corrected = Pose2(*estimator.pose_at(c.k_from)).compose(Pose2(*c.delta))
+        correction = corrected.compose(Pose2(*pose).inverse())  # world: estimate -> match
+        out = []
+        keep = []
+        for searched, other, used in self._held:
+            if self.searches - searched > cfg.confirm_searches:
+                continue
+            keep.append((searched, other, used))
+            if searched == self.searches:
+                continue  # another keyframe matched by the same scan: not independent
+            a, b = correction.compose(Pose2(*pose)), other.compose(Pose2(*pose))
+            if (
+                math.hypot(a.x - b.x, a.y - b.y) <= cfg.confirm[0]
+                and abs(math.remainder(a.theta - b.theta, 2 * math.pi)) <= cfg.confirm[1]
+            ):
+                out.extend(x for x in (used, c) if x not in out)
+        self._held = [h for h in keep if h[2] not in out]
+        if not out:
+            self._held.append((self.searches, correction, c))
+        return out
+
+    def _distance(self, c: LoopConstraint, estimator, travel: float) -> float:
+        """The chi-square distance of the match from the estimate of the same relative pose,
+        the estimate's own (joint-marginal) uncertainty and the drift allowance for the
+        ``travel`` between them included (inf where the sum is singular)."""
         estimate, cov = estimator.relative_pose(c.k_from, c.k_to)
+        sd_xy, sd_theta = self.config.drift[0] * travel, self.config.drift[1] * travel
+        cov = cov + np.diag([sd_xy**2, sd_xy**2, sd_theta**2])
         e = c.delta - estimate
         e[2] = math.remainder(e[2], 2 * math.pi)
         try:
-            d2 = float(e @ np.linalg.solve(cov + c.cov, e))
+            return float(e @ np.linalg.solve(cov + c.cov, e))
         except np.linalg.LinAlgError:
-            return False
-        return d2 <= self._gate
+            return math.inf
 
     def _verify(self, k_from, k_to, pose_from, pose_to, ref, src) -> LoopConstraint | None:
         """Match the current scan ``src`` against the keyframe ``ref``; the constraint, or

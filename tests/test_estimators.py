@@ -30,11 +30,18 @@ def noise_free(steps: int):
     return SimulatedSource(scenario, seed=0, steps=steps, scanner=scanner)
 
 
+@pytest.mark.parametrize("keyframes", [None, (0.5, np.radians(20.0))], ids=["every", "keyframes"])
 @pytest.mark.parametrize("name", ESTIMATOR_NAMES)
-def test_a_noise_free_room_is_recovered_exactly(name):
+def test_a_noise_free_room_is_recovered_exactly(name, keyframes):
+    """Every step's pose, a keyframe's and (with a keyframe rule) those between, composed from
+    the odometry since its keyframe."""
     source = noise_free(60)
-    slam = build_line_slam(SlamConfig(backend=name), source.pose0, source.T_robot_laser)
+    config = SlamConfig(backend=name, keyframes=keyframes)
+    slam = build_line_slam(config, source.pose0, source.T_robot_laser)
     result = run(source, slam)
+    if keyframes is not None:  # the room is 60 steps of ~0.4 m: about half are keyframes
+        assert 10 < slam.n_keyframes < 50
+        assert np.sum(result.nis_dof > 0) <= slam.n_keyframes
     assert len(result.landmarks) == 4  # the room's four walls, each once
     # exact ranges, exact odometry: only the round-off of the fits remains (1e-6 m, 1e-7 rad)
     np.testing.assert_allclose(result.estimate[:, :2], result.truth[:, :2], atol=1e-6)

@@ -95,3 +95,41 @@ def test_loop_closure_needs_a_back_end_that_holds_past_poses():
 
     with pytest.raises(LineslamError, match="cannot hold"):
         SlamConfig(backend="ekf", loop_closure=True)
+
+
+def test_the_gate_allows_for_the_drift_of_the_travel_between_the_scans():
+    """A match 0.5 m from an estimate that claims 5 cm: refused right after the keyframe, and
+    accepted after 100 m of travel (2 % of it is 2 m of allowance)."""
+    from slam.loop_closure import LoopCloser
+
+    class Estimate:
+        def relative_pose(self, k_from, k_to):
+            return np.array([1.0, 0.0, 0.0]), np.diag([0.05**2, 0.05**2, 0.01**2])
+
+    closer = LoopCloser(Pose2(0.0, 0.0, 0.0))
+    match = LoopConstraint(0, 9, np.array([1.5, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-5]), 0.0)
+    # 0.5 m against sqrt(0.05² + 0.01²): d² = 96; with 2 m more: d² = 0.06 (gate 16.3)
+    assert closer._distance(match, Estimate(), travel=0.0) > closer._gate
+    assert closer._distance(match, Estimate(), travel=100.0) < closer._gate
+
+
+def test_a_match_that_needs_the_drift_allowance_waits_for_a_second_one_that_agrees():
+    """Two scans' matches that imply the same correction of the map are accepted together; a
+    lone one, or one that implies another correction, is not."""
+    from slam.loop_closure import LoopCloser
+
+    class Estimate:  # keyframe 0 at the origin; the current poses as given
+        def pose_at(self, k):
+            return np.zeros(3)
+
+    closer = LoopCloser(Pose2(0.0, 0.0, 0.0))
+    cov = np.diag([1e-4, 1e-4, 1e-5])
+    # the map is off by 0.6 m in x: each match puts the robot 0.6 m behind its estimate
+    first = LoopConstraint(0, 10, np.array([1.4, 0.0, 0.0]), cov, 0.0)
+    assert closer._confirmed(first, Estimate(), np.array([2.0, 0.0, 0.0])) == []
+    closer.searches += 1
+    other = LoopConstraint(0, 20, np.array([2.0, 1.0, 0.0]), cov, 0.0)  # another correction
+    assert closer._confirmed(other, Estimate(), np.array([3.0, 0.0, 0.0])) == []
+    closer.searches += 1
+    second = LoopConstraint(0, 30, np.array([3.4, 0.0, 0.0]), cov, 0.0)
+    assert closer._confirmed(second, Estimate(), np.array([4.0, 0.0, 0.0])) == [first, second]
