@@ -22,14 +22,18 @@ with no usable scan raises :class:`CarmenError`.
 A compressed log is recognised by its magic bytes (not its name) and decompressed as it is
 read, line by line; a truncated or corrupt file is a :class:`CarmenError`.
 
-Order and timestamps (:func:`choose_clock`): the scans keep their ipc timestamps whenever those
-are usable, because relations files are keyed by them. In line order if the ipc stamps
-increase (clock ``ipc``); else, if at most 5 % of them repeat an earlier value, the scans are
-put in the order of their ipc stamps (a stable sort, so equal stamps keep their line order, and
-each repeated stamp is moved 1 ms after its predecessor; clock ``ipc-sorted``: raw Intel's laser
-lines step back in time 631 times); else the logger stamps if they increase (``logger``); else
-the line order itself, one second per scan (``line-order``: the duration is then unknown).
-:attr:`CarmenLog.clock` says which was used.
+Order and timestamps (:func:`choose_clock`): the scans are mapped in the order of their lines —
+the order the logger wrote them as they arrived, so the order they were taken — and keep their
+ipc timestamps whenever those are usable, because relations files are keyed by them. Clock
+``ipc`` if the ipc stamps increase; else, if they are finite and at most 5 % of them repeat
+another, still the ipc stamps, each kept as logged although the clock then steps back (clock
+``ipc-unordered``: raw Intel's laser lines step back in time 631 times, by up to 0.9 s, while
+the robot poses on those lines move on smoothly: sorted by stamp, its odometry would jump by
+more than 0.4 m 35 times, in line order never); else the logger stamps if they increase
+(``logger``); else the line index, one second per scan (``line-order``: the duration is then
+unknown). :attr:`CarmenLog.clock` says which was used. A consumer that needs stamps in order
+(a TUM file for a tool that sorts) sorts them itself; :func:`slam.relations.match_stamps`
+does.
 """
 
 from __future__ import annotations
@@ -79,7 +83,8 @@ class CarmenLog:
     params: dict[str, str]
     malformed: list[tuple[int, str]]
     clock: str
-    repaired_stamps: int = 0
+    #: how many times the stamps step back (clock ``ipc-unordered``)
+    clock_steps_back: int = 0
     lines: int = 0
     ignored: dict[str, int] = field(default_factory=dict)
 
@@ -96,7 +101,7 @@ class CarmenLog:
         s = self.stamps
         if self.clock == "line-order":
             return None
-        return float(s[-1] - s[0]) if s.size > 1 else 0.0
+        return float(s.max() - s.min()) if s.size > 1 else 0.0
 
     @property
     def T_robot_laser(self) -> Pose2:
@@ -121,7 +126,7 @@ class CarmenLog:
             "malformed_lines": len(self.malformed),
             "malformed_examples": [f"line {n}: {why}" for n, why in self.malformed[:5]],
             "clock": self.clock,
-            "repaired_stamps": self.repaired_stamps,
+            "clock_steps_back": self.clock_steps_back,
             "duration_s": self.duration_s,
         }
 
@@ -284,7 +289,7 @@ def _assemble(path, params, raw, odom, malformed, ignored, n_lines) -> CarmenLog
         default_max = _param_float(params, name, default_max)
     ipc = np.array([r[7] for r in raw])
     logger = np.array([r[8] for r in raw])
-    order, stamps, clock, repaired = choose_clock(ipc, logger)
+    order, stamps, clock, steps_back = choose_clock(ipc, logger)
     readings = []
     for k, t in zip(order, stamps, strict=True):
         line_no, kind, bearings, ranges, max_range, laser, robot, t_ipc, t_log, mount = raw[k]
@@ -298,25 +303,21 @@ def _assemble(path, params, raw, odom, malformed, ignored, n_lines) -> CarmenLog
         )
     odometry = np.array(odom, dtype=float).reshape(-1, 4)
     return CarmenLog(
-        str(path), readings, odometry, params, malformed, clock, repaired, n_lines, ignored
+        str(path), readings, odometry, params, malformed, clock, steps_back, n_lines, ignored
     )
 
 
 def choose_clock(ipc: np.ndarray, logger: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, int]:
-    """The order of the scans (indices into the lines), their stamps in that order, the clock's
-    name and how many stamps were moved (see the module docstring for the rule)."""
+    """The order of the scans (indices into the lines: always the line order), their stamps in
+    that order, the clock's name and how many times those stamps step back (see the module
+    docstring for the rule)."""
     n = ipc.size
     line_order = np.arange(n)
     if n < 2 or np.all(np.diff(ipc) > 0):
         return line_order, ipc.astype(float), "ipc", 0
-    order = np.argsort(ipc, kind="stable")
-    stamps = ipc[order].astype(float)
-    repeated = int(np.sum(np.diff(stamps) <= 0))
-    if np.all(np.isfinite(stamps)) and repeated <= 0.05 * (n - 1):
-        for i in range(1, n):  # a repeated stamp moves just after its predecessor
-            if not stamps[i] > stamps[i - 1]:
-                stamps[i] = stamps[i - 1] + 1e-3
-        return order, stamps, "ipc-sorted", repeated
+    repeated = n - np.unique(ipc).size
+    if np.all(np.isfinite(ipc)) and repeated <= 0.05 * (n - 1):
+        return line_order, ipc.astype(float), "ipc-unordered", int(np.sum(np.diff(ipc) < 0))
     if np.all(np.diff(logger) > 0):
         return line_order, logger.astype(float), "logger", 0
     return line_order, line_order.astype(float), "line-order", 0

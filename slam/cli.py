@@ -507,7 +507,10 @@ def _cmd_replay(args) -> int:
     path = Path(args.log)
     if not path.is_file():
         raise LineslamError(f"no such file: {path}")
-    if is_recording(path):
+    recording = is_recording(path)
+    if args.backend is None:  # a recording is mapped again as the live session mapped it
+        args.backend = REAL_BACKENDS["online" if recording else "replay"]
+    if recording:
         return _replay_recording(path, args)
     return _replay_carmen(path, args)
 
@@ -702,12 +705,12 @@ def _front_parent(default: str, keyframes) -> argparse.ArgumentParser:
     return front
 
 
-def _backend_option(p, choices=ESTIMATOR_NAMES, default="ekf") -> None:
+def _backend_option(p, choices=ESTIMATOR_NAMES, default="ekf", shown=None) -> None:
     p.add_argument(
         "--backend",
         default=default,
         choices=choices,
-        help=f"SLAM back end (default {default}): "
+        help=f"SLAM back end (default {shown or default}): "
         + "; ".join(f"{name}: {ESTIMATORS[name].description}" for name in choices),
     )
 
@@ -860,7 +863,11 @@ def build_parser() -> argparse.ArgumentParser:
         "again bit for bit.",
     )
     rep.add_argument("log", help="a CARMEN log, or a recording (lineslam online --record)")
-    _backend_option(rep, default=REAL_BACKENDS["replay"])
+    _backend_option(
+        rep,
+        default=None,
+        shown=f"{REAL_BACKENDS['replay']} for a log, {REAL_BACKENDS['online']} for a recording",
+    )
     rep.add_argument(
         "--odometry",
         default=None,

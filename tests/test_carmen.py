@@ -129,21 +129,20 @@ def test_a_log_without_usable_scans_is_a_clear_error(tmp_path):
         read_carmen(bad_gzip)
 
 
-def test_scans_are_ordered_by_their_ipc_stamps_which_they_keep():
+def test_scans_stay_in_line_order_and_keep_their_ipc_stamps():
     t = np.arange(10.0)
-    order, stamps, clock, moved = choose_clock(t, t)
-    assert clock == "ipc" and moved == 0 and order.tolist() == list(range(10))
-    # lines out of time order (as raw Intel's): sorted by ipc stamp, every stamp kept exactly
+    order, stamps, clock, back = choose_clock(t, t)
+    assert clock == "ipc" and back == 0 and order.tolist() == list(range(10))
+    # a clock that steps back (as raw Intel's): the lines keep their order, every stamp is kept
     ipc = np.r_[np.arange(0.0, 50.0), 48.9, np.arange(50.0, 100.0)]
-    order, stamps, clock, moved = choose_clock(ipc, ipc + 100)
-    assert clock == "ipc-sorted" and moved == 0
-    assert order[49] == 50 and order[50] == 49  # the early line moves before its neighbour
-    np.testing.assert_array_equal(stamps, np.sort(ipc))
-    # a repeated stamp keeps its line order and moves 1 ms after its predecessor
+    order, stamps, clock, back = choose_clock(ipc, ipc + 100)
+    assert clock == "ipc-unordered" and back == 1
+    assert order.tolist() == list(range(ipc.size))
+    np.testing.assert_array_equal(stamps, ipc)
+    # a repeated stamp is kept as it is
     ipc = np.r_[np.arange(0.0, 50.0), 20.0, np.arange(50.0, 60.0)]
-    order, stamps, clock, moved = choose_clock(ipc, ipc)
-    assert clock == "ipc-sorted" and moved == 1 and np.all(np.diff(stamps) > 0)
-    assert order[20] == 20 and order[21] == 50 and stamps[21] == pytest.approx(20.001)
+    order, stamps, clock, back = choose_clock(ipc, ipc)
+    assert clock == "ipc-unordered" and back == 1 and stamps[50] == 20.0
     # an unusable ipc clock (every stamp printed alike): the logger's if it increases ...
     broken = np.r_[-0.4, -0.9, np.full(30, 4.29497e9)]
     order, stamps, clock, _ = choose_clock(broken, np.arange(32.0) + 100)
@@ -182,7 +181,7 @@ def test_compressed_logs_are_read_by_their_magic_bytes(tmp_path, compress):
     [
         ("aces", 440, 180, "ipc", 0.0),
         ("fr079", 4791, 360, "ipc", -0.04),
-        ("intel", 910, 180, "ipc-sorted", 0.0),
+        ("intel", 910, 180, "ipc-unordered", 0.0),
         ("infinite-corridor", 1941, 180, "line-order", 0.0),
     ],
 )
@@ -191,7 +190,8 @@ def test_the_shipped_logs(name, scans, beams, clock, offset):
     assert len(log) == scans and log.readings[0].scan.n_beams == beams
     assert log.clock == clock and not log.malformed
     assert log.T_robot_laser.x == pytest.approx(offset)
-    assert np.all(np.diff(log.stamps) > 0)
+    # in order, except a clock that steps back, whose stamps are kept as logged
+    assert np.all(np.diff(log.stamps) > 0) == (clock != "ipc-unordered")
 
 
 @needs_datasets
@@ -235,18 +235,22 @@ RAW = DATASETS / "carmen-raw"
     [
         ("aces", 7374, "ipc", 1279),
         ("fr079", 4934, "ipc", 1685),
-        ("intel", 13631, "ipc-sorted", 2984),
+        ("intel", 13631, "ipc-unordered", 2984),
     ],
 )
 def test_the_raw_logs_as_distributed_match_every_relation(name, scans, clock, relations):
     """The raw .clf.bz2 logs read as they are; every relation stamp is a scan's stamp (Intel
-    too: its lines are put in stamp order, and no stamp changes)."""
+    too: its lines keep their order and their stamps, though its clock steps back), and in that
+    order the robot never jumps (the logged odometry moves less than 0.4 m from scan to scan;
+    Intel's lines sorted by stamp would jump by more 35 times, by up to 0.87 m)."""
     from slam.relations import read_relations
 
     log = read_carmen(RAW / f"{name}.clf.bz2")
     assert len(log) == scans and log.clock == clock and not log.malformed
     stamps = log.stamps
-    assert np.all(np.diff(stamps) > 0)
+    assert np.all(np.diff(stamps) > 0) or clock == "ipc-unordered"
+    poses = np.array([r.T_world_robot for r in log.readings])
+    assert np.hypot(*np.diff(poses[:, :2], axis=0).T).max() < 0.4
     rel = read_relations(DATASETS / "relations" / f"{name}.relations")
     wanted = np.unique(np.r_[rel.t1, rel.t2])
     assert len(rel) == relations
