@@ -835,8 +835,10 @@ def build_parser() -> argparse.ArgumentParser:
         "online",
         parents=[P["noise"], P["front-live"], P["engine"], P["viewer"], P["output"]],
         help="map live from a PLS/LMS on a serial port (or an emulator's pty)",
-        description="Map live; without odometry the motion model is a random walk "
-        "(line-only SLAM). --record keeps every telegram for lineslam replay.",
+        description="Map live (by default iSAM2 with the ICP front end, keyframes and loop "
+        "closure); without odometry the scan matching stands in for it, and where a match "
+        "fails the motion model is a random walk. --record keeps every telegram for lineslam "
+        "replay.",
     )
     onl.add_argument("--port", required=True, help="serial device or pty")
     onl.add_argument("--model", default="pls", choices=["pls", "lms"])
@@ -856,11 +858,13 @@ def build_parser() -> argparse.ArgumentParser:
         "replay",
         parents=mapping_command("front-live"),
         help="map a recorded log: a CARMEN log, or a recording of lineslam online",
-        description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM, plain or .gz) with any back "
-        "end. --odometry log uses the poses logged on the laser lines as odometry (raw logs); "
-        "--odometry synthetic treats them as the reference trajectory (the 'corrected' logs) "
-        "and simulates noisy odometry from them. A recording of lineslam online is mapped "
-        "again bit for bit.",
+        description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM; plain, .gz, .bz2 or .xz) "
+        "with any back end; by default the whole graph (batch), with the ICP front end, "
+        "keyframes every 0.5 m or 20 degrees and loop closure. --odometry log uses the poses "
+        "logged on the laser lines as odometry (raw logs); --odometry synthetic treats them as "
+        "the reference trajectory (the 'corrected' logs) and simulates noisy odometry from "
+        "them. A recording of lineslam online is mapped again bit for bit (with isam2, as "
+        "online maps, unless --backend says otherwise).",
     )
     rep.add_argument("log", help="a CARMEN log, or a recording (lineslam online --record)")
     _backend_option(

@@ -128,6 +128,8 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
         out["front_end"] = result.front_end
     if result.loop_closure is not None:
         out["loop_closure"] = result.loop_closure
+    if result.graph is not None:
+        out["graph"] = result.graph
     used = result.nis_dof > 0
     out["nis_per_dof_mean"] = (
         float(np.mean(result.nis[used] / result.nis_dof[used])) if used.any() else None

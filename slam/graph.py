@@ -122,6 +122,22 @@ def scan_factor(
     return gtsam.CustomFactor(noise, keys, error)
 
 
+def same_line_factor(key_a, key_b, sigma: float = 1e-3):
+    """A CustomFactor that holds two line landmarks equal: error (alpha_a - alpha_b wrapped,
+    d_a - d_b) with ``sigma`` (rad, m)."""
+    import gtsam
+
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, sigma)
+
+    def error(this, values, jacobians):
+        a, b = values.atVector(key_a), values.atVector(key_b)
+        if jacobians is not None:
+            jacobians[0], jacobians[1] = np.eye(2), -np.eye(2)
+        return np.array([wrap_angle(a[0] - b[0]), a[1] - b[1]])
+
+    return gtsam.CustomFactor(noise, [key_a, key_b], error)
+
+
 def one_line(exc: Exception) -> str:
     """gtsam's multi-paragraph exception text as one line (its first sentence or two)."""
     text = " ".join(str(exc).split())
@@ -179,6 +195,14 @@ class GraphEstimator:
     #: a loop constraint that disagrees with the estimate by more than this (x, y in m, theta
     #: in rad) relinearises the graph at once
     relinearize_beyond: tuple = (0.05, 0.05, 0.02)
+    #: after loop constraints, two landmarks are one wall when their difference is within this
+    #: chi-square probability (2 dof) of their joint marginal and their mapped segments overlap
+    #: or lie within ``merge_gap`` (m) of each other along the line
+    merge_probability: float = 0.999
+    merge_gap: float = 0.5
+    #: an update whose new factors end with a chi-square per dimension above this has diverged
+    #: (10⁴ standard deviations; a sane update ends near 1, a diverged one near 10¹²)
+    divergence: float = 1e8
 
     def __post_init__(self) -> None:
         import gtsam
@@ -196,6 +220,7 @@ class GraphEstimator:
         # whose only new factor was an odometry between; checked at every update it does not
         params.relinearizeSkip = 1
         params.setFactorization("QR")
+        self._params = params
         self.isam = gtsam.ISAM2(params)
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the batch solve
         self.initial = gtsam.Values()
@@ -235,6 +260,8 @@ class GraphEstimator:
         self._F_pending = np.eye(3)
         self._estimate = None
         self.closures = 0  # loop constraints added
+        self.merged: dict[int, int] = {}  # landmark -> the landmark of the same wall it joined
+        self.recoveries = 0  # diverged iSAM2 updates re-solved in batch
         #: the step of the newest pose variable, and the odometry composed since (mean,
         #: covariance), None when the newest step has its variable
         self._key = 0
@@ -310,6 +337,58 @@ class GraphEstimator:
             )
         self.closures += len(constraints)
         self._update(observed=[], relinearize=large)
+        self.merge_same_walls()
+
+    def merge_same_walls(self) -> list[tuple[int, int]]:
+        """Join the landmarks that are one wall (see ``merge_probability``): a revisited wall
+        that became a new landmark while the drift was large is, once the loop has closed,
+        where the old one is. Each pair is tied by a factor that holds the two lines equal
+        (1 mm, 1 mrad); the later one is recorded in ``merged``. Returns the pairs (kept,
+        joined)."""
+        from scipy.stats import chi2
+
+        n = len(self.extents)
+        if n < 2:
+            return []
+        lines = np.array(self.lines[:n])
+        live = np.array([j not in self.merged for j in range(n)])
+        da = wrap_angle(lines[:, None, 0] - lines[None, :, 0])
+        dd = lines[:, None, 1] - lines[None, :, 1]
+        near = (np.abs(da) < 0.1) & (np.abs(dd) < 0.5) & live[:, None] & live[None, :]
+        near &= np.triu(np.ones((n, n), dtype=bool), 1)
+        gate = float(chi2.ppf(self.merge_probability, 2))
+        pairs = []
+        for i, j in zip(*np.nonzero(near), strict=True):
+            i, j = int(i), int(j)
+            if j in self.merged or i in self.merged or not self._overlap(i, j):
+                continue
+            try:
+                joint = self.isam.jointMarginalCovariance([self.L(i), self.L(j)]).fullMatrix()
+            except (RuntimeError, IndexError) as exc:
+                raise GraphError(f"iSAM2 joint marginal failed: {one_line(exc)}") from None
+            e = np.array([wrap_angle(lines[i, 0] - lines[j, 0]), lines[i, 1] - lines[j, 1]])
+            S = joint[:2, :2] + joint[2:, 2:] - joint[:2, 2:] - joint[2:, :2]
+            try:
+                d2 = float(e @ np.linalg.solve(S, e))
+            except np.linalg.LinAlgError:
+                continue
+            if d2 <= gate:
+                self._new_graph.add(same_line_factor(self.L(i), self.L(j)))
+                self.merged[j] = i
+                pairs.append((i, j))
+        if pairs:
+            self._update(observed=[k for pair in pairs for k in pair], relinearize=True)
+        return pairs
+
+    def _overlap(self, i: int, j: int) -> bool:
+        """Whether landmark j's mapped segment, projected on landmark i's line, overlaps i's or
+        lies within ``merge_gap`` of it."""
+        segment = self.extents.segment(j, self.lines[j])
+        alpha = self.lines[i][0]
+        u = np.array([-np.sin(alpha), np.cos(alpha)])
+        t = segment @ u
+        lo, hi = self.extents.lo[i], self.extents.hi[i]
+        return bool(max(lo, t.min()) - min(hi, t.max()) <= self.merge_gap)
 
     def finish(self, result: RunResult) -> RunResult:
         """See :func:`finish_graph`."""
@@ -450,16 +529,19 @@ class GraphEstimator:
         self.graph.push_back(self._new_graph)
         self.initial.insert(self._new_values)
         start = time.perf_counter()
+        before = self._estimate
         self.isam.update(self._new_graph, self._new_values)
         if relinearize:  # a loop closure moves much of the graph: iterate to the new optimum
             for _ in range(3):
                 self.isam.update(
                     gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True
                 )
+        estimate = self.isam.calculateEstimate()
+        if self._diverged(self._new_graph, estimate):
+            estimate = self._recover(before)
         updated = time.perf_counter()
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
-        estimate = self.isam.calculateEstimate()
         self._estimate = estimate
         pose = estimate.atPose2(X(self.k))
         self._pose = np.array([pose.x(), pose.y(), pose.theta()])
@@ -482,6 +564,38 @@ class GraphEstimator:
             self.line_covs[j] = self.isam.marginalCovariance(L(j))
             self._refreshed[j] = self.k
         self.timings.append((updated - start, time.perf_counter() - updated))
+
+    def _diverged(self, factors, estimate) -> bool:
+        """Whether the new ``factors`` are absurdly far from their measurements at the updated
+        ``estimate`` (their whitened chi-square per dimension above ``divergence``)."""
+        dims = sum(factors.at(i).dim() for i in range(factors.size()))
+        return dims > 0 and 2.0 * factors.error(estimate) / dims > self.divergence
+
+    def _recover(self, before):
+        """After a diverged iSAM2 update: the whole graph re-solved by Levenberg-Marquardt from
+        the estimate before it (the new variables at their initial values), and iSAM2 restarted
+        from that solution; a :class:`GraphError` if the solution is no better."""
+        gtsam = self.gtsam
+        start = gtsam.Values(self.initial)
+        if before is not None:
+            start.update(before)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(100)
+        try:
+            solution = gtsam.LevenbergMarquardtOptimizer(self.graph, start, params).optimize()
+        except RuntimeError as exc:
+            raise GraphError(f"iSAM2 diverged at step {self.k}: {one_line(exc)}") from None
+        dims = sum(self.graph.at(i).dim() for i in range(self.graph.size()))
+        chi2_per_dim = 2.0 * self.graph.error(solution) / max(dims, 1)
+        if chi2_per_dim > self.divergence:
+            raise GraphError(
+                f"iSAM2 diverged at step {self.k} and the whole graph re-solved is no better "
+                f"(chi-square per dimension {chi2_per_dim:.3g}): its factors contradict each other"
+            )
+        self.isam = gtsam.ISAM2(self._params)
+        self.isam.update(self.graph, solution)
+        self.recoveries += 1
+        return self.isam.calculateEstimate()
 
     def _nearby_landmarks(self) -> np.ndarray:
         """Landmarks whose mapped segment passes within ``marginal_radius`` of the robot: the
@@ -588,10 +702,20 @@ def finish_graph(result: RunResult, estimator: GraphEstimator) -> RunResult:
     Without ``smooth``: the online estimates (each pose as iSAM2 had it at its own step, like a
     filter), every landmark's marginal renewed. With it: the whole graph re-solved by
     Levenberg-Marquardt — the smoothed trajectory and map with their marginals. Either way the
-    pose NEES is the body-frame error against the body-frame marginal.
+    pose NEES is the body-frame error against the body-frame marginal, and ``graph`` says how
+    many pose variables it held, which landmarks it merged (joined -> kept) and how many
+    diverged updates it re-solved.
     """
     from dataclasses import replace
 
+    result = replace(
+        result,
+        graph={
+            "pose_variables": len({key for key, _, _ in estimator._chain}),
+            "merged_landmarks": {str(j): i for j, i in sorted(estimator.merged.items())},
+            "recovered_divergences": estimator.recoveries,
+        },
+    )
     if estimator.smooth:
         poses, world, body, lines, covs = estimator.batch()
         result = replace(

@@ -49,5 +49,8 @@ class RunResult:
     front_end: dict | None = None
     #: what the loop closer did (None without one)
     loop_closure: dict | None = None
+    #: what the factor graph did (None for a filter): its pose variables, the landmarks it
+    #: merged into another of the same wall, and the diverged updates it re-solved
+    graph: dict | None = None
     #: the run was ended by Ctrl-C (a live session) and holds what was mapped until then
     interrupted: bool = False

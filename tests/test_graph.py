@@ -181,3 +181,40 @@ def test_isam2_gates_with_joint_marginals_and_keeps_to_the_ekf_on_office_seed_12
     isam2, ekf = (out["pairs"][f"{b}/inflated"]["summary"] for b in ("isam2", "ekf"))
     assert isam2["ate_rmse_m"] < 1.5 * ekf["ate_rmse_m"] < 0.5
     assert isam2["nees_pose_mean"] < 10.0
+
+
+def test_two_landmarks_of_one_wall_merge_and_a_parallel_wall_does_not():
+    """A wall seen from two poses as two new landmarks (as after a drift beyond the gate) is
+    merged into one; the merged pair then agrees to 1 mm; a wall 0.3 m behind it, as sure of
+    itself, is left alone."""
+    from slam.estimator import Observation
+
+    R = np.diag([1e-4, 1e-4])
+    est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    # the wall x = 3 (alpha 0, d 3) and a parallel one at x = 3.3, seen from the origin
+    est.correct([Observation(np.array([0.0, 3.0]), R), Observation(np.array([0.0, 3.3]), R)])
+    est.predict(Odometry(1.0, np.array([0.5, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-6])))
+    est.correct([Observation(np.array([0.0, 2.5]), R)])  # the wall x = 3 again, as new
+    for _ in range(3):
+        est.extents.add([-1.0, 1.0])
+    assert est.merge_same_walls() == [(0, 2)]
+    assert est.merged == {2: 0}
+    np.testing.assert_allclose(est.landmark(2), est.landmark(0), atol=1e-3)
+    assert abs(est.landmark(1)[1] - est.landmark(0)[1]) > 0.25  # the parallel wall stays
+    assert est.merge_same_walls() == []  # each pair once
+
+
+def test_factors_that_contradict_each_other_end_in_a_one_line_error():
+    """A wall 3 m ahead, then, after 1 m of odometry sure to 1 µm, the same wall 1 km ahead,
+    each line sure to 0.1 mm: no solution fits both, the divergence check sees it, the whole
+    graph re-solved cannot repair it, and the estimator says so in one line instead of
+    returning a map hundreds of metres off."""
+    from slam.estimator import Observation
+
+    est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    sure = np.diag([1e-8, 1e-8])
+    est.correct([Observation(np.array([0.0, 3.0]), sure)])
+    est.predict(Odometry(1.0, np.array([1.0, 0.0, 0.0]), np.diag([1e-12, 1e-12, 1e-12])))
+    with pytest.raises(GraphError, match="diverged") as info:
+        est.correct([Observation(np.array([0.0, 1002.0]), sure, landmark=0)])
+    assert "\n" not in str(info.value)
