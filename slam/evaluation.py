@@ -162,6 +162,23 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
     return out
 
 
+#: a simulated run whose ATE exceeds this many times its odometry's (or 10 cm, if more) has
+#: diverged: it ended worse than not mapping at all, by far
+DIVERGED_ATE_FACTOR = 10.0
+
+
+def divergence(summary: dict) -> str | None:
+    """Why a simulated run's summary counts as diverged (its ATE more than
+    :data:`DIVERGED_ATE_FACTOR` times the odometry's, or 10 cm), or None."""
+    ate, odometry = summary.get("ate_rmse_m"), summary.get("odometry_ate_rmse_m")
+    if ate is None or odometry is None:
+        return None
+    limit = DIVERGED_ATE_FACTOR * max(odometry, 0.1)
+    if not ate <= limit:  # nan too
+        return f"diverged: ATE {ate:.3g} m, more than {DIVERGED_ATE_FACTOR:g}x the odometry's {odometry:.3g} m"
+    return None
+
+
 def bias_summary(result: RunResult) -> dict:
     """The bias states at the end of a run: estimate and standard deviation per parameter, and
     in simulation the true value and its distance in sigmas."""

@@ -4,8 +4,9 @@ Run i draws its own scanner (systematic parameters within the bounds the inflate
 assumes), odometry noise and measurement noise, all from the seed ``S + i``; the same simulated
 data goes through every back end x policy pair (the data are regenerated from the same seed, so
 they are identical). Runs execute on any ``concurrent.futures``-style executor: a local process
-pool, or a Dask cluster's executor (:func:`make_executor`). A run that raises inside a back end
-is recorded as a failure; a task whose *worker* died is resubmitted.
+pool, or a Dask cluster's executor (:func:`make_executor`). A run that raises inside a back end,
+or that diverged (:func:`slam.evaluation.divergence`), is recorded as a failure with its seed; a
+task whose *worker* died is resubmitted.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from features import LineslamError, SystematicParams
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
-from slam.evaluation import chi2_band, per_step_metrics, summarize
+from slam.evaluation import chi2_band, divergence, per_step_metrics, summarize
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
 from slam.sources import SimulatedSource
@@ -62,6 +63,10 @@ def run_task(task: RunTask) -> dict:
             config = SlamConfig(backend=backend_name, noise=noise, ekf_engine=task.ekf_engine)
             result = run(source, build_line_slam(config, source.pose0, source.T_robot_laser))
             summary = summarize(result, config.summary(), source.true_lines)
+            why = divergence(summary)
+            if why is not None:  # a failure, counted with its seed
+                out["pairs"][key] = {"ok": False, "error": why, "trace": ""}
+                continue
             steps = per_step_metrics(result)
             nees = [float(v) if math.isfinite(v) else None for v in steps["nees_pose"]]
             out["pairs"][key] = {"ok": True, "summary": summary, "nees_pose": nees}

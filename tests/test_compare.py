@@ -192,3 +192,15 @@ def test_compare_command_writes_its_files(tmp_path, capsys):
     # an error the library raises (an unknown scenario) is exit code 1
     assert main(["compare", "--scenario", "moon-base", "--out", str(out)]) == 1
     assert "unknown scenario" in capsys.readouterr().err
+
+
+def test_a_diverged_run_is_a_failure():
+    """A run whose ATE is 41 m where its odometry's is 0.9 m diverged; one 2 % off its
+    odometry's did not."""
+    from slam.evaluation import divergence
+
+    assert "diverged" in divergence({"ate_rmse_m": 41.0, "odometry_ate_rmse_m": 0.9})
+    assert "diverged" in divergence({"ate_rmse_m": float("nan"), "odometry_ate_rmse_m": 0.9})
+    assert divergence({"ate_rmse_m": 0.92, "odometry_ate_rmse_m": 0.9}) is None
+    assert divergence({"ate_rmse_m": 0.5, "odometry_ate_rmse_m": 0.02}) is None  # 10 cm floor
+    assert divergence({"odometry_ate_rmse_m": 0.9}) is None  # no truth: nothing to say
