@@ -175,7 +175,10 @@ def divergence(summary: dict) -> str | None:
         return None
     limit = DIVERGED_ATE_FACTOR * max(odometry, 0.1)
     if not ate <= limit:  # nan too
-        return f"diverged: ATE {ate:.3g} m, more than {DIVERGED_ATE_FACTOR:g}x the odometry's {odometry:.3g} m"
+        return (
+            f"diverged: ATE {ate:.3g} m, more than {DIVERGED_ATE_FACTOR:g}x the odometry's "
+            f"{odometry:.3g} m"
+        )
     return None
 
 

@@ -5,9 +5,9 @@ keyframes), ``L(j)`` a line landmark (alpha, d) in the world frame, stored in a 
 has no 2-D line type; retraction is additive, so alpha is wrapped in the error and when read).
 Factors: a prior on ``X(0)``, a ``BetweenFactorPose2`` from each such pose to the next with the
 odometry increments between them composed (mean and first-order covariance), and one stacked
-line factor per scan over the scan's pose and all the landmarks it observes (a ``CustomFactor`` costs ~12 µs a call, so one
-per scan instead of one per line), whitened by the block-diagonal line covariances of the noise
-policy.
+line factor per scan over the scan's pose and all the landmarks it observes (a
+``CustomFactor`` costs ~12 µs a call, so one per scan instead of one per line), whitened by
+the block-diagonal line covariances of the noise policy.
 
 :class:`GraphEstimator` is an :class:`~slam.estimator.Estimator`: the recipe's association
 runs on its Gaussian view (:meth:`GraphEstimator.view`): the predicted pose with its marginal
@@ -322,7 +322,9 @@ class GraphEstimator:
         for c in constraints:
             for k in (c.k_from, c.k_to):
                 if not self.isam.valueExists(X(k)) and not self._new_values.exists(X(k)):
-                    raise GraphError(f"a loop constraint names step {k}, which has no pose variable")
+                    raise GraphError(
+                        f"a loop constraint names step {k}, which has no pose variable"
+                    )
             a, b = self._estimate.atPose2(X(c.k_from)), self._estimate.atPose2(X(c.k_to))
             rel = a.between(b)
             error = np.abs(np.asarray(c.delta) - [rel.x(), rel.y(), rel.theta()])
@@ -438,8 +440,8 @@ class GraphEstimator:
         P[idx, :3] = cross.T
 
     def predict(self, odometry: Odometry) -> None:
-        """Predict the pose and its marginal (for the gate) and add the odometry factor."""
-        gtsam, X = self.gtsam, self.X
+        """Predict the pose and its marginal (for the gate) and compose the odometry into the
+        pending between factor (see :meth:`_materialise`)."""
         self._pose, F, Fu = motion(self._pose, odometry.delta)
         self._pose_cov = F @ self._pose_cov @ F.T + Fu @ odometry.cov @ Fu.T
         self._F_pending = F @ self._F_pending
