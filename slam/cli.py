@@ -75,7 +75,9 @@ def keyframe_rule(text: str) -> tuple[float, float] | None:
     try:
         distance, degrees = (float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be 'every' or D,DEG (e.g. 0.5,20), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"must be 'every' or D,DEG (e.g. 0.5,20), got {text!r}"
+        ) from None
     if not (distance >= 0 and 0 <= degrees <= 360):
         raise argparse.ArgumentTypeError(f"needs D >= 0 m and 0 <= DEG <= 360, got {text!r}")
     return distance, math.radians(degrees)
@@ -183,12 +185,19 @@ def _write(out, write) -> None:
         raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
 
 
-def _report_run(args, result, summary: dict, out, describe) -> int:
-    """Write summary.json, the TUM files and the map under --out; print JSON or ``describe``."""
+def _report_run(args, result, summary: dict, out, describe, keeper=None, mount=None) -> int:
+    """Write summary.json, the TUM files and the maps under --out (the occupancy grid's free
+    space from the scans ``keeper`` kept); print JSON or ``describe``."""
     from slam.outputs import write_run_outputs
 
     if out is not None:
-        _write(out, lambda: summary.__setitem__("files", write_run_outputs(result, summary, out)))
+        scans = keeper.scans if keeper is not None else ()
+        _write(
+            out,
+            lambda: summary.__setitem__(
+                "files", write_run_outputs(result, summary, out, scans, mount)
+            ),
+        )
     print(json.dumps(summary, indent=2) if args.json else describe(summary, out))
     return 0
 
@@ -281,6 +290,7 @@ def _cmd_run(args) -> int:
     from scenarios.library import build_scenario
     from slam.evaluation import summarize
     from slam.line_slam import build_line_slam
+    from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver, run
     from slam.report import describe_run
     from slam.sources import SimulatedSource
@@ -294,7 +304,8 @@ def _cmd_run(args) -> int:
     watch = args.rrd is not None or args.spawn
     trace = TraceObserver() if watch else None
     progress = ProgressObserver(len(source), scenario.name, quiet=args.quiet or args.json)
-    result = run(source, slam, Observers(progress, trace))
+    keeper = ScanKeeper() if out is not None else None
+    result = run(source, slam, Observers(progress, trace, keeper))
     meta = {
         "scenario": scenario.name,
         **config.summary(),
@@ -314,7 +325,7 @@ def _cmd_run(args) -> int:
         summary["viz_overhead_fraction"] = (logging + trace.seconds) / (
             result.runtime_s - trace.seconds
         )
-    return _report_run(args, result, summary, out, describe_run)
+    return _report_run(args, result, summary, out, describe_run, keeper, source.T_robot_laser)
 
 
 def _cmd_compare(args) -> int:
@@ -441,16 +452,31 @@ def _live_slam(config):
     return build_line_slam(config, np.zeros(3), Pose2(0.0, 0.0, 0.0))
 
 
-def _finish_session(stats: dict, extra: dict, args, result=None, trace=None) -> int:
+def _finish_session(
+    stats: dict, extra: dict, args, result=None, trace=None, keeper=None, mount=None
+) -> int:
+    """A live session's (or its recording's) summary, and with --out its files: summary.json
+    alone when no scan arrived, else those of a run (trajectory, map, occupancy grid, ...) with
+    the scans ``keeper`` kept, taken with the laser at ``mount``."""
+    from slam.outputs import write_json, write_run_outputs
     from slam.report import describe_session
 
-    if trace is not None and result is not None and len(result.stamps):
+    mapped = result is not None and len(result.stamps) > 0
+    if trace is not None and mapped:
         _record(args, "live", trace, result)
     stats.update(extra)
     stats["version"] = package_version()
     if args.out:
         out = writable_folder(args.out)
-        _write(out, lambda: (out / "summary.json").write_text(json.dumps(stats, indent=1) + "\n"))
+
+        def write():
+            if not mapped:
+                write_json(out / "summary.json", stats, indent=1)
+                return
+            scans = keeper.scans if keeper is not None else ()
+            stats["files"] = write_run_outputs(result, stats, out, scans, mount)
+
+        _write(out, write)
     print(json.dumps(stats, indent=1) if args.json else describe_session(stats))
     return 0
 
@@ -458,6 +484,7 @@ def _finish_session(stats: dict, extra: dict, args, result=None, trace=None) -> 
 def _cmd_online(args) -> int:
     from sensors.pls_driver import PLSDriver
     from sensors.recording import OdometryFollower, Recorder
+    from slam.map_export import ScanKeeper
     from slam.online import StatusObserver, map_live
     from slam.pipeline import Observers
     from viz.trace import TraceObserver
@@ -473,6 +500,7 @@ def _cmd_online(args) -> int:
     driver = PLSDriver(args.port, model=args.model, baud=args.baud)
     slam = _live_slam(config)
     trace = TraceObserver() if (args.rrd or args.spawn) else None
+    keeper = ScanKeeper() if args.out else None
 
     def write(text):
         print("\r" + text, end="", file=sys.stderr, flush=True)
@@ -488,7 +516,7 @@ def _cmd_online(args) -> int:
             scans,
             slam,
             follower=follower,
-            observer=Observers(trace, status),
+            observer=Observers(trace, status, keeper),
             arrival=lambda: driver.last_arrival,
         )
         if not stats["interrupted"]:
@@ -498,7 +526,7 @@ def _cmd_online(args) -> int:
         if recorder is not None:
             recorder.close()
     extra = {"telegrams_dropped": dict(driver.dropped), "port": args.port, **config.summary()}
-    return _finish_session(stats, extra, args, result, trace)
+    return _finish_session(stats, extra, args, result, trace, keeper, slam.T_robot_laser)
 
 
 def _cmd_replay(args) -> int:
@@ -518,7 +546,9 @@ def _cmd_replay(args) -> int:
 def _replay_recording(path: Path, args) -> int:
     """A recording of ``lineslam online``: mapped by the same pipeline, so bit for bit the
     same map."""
+    from slam.map_export import ScanKeeper
     from slam.online import map_live
+    from slam.pipeline import Observers
     from slam.sources import recording_scans
 
     for option in ("odometry", "relations", "odometry_noise", "tolerance"):
@@ -538,13 +568,16 @@ def _replay_recording(path: Path, args) -> int:
         scans = scans[: args.steps]
     config = _config(args)
     trace = TraceObserver() if (args.rrd or args.spawn) else None
-    result, stats = map_live(iter(scans), _live_slam(config), observer=trace)
+    slam = _live_slam(config)
+    keeper = ScanKeeper() if args.out else None
+    result, stats = map_live(iter(scans), slam, observer=Observers(trace, keeper))
     extra = {"log": str(path), "truncated_last_record": truncated, **config.summary()}
-    return _finish_session(stats, extra, args, result, trace)
+    return _finish_session(stats, extra, args, result, trace, keeper, slam.T_robot_laser)
 
 
 def _replay_carmen(path: Path, args) -> int:
     from sensors.carmen import read_carmen
+    from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver
     from slam.relations import DEFAULT_TOLERANCE, evaluate_relations, read_relations
     from slam.replay import parse_odometry_noise, replay_log
@@ -561,14 +594,15 @@ def _replay_carmen(path: Path, args) -> int:
     trace = TraceObserver() if watch else None
     steps = len(log.readings) if args.steps is None else min(args.steps, len(log.readings))
     progress = ProgressObserver(steps, path.name, quiet=args.quiet or args.json)
-    result, summary, _ = replay_log(
+    keeper = ScanKeeper() if out is not None else None
+    result, summary, source = replay_log(
         log,
         config,
         mode,
         model,
         seed=args.seed,
         steps=args.steps,
-        observer=Observers(progress, trace),
+        observer=Observers(progress, trace, keeper),
         provenance={"version": package_version()},
     )
     if relations is not None:
@@ -578,7 +612,7 @@ def _replay_carmen(path: Path, args) -> int:
         )
     if watch:
         _record(args, mode, trace, result, bias=config.noise == "bias-state")
-    return _report_run(args, result, summary, out, describe_replay)
+    return _report_run(args, result, summary, out, describe_replay, keeper, source.T_robot_laser)
 
 
 def _cmd_eval(args) -> int:
@@ -691,9 +725,7 @@ def _front_parent(default: str, keyframes) -> argparse.ArgumentParser:
         + ("on where the back end holds them)" if default == "icp" else "off)"),
     )
     front.set_defaults(real_defaults=default == "icp")
-    shown = "every" if keyframes is None else (
-        f"{keyframes[0]:g},{math.degrees(keyframes[1]):g}"
-    )
+    shown = "every" if keyframes is None else (f"{keyframes[0]:g},{math.degrees(keyframes[1]):g}")
     front.add_argument(
         "--keyframes",
         type=keyframe_rule,

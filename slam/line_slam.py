@@ -78,6 +78,8 @@ class StepRecord:
     nis_dof: int
     bias: np.ndarray = field(default_factory=lambda: np.zeros(0))
     bias_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    #: the scan updated the map (every scan without a keyframe rule)
+    keyframe: bool = True
 
     @property
     def n_lines(self) -> int:
@@ -138,8 +140,9 @@ class LineSlam:
             self.estimator.predict(odometry)  # predict
         if not self._keyframe_due():  # between keyframes: the prediction is the step
             self.steps += 1
-            return self._record(lines, np.full(len(lines), SKIP), np.full(len(lines), -1),
-                                np.zeros(len(lines), dtype=bool), float("nan"), 0)
+            none = np.full(len(lines), -1)
+            skip = np.full(len(lines), SKIP)
+            return self._record(lines, skip, none, none >= 0, float("nan"), 0, keyframe=False)
         ends_world = endpoints_to_world(  # associate, against the predicted pose
             [ln.endpoints for ln in lines], self.estimator.pose, self.T_robot_laser
         )
@@ -168,10 +171,11 @@ class LineSlam:
             lines, assoc.assignment, landmarks, created, correction.nis, correction.dof
         )
 
-    def _record(self, lines, assignment, landmarks, created, nis, dof) -> StepRecord:
+    def _record(self, lines, assignment, landmarks, created, nis, dof, keyframe=True):
         e = self.estimator
+        pose, cov = e.pose, e.pose_cov
         return StepRecord(
-            lines, assignment, landmarks, created, e.pose, e.pose_cov, nis, dof, e.bias, e.bias_cov
+            lines, assignment, landmarks, created, pose, cov, nis, dof, e.bias, e.bias_cov, keyframe
         )
 
     @staticmethod

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from features import BIAS_PARAMETERS, LineslamError, wrap_angle
+from features import BIAS_PARAMETERS, LineslamError, Pose2, wrap_angle
 from slam.evaluation import per_step_metrics
 from slam.result import RunResult
 
@@ -49,11 +49,31 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return data[:, 0], np.column_stack((data[:, 1], data[:, 2], wrap_angle(yaw)))
 
 
-def write_run_outputs(result: RunResult, summary: dict, out) -> list[str]:
-    """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum and map.json
-    under ``out``; returns the file names."""
+def write_run_outputs(
+    result: RunResult, summary: dict, out, scans=(), T_robot_laser: Pose2 | None = None
+) -> list[str]:
+    """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum, map.json and
+    the map for robots and GIS tools (:mod:`slam.map_export`: map.pgm + map.yaml, whose free
+    space comes from the kept ``scans`` of a :class:`~slam.map_export.ScanKeeper`, taken with
+    the laser at ``T_robot_laser``; map.geojson) and map.png (the walls with their ±2σ bands
+    and the trajectory) under ``out``; returns the file names."""
+    from slam.map_export import map_geojson, occupancy_grid, write_occupancy
+    from viz.slam_figures import write_map_figure
+
     out = Path(out)
+    mount = Pose2(0.0, 0.0, 0.0) if T_robot_laser is None else T_robot_laser
     files = ["summary.json", "trajectory.tum", "odometry.tum", "map.json"]
+    grid = occupancy_grid(result.landmarks, result.extents, result.estimate, list(scans), mount)
+    files += write_occupancy(out, grid)
+    write_json(
+        out / "map.geojson",
+        map_geojson(result.landmarks, result.landmark_covs, result.extents),
+        indent=1,
+    )
+    write_map_figure(
+        out / "map.png", result.landmarks, result.landmark_covs, result.extents, result.estimate
+    )
+    files += ["map.geojson", "map.png"]
     write_tum(out / "trajectory.tum", result.stamps, result.estimate)
     write_tum(out / "odometry.tum", result.stamps, result.odometry_poses)
     if result.truth is not None:

@@ -109,7 +109,12 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
         "truth.tum",
         "odometry.tum",
         "map.json",
+        "map.pgm",
+        "map.yaml",
+        "map.geojson",
+        "map.png",
     }
+    assert all((out / name).is_file() for name in s["files"])
     stamps, poses = read_tum(out / "trajectory.tum")
     ref_stamps, ref = read_tum(out / "truth.tum")
     assert np.array_equal(stamps, ref_stamps) and stamps[0] == pytest.approx(1000.0)

@@ -22,10 +22,7 @@ def plot_map(ax, name: str, walls, trace: dict) -> None:
     covs = np.reshape(trace["map_covs"][-1], (-1, 2, 2))
     ext = np.reshape(trace["map_extents"][-1], (-1, 2))
     colour = _rgb(name)
-    for band in band_polylines(lines, covs, ext):
-        ax.plot(band[:, 0], band[:, 1], color=colour, lw=0.6, alpha=0.6, zorder=2)
-    for seg in segments(lines, ext):
-        ax.plot(seg[:, 0], seg[:, 1], color=colour, lw=1.8, zorder=3)
+    plot_walls(ax, lines, covs, ext, colour)
     styles = {
         "truth": ("k", "--", "truth"),
         "odometry": ("0.5", ":", "odometry"),
@@ -41,6 +38,34 @@ def plot_map(ax, name: str, walls, trace: dict) -> None:
     ax.set_ylabel("y [m]")
     ax.set_title(f"{name}: map (±2σ bands) and trajectories")
     ax.legend(fontsize=7, loc="best")
+
+
+def plot_walls(ax, lines, covs, extents, colour, lw: float = 1.8) -> None:
+    """Landmark segments with their ±2σ bands."""
+    for band in band_polylines(lines, covs, extents):
+        ax.plot(band[:, 0], band[:, 1], color=colour, lw=lw / 3, alpha=0.6, zorder=2)
+    for seg in segments(lines, extents):
+        ax.plot(seg[:, 0], seg[:, 1], color=colour, lw=lw, zorder=3)
+
+
+def write_map_figure(path, lines, covs, extents, trajectory) -> None:
+    """``path`` (PNG): the map's walls with their ±2σ bands and the estimated trajectory."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    trajectory = np.asarray(trajectory).reshape(-1, 3)
+    ax.plot(trajectory[:, 0], trajectory[:, 1], color="0.55", lw=0.7, label="trajectory")
+    plot_walls(ax, lines, covs, extents, np.array([60, 120, 230]) / 255.0, lw=1.2)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"map: {len(np.reshape(lines, (-1, 2)))} walls (±2σ bands) and the trajectory")
+    ax.legend(fontsize=7, loc="best")
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
 
 
 def plot_nees(ax, traces: dict) -> None:

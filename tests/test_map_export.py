@@ -1,0 +1,132 @@
+"""The map in robot formats: the occupancy grid read back as ROS map_server reads it puts a
+known room's walls, floor and outside where they are; the GeoJSON is valid and round-trips."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from features import Pose2
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.map_export import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    MapExportError,
+    ScanKeeper,
+    occupancy_grid,
+    read_geojson,
+    read_pgm,
+)
+from slam.outputs import write_run_outputs
+from slam.pipeline import run
+from tests.test_estimators import MOUNT, noise_free
+
+
+@pytest.fixture(scope="module")
+def room_run(tmp_path_factory):
+    """The noise-free 12 m x 6 m room (walls x = -2, 10 and y = -1, 5), mapped and written."""
+    source = noise_free(60)
+    slam = build_line_slam(SlamConfig(), source.pose0, source.T_robot_laser)
+    keeper = ScanKeeper()
+    result = run(source, slam, keeper)
+    out = tmp_path_factory.mktemp("room")
+    files = write_run_outputs(result, {}, out, keeper.scans, source.T_robot_laser)
+    return result, keeper, source, out, files
+
+
+def read_map_server(yaml_path):
+    """The occupancy of each cell as map_server computes it (trinary mode, negate 0): p =
+    (255 - pixel) / 255; occupied above occupied_thresh, free below free_thresh, else
+    unknown. Returns (meta, occupancy rows with row 0 at the bottom)."""
+    meta = yaml.safe_load(yaml_path.read_text())
+    pixels = read_pgm(yaml_path.parent / meta["image"]).astype(float)
+    p = (255.0 - pixels) / 255.0
+    occ = np.full(p.shape, UNKNOWN)
+    occ[p > meta["occupied_thresh"]] = OCCUPIED
+    occ[p < meta["free_thresh"]] = FREE
+    return meta, occ[::-1]  # the image's first row is the top of the map
+
+
+def cell(meta, x, y):
+    res, (x0, y0, _) = meta["resolution"], meta["origin"]
+    return int(np.floor((y - y0) / res)), int(np.floor((x - x0) / res))
+
+
+def test_the_grid_puts_the_room_where_it_is(room_run):
+    _, _, _, out, files = room_run
+    assert {"map.pgm", "map.yaml", "map.geojson", "map.png"} <= set(files)
+    meta, occ = read_map_server(out / "map.yaml")
+    assert meta["image"] == "map.pgm" and meta["negate"] == 0 and meta["resolution"] == 0.05
+    assert meta["origin"][2] == 0.0
+    # the walls, sampled away from the corners (half a cell in from the boundary, so that the
+    # point falls in the cell the wall runs through)
+    walls = [(np.linspace(-1.5, 9.5, 23), -1.0), (np.linspace(-1.5, 9.5, 23), 5.0)]
+    for xs, y in walls:
+        for x in xs:
+            i, j = cell(meta, x, y)
+            assert occ[i - 1 : i + 2, j].max() == OCCUPIED, (x, y)
+    for y in np.linspace(-0.5, 4.5, 11):
+        for x in (-2.0, 10.0):
+            i, j = cell(meta, x, y)
+            assert occ[i, j - 1 : j + 2].max() == OCCUPIED, (x, y)
+    # the floor inside, away from the walls, is free; nothing outside is known
+    for x in np.linspace(-1.0, 9.0, 11):
+        for y in np.linspace(0.0, 4.0, 5):
+            assert occ[cell(meta, x, y)] == FREE, (x, y)
+    for x, y in ((-2.6, 2.0), (10.6, 2.0), (4.0, -1.6), (4.0, 5.6)):  # in the 1 m margin
+        i, j = cell(meta, x, y)
+        assert 0 <= i < occ.shape[0] and 0 <= j < occ.shape[1]
+        assert occ[i, j] == UNKNOWN, (x, y)
+
+
+def test_the_geojson_is_valid_and_round_trips(room_run):
+    import geojson
+
+    result, _, _, out, _ = room_run
+    doc = geojson.loads((out / "map.geojson").read_text())
+    assert doc.is_valid, doc.errors()
+    assert len(doc["features"]) == len(result.landmarks) == 4
+    assert all(f["geometry"]["type"] == "LineString" for f in doc["features"])
+    lines, covs, extents = read_geojson(out / "map.geojson")
+    np.testing.assert_allclose(lines, result.landmarks, atol=1e-12)
+    np.testing.assert_allclose(covs, result.landmark_covs, atol=1e-15)
+    np.testing.assert_allclose(extents, result.extents, atol=1e-12)
+    # each LineString's end points lie on its line: x cos(alpha) + y sin(alpha) = d
+    for f in doc["features"]:
+        a, d = f["properties"]["alpha"], f["properties"]["d"]
+        for x, y in f["geometry"]["coordinates"]:
+            assert x * np.cos(a) + y * np.sin(a) == pytest.approx(d, abs=1e-9)
+
+
+def test_returns_off_the_line_map_are_occupied_and_the_mount_is_used():
+    """A scan from a laser mounted 0.2 m ahead sees a post at 2 m ahead of the laser, which is
+    no landmark: its cell is occupied at 2.2 m ahead of the robot, the cells before it free."""
+    bearings = np.array([-0.01, 0.0, 0.01])
+    ranges = np.full(3, 2.0)
+    grid = occupancy_grid(
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        np.zeros((1, 3)),
+        [(0, bearings, ranges)],
+        Pose2(0.2, 0.0, 0.0),
+    )
+    assert grid.cells[grid.cell_of(2.2, 0.0)] == OCCUPIED
+    assert grid.cells[grid.cell_of(1.0, 0.0)] == FREE
+    assert grid.cells[grid.cell_of(0.1, 0.0)] == UNKNOWN  # behind the laser
+
+
+def test_impossible_grids_and_broken_files_are_refused(tmp_path):
+    with pytest.raises(MapExportError):
+        occupancy_grid(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((1, 3)), [], MOUNT, 0.0)
+    bad = tmp_path / "map.geojson"
+    bad.write_text(json.dumps({"type": "FeatureCollection"}))
+    with pytest.raises(MapExportError):
+        read_geojson(bad)
+    cut = tmp_path / "cut.pgm"
+    cut.write_bytes(b"P5\n10 10\n255\n" + bytes(20))
+    with pytest.raises(MapExportError, match="truncated"):
+        read_pgm(cut)
