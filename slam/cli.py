@@ -531,16 +531,20 @@ def _cmd_online(args) -> int:
 
 def _cmd_replay(args) -> int:
     from sensors.recording import is_recording
+    from sensors.rosbag import is_bag
 
     path = Path(args.log)
-    if not path.is_file():
+    if not path.exists():
         raise LineslamError(f"no such file: {path}")
-    recording = is_recording(path)
+    bag = is_bag(path)
+    recording = not bag and path.is_file() and is_recording(path)
+    if not bag and (args.scan_topic or args.odom_topic):
+        raise LineslamError(f"--scan-topic and --odom-topic apply to ROS bags; {path} is not one")
     if args.backend is None:  # a recording is mapped again as the live session mapped it
         args.backend = REAL_BACKENDS["online" if recording else "replay"]
     if recording:
         return _replay_recording(path, args)
-    return _replay_carmen(path, args)
+    return _replay_log(path, args, bag)
 
 
 def _replay_recording(path: Path, args) -> int:
@@ -575,8 +579,10 @@ def _replay_recording(path: Path, args) -> int:
     return _finish_session(stats, extra, args, result, trace, keeper, slam.T_robot_laser)
 
 
-def _replay_carmen(path: Path, args) -> int:
+def _replay_log(path: Path, args, bag: bool) -> int:
+    """A CARMEN log, or a ROS bag read into one (:mod:`sensors.rosbag`)."""
     from sensors.carmen import read_carmen
+    from sensors.rosbag import read_bag
     from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver
     from slam.relations import DEFAULT_TOLERANCE, evaluate_relations, read_relations
@@ -587,7 +593,7 @@ def _replay_carmen(path: Path, args) -> int:
     out = _outputs(args)
     relations = read_relations(args.relations) if args.relations else None
     model = parse_odometry_noise(args.odometry_noise)
-    log = read_carmen(path)
+    log = read_bag(path, args.scan_topic, args.odom_topic) if bag else read_carmen(path)
     mode = args.odometry or "log"
     config = _config(args)
     watch = args.rrd is not None or args.spawn
@@ -891,14 +897,24 @@ def build_parser() -> argparse.ArgumentParser:
         parents=mapping_command("front-live"),
         help="map a recorded log: a CARMEN log, or a recording of lineslam online",
         description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM; plain, .gz, .bz2 or .xz) "
-        "with any back end; by default the whole graph (batch), with the ICP front end, "
+        "or a ROS bag (sensor_msgs/LaserScan with nav_msgs/Odometry or /tf) with any back end; by default the whole graph (batch), with the ICP front end, "
         "keyframes every 0.5 m or 20 degrees and loop closure. --odometry log uses the poses "
         "logged on the laser lines as odometry (raw logs); --odometry synthetic treats them as "
         "the reference trajectory (the 'corrected' logs) and simulates noisy odometry from "
         "them. A recording of lineslam online is mapped again bit for bit (with isam2, as "
         "online maps, unless --backend says otherwise).",
     )
-    rep.add_argument("log", help="a CARMEN log, or a recording (lineslam online --record)")
+    rep.add_argument(
+        "log",
+        help="a CARMEN log, a ROS bag (ROS 1 .bag, or a ROS 2 bag folder or its .db3 / .mcap), "
+        "or a recording (lineslam online --record)",
+    )
+    rep.add_argument(
+        "--scan-topic", default=None, help="a bag's sensor_msgs/LaserScan topic (if several)"
+    )
+    rep.add_argument(
+        "--odom-topic", default=None, help="a bag's nav_msgs/Odometry topic (if several)"
+    )
     _backend_option(
         rep,
         default=None,

@@ -394,3 +394,36 @@ def test_truncated_and_foreign_files_are_one_line_errors(tmp_path, run):
     assert not is_bag(text) and not is_bag(tmp_path) and not is_bag(tmp_path / "missing.bag")
     assert_one_line_error(text, "is not a ROS bag")
     assert_one_line_error(tmp_path / "missing.bag", "no such file")
+
+
+def test_lineslam_replay_maps_a_bag_and_says_which_topic_it_needs(tmp_path, run, capsys):
+    """The command maps a ROS 2 bag (by its folder) as it maps a CARMEN log: the same steps
+    and landmarks as the library's replay; two scan topics without --scan-topic, and
+    --scan-topic on a CARMEN log, are one-line errors (exit 1)."""
+    import json
+
+    from slam.cli import main
+    from slam.line_slam import SlamConfig
+    from slam.replay import replay_log
+
+    scans, stamps, poses = run
+    path = bag_path(tmp_path, "db3")
+    write_run(path, "db3", scans, stamps, poses)
+    argv = ["replay", str(path), "--backend", "ekf", "--json", "--quiet"]
+    assert main(argv + ["--out", str(tmp_path / "out")]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    config = SlamConfig(backend="ekf", front_end="icp", keyframes=(0.5, np.radians(20.0)))
+    result, _, _ = replay_log(read_bag(path), config)
+    assert summary["steps"] == STEPS == len(result.stamps)
+    assert summary["landmarks"] == len(result.landmarks)
+    assert summary["read"]["clock"] == "bag"
+    assert (tmp_path / "out" / "map.yaml").is_file()
+    two = bag_path(tmp_path, "ros1", "two")
+    two_scan_topics(two)
+    assert main(["replay", str(two), "--quiet"]) == 1
+    error = capsys.readouterr().err.strip()
+    assert "--scan-topic" in error and "\n" not in error
+    log = tmp_path / "log.clf"
+    log.write_text("FLASER 3 1 1 1 0 0 0 0 0 0 1 h 1\n" * 3)
+    assert main(["replay", str(log), "--scan-topic", "/scan", "--quiet"]) == 1
+    assert "apply to ROS bags" in capsys.readouterr().err
