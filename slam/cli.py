@@ -895,11 +895,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser(
         "replay",
         parents=mapping_command("front-live"),
-        help="map a recorded log: a CARMEN log, or a recording of lineslam online",
+        help="map a recorded log: a CARMEN log, a ROS bag, or a recording of lineslam online",
         description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM; plain, .gz, .bz2 or .xz) "
-        "or a ROS bag (sensor_msgs/LaserScan with nav_msgs/Odometry or /tf) with any back end; by default the whole graph (batch), with the ICP front end, "
-        "keyframes every 0.5 m or 20 degrees and loop closure. --odometry log uses the poses "
-        "logged on the laser lines as odometry (raw logs); --odometry synthetic treats them as "
+        "or a ROS bag (sensor_msgs/LaserScan with nav_msgs/Odometry or /tf) with any back end; "
+        "by default the whole graph (batch), with the ICP front end, keyframes every 0.5 m or "
+        "20 degrees and loop closure. --odometry log uses the poses logged on the laser lines as odometry (raw logs); --odometry synthetic treats them as "
         "the reference trajectory (the 'corrected' logs) and simulates noisy odometry from "
         "them. A recording of lineslam online is mapped again bit for bit (with isam2, as "
         "online maps, unless --backend says otherwise).",
