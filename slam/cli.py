@@ -900,8 +900,8 @@ def build_parser() -> argparse.ArgumentParser:
         "or a ROS bag (sensor_msgs/LaserScan with nav_msgs/Odometry or /tf) with any back end; "
         "by default the whole graph (batch), with the ICP front end, keyframes every 0.5 m or "
         "20 degrees and loop closure. --odometry log uses the poses logged on the laser lines "
-        "as odometry (raw logs); --odometry synthetic treats them as the reference trajectory (the 'corrected' logs) and simulates noisy odometry from "
-        "them. A recording of lineslam online is mapped again bit for bit (with isam2, as "
+        "as odometry (raw logs); --odometry synthetic treats them as the reference trajectory "
+        "(the 'corrected' logs) and simulates noisy odometry from them. A recording of lineslam online is mapped again bit for bit (with isam2, as "
         "online maps, unless --backend says otherwise).",
     )
     rep.add_argument(
