@@ -901,8 +901,9 @@ def build_parser() -> argparse.ArgumentParser:
         "by default the whole graph (batch), with the ICP front end, keyframes every 0.5 m or "
         "20 degrees and loop closure. --odometry log uses the poses logged on the laser lines "
         "as odometry (raw logs); --odometry synthetic treats them as the reference trajectory "
-        "(the 'corrected' logs) and simulates noisy odometry from them. A recording of lineslam online is mapped again bit for bit (with isam2, as "
-        "online maps, unless --backend says otherwise).",
+        "(the 'corrected' logs) and simulates noisy odometry from them. A recording of "
+        "lineslam online is mapped again bit for bit (with isam2, as online maps, unless "
+        "--backend says otherwise).",
     )
     rep.add_argument(
         "log",
