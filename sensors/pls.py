@@ -62,7 +62,13 @@ class TelegramParser:
     """Streaming parser: :meth:`feed` takes arbitrary chunks, returns the complete telegrams
     found so far; garbage, bad CRCs, impossible lengths and truncated frames are skipped
     (resynchronising at the next STX) and counted in ``dropped`` by cause; bare ACK/NAK bytes
-    between frames are counted in ``acks`` / ``naks``."""
+    between frames are counted in ``acks`` / ``naks``. ``dropped`` counts what was thrown away,
+    not telegrams: ``garbage_bytes`` bytes, ``bad_crc`` and ``bad_length`` candidate frame
+    starts (one damaged telegram gives several: every STX byte inside it is tried). ``lost``
+    counts the damaged *measured-value* telegrams: frames that failed but begin with the header
+    of one (STX, the host address 0x80, any length, command B0) — random bytes match those
+    three bytes once in 16 million, so garbage does not count, and a damaged telegram whose
+    header bytes themselves were hit is missed."""
 
     buffer: bytearray = field(default_factory=bytearray)
     dropped: dict = field(
@@ -70,7 +76,12 @@ class TelegramParser:
     )
     acks: int = 0
     naks: int = 0
+    lost: int = 0
     from_scanner: bool = True
+
+    def _failed(self, buf, i: int) -> None:
+        if len(buf) - i >= 5 and buf[i + 1] == 0x80 and buf[i + 4] == 0xB0:
+            self.lost += 1
 
     def feed(self, chunk: bytes) -> list[Telegram]:
         self.buffer.extend(chunk)
@@ -94,6 +105,7 @@ class TelegramParser:
             minimum = 2 if self.from_scanner else 1
             if not minimum <= length <= MAX_LENGTH:
                 self.dropped["bad_length"] += 1
+                self._failed(buf, i)
                 i += 1  # not a frame start: resynchronise at the next STX
                 continue
             total = length + 6
@@ -102,6 +114,7 @@ class TelegramParser:
             raw = bytes(buf[i : i + total])
             if crc16(raw[:-2]) != int.from_bytes(raw[-2:], "little"):
                 self.dropped["bad_crc"] += 1
+                self._failed(buf, i)
                 i += 1  # a false STX or a corrupted frame: look for the next STX inside it
                 continue
             body = raw[4:-2]

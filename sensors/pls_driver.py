@@ -1,7 +1,8 @@
 """The PLS / LMS driver over pyserial: open, command with ACK and reply, stream scans.
 
 It never hangs forever (every read has a timeout and every command a bounded number of retries),
-never yields a scan from a telegram whose CRC failed, and counts what it dropped by cause.
+never yields a scan from a telegram whose CRC failed, and counts what it dropped by cause
+(``dropped``) and the measured-value telegrams that never became scans (``telegrams_lost``).
 """
 
 from __future__ import annotations
@@ -149,6 +150,13 @@ class PLSDriver:
         reply = self.command(pls.continuous_output(), 0xA0)
         if reply.data[:1] != b"\x00":
             raise DriverError("the scanner refused continuous output")
+
+    @property
+    def telegrams_lost(self) -> int:
+        """Measured-value telegrams that never became scans: damaged in transit (the parser's
+        ``lost``), undecodable, or of the wrong size."""
+        d = self.dropped
+        return self.parser.lost + d.get("undecodable", 0) + d.get("wrong_size", 0)
 
     def stop(self) -> None:
         self.command(pls.stop_output(), 0xA0)

@@ -2,9 +2,10 @@
 
 Format (little-endian): the 8-byte magic ``LSLREC01``, then records of
 ``kind (1 byte) | host time (float64) | length (uint32) | payload``, kind ``T`` for a raw
-telegram and ``O`` for an odometry line (UTF-8). The file is flushed after every record, so a
-``kill -9`` loses at most the record being written; the reader stops cleanly at a truncated
-last record and reports it.
+telegram, ``O`` for an odometry line (UTF-8) and ``M`` for the laser's mount on the robot
+(UTF-8 ``x y theta``, metres and radians, before the session's first telegram). The file is
+flushed after every record, so a ``kill -9`` loses at most the record being written; the
+reader stops cleanly at a truncated last record and reports it.
 """
 
 from __future__ import annotations
@@ -44,6 +45,11 @@ class Recorder:
 
     def telegram(self, raw: bytes, stamp: float) -> None:
         self.file.write(HEADER.pack(b"T", stamp, len(raw)) + raw)
+        self._flush()
+
+    def mount(self, mount, stamp: float) -> None:
+        data = " ".join(repr(float(v)) for v in mount).encode()
+        self.file.write(HEADER.pack(b"M", stamp, len(data)) + data)
         self._flush()
 
     def odometry(self, line: str, stamp: float) -> None:
@@ -121,3 +127,17 @@ class OdometryFollower:
             else:
                 break
         return best
+
+
+def recording_mount(path: str | Path) -> tuple[float, float, float] | None:
+    """The laser's mount recorded by the (last) session of a recording, or None (recordings
+    made before mounts were recorded: the laser at the robot's origin)."""
+    records, _ = read_recording(path)
+    mounts = [r for r in records if r.kind == "M"]
+    if not mounts:
+        return None
+    try:
+        x, y, theta = (float(v) for v in mounts[-1].payload.decode().split())
+    except (UnicodeDecodeError, ValueError):
+        raise RecordingError(f"{path}: a malformed mount record") from None
+    return x, y, theta

@@ -83,6 +83,19 @@ def keyframe_rule(text: str) -> tuple[float, float] | None:
     return distance, math.radians(degrees)
 
 
+def mount_pose(text: str) -> tuple[float, float, float]:
+    """``X,Y,DEG``: the laser's position (m) and heading (degrees) on the robot -> (x, y, rad)."""
+    try:
+        x, y, degrees = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be X,Y,DEG (metres, metres, degrees), got {text!r}"
+        ) from None
+    if not all(math.isfinite(v) for v in (x, y, degrees)):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return x, y, math.radians(degrees)
+
+
 def choice_list(choices):
     """A comma-separated list of some of ``choices``."""
 
@@ -441,15 +454,15 @@ def _cmd_emulate(args) -> int:
     return 0
 
 
-def _live_slam(config):
+def _live_slam(config, mount=(0.0, 0.0, 0.0)):
     """The recipe of a live session: the start pose defines the world frame and the scanner
-    sits at the robot's origin."""
+    sits at ``mount`` (x, y, theta) on the robot."""
     import numpy as np
 
     from features import Pose2
     from slam.line_slam import build_line_slam
 
-    return build_line_slam(config, np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    return build_line_slam(config, np.zeros(3), Pose2(*mount))
 
 
 def _finish_session(
@@ -497,8 +510,10 @@ def _cmd_online(args) -> int:
     _outputs(args)  # before the session: an unwritable --out or --rrd would lose it
     config = _config(args)
     recorder = Recorder(args.record) if args.record else None
+    if recorder is not None:
+        recorder.mount(args.mount, time.time())
     driver = PLSDriver(args.port, model=args.model, baud=args.baud)
-    slam = _live_slam(config)
+    slam = _live_slam(config, args.mount)
     trace = TraceObserver() if (args.rrd or args.spawn) else None
     keeper = ScanKeeper() if args.out else None
 
@@ -525,7 +540,14 @@ def _cmd_online(args) -> int:
         driver.close()
         if recorder is not None:
             recorder.close()
-    extra = {"telegrams_dropped": dict(driver.dropped), "port": args.port, **config.summary()}
+    extra = {
+        "telegrams_lost": driver.telegrams_lost,
+        "garbage_bytes": driver.dropped.get("garbage_bytes", 0),
+        "telegrams_dropped": dict(driver.dropped),
+        "port": args.port,
+        "mount": list(args.mount),
+        **config.summary(),
+    }
     return _finish_session(stats, extra, args, result, trace, keeper, slam.T_robot_laser)
 
 
@@ -550,6 +572,7 @@ def _cmd_replay(args) -> int:
 def _replay_recording(path: Path, args) -> int:
     """A recording of ``lineslam online``: mapped by the same pipeline, so bit for bit the
     same map."""
+    from sensors.recording import recording_mount
     from slam.map_export import ScanKeeper
     from slam.online import map_live
     from slam.pipeline import Observers
@@ -572,10 +595,16 @@ def _replay_recording(path: Path, args) -> int:
         scans = scans[: args.steps]
     config = _config(args)
     trace = TraceObserver() if (args.rrd or args.spawn) else None
-    slam = _live_slam(config)
+    mount = recording_mount(path) or (0.0, 0.0, 0.0)
+    slam = _live_slam(config, mount)
     keeper = ScanKeeper() if args.out else None
     result, stats = map_live(iter(scans), slam, observer=Observers(trace, keeper))
-    extra = {"log": str(path), "truncated_last_record": truncated, **config.summary()}
+    extra = {
+        "log": str(path),
+        "truncated_last_record": truncated,
+        "mount": list(mount),
+        **config.summary(),
+    }
     return _finish_session(stats, extra, args, result, trace, keeper, slam.T_robot_laser)
 
 
@@ -879,6 +908,13 @@ def build_parser() -> argparse.ArgumentParser:
         "replay.",
     )
     onl.add_argument("--port", required=True, help="serial device or pty")
+    onl.add_argument(
+        "--mount",
+        type=mount_pose,
+        default=(0.0, 0.0, 0.0),
+        metavar="X,Y,DEG",
+        help="the laser's position (m) and heading (degrees) on the robot (default 0,0,0)",
+    )
     onl.add_argument("--model", default="pls", choices=["pls", "lms"])
     onl.add_argument("--baud", type=int, default=9600, choices=[9600, 19200, 38400, 500000])
     onl.add_argument(

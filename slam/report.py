@@ -121,7 +121,11 @@ def describe_session(stats: dict) -> str:
     return (
         f"{stats['scans_received']} scans, {stats['landmarks']} landmarks, "
         + ("no scan mapped" if ms is None else f"{ms:.1f} ms per scan")
-        + (f", dropped {stats['telegrams_dropped']}" if "telegrams_dropped" in stats else "")
+        + (
+            f", {stats['telegrams_lost']} telegrams lost, {stats['garbage_bytes']} garbage bytes"
+            if "telegrams_lost" in stats
+            else ""
+        )
     )
 
 

@@ -119,7 +119,8 @@ def test_emulate_command_serves_a_driver_through_its_link(tmp_path):
 
 
 def test_online_mapping_with_a_recording_that_replays_bit_for_bit(tmp_path, capsys):
-    """Emulator -> driver -> EKF for 60 scans, recorded; the replay gives the same map."""
+    """Emulator -> driver -> EKF for 60 scans, recorded, the laser mounted 0.2 m ahead and
+    turned 5°; the replay gives the same map (the recording keeps the mount)."""
     import json
     import threading
 
@@ -152,6 +153,10 @@ def test_online_mapping_with_a_recording_that_replays_bit_for_bit(tmp_path, caps
                     "60",
                     "--record",
                     str(record),
+                    "--mount",
+                    "0.2,-0.05,5",
+                    "--backend",
+                    "ekf",
                     "--quiet",
                     "--json",
                 ]
@@ -162,10 +167,13 @@ def test_online_mapping_with_a_recording_that_replays_bit_for_bit(tmp_path, caps
         emulator.close()
     online = json.loads(capsys.readouterr().out)
     assert online["scans_received"] == 60 and online["landmarks"] >= 2
-    assert main(["replay", str(record), "--json"]) == 0
+    assert online["mount"] == [0.2, -0.05, pytest.approx(np.radians(5.0))]
+    assert online["telegrams_lost"] == 0 and online["garbage_bytes"] == 0
+    assert main(["replay", str(record), "--backend", "ekf", "--json"]) == 0
     replay = json.loads(capsys.readouterr().out)
     assert replay["scans_received"] == 60 and not replay["truncated_last_record"]
     assert replay["map"] == online["map"] and replay["pose"] == online["pose"]  # bit for bit
+    assert replay["mount"] == online["mount"]
 
 
 def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
@@ -376,3 +384,23 @@ def test_online_records_for_rerun_with_either_back_end(tmp_path, capsys, backend
 
     entities = {c.entity_path for c in RrdReader(str(rrd)).stream().to_chunks()}
     assert {"/live/world/scan", "/live/world/map/lines", "/live/world/robot/pose"} <= entities
+
+
+def test_every_telegram_damaged_in_transit_is_counted_lost_and_garbage_is_not():
+    """A stream of 150 scans with faults (bit flips, dropped bytes, truncation, garbage in
+    front of intact telegrams), read to its end: the telegrams that never became scans are
+    exactly the damaged ones; garbage is counted in bytes, apart. (Seed 2 injects no scanner
+    reset: the telegrams a rebooting scanner sends at its power-on rate are noise at the
+    host's rate and are not counted.)"""
+    emulator, driver = link(0.2, n=150, seed=2)
+    try:
+        driver.start()
+        got = list(driver.scans(1000, timeout=0.5))  # to the end of the stream
+    finally:
+        driver.close()
+        emulator.close()
+    injected = emulator.injected
+    assert injected["corrupted"] >= 10 and injected["garbage"] >= 5 and "resets" not in injected
+    assert len(got) + injected["corrupted"] == 150
+    assert driver.telegrams_lost == injected["corrupted"]
+    assert driver.dropped["garbage_bytes"] > 0
