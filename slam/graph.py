@@ -201,8 +201,11 @@ class GraphEstimator:
     merge_probability: float = 0.999
     merge_gap: float = 0.5
     #: an update whose new factors end with a chi-square per dimension above this has diverged
-    #: (10⁴ standard deviations; a sane update ends near 1, a diverged one near 10¹²)
+    #: (10⁴ standard deviations; a sane update ends near 1, a diverged one near 10¹²) ...
     divergence: float = 1e8
+    #: ... and is re-solved in batch at most this many times: a graph that keeps diverging
+    #: ends the run with a one-line error instead of re-solving all of itself at every scan
+    max_recoveries: int = 3
 
     def __post_init__(self) -> None:
         import gtsam
@@ -576,8 +579,15 @@ class GraphEstimator:
     def _recover(self, before):
         """After a diverged iSAM2 update: the whole graph re-solved by Levenberg-Marquardt from
         the estimate before it (the new variables at their initial values), and iSAM2 restarted
-        from that solution; a :class:`GraphError` if the solution is no better."""
+        from that solution; a :class:`GraphError` if the solution is no better, or if this is
+        divergence number ``max_recoveries`` + 1."""
         gtsam = self.gtsam
+        if self.recoveries >= self.max_recoveries:
+            raise GraphError(
+                f"iSAM2 diverged at step {self.k}, after {self.recoveries} re-solved divergences: "
+                "the graph is ill-conditioned here (the EKF back end, or another noise policy, "
+                "may map it)"
+            )
         start = gtsam.Values(self.initial)
         if before is not None:
             start.update(before)

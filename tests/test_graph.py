@@ -218,3 +218,16 @@ def test_factors_that_contradict_each_other_end_in_a_one_line_error():
     with pytest.raises(GraphError, match="diverged") as info:
         est.correct([Observation(np.array([0.0, 1002.0]), sure, landmark=0)])
     assert "\n" not in str(info.value)
+
+
+def test_a_graph_that_keeps_diverging_ends_in_a_one_line_error():
+    """With no re-solve left, the first divergence ends the run and says how often."""
+    from slam.estimator import Observation
+
+    est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0), max_recoveries=0)
+    sure = np.diag([1e-8, 1e-8])
+    est.correct([Observation(np.array([0.0, 3.0]), sure)])
+    est.predict(Odometry(1.0, np.array([1.0, 0.0, 0.0]), np.diag([1e-12, 1e-12, 1e-12])))
+    with pytest.raises(GraphError, match="diverged at step 1, after 0 re-solved") as info:
+        est.correct([Observation(np.array([0.0, 1002.0]), sure, landmark=0)])
+    assert "\n" not in str(info.value)
