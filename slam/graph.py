@@ -199,7 +199,10 @@ class GraphEstimator:
     #: chi-square probability (2 dof) of their joint marginal and their mapped segments overlap
     #: or lie within ``merge_gap`` (m) of each other along the line
     merge_probability: float = 0.999
-    merge_gap: float = 0.5
+    merge_gap: float = 0.0
+    #: ... and only landmarks known to this (d in m, alpha in rad): a young landmark's wide
+    #: marginal passes the gate with any wall near it
+    merge_sd: tuple = (0.05, np.radians(1.0))
     #: an update whose new factors end with a chi-square per dimension above this has diverged
     #: (10⁴ standard deviations; a sane update ends near 1, a diverged one near 10¹²) ...
     divergence: float = 1e8
@@ -356,7 +359,9 @@ class GraphEstimator:
         if n < 2:
             return []
         lines = np.array(self.lines[:n])
-        live = np.array([j not in self.merged for j in range(n)])
+        sd = np.sqrt(np.array([np.diag(c) for c in self.line_covs[:n]]))  # (n, 2): alpha, d
+        sure = (sd[:, 0] <= self.merge_sd[1]) & (sd[:, 1] <= self.merge_sd[0])
+        live = np.array([j not in self.merged for j in range(n)]) & sure
         da = wrap_angle(lines[:, None, 0] - lines[None, :, 0])
         dd = lines[:, None, 1] - lines[None, :, 1]
         near = (np.abs(da) < 0.1) & (np.abs(dd) < 0.5) & live[:, None] & live[None, :]
