@@ -204,30 +204,27 @@ def test_two_landmarks_of_one_wall_merge_and_a_parallel_wall_does_not():
     assert est.merge_same_walls() == []  # each pair once
 
 
-def test_factors_that_contradict_each_other_end_in_a_one_line_error():
+def contradicting(max_recoveries: int, match: str) -> None:
     """A wall 3 m ahead, then, after 1 m of odometry sure to 1 µm, the same wall 1 km ahead,
-    each line sure to 0.1 mm: no solution fits both, the divergence check sees it, the whole
-    graph re-solved cannot repair it, and the estimator says so in one line instead of
-    returning a map hundreds of metres off."""
+    each line sure to 0.1 mm: the last correction must end in a one-line GraphError."""
     from slam.estimator import Observation
 
-    est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0), max_recoveries=max_recoveries)
     sure = np.diag([1e-8, 1e-8])
     est.correct([Observation(np.array([0.0, 3.0]), sure)])
     est.predict(Odometry(1.0, np.array([1.0, 0.0, 0.0]), np.diag([1e-12, 1e-12, 1e-12])))
-    with pytest.raises(GraphError, match="diverged") as info:
+    with pytest.raises(GraphError, match=match) as info:
         est.correct([Observation(np.array([0.0, 1002.0]), sure, landmark=0)])
     assert "\n" not in str(info.value)
+
+
+def test_factors_that_contradict_each_other_end_in_a_one_line_error():
+    """No solution fits both lines: the divergence check sees it, the whole graph re-solved
+    cannot repair it, and the estimator says so instead of returning a map hundreds of metres
+    off."""
+    contradicting(3, "re-solved is no better")
 
 
 def test_a_graph_that_keeps_diverging_ends_in_a_one_line_error():
     """With no re-solve left, the first divergence ends the run and says how often."""
-    from slam.estimator import Observation
-
-    est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0), max_recoveries=0)
-    sure = np.diag([1e-8, 1e-8])
-    est.correct([Observation(np.array([0.0, 3.0]), sure)])
-    est.predict(Odometry(1.0, np.array([1.0, 0.0, 0.0]), np.diag([1e-12, 1e-12, 1e-12])))
-    with pytest.raises(GraphError, match="diverged at step 1, after 0 re-solved") as info:
-        est.correct([Observation(np.array([0.0, 1002.0]), sure, landmark=0)])
-    assert "\n" not in str(info.value)
+    contradicting(0, "diverged at step 1, after 0 re-solved")
