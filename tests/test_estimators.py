@@ -141,7 +141,12 @@ def test_ctrl_c_inside_a_step_ends_the_session_after_that_step(name):
 
     source = SimulatedSource(build_scenario("corridor"), seed=3, steps=40)
     slam = build_line_slam(SlamConfig(backend=name), np.zeros(3), Pose2(0.0, 0.0, 0.0))
-    result, stats = map_live(iter([s.scan for s in source]), slam, observer=CtrlC())
+    # as in a terminal (a test run started in the background, e.g. by nohup, ignores SIGINT)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        result, stats = map_live(iter([s.scan for s in source]), slam, observer=CtrlC())
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert stats["interrupted"] and stats["scans_received"] == 13
     assert np.all(np.isfinite(np.array(stats["map_covs"]))) and stats["landmarks"] >= 1
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
