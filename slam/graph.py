@@ -323,11 +323,13 @@ class GraphEstimator:
         whitened error), and update; where a constraint moves the graph by more than
         ``relinearize_beyond`` (m, rad) every variable that moved is relinearised at once."""
         gtsam, X = self.gtsam, self.X
-        self._materialise()
+        if self._pending is not None:  # the current step needs its variable, estimated
+            self._materialise()
+            self._update(observed=[])
         large = False
         for c in constraints:
             for k in (c.k_from, c.k_to):
-                if not self.isam.valueExists(X(k)) and not self._new_values.exists(X(k)):
+                if not self._estimate.exists(X(k)):
                     raise GraphError(
                         f"a loop constraint names step {k}, which has no pose variable"
                     )
@@ -336,9 +338,10 @@ class GraphEstimator:
             error = np.abs(np.asarray(c.delta) - [rel.x(), rel.y(), rel.theta()])
             error[2] = abs(wrap_angle(error[2]))
             large |= bool(np.any(error > self.relinearize_beyond))
+            G = body_jacobian(float(c.delta[2]))  # (x, y, theta) -> the delta's own tangent
             noise = gtsam.noiseModel.Robust.Create(
                 gtsam.noiseModel.mEstimator.Cauchy.Create(1.0),
-                gtsam.noiseModel.Gaussian.Covariance(np.asarray(c.cov, dtype=float)),
+                gtsam.noiseModel.Gaussian.Covariance(G.T @ np.asarray(c.cov, dtype=float) @ G),
             )
             self._new_graph.add(
                 gtsam.BetweenFactorPose2(X(c.k_from), X(c.k_to), Pose2_(c.delta), noise)
@@ -470,9 +473,15 @@ class GraphEstimator:
             return
         gtsam, X = self.gtsam, self.X
         delta, cov = self._pending
+        # the composed covariance is of (x, y, theta) in the keyframe's frame; the factor's
+        # noise is in the tangent at the measured relative pose (its own body frame)
+        G = body_jacobian(delta[2])
         self._new_graph.add(
             gtsam.BetweenFactorPose2(
-                X(self._key), X(self.k), Pose2_(delta), gtsam.noiseModel.Gaussian.Covariance(cov)
+                X(self._key),
+                X(self.k),
+                Pose2_(delta),
+                gtsam.noiseModel.Gaussian.Covariance(G.T @ cov @ G),
             )
         )
         self._new_values.insert(X(self.k), Pose2_(self._pose))

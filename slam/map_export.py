@@ -3,7 +3,9 @@
 
 **Occupancy grid.** Cells of ``resolution`` metres over the map's walls, the trajectory and the
 kept scans. *Free*: a cell a beam of a kept scan passed through on its way to its return, seen
-from the scan's final pose estimate (beams without a return say nothing). *Occupied*: a cell on
+from the pose reported for the scan — the trajectory of ``trajectory.tum``: for iSAM2 each
+pose as it stood at its own step, for batch the smoothed one (beams without a return say
+nothing). *Occupied*: a cell on
 a landmark's mapped segment — the walls of the line map — or a cell where returns ended more
 often than beams passed through it (what the line map does not hold: clutter, furniture,
 short walls). *Unknown*: the rest. The PGM follows ``map_saver``'s trinary convention (occupied
@@ -125,8 +127,10 @@ def occupancy_grid(
         rays.append((T.x, T.y, np.ascontiguousarray(ends)))
         points.append(ends)
     every = np.vstack([p for p in points if p.size]) if any(p.size for p in points) else None
-    if every is None:
-        raise MapExportError("an occupancy grid needs poses, walls or scans")
+    if every is not None:
+        every = every[np.all(np.isfinite(every), axis=1)]
+    if every is None or not every.size:
+        raise MapExportError("an occupancy grid needs finite poses, walls or scans")
     lo = np.floor((every.min(axis=0) - margin) / resolution) * resolution
     hi = every.max(axis=0) + margin
     cols, rows = (np.ceil((hi - lo) / resolution).astype(int) + 1).tolist()

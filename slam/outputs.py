@@ -57,14 +57,17 @@ def write_run_outputs(
     space comes from the kept ``scans`` of a :class:`~slam.map_export.ScanKeeper`, taken with
     the laser at ``T_robot_laser``; map.geojson) and map.png (the walls with their ±2σ bands
     and the trajectory) under ``out``; returns the file names."""
-    from slam.map_export import map_geojson, occupancy_grid, write_occupancy
+    from slam.map_export import MapExportError, map_geojson, occupancy_grid, write_occupancy
     from viz.slam_figures import write_map_figure
 
     out = Path(out)
     mount = Pose2(0.0, 0.0, 0.0) if T_robot_laser is None else T_robot_laser
     files = ["summary.json", "trajectory.tum", "odometry.tum", "map.json"]
-    grid = occupancy_grid(result.landmarks, result.extents, result.estimate, list(scans), mount)
-    files += write_occupancy(out, grid)
+    try:
+        grid = occupancy_grid(result.landmarks, result.extents, result.estimate, list(scans), mount)
+        files += write_occupancy(out, grid)
+    except MapExportError as exc:  # the other files are still written; the summary says why
+        summary["occupancy_grid_error"] = str(exc)
     write_json(
         out / "map.geojson",
         map_geojson(result.landmarks, result.landmark_covs, result.extents),

@@ -148,7 +148,8 @@ def _run(source, slam: LineSlam, observer, guard: _Interrupt | None) -> RunResul
                 n_lines += record.n_lines
                 if step.truth_pose is not None:
                     truth.append(step.truth_pose)
-                if step.wall_ids is not None:  # simulation: the true wall of every beam is known
+                # simulation: the true wall of every beam is known (scored where the map updated)
+                if step.wall_ids is not None and record.keyframe:
                     c, t, p = score_association(
                         record,
                         step.wall_ids,

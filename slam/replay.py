@@ -100,7 +100,7 @@ def replay_log(
     result = run(source, slam, observer)
     duration = log.duration_s
     if duration is not None and steps is not None:
-        duration = float(source.stamps[-1] - source.stamps[0])
+        duration = float(source.stamps.max() - source.stamps.min())  # a clock may step back
     meta = {
         "log": str(log.path),
         **config.summary(),
