@@ -32,6 +32,7 @@ from features import (
     Pose2,
     Scan,
     extract_lines,
+    wrap_angle,
 )
 from sensors.odometry import Odometry
 from slam.association import (
@@ -126,8 +127,7 @@ class LineSlam:
         step = self.estimator.pose - self._key_pose
         distance, angle = self.keyframes
         return bool(
-            np.hypot(step[0], step[1]) >= distance
-            or abs(float(np.remainder(step[2] + np.pi, 2 * np.pi) - np.pi)) >= angle
+            np.hypot(step[0], step[1]) >= distance or abs(wrap_angle(float(step[2]))) >= angle
         )
 
     def register_scan(self, odometry: Odometry | None, scan: Scan) -> StepRecord:
@@ -140,9 +140,10 @@ class LineSlam:
             self.estimator.predict(odometry)  # predict
         if not self._keyframe_due():  # between keyframes: the prediction is the step
             self.steps += 1
-            none = np.full(len(lines), -1)
-            skip = np.full(len(lines), SKIP)
-            return self._record(lines, skip, none, none >= 0, float("nan"), 0, keyframe=False)
+            n = len(lines)
+            unused, not_created = np.full(n, -1), np.zeros(n, dtype=bool)
+            skip = np.full(n, SKIP)
+            return self._record(lines, skip, unused, not_created, float("nan"), 0, keyframe=False)
         ends_world = endpoints_to_world(  # associate, against the predicted pose
             [ln.endpoints for ln in lines], self.estimator.pose, self.T_robot_laser
         )
