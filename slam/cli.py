@@ -58,6 +58,14 @@ non_negative_int = bounded_int(0)
 positive_int = bounded_int(1)
 step_count = bounded_int(2)  # a run of fewer than two steps has no motion to estimate
 scan_count = bounded_int(10, 100_000)
+port_number = bounded_int(1, 65535)
+
+
+def non_negative_float(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
+    return value
 
 
 def probability(text: str) -> float:
@@ -176,20 +184,6 @@ def _loop_closure(args, backend: str) -> bool:
     return args.real_defaults and estimator_spec(backend).pose_constraints
 
 
-def _record(args, prefix: str, trace, result, walls=None, bias=False) -> float:
-    """The rerun recording of one run (--rrd / --spawn); returns the seconds it took."""
-    from slam.outputs import run_trace
-    from viz.rerun_log import Recording, blueprint
-
-    start = time.perf_counter()
-    recording = Recording(rrd_path=args.rrd, spawn=args.spawn, blueprint=blueprint([prefix], bias))
-    if walls is not None:
-        recording.log_walls(prefix, walls)
-    recording.log_run(prefix, run_trace(trace.data, result))
-    recording.close()
-    return time.perf_counter() - start
-
-
 def _write(out, write) -> None:
     """Run ``write()``; an OS error is a one-line error naming ``out``."""
     try:
@@ -303,22 +297,26 @@ def _cmd_run(args) -> int:
     from scenarios.library import build_scenario
     from slam.evaluation import summarize
     from slam.line_slam import build_line_slam
+    from slam.live_view import open_live_view
     from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver, run
     from slam.report import describe_run
     from slam.sources import SimulatedSource
-    from viz.trace import TraceObserver
 
     out = _outputs(args)
     config = _config(args)
     scenario = build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
     slam = build_line_slam(config, source.pose0, source.T_robot_laser)
-    watch = args.rrd is not None or args.spawn
-    trace = TraceObserver() if watch else None
+    view = open_live_view(args, config.noise, config.noise == "bias-state", scenario.world.walls)
     progress = ProgressObserver(len(source), scenario.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper() if out is not None else None
-    result = run(source, slam, Observers(progress, trace, keeper))
+    try:
+        result = run(source, slam, Observers(progress, view and view.observer, keeper))
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
     meta = {
         "scenario": scenario.name,
         **config.summary(),
@@ -326,18 +324,9 @@ def _cmd_run(args) -> int:
         "version": package_version(),
     }
     summary = summarize(result, meta, source.true_lines)
-    if watch:
-        logging = _record(
-            args,
-            config.noise,
-            trace,
-            result,
-            scenario.world.walls,
-            bias=config.noise == "bias-state",
-        )
-        summary["viz_overhead_fraction"] = (logging + trace.seconds) / (
-            result.runtime_s - trace.seconds
-        )
+    if view is not None:
+        view.close(result)
+        summary["viz_overhead_fraction"] = view.seconds / (result.runtime_s - view.observer.seconds)
     return _report_run(args, result, summary, out, describe_run, keeper, source.T_robot_laser)
 
 
@@ -466,17 +455,19 @@ def _live_slam(config, mount=(0.0, 0.0, 0.0)):
 
 
 def _finish_session(
-    stats: dict, extra: dict, args, result=None, trace=None, keeper=None, mount=None
+    stats: dict, extra: dict, args, result=None, view=None, keeper=None, slam=None
 ) -> int:
     """A live session's (or its recording's) summary, and with --out its files: summary.json
     alone when no scan arrived, else those of a run (trajectory, map, occupancy grid, ...) with
-    the scans ``keeper`` kept, taken with the laser at ``mount``."""
+    the scans ``keeper`` kept, taken with ``slam``'s laser mount; the live ``view`` is sent the
+    finished session and closed."""
     from slam.outputs import write_json, write_run_outputs
     from slam.report import describe_session
 
     mapped = result is not None and len(result.stamps) > 0
-    if trace is not None and mapped:
-        _record(args, "live", trace, result)
+    mount = slam.T_robot_laser if slam is not None else None
+    if view is not None:
+        view.close(result if mapped else None)
     stats.update(extra)
     stats["version"] = package_version()
     if args.out:
@@ -497,10 +488,10 @@ def _finish_session(
 def _cmd_online(args) -> int:
     from sensors.pls_driver import PLSDriver
     from sensors.recording import OdometryFollower, Recorder
+    from slam.live_view import open_live_view
     from slam.map_export import ScanKeeper
     from slam.online import StatusObserver, map_live
     from slam.pipeline import Observers
-    from viz.trace import TraceObserver
 
     follower = None
     if args.odometry != "none":
@@ -514,7 +505,6 @@ def _cmd_online(args) -> int:
         recorder.mount(args.mount, time.time())
     driver = PLSDriver(args.port, model=args.model, baud=args.baud)
     slam = _live_slam(config, args.mount)
-    trace = TraceObserver() if (args.rrd or args.spawn) else None
     keeper = ScanKeeper() if args.out else None
 
     def write(text):
@@ -523,7 +513,9 @@ def _cmd_online(args) -> int:
     status = None
     if not args.quiet:
         status = StatusObserver(write, lambda: f", dropped {sum(driver.parser.dropped.values())}")
+    view = None
     try:
+        view = open_live_view(args, "live", config.noise == "bias-state")
         driver.start()
         scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
         # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped
@@ -531,11 +523,15 @@ def _cmd_online(args) -> int:
             scans,
             slam,
             follower=follower,
-            observer=Observers(trace, status, keeper),
+            observer=Observers(view and view.observer, status, keeper),
             arrival=lambda: driver.last_arrival,
         )
         if not stats["interrupted"]:
             driver.stop()
+    except BaseException:
+        if view is not None:  # what was sent is kept, the file finished
+            view.close()
+        raise
     finally:
         driver.close()
         if recorder is not None:
@@ -548,7 +544,7 @@ def _cmd_online(args) -> int:
         "mount": list(args.mount),
         **config.summary(),
     }
-    return _finish_session(stats, extra, args, result, trace, keeper, slam.T_robot_laser)
+    return _finish_session(stats, extra, args, result, view, keeper, slam)
 
 
 def _cmd_replay(args) -> int:
@@ -587,37 +583,44 @@ def _replay_recording(path: Path, args) -> int:
             f"a recording maps with a live back end ({', '.join(LIVE_ESTIMATORS)}), "
             f"not {args.backend}"
         )
-    from viz.trace import TraceObserver
+    from slam.live_view import open_live_view
 
     _outputs(args)
     scans, truncated = recording_scans(path)
     if args.steps is not None:
         scans = scans[: args.steps]
     config = _config(args)
-    trace = TraceObserver() if (args.rrd or args.spawn) else None
     mount = recording_mount(path) or (0.0, 0.0, 0.0)
     slam = _live_slam(config, mount)
     keeper = ScanKeeper() if args.out else None
-    result, stats = map_live(iter(scans), slam, observer=Observers(trace, keeper))
+    view = open_live_view(args, "live", config.noise == "bias-state")
+    try:
+        result, stats = map_live(
+            iter(scans), slam, observer=Observers(view and view.observer, keeper)
+        )
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
     extra = {
         "log": str(path),
         "truncated_last_record": truncated,
         "mount": list(mount),
         **config.summary(),
     }
-    return _finish_session(stats, extra, args, result, trace, keeper, slam.T_robot_laser)
+    return _finish_session(stats, extra, args, result, view, keeper, slam)
 
 
 def _replay_log(path: Path, args, bag: bool) -> int:
     """A CARMEN log, or a ROS bag read into one (:mod:`sensors.rosbag`)."""
     from sensors.carmen import read_carmen
     from sensors.rosbag import read_bag
+    from slam.live_view import open_live_view
     from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver
     from slam.relations import DEFAULT_TOLERANCE, evaluate_relations, read_relations
     from slam.replay import parse_odometry_noise, replay_log
     from slam.report import describe_replay
-    from viz.trace import TraceObserver
 
     out = _outputs(args)
     relations = read_relations(args.relations) if args.relations else None
@@ -625,28 +628,32 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     log = read_bag(path, args.scan_topic, args.odom_topic) if bag else read_carmen(path)
     mode = args.odometry or "log"
     config = _config(args)
-    watch = args.rrd is not None or args.spawn
-    trace = TraceObserver() if watch else None
+    view = open_live_view(args, mode, config.noise == "bias-state")
     steps = len(log.readings) if args.steps is None else min(args.steps, len(log.readings))
     progress = ProgressObserver(steps, path.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper() if out is not None else None
-    result, summary, source = replay_log(
-        log,
-        config,
-        mode,
-        model,
-        seed=args.seed,
-        steps=args.steps,
-        observer=Observers(progress, trace, keeper),
-        provenance={"version": package_version()},
-    )
+    try:
+        result, summary, source = replay_log(
+            log,
+            config,
+            mode,
+            model,
+            seed=args.seed,
+            steps=args.steps,
+            observer=Observers(progress, view and view.observer, keeper),
+            provenance={"version": package_version()},
+        )
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
     if relations is not None:
         tolerance = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
         summary["relations"] = evaluate_relations(
             result.stamps, result.estimate, relations, tolerance
         )
-    if watch:
-        _record(args, mode, trace, result, bias=config.noise == "bias-state")
+    if view is not None:
+        view.close(result)
     return _report_run(args, result, summary, out, describe_replay, keeper, source.T_robot_laser)
 
 
@@ -690,9 +697,36 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
     seeded.add_argument("--steps", type=step_count, default=None, help="only the first K steps")
 
     viewer = parent()
-    viewer.add_argument("--rrd", default=None, help="write a rerun recording to this .rrd file")
     viewer.add_argument(
-        "--spawn", action="store_true", help="open the rerun viewer with the run's recording"
+        "--rrd",
+        default=None,
+        metavar="FILE",
+        help="write the rerun recording to this .rrd file as the run goes",
+    )
+    viewer.add_argument(
+        "--spawn", action="store_true", help="open the rerun viewer and watch the map grow"
+    )
+    viewer.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="send the recording to a running viewer (rerun+http://HOST:PORT/proxy)",
+    )
+    viewer.add_argument(
+        "--serve",
+        type=port_number,
+        nargs="?",
+        const=9876,
+        default=None,
+        metavar="PORT",
+        help="serve the recording over gRPC on PORT (9876) for viewers to connect to",
+    )
+    viewer.add_argument(
+        "--view-rate",
+        type=non_negative_float,
+        default=30.0,
+        metavar="HZ",
+        help="the most sends a second to the recording (30; 0 sends every scan)",
     )
 
     engine = parent()

@@ -51,6 +51,22 @@ def ate_rmse(estimate: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
+def step_metrics(step, record) -> dict:
+    """One step's pose NEES (world frame, against the truth where the step has it), NIS per
+    dof (nan without an update) and position error (nan without truth) — what a live view
+    shows as the run goes."""
+    out = {"nees_pose": float("nan"), "position_error_m": float("nan")}
+    out["nis_per_dof"] = record.nis / record.nis_dof if record.nis_dof > 0 else float("nan")
+    if step.truth_pose is not None:
+        e = pose_errors(record.pose[None], np.asarray(step.truth_pose)[None])
+        out["position_error_m"] = float(np.hypot(e[0, 0], e[0, 1]))
+        try:
+            out["nees_pose"] = float(nees(e, record.pose_cov[None])[0])
+        except np.linalg.LinAlgError:  # the known start: a zero covariance
+            pass
+    return out
+
+
 def per_step_metrics(result) -> dict:
     """Per-step pose NEES (nan at the known start), NIS per dof (nan without an update) and
     position error of a run, with the 95 % chi2(3) band."""

@@ -159,7 +159,21 @@ def test_demo_recording_has_the_entities_and_the_summary_numbers(demo):
 def test_run_writes_a_recording(tmp_path, capsys):
     rrd = tmp_path / "run.rrd"
     assert (
-        main(["run", "--scenario", "corridor", "--steps", "30", "--rrd", str(rrd), "--json"]) == 0
+        main(
+            [
+                "run",
+                "--scenario",
+                "corridor",
+                "--steps",
+                "30",
+                "--rrd",
+                str(rrd),
+                "--view-rate",
+                "0",
+                "--json",
+            ]
+        )
+        == 0
     )
     summary = json.loads(capsys.readouterr().out)
     assert verify(rrd).returncode == 0
@@ -219,7 +233,22 @@ def test_lines_are_coloured_by_their_association_class(tmp_path):
 
 def test_a_run_without_landmarks_still_records(tmp_path, capsys):
     rrd = tmp_path / "empty.rrd"
-    assert main(["run", "--scenario", "paper-corner", "--steps", "10", "--rrd", str(rrd)]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scenario",
+                "paper-corner",
+                "--steps",
+                "10",
+                "--rrd",
+                str(rrd),
+                "--view-rate",
+                "0",
+            ]
+        )
+        == 0
+    )
     assert verify(rrd).returncode == 0
     assert rows(read_chunks(rrd), "/inflated/world/scan") == 10
 

@@ -3,8 +3,9 @@
 It receives finished values — per-step scans and lines already in the world frame, estimates,
 covariances, metrics — and turns them into entities; it computes no estimate (the only
 geometry here is drawing: covariance ellipses and uncertainty bands as polylines). Everything
-is sent as columns (``send_columns``) once a run is over, so logging costs a small fraction of
-the run. Entity hierarchy under a per-run prefix (``naive/``, ``inflated/``)::
+is sent as columns (``send_columns``): a whole run at once after it is over (``demo``,
+``compare``), or a step and a map snapshot at a time while mapping (:mod:`viz.live`); the
+same methods serve both. Entity hierarchy under a per-run prefix (``naive/``, ``inflated/``)::
 
     world/truth/walls            static wall segments (simulation)
     world/scan                   points of the current scan
@@ -14,6 +15,7 @@ the run. Entity hierarchy under a per-run prefix (``naive/``, ``inflated/``)::
     world/robot/pose             heading arrow
     world/robot/uncertainty      2σ position ellipse
     world/trajectory/{estimate,truth,odometry}
+    world/loop_closures          segments between the two poses each loop closure joins
     line_space/landmarks, line_space/observations   (α [deg], d [m]) with 2σ ellipses
     metrics/nees_pose, metrics/nees_band/{low,high}, metrics/nis_per_dof,
     metrics/nis_band/{low,high}, metrics/position_error_m
@@ -29,6 +31,8 @@ import numpy as np
 
 MATCHED, NEW, UNUSED = 0, 1, 2
 LINE_COLOURS = np.array([[40, 200, 60], [250, 170, 20], [150, 150, 150]], dtype=np.uint8)
+#: the port of the viewer ``--spawn`` starts (rerun's default)
+SPAWN_PORT = 9876
 RUN_COLOURS = {
     "naive": [230, 60, 60],
     "inflated": [60, 120, 230],
@@ -85,7 +89,11 @@ def segments(lines, extents) -> np.ndarray:
 
 
 class Recording:
-    """A rerun recording written to ``rrd_path`` and/or streamed to a spawned viewer."""
+    """A rerun recording sent to any of its sinks at once: an ``.rrd`` file written as it goes
+    (``rrd_path``), a viewer spawned for it (``spawn``), a running viewer (``connect``, its
+    gRPC URL) or a gRPC server viewers connect to (``serve``, its port; :attr:`url` says
+    where). With ``memory`` (alone) the recording is kept in :attr:`memory`, a
+    ``rerun.MemoryRecording``."""
 
     def __init__(
         self,
@@ -93,6 +101,9 @@ class Recording:
         rrd_path: str | Path | None = None,
         spawn: bool = False,
         blueprint=None,
+        connect: str | None = None,
+        serve: int | None = None,
+        memory: bool = False,
     ):
         import rerun as rr
 
@@ -100,13 +111,24 @@ class Recording:
 
         self.rr = rr
         self.stream = rr.RecordingStream(app_id)
+        self.url = None
+        self.memory = self.stream.memory_recording() if memory else None
+        sinks = []
         try:
             if rrd_path is not None:
-                self.stream.save(str(rrd_path), default_blueprint=blueprint)
+                sinks.append(rr.FileSink(str(rrd_path)))
             if spawn:
-                self.stream.spawn(default_blueprint=blueprint)
-        except (RuntimeError, OSError) as exc:
-            target = rrd_path if rrd_path is not None else "the rerun viewer"
+                rr.spawn(port=SPAWN_PORT, connect=False, hide_welcome_screen=True)
+                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"))
+            if connect is not None:
+                sinks.append(rr.GrpcSink(connect))
+            if serve is not None:
+                sinks.append(rr.GrpcServerSink(port=serve))
+                self.url = f"rerun+http://127.0.0.1:{serve}/proxy"
+            if sinks:
+                self.stream.set_sinks(*sinks, default_blueprint=blueprint)
+        except (RuntimeError, OSError, ValueError) as exc:
+            target = rrd_path if rrd_path is not None else connect or "the rerun viewer"
             raise LineslamError(f"cannot open {target} for the recording: {exc}") from None
 
     def close(self) -> None:
@@ -133,11 +155,22 @@ class Recording:
 
     def log_run(self, prefix: str, trace: dict) -> None:
         """Log one finished run (the keys of :func:`slam.outputs.run_trace`)."""
+        self.log_steps(prefix, trace)
+        self.log_maps(prefix, trace)
+        self.log_trajectories(prefix, trace)
+        self.log_metrics(prefix, trace)
+        self.log_bias(prefix, trace)
+
+    def log_steps(self, prefix: str, trace: dict) -> None:
+        """The scan, the extracted lines, the robot (heading and 2σ ellipse) and the
+        observations in line space of the steps ``trace["step"]`` (one list entry per step of
+        ``scan_points``, ``line_segments``, ``line_classes``, ``obs_world``, ``obs_covs``;
+        ``pose`` (K, 3), ``pose_cov`` (K, 3, 3))."""
         rr = self.rr
         steps = np.asarray(trace["step"])
-        colour = RUN_COLOURS.get(prefix.split("/")[-1], [60, 120, 230])
+        if len(steps) == 0:
+            return
         to_deg = np.diag([np.degrees(1.0), 1.0])
-        # the current scan and lines, one partition per step
         scan = trace["scan_points"]
         self._columns(
             f"{prefix}/world/scan",
@@ -159,8 +192,8 @@ class Recording:
             colors=LINE_COLOURS[classes],
             radii=np.full(len(flat), 0.03),
         )
-        # robot: heading arrow and 2σ position ellipse
-        pose, cov = np.asarray(trace["pose"]), np.asarray(trace["pose_cov"])
+        pose = np.asarray(trace["pose"]).reshape(-1, 3)
+        cov = np.asarray(trace["pose_cov"]).reshape(-1, 3, 3)
         heading = 0.6 * np.column_stack((np.cos(pose[:, 2]), np.sin(pose[:, 2])))
         ones = np.ones(len(steps))
         self._columns(
@@ -178,8 +211,36 @@ class Recording:
             ones,
             strips=ellipse_polylines(pose[:, :2], cov[:, :2, :2]),
         )
-        # map snapshots: segments, ±2σ bands, and the landmarks in line space
+        obs_lens = [len(o) for o in trace["obs_world"]]
+        obs = np.array([o for step in trace["obs_world"] for o in step]).reshape(-1, 2) @ to_deg
+        obs_cov = np.array([c for step in trace["obs_covs"] for c in step]).reshape(-1, 2, 2)
+        self._columns(
+            f"{prefix}/line_space/observations",
+            steps,
+            rr.Points2D,
+            obs_lens,
+            positions=obs,
+            colors=np.tile([250, 170, 20], (len(obs), 1)),
+        )
+        self._columns(
+            f"{prefix}/line_space/observations_2sigma",
+            steps,
+            rr.LineStrips2D,
+            obs_lens,
+            strips=ellipse_polylines(obs, to_deg @ obs_cov @ to_deg),
+        )
+
+    def log_maps(self, prefix: str, trace: dict) -> None:
+        """Map snapshots at the steps ``trace["map_step"]``: each landmark's segment over its
+        extent, its ±2σ band, and the landmarks in line space with 2σ ellipses; with
+        ``map_closures`` (one (C, 2, 2) array of segments per snapshot) the loop closures
+        found so far, each a segment between the two estimated positions it joins."""
+        rr = self.rr
         map_steps = np.asarray(trace["map_step"])
+        if len(map_steps) == 0:
+            return
+        colour = RUN_COLOURS.get(prefix.split("/")[-1], [60, 120, 230])
+        to_deg = np.diag([np.degrees(1.0), 1.0])
         lens = [len(lines) for lines in trace["map_lines"]]
         lines = np.concatenate([np.reshape(x, (-1, 2)) for x in trace["map_lines"]])
         covs = np.concatenate([np.reshape(x, (-1, 2, 2)) for x in trace["map_covs"]])
@@ -218,40 +279,47 @@ class Recording:
             lens,
             strips=ellipse_polylines(in_deg, to_deg @ covs @ to_deg),
         )
-        # the observations of each step in line space
-        obs_lens = [len(o) for o in trace["obs_world"]]
-        obs = np.array([o for step in trace["obs_world"] for o in step]).reshape(-1, 2) @ to_deg
-        obs_cov = np.array([c for step in trace["obs_covs"] for c in step]).reshape(-1, 2, 2)
-        self._columns(
-            f"{prefix}/line_space/observations",
-            steps,
-            rr.Points2D,
-            obs_lens,
-            positions=obs,
-            colors=np.tile([250, 170, 20], (len(obs), 1)),
-        )
-        self._columns(
-            f"{prefix}/line_space/observations_2sigma",
-            steps,
-            rr.LineStrips2D,
-            obs_lens,
-            strips=ellipse_polylines(obs, to_deg @ obs_cov @ to_deg),
-        )
-        # trajectories (static, whole run)
+        closures = trace.get("map_closures")
+        if closures is not None:
+            flat = np.concatenate([np.reshape(c, (-1, 2, 2)) for c in closures])
+            self._columns(
+                f"{prefix}/world/loop_closures",
+                map_steps,
+                rr.LineStrips2D,
+                [len(c) for c in closures],
+                strips=flat,
+                colors=np.tile([220, 40, 200], (len(flat), 1)),
+                radii=np.full(len(flat), 0.02),
+            )
+
+    def log_trajectories(self, prefix: str, trace: dict) -> None:
+        """The trajectories ``trajectory_{estimate,truth,odometry}`` ((K, 3) or None), static:
+        each call replaces what was shown."""
+        colour = RUN_COLOURS.get(prefix.split("/")[-1], [60, 120, 230])
         shades = {"estimate": colour, "truth": [40, 40, 40], "odometry": [160, 160, 160]}
         for name, shade in shades.items():
             path = trace.get(f"trajectory_{name}")
-            if path is not None:
+            if path is not None and len(path):
                 self.stream.log(
                     f"{prefix}/world/trajectory/{name}",
-                    rr.LineStrips2D([np.asarray(path)[:, :2]], colors=[shade]),
+                    self.rr.LineStrips2D([np.asarray(path)[:, :2]], colors=[shade]),
                     static=True,
                 )
-        # metrics, and the 95 % band of the pose NEES as two more series
+
+    def log_metrics(self, prefix: str, trace: dict) -> None:
+        """Per-step series at ``trace["step"]``: pose NEES, NIS per dof and position error
+        (non-finite values left out), and the 95 % band of the pose NEES as two series."""
+        rr = self.rr
+        steps = np.asarray(trace["step"])
+        if len(steps) == 0:
+            return
         for name in ("nees_pose", "nis_per_dof", "position_error_m"):
-            values = np.asarray(trace[name], dtype=float)
+            values = np.asarray(trace.get(name, np.full(len(steps), np.nan)), dtype=float)
             keep = np.isfinite(values)
-            self._columns(f"{prefix}/metrics/{name}", steps[keep], rr.Scalars, scalars=values[keep])
+            if keep.any():
+                self._columns(
+                    f"{prefix}/metrics/{name}", steps[keep], rr.Scalars, scalars=values[keep]
+                )
         for label, value in zip(("low", "high"), trace["nees_band"], strict=True):
             self._columns(
                 f"{prefix}/metrics/nees_band/{label}",
@@ -259,7 +327,24 @@ class Recording:
                 rr.Scalars,
                 scalars=np.full(len(steps), value),
             )
-        # the scanner parameters estimated as states (bias-state policy), each with ±2σ
+        for label in ("low", "high"):  # the NIS band depends on each step's dof
+            values = trace.get(f"nis_band_{label}")
+            if values is not None:
+                values = np.asarray(values, dtype=float)
+                keep = np.isfinite(values)
+                if keep.any():
+                    self._columns(
+                        f"{prefix}/metrics/nis_band/{label}",
+                        steps[keep],
+                        rr.Scalars,
+                        scalars=values[keep],
+                    )
+
+    def log_bias(self, prefix: str, trace: dict) -> None:
+        """The scanner parameters estimated as states (bias-state policy), each with ±2σ and
+        its truth where known, at the steps ``trace["step"]``."""
+        rr = self.rr
+        steps = np.asarray(trace["step"])
         for name, values in trace.get("bias", {}).items():
             estimate, sd = np.asarray(values["estimate"]), np.asarray(values["std"])
             for label, series in (

@@ -1,7 +1,8 @@
-"""The trace observer: keeps, step by step, the finished values a rerun recording shows.
+"""What a rerun recording shows of a run, read from each finished step.
 
-It is handed each step after the recipe has run (``on_step(k, step, record, slam)``), reads
-the record and the map it is shown, and computes no estimate.
+:func:`step_values` and :func:`map_values` read a step's record and the map it is shown (they
+compute no estimate); the trace observer keeps them for a recording written after the run,
+the live observer (:mod:`viz.live`) sends them as the run goes.
 """
 
 from __future__ import annotations
@@ -15,61 +16,76 @@ from features import Pose2
 #: line classes of the recording: matched, new landmark, not used
 MATCHED, NEW_LANDMARK, UNUSED = 0, 1, 2
 
+STEP_KEYS = ("scan_points", "line_segments", "line_classes", "obs_world", "obs_covs")
+MAP_KEYS = ("map_lines", "map_covs", "map_extents", "map_closures")
+
+
+def step_values(step, record, slam) -> dict:
+    """One step's scan points and extracted segments carried into the world with the
+    *estimated* pose, their class (matched, new, unused) and the observations as world lines
+    with covariances (the keys :data:`STEP_KEYS`)."""
+    T_world_laser = Pose2(*record.pose).compose(slam.T_robot_laser)
+    points = step.scan.points()
+    points = points[np.all(np.isfinite(points), axis=1)]
+    classes = np.where(
+        record.created, NEW_LANDMARK, np.where(record.landmarks >= 0, MATCHED, UNUSED)
+    )
+    obs, covs = slam.lines_in_world(record.lines, record.pose)
+    return {
+        "scan_points": T_world_laser.transform_points(points),
+        "line_segments": [T_world_laser.transform_points(ln.endpoints) for ln in record.lines],
+        "line_classes": classes.astype(int),
+        "obs_world": obs,
+        "obs_covs": covs,
+    }
+
+
+def map_values(slam) -> dict:
+    """The map as it stands: landmarks, their marginal covariances and extents, and the loop
+    closures found so far as (C, 2, 2) segments between the estimated positions they join
+    (the keys :data:`MAP_KEYS`)."""
+    estimator = slam.estimator
+    lo, hi = slam.extents.arrays()
+    closer = getattr(slam, "loop_closer", None)
+    closures = np.zeros((0, 2, 2))
+    if closer is not None and closer.constraints and hasattr(estimator, "pose_at"):
+        closures = np.array(
+            [
+                [estimator.pose_at(c.k_from)[:2], estimator.pose_at(c.k_to)[:2]]
+                for c in closer.constraints
+            ]
+        )
+    return {
+        "map_lines": estimator.landmarks(),
+        "map_covs": np.asarray(estimator.landmark_covs()).reshape(-1, 2, 2),
+        "map_extents": np.column_stack((lo, hi)) if len(lo) else np.zeros((0, 2)),
+        "map_closures": closures,
+    }
+
 
 class TraceObserver:
-    """Keeps, per step, the scan points and the extracted segments carried into the world with
-    the *estimated* pose, their class (matched, new, unused), the observations as world lines
-    with covariances — and every ``map_every`` steps (and at the end) a snapshot of the
-    landmarks, their marginal covariances and extents. ``seconds`` is the time it took."""
+    """Keeps, per step, :func:`step_values` — and every ``map_every`` steps (and at the end)
+    :func:`map_values` — for a recording written after the run. ``seconds`` is the time it
+    took."""
 
     def __init__(self, map_every: int = 10):
         self.map_every = map_every
         self.seconds = 0.0
-        self.data: dict[str, list] = {
-            k: []
-            for k in (
-                "step",
-                "scan_points",
-                "line_segments",
-                "line_classes",
-                "obs_world",
-                "obs_covs",
-                "map_step",
-                "map_lines",
-                "map_covs",
-                "map_extents",
-            )
-        }
+        self.data: dict[str, list] = {k: [] for k in ("step", *STEP_KEYS, "map_step", *MAP_KEYS)}
 
     def on_step(self, k, step, record, slam) -> None:
         start = time.perf_counter()
-        T_world_laser = Pose2(*record.pose).compose(slam.T_robot_laser)
-        points = step.scan.points()
-        points = points[np.all(np.isfinite(points), axis=1)]
-        d = self.data
-        d["step"].append(k)
-        d["scan_points"].append(T_world_laser.transform_points(points))
-        d["line_segments"].append(
-            [T_world_laser.transform_points(ln.endpoints) for ln in record.lines]
-        )
-        classes = np.where(
-            record.created, NEW_LANDMARK, np.where(record.landmarks >= 0, MATCHED, UNUSED)
-        )
-        d["line_classes"].append(classes.astype(int))
-        obs, covs = slam.lines_in_world(record.lines, record.pose)
-        d["obs_world"].append(obs)
-        d["obs_covs"].append(covs)
+        self.data["step"].append(k)
+        for key, value in step_values(step, record, slam).items():
+            self.data[key].append(value)
         if k % self.map_every == 0:
             self._snapshot(k, slam)
         self.seconds += time.perf_counter() - start
 
     def _snapshot(self, k, slam) -> None:
-        estimator = slam.estimator
-        lo, hi = slam.extents.arrays()
         self.data["map_step"].append(k)
-        self.data["map_lines"].append(estimator.landmarks())
-        self.data["map_covs"].append(list(estimator.landmark_covs()))
-        self.data["map_extents"].append(np.column_stack((lo, hi)) if len(lo) else np.zeros((0, 2)))
+        for key, value in map_values(slam).items():
+            self.data[key].append(value)
 
     def finish(self, slam) -> None:
         last = self.data["step"][-1] if self.data["step"] else 0

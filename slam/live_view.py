@@ -1,0 +1,72 @@
+"""The live view of a command (``run``, ``replay``, ``online``): where its recording goes and
+the observer that sends it as the run maps.
+
+``--rrd FILE`` writes the file as it goes (watched by :class:`viz.rrd_guard.RrdGuard`, so a
+killed session's file still verifies), ``--spawn`` opens a viewer, ``--connect URL`` sends to a
+running one, ``--serve [PORT]`` serves the recording over gRPC for viewers to connect to; any
+of them at once. ``--view-rate`` caps the sends a second (:mod:`viz.live`).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from slam.evaluation import chi2_band, step_metrics
+
+
+def watching(args) -> bool:
+    """Whether the command was asked for a recording or a viewer."""
+    return bool(
+        getattr(args, "rrd", None)
+        or getattr(args, "spawn", False)
+        or getattr(args, "connect", None)
+        or getattr(args, "serve", None) is not None
+    )
+
+
+class LiveView:
+    """The recording of one run, its sinks opened now, and :attr:`observer` to hand the
+    pipeline. :meth:`close` sends the finished run and closes everything; ``seconds`` is what
+    the view cost (observer and closing)."""
+
+    def __init__(self, args, prefix: str, bias: bool = False, walls=None, announce=sys.stderr):
+        from viz.live import LiveObserver
+        from viz.rerun_log import Recording, blueprint
+        from viz.rrd_guard import RrdGuard
+
+        self.recording = Recording(
+            rrd_path=args.rrd,
+            spawn=args.spawn,
+            connect=args.connect,
+            serve=args.serve,
+            blueprint=blueprint([prefix], bias),
+        )
+        if self.recording.url is not None and announce is not None:
+            print(f"viewers connect with: rerun --connect {self.recording.url}", file=announce)
+        self.guard = RrdGuard(args.rrd) if args.rrd else None
+        if walls is not None:
+            self.recording.log_walls(prefix, walls)
+        self.observer = LiveObserver(
+            self.recording, prefix, step_metrics, chi2_band(3), rate_hz=args.view_rate
+        )
+        self.seconds = 0.0
+
+    def close(self, result=None) -> None:
+        """Send the finished run (its final trajectories and map) if there is one, then close
+        the recording (the file's footer) and end the file's watch."""
+        import time
+
+        start, before = time.perf_counter(), self.observer.seconds
+        try:
+            if result is not None:
+                self.observer.log_result(result)
+            self.recording.close()
+        finally:
+            if self.guard is not None:
+                self.guard.close()
+        self.seconds = before + time.perf_counter() - start
+
+
+def open_live_view(args, prefix: str, bias: bool = False, walls=None) -> LiveView | None:
+    """The live view the command's options ask for, or None."""
+    return LiveView(args, prefix, bias, walls) if watching(args) else None

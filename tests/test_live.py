@@ -1,0 +1,294 @@
+"""The live view: what is sent while a run maps, how often, and a killed session's file."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from viz.live import LiveObserver, thin
+
+
+def read_chunks(path):
+    from rerun.chunk import RrdReader
+
+    return RrdReader(str(path)).stream().to_chunks()
+
+
+def entity_rows(chunks, entity) -> dict[int, int]:
+    """{step: number of instances} of ``entity``'s rows (one strip or point per instance)."""
+    out = {}
+    for c in chunks:
+        if c.entity_path == entity:
+            rb = c.to_record_batch()
+            name = next(n for n in rb.schema.names if n.endswith((":strips", ":positions")))
+            steps, values = rb.column("step").to_pylist(), rb.column(name).to_pylist()
+            for step, value in zip(steps, values, strict=True):
+                out[step] = len(value)
+    return out
+
+
+class FakeRecording:
+    """Records the calls the observer makes."""
+
+    def __init__(self, clock=None, cost=0.0):
+        self.calls: list[tuple[str, dict]] = []
+        self.clock, self.cost = clock, cost
+
+    def _call(self, name, trace):
+        self.calls.append((name, trace))
+        if self.clock is not None:
+            self.clock.t += self.cost  # sending takes time
+
+    def log_steps(self, prefix, trace):
+        self._call("steps", trace)
+
+    def log_metrics(self, prefix, trace):
+        self._call("metrics", trace)
+
+    def log_maps(self, prefix, trace):
+        self._call("maps", trace)
+
+    def log_trajectories(self, prefix, trace):
+        self._call("trajectories", trace)
+
+    def log_bias(self, prefix, trace):
+        self._call("bias", trace)
+
+    def sent(self, name):
+        return [t for n, t in self.calls if n == name]
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def corridor(steps=40, seed=3, backend="ekf"):
+    from scenarios.library import build_scenario
+    from slam.line_slam import SlamConfig, build_line_slam
+    from slam.sources import SimulatedSource
+
+    source = SimulatedSource(build_scenario("corridor"), seed=seed, steps=steps)
+    slam = build_line_slam(SlamConfig(backend=backend), source.pose0, source.T_robot_laser)
+    return source, slam
+
+
+class paced:  # noqa: N801  (reads as a function)
+    """The source's steps with the fake clock advanced by ``period`` before each."""
+
+    def __init__(self, source, clock, period):
+        self.source, self.clock, self.period = source, clock, period
+
+    def __getattr__(self, name):
+        return getattr(self.source, name)
+
+    def __iter__(self):
+        for step in self.source:
+            self.clock.t += self.period
+            yield step
+
+
+def observer(recording, clock, **kw):
+    from slam.evaluation import chi2_band, step_metrics
+
+    return LiveObserver(recording, "inflated", step_metrics, chi2_band(3), clock=clock, **kw)
+
+
+def test_sends_are_capped_by_the_rate_and_every_steps_metrics_still_arrive():
+    """A 25 Hz scanner (a step every 0.04 s) watched at 10 Hz: a send at most every 0.1 s,
+    that is at steps 0, 3, 6, ... (0.12 s apart); the metrics series has every step once."""
+    from slam.pipeline import run
+
+    source, slam = corridor(steps=31)
+    clock = Clock()
+    rec = FakeRecording()
+    live = observer(rec, clock, rate_hz=10.0)
+    run(paced(source, clock, 0.04), slam, live)
+    sent = [t["step"][0] for t in rec.sent("steps")]
+    assert sent == list(range(0, 31, 3))  # 30 is both due and the last step
+    steps = np.concatenate([t["step"] for t in rec.sent("metrics")])
+    np.testing.assert_array_equal(steps, np.arange(31))
+    # the map goes with a send when it changed: with every scan a keyframe, with every send
+    assert [t["map_step"][0] for t in rec.sent("maps")] == sent
+    assert live.sends == len(sent)
+
+
+def test_sending_takes_at_most_its_budget_of_the_wall_clock():
+    """Each send costs 0.05 s of (fake) clock (four calls: scan, metrics, map, trajectory);
+    with a 10 % budget the next send waits 0.45 s more, so over 101 steps at 0.04 s the
+    sends take at most a tenth of the time (the final send of the last step on top)."""
+    from slam.pipeline import run
+
+    source, slam = corridor(steps=101)
+    clock = Clock()
+    rec = FakeRecording(clock, cost=0.0125)
+    live = observer(rec, clock, rate_hz=30.0, budget=0.1)
+    run(paced(source, clock, 0.04), slam, live)
+    sent = [t["step"][0] for t in rec.sent("steps")]
+    assert len(rec.sent("maps")) == len(sent)  # every scan is a keyframe: four calls a send
+    assert len(sent) > 5
+    # between two sends: 0.05 s sending, then at least 0.45 s of steps (rounded up to one)
+    assert np.all(np.diff(sent[:-1]) >= np.ceil(0.45 / 0.04 - 1e-9))
+    assert live.seconds == pytest.approx(0.05 * len(sent))
+    assert live.seconds <= 0.1 * clock.t + 0.05
+
+
+def test_every_scan_is_sent_at_rate_zero_and_the_record_is_what_the_trace_keeps():
+    """rate 0: every step; the values sent are those the after-the-run trace keeps."""
+    from slam.pipeline import Observers, run
+    from viz.trace import TraceObserver
+
+    source, slam = corridor(steps=12)
+    rec = FakeRecording()
+    trace = TraceObserver(map_every=1)
+    live = observer(rec, time.perf_counter, rate_hz=0)
+    run(source, slam, Observers(trace, live))
+    sent = rec.sent("steps")
+    assert [t["step"][0] for t in sent] == list(range(12))
+    for k, t in enumerate(sent):
+        np.testing.assert_array_equal(t["scan_points"][0], trace.data["scan_points"][k])
+        np.testing.assert_array_equal(t["line_classes"][0], trace.data["line_classes"][k])
+    maps = rec.sent("maps")
+    np.testing.assert_array_equal(maps[-1]["map_lines"][0], trace.data["map_lines"][-1])
+
+
+def test_the_trajectory_is_thinned_to_its_cap_with_both_ends_kept():
+    path = np.column_stack((np.arange(10_001.0), np.zeros(10_001), np.zeros(10_001)))
+    thinned = thin(path, 2000)
+    assert len(thinned) <= 2000
+    assert thinned[0, 0] == 0 and thinned[-1, 0] == 10_000
+    assert np.all(np.diff(thinned[:, 0]) > 0)
+    assert thin(path[:5], 2000) is not None and len(thin(path[:5], 2000)) == 5
+
+
+def test_an_in_memory_recording_holds_the_first_map_before_the_run_ends(tmp_path):
+    """Read back mid-run (after step 20 of 40), the recording already holds the map as it
+    stood at a sent step: as many segments as the estimator had landmarks then."""
+    from slam.pipeline import Observers, run
+    from viz.rerun_log import Recording
+
+    source, slam = corridor(steps=40)
+    recording = Recording(memory=True)
+    live = observer(recording, time.perf_counter, rate_hz=0)
+    landmarks = {}
+    seen = {}
+
+    class Count:
+        def on_step(self, k, step, record, slam):
+            landmarks[k] = slam.estimator.n_landmarks
+            if k == 20:  # mid-run: what has the sink received?
+                recording.stream.flush()
+                path = tmp_path / "mid.rrd"
+                path.write_bytes(recording.memory.drain_as_bytes())
+                seen.update(entity_rows(read_chunks(path), "/inflated/world/map/lines"))
+
+        def finish(self, slam):
+            pass
+
+    run(source, slam, Observers(live, Count()))
+    assert seen and max(seen) == 20
+    assert all(seen[k] == landmarks[k] for k in seen) and seen[20] > 0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_an_online_session_reaches_a_grpc_server_while_it_maps(tmp_path, capsys):
+    """``lineslam emulate`` (the corridor at 25 Hz) -> ``online --connect`` a viewer-less
+    gRPC server (``rerun --save``): the server holds the session's map before the session
+    (75 scans, 3 s) ends."""
+    from rerun.chunk import RrdReader  # noqa: F401  (read_chunks uses it)
+
+    from slam.cli import main
+
+    port = free_port()
+    received, link = tmp_path / "received.rrd", tmp_path / "pls0"
+    rerun = Path(sys.executable).with_name("rerun")
+    server = subprocess.Popen(
+        [str(rerun), "--save", str(received), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    emulate = [sys.executable, "-m", "slam.cli", "emulate", "--scenario", "corridor"]
+    emulator = subprocess.Popen(
+        [*emulate, "--baud", "500000", "--link", str(link)], stdout=subprocess.PIPE, text=True
+    )
+    first_map = []
+    done = threading.Event()
+
+    def watch():
+        while not done.is_set():
+            if received.exists() and received.stat().st_size > 0:
+                try:
+                    rows = entity_rows(read_chunks(received), "/live/world/map/lines")
+                except Exception:  # a message still being written
+                    rows = {}
+                if any(rows.values()):
+                    first_map.append((time.monotonic(), min(k for k, n in rows.items() if n)))
+                    return
+            time.sleep(0.2)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    try:
+        assert "lineslam emulate" in emulator.stdout.readline()
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        watcher.start()
+        args = ["online", "--port", str(link), "--baud", "500000", "--scans", "75"]
+        assert main([*args, "--backend", "ekf", "--connect", url, "--quiet", "--json"]) == 0
+        ended = time.monotonic()
+        done.set()
+        watcher.join(5)
+    finally:
+        emulator.terminate()
+        emulator.communicate(timeout=10)
+        server.terminate()
+        server.wait(10)
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["scans_received"] == 75 and summary["landmarks"] > 0
+    assert first_map, "the server received no map"
+    seen_at, step = first_map[0]
+    assert seen_at < ended  # before the session ended
+    assert step < 74  # a map of the session in progress, not only the final one
+
+
+@pytest.mark.slow
+def test_a_session_killed_with_sigkill_leaves_a_recording_that_verifies(tmp_path):
+    """``kill -9`` mid-run: the watcher gives the file its footer; ``rerun rrd verify``
+    accepts it and it holds the scans sent before the kill."""
+    from viz.rrd_guard import has_footer
+
+    rrd = tmp_path / "killed.rrd"
+    lineslam = Path(sys.executable).with_name("lineslam")
+    proc = subprocess.Popen(
+        [str(lineslam), "run", "--scenario", "corridor-loop", "--rrd", str(rrd), "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 120
+    while (not rrd.exists() or rrd.stat().st_size < 100_000) and time.monotonic() < deadline:
+        assert proc.poll() is None, "the run ended before it could be killed"
+        time.sleep(0.05)
+    proc.kill()  # SIGKILL: no chance to write the footer
+    proc.wait(10)
+    while not has_footer(rrd) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    rerun = Path(sys.executable).with_name("rerun")
+    verified = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True)
+    assert verified.returncode == 0, verified.stderr
+    scans = entity_rows(read_chunks(rrd), "/inflated/world/scan")
+    assert len(scans) >= 2 and all(n > 0 for n in scans.values())
