@@ -43,6 +43,7 @@ class LiveView:
         )
         if self.recording.url is not None and announce is not None:
             print(f"viewers connect with: rerun --connect {self.recording.url}", file=announce)
+        self.recording.warm_up()
         self.guard = RrdGuard(args.rrd) if args.rrd else None
         if walls is not None:
             self.recording.log_walls(prefix, walls)

@@ -40,14 +40,16 @@ class FakeRecording:
 
     def __init__(self, clock=None, cost=0.0):
         self.calls: list[tuple[str, dict]] = []
+        self.times: list[float] = []  # the clock at each call
         self.clock, self.cost = clock, cost
 
     def _call(self, name, trace):
         self.calls.append((name, trace))
         if self.clock is not None:
+            self.times.append(self.clock.t)
             self.clock.t += self.cost  # sending takes time
 
-    def log_steps(self, prefix, trace):
+    def log_steps(self, prefix, trace, observations=True):
         self._call("steps", trace)
 
     def log_metrics(self, prefix, trace):
@@ -125,9 +127,9 @@ def test_sends_are_capped_by_the_rate_and_every_steps_metrics_still_arrive():
 
 
 def test_sending_takes_at_most_its_budget_of_the_wall_clock():
-    """Each send costs 0.05 s of (fake) clock (four calls: scan, metrics, map, trajectory);
-    with a 10 % budget the next send waits 0.45 s more, so over 101 steps at 0.04 s the
-    sends take at most a tenth of the time (the final send of the last step on top)."""
+    """Each entity sent costs 0.0125 s of (fake) clock; with a 10 % budget a send that took
+    c waits 9c more before the next, so over 101 steps at 0.04 s the sends take at most a
+    tenth of the time (the final send of the last step on top)."""
     from slam.pipeline import run
 
     source, slam = corridor(steps=101)
@@ -135,12 +137,16 @@ def test_sending_takes_at_most_its_budget_of_the_wall_clock():
     rec = FakeRecording(clock, cost=0.0125)
     live = observer(rec, clock, rate_hz=30.0, budget=0.1)
     run(paced(source, clock, 0.04), slam, live)
-    sent = [t["step"][0] for t in rec.sent("steps")]
-    assert len(rec.sent("maps")) == len(sent)  # every scan is a keyframe: four calls a send
-    assert len(sent) > 5
-    # between two sends: 0.05 s sending, then at least 0.45 s of steps (rounded up to one)
-    assert np.all(np.diff(sent[:-1]) >= np.ceil(0.45 / 0.04 - 1e-9))
-    assert live.seconds == pytest.approx(0.05 * len(sent))
+    starts = [t for (name, _), t in zip(rec.calls, rec.times, strict=True) if name == "steps"]
+    ends = []  # the clock after each send's last call
+    for i, start in enumerate(starts):
+        later = starts[i + 1] if i + 1 < len(starts) else np.inf
+        ends.append(max(t for t in rec.times if start <= t < later) + rec.cost)
+    assert len(starts) > 5
+    for i in range(len(starts) - 2):  # the last send is the final one, due whatever the rate
+        cost = ends[i] - starts[i]
+        assert starts[i + 1] - starts[i] >= cost / 0.1 - 1e-9
+    assert live.seconds == pytest.approx(rec.cost * len(rec.calls))
     assert live.seconds <= 0.1 * clock.t + 0.05
 
 

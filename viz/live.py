@@ -10,12 +10,15 @@ instead of queued:
   after a send that took *c* seconds the next waits at least *c* (1 − budget) / budget. A
   25 Hz scanner leaves 40 ms between scans; with the mapping taking a few milliseconds, the
   observer never delays the next scan.
-- **what is sent** — each send carries the step's scan, extracted lines, robot pose with its
-  2σ ellipse and its observations in line space; the metrics of *every* step since the last
-  send (cheap scalars, so their series has no gaps); and, when the map changed since it was
-  last sent (a keyframe updated it), the map's lines with their ±2σ bands, the landmarks in
-  line space, the loop closures found so far and the trajectory as reported so far (at most
-  :data:`TRAJECTORY_POINTS` points; :meth:`LiveObserver.log_result` sends the whole final one).
+- **what is sent** — each send carries the step's scan, extracted lines and robot pose with
+  its 2σ ellipse; when the map changed since it was last sent (a keyframe updated it, or a
+  loop was closed), the map's lines with their ±2σ bands, the landmarks in line space and the
+  loop closures found so far. At most every ``detail_s`` (1 s) a send also carries the
+  metrics of *every* step since the last such send (so their series have no gaps), the
+  bias states, the step's observations in line space and the trajectory as reported so far
+  (at most :data:`TRAJECTORY_POINTS` points; :meth:`LiveObserver.log_result` sends the whole
+  final one). Each entity costs about a millisecond to send whatever its size, so the
+  layers keep a typical send to four entities.
 
 At the end (:meth:`LiveObserver.finish`) the last step and the final map are sent whatever the
 rate. ``seconds`` is the time the observer took, ``sends`` how many times it sent.
@@ -56,6 +59,7 @@ class LiveObserver:
         nees_band: tuple[float, float],
         rate_hz: float = 30.0,
         budget: float = 0.1,
+        detail_s: float = 1.0,
         clock=time.perf_counter,
     ):
         if rate_hz < 0 or not 0 < budget <= 1:
@@ -65,6 +69,8 @@ class LiveObserver:
         self.recording, self.prefix, self.metrics = recording, prefix, metrics
         self.nees_band = tuple(nees_band)
         self.rate_hz, self.budget, self.clock = rate_hz, budget, clock
+        self.detail_s = detail_s
+        self._next_detail = -np.inf
         self.seconds = 0.0
         self.sends = 0
         self._next = -np.inf  # the clock's earliest time for the next send
@@ -106,14 +112,28 @@ class LiveObserver:
             self._next = start + max(period, cost / self.budget)
         self.seconds += self.clock() - start
 
-    def _send(self, slam) -> None:
+    def _send(self, slam, final: bool = False) -> None:
         k, step, record = self._last
         self._last = None
+        now = self.clock()
+        detail = final or self.rate_hz == 0 or now >= self._next_detail
         values = step_values(step, record, slam)
         one = {"step": [k], "pose": record.pose[None], "pose_cov": record.pose_cov[None]}
         one.update({key: [values[key]] for key in STEP_KEYS})
         rec = self.recording
-        rec.log_steps(self.prefix, one)
+        rec.log_steps(self.prefix, one, observations=detail)
+        if self._map_changed or final:
+            snapshot = map_values(slam)
+            rec.log_maps(
+                self.prefix, {"map_step": [k], **{key: [snapshot[key]] for key in MAP_KEYS}}
+            )
+            self._map_changed = False
+        if detail:
+            self._send_detail(rec)
+            self._next_detail = now + self.detail_s
+        self.sends += 1
+
+    def _send_detail(self, rec) -> None:
         series = {key: np.asarray(v) for key, v in self._pending.items()}
         series["nees_band"] = self.nees_band
         rec.log_metrics(self.prefix, series)
@@ -134,27 +154,22 @@ class LiveObserver:
             self._bias.clear()
         for v in self._pending.values():
             v.clear()
-        if self._map_changed:
-            snapshot = map_values(slam)
-            rec.log_maps(
-                self.prefix, {"map_step": [k], **{key: [snapshot[key]] for key in MAP_KEYS}}
-            )
-            rec.log_trajectories(
-                self.prefix,
-                {
-                    "trajectory_estimate": thin(np.array(self._poses)),
-                    "trajectory_truth": thin(np.array(self._truth)) if self._truth else None,
-                },
-            )
-            self._map_changed = False
-        self.sends += 1
+        rec.log_trajectories(
+            self.prefix,
+            {
+                "trajectory_estimate": thin(np.array(self._poses)),
+                "trajectory_truth": thin(np.array(self._truth)) if self._truth else None,
+            },
+        )
 
     def finish(self, slam) -> None:
-        """Send the last step and the final map whatever the rate."""
+        """Send the last step, the final map and every metric not yet sent, whatever the
+        rate."""
         start = self.clock()
         if self._last is not None:
-            self._map_changed = True
-            self._send(slam)
+            self._send(slam, final=True)
+        elif self._pending["step"]:  # the last step was sent, some metrics were not
+            self._send_detail(self.recording)
         self.seconds += self.clock() - start
 
     def log_result(self, result) -> None:

@@ -131,6 +131,17 @@ class Recording:
             target = rrd_path if rrd_path is not None else connect or "the rerun viewer"
             raise LineslamError(f"cannot open {target} for the recording: {exc}") from None
 
+    def warm_up(self) -> None:
+        """Load rerun's converters now (they load on first use, in about a second), so that
+        the first scan of a live session is not delayed by it. Nothing is sent."""
+        rr = self.rr
+        xy = np.zeros((1, 2))
+        rr.Points2D.columns(positions=xy, radii=[0.1], colors=[[0, 0, 0]])
+        rr.LineStrips2D.columns(strips=[xy], radii=[0.1], colors=[[0, 0, 0]])
+        rr.Arrows2D.columns(vectors=xy, origins=xy)
+        rr.Scalars.columns(scalars=[0.0])
+        rr.TimeColumn("step", sequence=np.zeros(1, dtype=np.int64))
+
     def close(self) -> None:
         """Flush and close (writes the .rrd footer)."""
         self.stream.flush()
@@ -161,11 +172,11 @@ class Recording:
         self.log_metrics(prefix, trace)
         self.log_bias(prefix, trace)
 
-    def log_steps(self, prefix: str, trace: dict) -> None:
-        """The scan, the extracted lines, the robot (heading and 2σ ellipse) and the
-        observations in line space of the steps ``trace["step"]`` (one list entry per step of
-        ``scan_points``, ``line_segments``, ``line_classes``, ``obs_world``, ``obs_covs``;
-        ``pose`` (K, 3), ``pose_cov`` (K, 3, 3))."""
+    def log_steps(self, prefix: str, trace: dict, observations: bool = True) -> None:
+        """The scan, the extracted lines, the robot (heading and 2σ ellipse) and (with
+        ``observations``) the observations in line space of the steps ``trace["step"]`` (one
+        list entry per step of ``scan_points``, ``line_segments``, ``line_classes``,
+        ``obs_world``, ``obs_covs``; ``pose`` (K, 3), ``pose_cov`` (K, 3, 3))."""
         rr = self.rr
         steps = np.asarray(trace["step"])
         if len(steps) == 0:
@@ -211,6 +222,8 @@ class Recording:
             ones,
             strips=ellipse_polylines(pose[:, :2], cov[:, :2, :2]),
         )
+        if not observations:
+            return
         obs_lens = [len(o) for o in trace["obs_world"]]
         obs = np.array([o for step in trace["obs_world"] for o in step]).reshape(-1, 2) @ to_deg
         obs_cov = np.array([c for step in trace["obs_covs"] for c in step]).reshape(-1, 2, 2)
