@@ -231,16 +231,29 @@ def bias_sensitivities(view, lines):
 
 
 def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
-    """Joint compatibility branch and bound over the individually compatible candidates."""
+    """Joint compatibility branch and bound over the individually compatible candidates.
+
+    Every candidate pairing is linearised once per scan: the stacked innovation of all of
+    them and its covariance ``S = H P H^T + R`` (R block-diagonal per pairing), so that the
+    joint test of any set of pairings is a slice of both. Two pairings of one line never meet
+    in a set, so the cross-block between them (which would lack the line's own noise) is
+    never read."""
     m = z.shape[0]
     candidates = [list(np.argsort(d2[i])[: int(np.sum(d2[i] <= gate))]) for i in range(m)]
     best = {"pairs": [], "d2": np.inf}
+    flat = [(i, int(j)) for i in range(m) for j in candidates[i]]
+    if not flat:
+        return np.full(m, SKIP)
+    row = {pair: 2 * a for a, pair in enumerate(flat)}  # each pairing's first row
+    nu_all, S_all = view.innovation(
+        [(j, z[i], R[i]) for i, j in flat],
+        None if J_b is None else J_b[[i for i, _ in flat]],
+    )
 
     def joint_d2(pairs):
-        nu, S = view.innovation(
-            [(j, z[i], R[i]) for i, j in pairs],
-            None if J_b is None else J_b[[i for i, _ in pairs]],
-        )
+        rows = np.array([row[pair] for pair in pairs])
+        idx = np.column_stack((rows, rows + 1)).ravel()
+        nu, S = nu_all[idx], S_all[np.ix_(idx, idx)]
         try:  # a joint covariance that is not positive definite pairs nothing
             c = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
