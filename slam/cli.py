@@ -192,9 +192,12 @@ def _write(out, write) -> None:
         raise LineslamError(f"cannot write to {out}: {exc.strerror}") from None
 
 
-def _report_run(args, result, summary: dict, out, describe, keeper=None, mount=None) -> int:
+def _report_run(
+    args, result, summary: dict, out, describe, keeper=None, mount=None, per_relation=None
+) -> int:
     """Write summary.json, the TUM files and the maps under --out (the occupancy grid's free
-    space from the scans ``keeper`` kept); print JSON or ``describe``."""
+    space from the scans ``keeper`` kept; the relations' table and NEES figure with
+    ``per_relation``); print JSON or ``describe``."""
     from slam.outputs import write_run_outputs
 
     if out is not None:
@@ -202,7 +205,7 @@ def _report_run(args, result, summary: dict, out, describe, keeper=None, mount=N
         _write(
             out,
             lambda: summary.__setitem__(
-                "files", write_run_outputs(result, summary, out, scans, mount)
+                "files", write_run_outputs(result, summary, out, scans, mount, per_relation)
             ),
         )
     print(json.dumps(summary, indent=2) if args.json else describe(summary, out))
@@ -633,7 +636,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     progress = ProgressObserver(steps, path.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper() if out is not None else None
     try:
-        result, summary, source = replay_log(
+        result, summary, source, slam = replay_log(
             log,
             config,
             mode,
@@ -647,14 +650,27 @@ def _replay_log(path: Path, args, bag: bool) -> int:
         if view is not None:
             view.close()
         raise
+    per_relation = None
     if relations is not None:
         tolerance = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
+        relative = getattr(slam.estimator, "relative_poses", None)
+        if relative is not None and getattr(slam.estimator, "_solution", None) is None:
+            relative = None  # iSAM2 online: its trajectory is each pose as it stood then
         summary["relations"] = evaluate_relations(
-            result.stamps, result.estimate, relations, tolerance
+            result.stamps, result.estimate, relations, tolerance, relative=relative
         )
+        per_relation = summary["relations"].pop("per_relation", None)
+        if relative is None:
+            summary["relations"]["nees"] = None
+            summary["relations"]["nees_unavailable"] = (
+                "the relative-pose NEES needs the joint covariance of past poses, which the "
+                f"{config.backend} back end does not keep; use --backend batch"
+            )
     if view is not None:
         view.close(result)
-    return _report_run(args, result, summary, out, describe_replay, keeper, source.T_robot_laser)
+    return _report_run(
+        args, result, summary, out, describe_replay, keeper, source.T_robot_laser, per_relation
+    )
 
 
 def _cmd_eval(args) -> int:

@@ -275,6 +275,12 @@ class GraphEstimator:
         #: per step: the step of its pose variable and the odometry composed from it to the
         #: step (mean, covariance; zero at a variable's own step)
         self._chain: list[tuple[int, np.ndarray, np.ndarray]] = [(0, np.zeros(3), np.zeros((3, 3)))]
+        #: per pose variable: the next one along the odometry and the odometry composed between
+        #: them (its between factor's mean and covariance, the earlier one's frame)
+        self._next: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
+        #: the finished solution (values, marginals, joint marginals asked so far) the steps'
+        #: poses are read from
+        self._solution = None
 
     n_landmarks = property(lambda self: len(self.lines))
     pose = property(lambda self: self._pose.copy())
@@ -485,6 +491,7 @@ class GraphEstimator:
             )
         )
         self._new_values.insert(X(self.k), Pose2_(self._pose))
+        self._next[self._key] = (self.k, delta.copy(), cov.copy())
         self._key, self._pending = self.k, None
         self._chain[self.k] = (self.k, np.zeros(3), np.zeros((3, 3)))
 
@@ -649,11 +656,95 @@ class GraphEstimator:
         except (RuntimeError, IndexError) as exc:  # e.g. a variable iSAM2 does not hold
             raise GraphError(f"iSAM2 marginals failed: {one_line(exc)}") from None
 
+    def _key_pose(self, key: int) -> np.ndarray:
+        values = self._solution[0]
+        p = values.atPose2(self.X(key))
+        return np.array([p.x(), p.y(), p.theta()])
+
+    def _keys_cov(self, keys) -> dict[tuple[int, int], np.ndarray]:
+        """The joint marginal of the pose variables ``keys`` as world (x, y, θ) blocks."""
+        keys = tuple(sorted(set(keys)))
+        cache = self._solution[2]
+        if keys in cache:
+            return cache[keys]
+        try:
+            joint = self._solution[1].jointMarginalCovariance([self.X(k) for k in keys])
+            body = joint.fullMatrix()
+        except (RuntimeError, IndexError) as exc:
+            raise GraphError(f"joint marginal failed: {one_line(exc)}") from None
+        G = [body_jacobian(self._key_pose(k)[2]) for k in keys]
+        cache[keys] = {
+            (k, m): G[a] @ body[3 * a : 3 * a + 3, 3 * b : 3 * b + 3] @ G[b].T
+            for a, k in enumerate(keys)
+            for b, m in enumerate(keys)
+        }
+        return cache[keys]
+
+    def _bridged(self, k: int):
+        """Step k as a :class:`slam.keyframe_bridge.BridgedStep` of the finished solution,
+        and its interval's composed covariance (world) or None after the last keyframe."""
+        from slam.keyframe_bridge import bridge, world_spread
+
+        key, delta, cov = self._chain[k]
+        K_a = self._key_pose(key)
+        if key == k:  # a pose variable's own step
+            eye, zero = np.eye(3), np.zeros((3, 3))
+            from slam.keyframe_bridge import BridgedStep
+
+            return BridgedStep(K_a, key, None, eye, zero, K_a, zero, zero), None
+        if key not in self._next:  # after the last keyframe
+            return bridge(K_a, key, delta, cov), None
+        key_b, delta_ab, cov_ab = self._next[key]
+        step = bridge(K_a, key, delta, cov, self._key_pose(key_b), key_b, delta_ab, cov_ab)
+        return step, world_spread(K_a, cov_ab)
+
+    def step_pose(self, k: int, covariance: bool = False):
+        """Step k's pose in the finished solution: a pose variable's estimate, or between two
+        keyframes the bridge of the odometry given both (:mod:`slam.keyframe_bridge`); with
+        ``covariance`` also its world (x, y, θ) covariance."""
+        step, W_ab = self._bridged(k)
+        if not covariance:
+            return step.pose
+        from slam.keyframe_bridge import conditional_cov
+
+        keys = [step.key_a] + ([step.key_b] if step.key_b is not None else [])
+        K = self._keys_cov(keys)
+        M = [(step.key_a, step.A)] + ([(step.key_b, step.B)] if step.key_b is not None else [])
+        P = sum(Ma @ K[(a, b)] @ Mb.T for a, Ma in M for b, Mb in M) + conditional_cov(step, W_ab)
+        return step.pose, 0.5 * (P + P.T)
+
+    def relative_poses(self, pairs) -> tuple[np.ndarray, np.ndarray]:
+        """For step pairs ``(i, j)``: the pose of j seen from i, (N, 3) as (x, y, θ) in i's
+        frame, and its (N, 3, 3) covariance from the joint marginal of the keyframes around
+        both and the bridges between (:func:`slam.keyframe_bridge.joint_of_steps`). Needs the
+        finished solution (``smooth``: after :meth:`batch`)."""
+        from slam.keyframe_bridge import joint_of_steps, relative_jacobians
+
+        if self._solution is None:
+            raise GraphError("relative poses need the finished batch solution")
+        rel, covs = [], []
+        for i, j in pairs:
+            first, second = (i, j) if i <= j else (j, i)
+            (s, W_s), (t, W_t) = self._bridged(first), self._bridged(second)
+            keys = [s.key_a, t.key_a] + [b for b in (s.key_b, t.key_b) if b is not None]
+            W = {s.key_a: W_s, t.key_a: W_t}
+            P = joint_of_steps(s, t, self._keys_cov(keys), W)
+            if first != i:  # back to (i, j) order
+                P = np.block([[P[3:, 3:], P[3:, :3]], [P[:3, 3:], P[:3, :3]]])
+                s, t = t, s
+            J_i, J_j = relative_jacobians(s.pose, t.pose)
+            J = np.hstack((J_i, J_j))
+            c, sn = np.cos(s.pose[2]), np.sin(s.pose[2])
+            dx, dy = t.pose[0] - s.pose[0], t.pose[1] - s.pose[1]
+            rel.append([c * dx + sn * dy, -sn * dx + c * dy, wrap_angle(t.pose[2] - s.pose[2])])
+            covs.append(J @ P @ J.T)
+        return np.array(rel).reshape(-1, 3), np.array(covs).reshape(-1, 3, 3)
+
     def batch(self):
         """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns
         (poses (K, 3), pose marginals (K, 3, 3) world frame, the same body frame, lines (L, 2),
         line marginals (L, 2, 2))."""
-        gtsam, X, L = self.gtsam, self.X, self.L
+        gtsam, L = self.gtsam, self.L
         params = gtsam.LevenbergMarquardtParams()
         params.setRelativeErrorTol(1e-12)  # converge to the optimum, not to gtsam's 1e-5
         params.setAbsoluteErrorTol(1e-12)
@@ -665,23 +756,14 @@ class GraphEstimator:
             ).optimize()
             solved = time.perf_counter()
             marginals = gtsam.Marginals(self.graph, result)
+            self._solution = (result, marginals, {})  # values, marginals, joint blocks
             poses, world, body = [], [], []
-            keyed: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-            for k, (key, delta, cov) in enumerate(self._chain):
-                if key not in keyed:
-                    p = result.atPose2(X(key))
-                    b = marginals.marginalCovariance(X(key))
-                    keyed[key] = (np.array([p.x(), p.y(), p.theta()]), b)
-                xyt, b = keyed[key]
-                P = world_cov(xyt[2], b)
-                if key != k:  # between keyframes: the keyframe composed with the odometry
-                    xyt, Fa, Fu = motion(xyt, delta)
-                    P = Fa @ P @ Fa.T + Fu @ cov @ Fu.T
-                    G = body_jacobian(xyt[2])
-                    b = G.T @ P @ G
+            for k in range(len(self._chain)):
+                xyt, P = self.step_pose(k, covariance=True)
+                G = body_jacobian(xyt[2])
                 poses.append(list(xyt))
                 world.append(P)
-                body.append(b)
+                body.append(G.T @ P @ G)
             lines = np.array(
                 [
                     [wrap_angle(result.atVector(L(j))[0]), result.atVector(L(j))[1]]

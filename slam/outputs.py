@@ -50,13 +50,20 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_run_outputs(
-    result: RunResult, summary: dict, out, scans=(), T_robot_laser: Pose2 | None = None
+    result: RunResult,
+    summary: dict,
+    out,
+    scans=(),
+    T_robot_laser: Pose2 | None = None,
+    per_relation: dict | None = None,
 ) -> list[str]:
     """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum, map.json and
     the map for robots and GIS tools (:mod:`slam.map_export`: map.pgm + map.yaml, whose free
     space comes from the kept ``scans`` of a :class:`~slam.map_export.ScanKeeper`, taken with
     the laser at ``T_robot_laser``; map.geojson) and map.png (the walls with their ±2σ bands
-    and the trajectory) under ``out``; returns the file names."""
+    and the trajectory) under ``out``; with ``per_relation`` (the relations metric's
+    per-relation arrays) relations.csv and, with their NEES, relations_nees.png. Returns the
+    file names."""
     from slam.map_export import MapExportError, map_geojson, occupancy_grid, write_occupancy
     from viz.slam_figures import write_map_figure
 
@@ -93,7 +100,32 @@ def write_run_outputs(
         for j in range(result.landmarks.shape[0])
     ]
     (out / "map.json").write_text(json.dumps({"frame": "world", "landmarks": landmarks}, indent=1))
+    if per_relation is not None:
+        files += write_relations(out, per_relation, (summary.get("relations") or {}).get("nees"))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return files
+
+
+def write_relations(out: Path, per_relation: dict, nees: dict | None) -> list[str]:
+    """relations.csv (per relation: t1, t2, translational and rotational error, NEES) and,
+    with the NEES, relations_nees.png; returns the file names."""
+    from viz.slam_figures import write_relations_nees_figure
+
+    columns = ["t1", "t2", "trans_err_m", "rot_err_deg", "nees"]
+    table = np.column_stack(
+        [np.asarray(per_relation.get(c, np.full(len(per_relation["t1"]), np.nan))) for c in columns]
+    )
+    np.savetxt(out / "relations.csv", table, delimiter=",", header=",".join(columns), comments="")
+    files = ["relations.csv"]
+    if nees is not None and "nees" in per_relation:
+        write_relations_nees_figure(
+            out / "relations_nees.png",
+            per_relation["t1"],
+            per_relation["t2"],
+            per_relation["nees"],
+            nees["interval"],
+        )
+        files.append("relations_nees.png")
     return files
 
 

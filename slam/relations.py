@@ -8,6 +8,12 @@ estimate's relative pose is ``δ_est = x(t1)⁻¹ · x(t2)`` and the error of th
 squared translational (m, m²) and rotational (deg, deg²) errors and the largest translational
 error, over the relations whose two stamps match an estimated pose within a tolerance.
 
+**Consistency.** Where the estimator gives the covariance of its relative poses (the joint
+marginal of the two poses, :meth:`slam.graph.GraphEstimator.relative_poses`), each relation also
+gets its relative-pose NEES ``eᵀ Σ⁻¹ e`` with ``e = δ_est − δ_ref`` ((x, y, θ) in the frame of
+the pose at t1, θ wrapped) against χ²(3): reported are its mean (3 when consistent) and the
+fraction of relations inside χ²(3)'s two-sided 95 % interval (95 % when consistent).
+
 Relation files hold one relation per line, ``t1 t2 dx dy dz roll pitch yaw`` (metres, radians);
 ``#`` starts a comment.
 """
@@ -116,9 +122,13 @@ def evaluate_relations(
     relations: Relations,
     tolerance: float = DEFAULT_TOLERANCE,
     min_fraction: float = MIN_MATCHED_FRACTION,
+    relative=None,
 ) -> dict:
     """The metric (module docstring) of the trajectory ``(stamps, poses)`` on ``relations``;
-    raises :class:`RelationsError` when fewer than ``min_fraction`` of them match."""
+    raises :class:`RelationsError` when fewer than ``min_fraction`` of them match. With
+    ``relative`` (the estimator's ``relative_poses``: (N, 2) step pairs -> relative poses and
+    covariances) also the relative-pose NEES, as ``nees`` (a summary) and ``per_relation``
+    (arrays, for files and figures)."""
     stamps, poses = np.asarray(stamps, float), np.asarray(poses, float)
     if stamps.ndim != 1 or poses.shape != (stamps.size, 3) or stamps.size == 0:
         raise RelationsError(
@@ -142,7 +152,7 @@ def evaluate_relations(
     err = relative_poses(relations.delta[ok], est)
     trans = np.hypot(err[:, 0], err[:, 1])
     rot = np.degrees(np.abs(err[:, 2]))
-    return {
+    out = {
         "total": total,
         "matched": matched,
         "tolerance_s": tolerance,
@@ -155,4 +165,49 @@ def evaluate_relations(
         "rot_sq_mean_deg2": float(np.mean(rot**2)),
         "rot_sq_std_deg2": float(np.std(rot**2)),
         "trans_abs_max_m": float(trans.max()),
+    }
+    if relative is not None:
+        values = relative_nees(relations.delta[ok], *relative(np.column_stack((i[ok], j[ok]))))
+        out["nees"] = nees_summary(values)
+        out["per_relation"] = {
+            "t1": relations.t1[ok],
+            "t2": relations.t2[ok],
+            "trans_err_m": trans,
+            "rot_err_deg": rot,
+            "nees": values,
+        }
+    return out
+
+
+def relative_nees(true_delta: np.ndarray, est_delta: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """(N,) NEES of N estimated relative poses (x, y, θ) with (N, 3, 3) covariances against
+    the true ones (module docstring); inf where a covariance is singular."""
+    e = np.asarray(est_delta, dtype=float) - np.asarray(true_delta, dtype=float)
+    e[:, 2] = wrap_angle(e[:, 2])
+    out = np.full(len(e), np.inf)
+    for n in range(len(e)):
+        try:
+            out[n] = float(e[n] @ np.linalg.solve(covs[n], e[n]))
+        except np.linalg.LinAlgError:
+            pass
+    return out
+
+
+def nees_summary(values: np.ndarray, dof: int = 3, probability: float = 0.95) -> dict:
+    """Mean, median and the fraction inside the two-sided ``probability`` interval of
+    chi-square(dof) of per-relation NEES values."""
+    from scipy.stats import chi2
+
+    tail = 0.5 * (1.0 - probability)
+    low, high = (float(v) for v in chi2.ppf([tail, 1.0 - tail], dof))
+    values = np.asarray(values, dtype=float)
+    return {
+        "dof": dof,
+        "count": int(values.size),
+        "mean": float(np.mean(values)),
+        "median": float(np.median(values)),
+        "interval": [low, high],
+        "in_interval_fraction": float(np.mean((values >= low) & (values <= high))),
+        "above_fraction": float(np.mean(values > high)),
+        "expected_fraction": probability,
     }

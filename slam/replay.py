@@ -14,7 +14,7 @@ from features import ExtractionConfig, LineslamError, NoisePolicy, SystematicPar
 from sensors.carmen import CarmenLog
 from sensors.odometry import OdometryModel
 from slam.evaluation import summarize
-from slam.line_slam import SlamConfig, build_line_slam
+from slam.line_slam import LineSlam, SlamConfig, build_line_slam
 from slam.pipeline import run
 from slam.result import RunResult
 from slam.sources import REPLAY_ODOMETRY, LogSource
@@ -89,10 +89,10 @@ def replay_log(
     steps: int | None = None,
     observer=None,
     provenance: dict | None = None,
-) -> tuple[RunResult, dict, LogSource]:
+) -> tuple[RunResult, dict, LogSource, LineSlam]:
     """Map ``log`` (its first ``steps`` scans) with ``config``; returns the result, its
-    summary (provenance, the reader's report, the log's duration and the real-time factor) and
-    the source."""
+    summary (provenance, the reader's report, the log's duration and the real-time factor), the
+    source and the finished recipe (its estimator answers for the relative poses)."""
     model = REPLAY_ODOMETRY if model is None else model
     source = LogSource(log, odometry, model, seed=seed, steps=steps)
     extraction, scanner = log_extraction(log, config.noise)
@@ -117,4 +117,4 @@ def replay_log(
     summary["real_time_factor"] = (
         duration / result.runtime_s if duration is not None and result.runtime_s > 0 else None
     )
-    return result, summary, source
+    return result, summary, source, slam

@@ -76,6 +76,12 @@ def describe_replay(summary: dict, out) -> str:
             f"{r['trans_abs_mean_m']:.3f} ± {r['trans_abs_std_m']:.3f} m, rotation "
             f"{r['rot_abs_mean_deg']:.2f} ± {r['rot_abs_std_deg']:.2f}°"
         )
+        if r.get("nees"):
+            n = r["nees"]
+            lines.append(
+                f"  relative-pose NEES: mean {n['mean']:.2f} (3 if consistent), "
+                f"{n['in_interval_fraction']:.0%} of relations inside its 95 % interval"
+            )
     if out is not None:
         lines.append(f"  wrote {', '.join(s['files'])} to {out}/")
     return "\n".join(lines)

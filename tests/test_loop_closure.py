@@ -77,8 +77,8 @@ def test_a_false_closure_on_a_real_log_leaves_the_map_intact():
 
     log = read_carmen(RAW / "aces.clf.bz2")
     config = SlamConfig(backend="isam2", front_end="icp", loop_closure=True)
-    clean, _, _ = replay_log(log, config, "log", steps=900)
-    false, _, _ = replay_log(log, config, "log", steps=900, observer=FalseClosure(800, 100))
+    clean, _, _, _ = replay_log(log, config, "log", steps=900)
+    false, _, _, _ = replay_log(log, config, "log", steps=900, observer=FalseClosure(800, 100))
     apart = np.hypot(*(clean.estimate[800, :2] - clean.estimate[100, :2]))
     assert apart > 2.0  # the claim is false
     moved = np.hypot(*(false.estimate[:, :2] - clean.estimate[:, :2]).T)

@@ -162,6 +162,15 @@ def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     assert r["trans_abs_mean_m"] < 0.1  # over 40 steps: measured 4.3 cm; odometry 12.3 cm
     assert r["trans_abs_mean_m"] < 0.5 * odo["trans_abs_mean_m"]
     assert r["rot_abs_mean_deg"] < 0.5 * odo["rot_abs_mean_deg"]
+    # the batch back end (replay's default) gives each relation its relative-pose NEES
+    n = r["nees"]
+    assert n["count"] == len(pairs) and n["interval"][0] < 3.0 < n["interval"][1]
+    table = np.loadtxt(out / "relations.csv", delimiter=",", skiprows=1)
+    assert table.shape == (len(pairs), 5) and np.all(np.isfinite(table[:, 4]))
+    assert table[:, 4].mean() == pytest.approx(n["mean"])
+    inside = (table[:, 4] >= n["interval"][0]) & (table[:, 4] <= n["interval"][1])
+    assert inside.mean() == pytest.approx(n["in_interval_fraction"])
+    assert (out / "relations_nees.png").stat().st_size > 0
 
 
 def test_replay_errors_are_one_line(tmp_path, capsys):

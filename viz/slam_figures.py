@@ -103,3 +103,42 @@ def write_demo_figures(walls, traces: dict, out_dir) -> list:
     fig.savefig(out_dir / "nees.png", dpi=110)
     plt.close(fig)
     return [out_dir / "maps.png", out_dir / "nees.png"]
+
+
+def write_relations_nees_figure(path, t1, t2, nees, interval) -> None:
+    """``path`` (PNG): the relative-pose NEES of every relation — its distribution against the
+    χ²(3) density (log scale), and against the time the relation spans, with the 95 % interval
+    ``interval`` (low, high)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import chi2
+
+    nees = np.asarray(nees, dtype=float)
+    finite = nees[np.isfinite(nees) & (nees > 0)]
+    low, high = interval
+    inside = float(np.mean((nees >= low) & (nees <= high))) if nees.size else float("nan")
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    edges = np.logspace(-3, max(3.0, np.log10(finite.max()) + 0.1 if finite.size else 3.0), 60)
+    ax1.hist(finite, bins=edges, density=True, color="0.6", label="relations")
+    grid = np.sqrt(edges[:-1] * edges[1:])
+    ax1.plot(grid, chi2.pdf(grid, 3), color="C3", lw=1.2, label="χ²(3) density")
+    for v in (low, high):
+        ax1.axvline(v, color="C0", ls="--", lw=0.8)
+    ax1.set_xscale("log")
+    ax1.set_xlabel("relative-pose NEES")
+    ax1.set_ylabel("density")
+    ax1.set_title(f"mean {np.mean(nees):.2f} (3 if consistent), {inside:.0%} inside 95 % interval")
+    ax1.legend(fontsize=7)
+    span = np.asarray(t2, dtype=float) - np.asarray(t1, dtype=float)
+    ax2.scatter(span, np.clip(nees, 1e-3, None), s=3, color="0.3")
+    ax2.axhspan(low, high, color="C0", alpha=0.15, label="95 % χ²(3) interval")
+    ax2.set_xscale("symlog", linthresh=1.0)
+    ax2.set_yscale("log")
+    ax2.set_xlabel("time the relation spans [s]")
+    ax2.set_ylabel("relative-pose NEES")
+    ax2.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
