@@ -20,6 +20,8 @@ Writes the ``viz.live`` section of ``benchmarks/results.json``.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import socket
 import statistics
 import subprocess
@@ -154,10 +156,11 @@ def latencies(first: dict[int, float], arrivals: Arrivals, only=None) -> list[fl
 def viewed_session(tmp: Path, link: Path, odometry: Path, scans: int, rerun: Path) -> dict:
     port = free_port()
     received = tmp / f"received-{port}.rrd"
-    server = subprocess.Popen(
+    server = subprocess.Popen(  # the rerun wrapper starts the server as its child
         [str(rerun), "--save", str(received), "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     watcher = subprocess.Popen(
         [sys.executable, "-c", WATCH, str(received)], stdout=subprocess.PIPE, text=True
@@ -170,7 +173,7 @@ def viewed_session(tmp: Path, link: Path, odometry: Path, scans: int, rerun: Pat
     finally:
         watcher.terminate()
         out, _ = watcher.communicate(timeout=10)
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(10)
     growth = [(float(t), int(s)) for t, s in (line.split() for line in out.splitlines())]
     maps = first_held(received, growth, "/live/world/map/lines")

@@ -732,10 +732,10 @@ def _parents() -> dict[str, argparse.ArgumentParser]:
         "--serve",
         type=port_number,
         nargs="?",
-        const=9876,
+        const=9877,
         default=None,
         metavar="PORT",
-        help="serve the recording over gRPC on PORT (9876) for viewers to connect to",
+        help="serve the recording over gRPC on PORT (9877) for viewers to connect to",
     )
     viewer.add_argument(
         "--view-rate",

@@ -53,18 +53,39 @@ def ate_rmse(estimate: np.ndarray, truth: np.ndarray) -> float:
 
 def step_metrics(step, record) -> dict:
     """One step's pose NEES (world frame, against the truth where the step has it), NIS per
-    dof (nan without an update) and position error (nan without truth) — what a live view
-    shows as the run goes."""
-    out = {"nees_pose": float("nan"), "position_error_m": float("nan")}
-    out["nis_per_dof"] = record.nis / record.nis_dof if record.nis_dof > 0 else float("nan")
+    dof with its 95 % band (nan without an update) and position error (nan without truth) —
+    what a live view shows as the run goes (the reported result's may differ: a back end's own
+    NEES, a smoother's final estimate)."""
+    dof = np.array([record.nis_dof])
+    low, high = nis_band(dof)
+    out = {
+        "nees_pose": float("nan"),
+        "position_error_m": float("nan"),
+        "nis_per_dof": record.nis / record.nis_dof if record.nis_dof > 0 else float("nan"),
+        "nis_band_low": float(low[0]),
+        "nis_band_high": float(high[0]),
+    }
     if step.truth_pose is not None:
         e = pose_errors(record.pose[None], np.asarray(step.truth_pose)[None])
         out["position_error_m"] = float(np.hypot(e[0, 0], e[0, 1]))
         try:
             out["nees_pose"] = float(nees(e, record.pose_cov[None])[0])
-        except np.linalg.LinAlgError:  # the known start: a zero covariance
+        except np.linalg.LinAlgError:  # a singular covariance has no NEES
             pass
     return out
+
+
+def nis_band(dof: np.ndarray, probability: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """The two-sided ``probability`` band of NIS / dof for each step's own number of dof (nan
+    where a step had no update, dof 0)."""
+    from scipy.stats import chi2
+
+    dof = np.asarray(dof)
+    used, safe = dof > 0, np.maximum(dof, 1)
+    tail = 0.5 * (1.0 - probability)
+    low = np.where(used, chi2.ppf(tail, safe) / safe, np.nan)
+    high = np.where(used, chi2.ppf(1.0 - tail, safe) / safe, np.nan)
+    return low, high
 
 
 def per_step_metrics(result) -> dict:
@@ -81,19 +102,10 @@ def per_step_metrics(result) -> dict:
     else:
         out["nees_pose"] = np.full(n_steps, np.nan)
         out["position_error_m"] = np.full(n_steps, np.nan)
-    from scipy.stats import chi2
-
     dof = np.asarray(result.nis_dof)
-    used = dof > 0
     with np.errstate(invalid="ignore", divide="ignore"):
-        out["nis_per_dof"] = np.where(used, result.nis / np.maximum(dof, 1), np.nan)
-    # the 95 % band of NIS / dof for each step's own number of dof
-    out["nis_band_low"] = np.where(
-        used, chi2.ppf(0.025, np.maximum(dof, 1)) / np.maximum(dof, 1), np.nan
-    )
-    out["nis_band_high"] = np.where(
-        used, chi2.ppf(0.975, np.maximum(dof, 1)) / np.maximum(dof, 1), np.nan
-    )
+        out["nis_per_dof"] = np.where(dof > 0, result.nis / np.maximum(dof, 1), np.nan)
+    out["nis_band_low"], out["nis_band_high"] = nis_band(dof)
     return out
 
 

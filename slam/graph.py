@@ -299,7 +299,10 @@ class GraphEstimator:
 
     def pose_at(self, k: int) -> np.ndarray:
         """The current estimate (x, y, theta) of step k's pose (a step between keyframes: its
-        keyframe's estimate composed with the odometry since)."""
+        keyframe's estimate composed with the odometry since; once the batch solution exists,
+        the step's pose in it, :meth:`step_pose`)."""
+        if self._solution is not None:
+            return self.step_pose(k)
         if k == self.k:
             return self._pose.copy()
         key, delta, _ = self._chain[k]

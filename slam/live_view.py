@@ -26,25 +26,31 @@ def watching(args) -> bool:
 
 class LiveView:
     """The recording of one run, its sinks opened now, and :attr:`observer` to hand the
-    pipeline. :meth:`close` sends the finished run and closes everything; ``seconds`` is what
-    the view cost (observer and closing)."""
+    pipeline. :meth:`close` sends the finished run and closes everything (a sink that could not
+    take everything is a one-line warning, not an error: the run's own outputs come first);
+    ``seconds`` is what the view cost (observer and closing)."""
 
     def __init__(self, args, prefix: str, bias: bool = False, walls=None, announce=sys.stderr):
         from viz.live import LiveObserver
         from viz.rerun_log import Recording, blueprint
         from viz.rrd_guard import RrdGuard
 
-        self.recording = Recording(
-            rrd_path=args.rrd,
-            spawn=args.spawn,
-            connect=args.connect,
-            serve=args.serve,
-            blueprint=blueprint([prefix], bias),
-        )
+        self.guard = RrdGuard(args.rrd) if args.rrd else None  # before the file is opened
+        try:
+            self.recording = Recording(
+                rrd_path=args.rrd,
+                spawn=args.spawn,
+                connect=args.connect,
+                serve=args.serve,
+                blueprint=blueprint([prefix], bias),
+            )
+        except BaseException:
+            if self.guard is not None:
+                self.guard.release()
+            raise
         if self.recording.url is not None and announce is not None:
             print(f"viewers connect with: rerun --connect {self.recording.url}", file=announce)
         self.recording.warm_up()
-        self.guard = RrdGuard(args.rrd) if args.rrd else None
         if walls is not None:
             self.recording.log_walls(prefix, walls)
         self.observer = LiveObserver(
@@ -61,10 +67,14 @@ class LiveView:
         try:
             if result is not None:
                 self.observer.log_result(result)
-            self.recording.close()
         finally:
+            problem = self.recording.close()  # never raises; the footer is written
             if self.guard is not None:
-                self.guard.close()
+                self.guard.release()
+            if problem is not None:
+                print(
+                    f"lineslam: the live view could not send everything: {problem}", file=sys.stderr
+                )
         self.seconds = before + time.perf_counter() - start
 
 

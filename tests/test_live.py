@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -49,8 +51,14 @@ class FakeRecording:
             self.times.append(self.clock.t)
             self.clock.t += self.cost  # sending takes time
 
-    def log_steps(self, prefix, trace, observations=True):
-        self._call("steps", trace)
+    def log_scans(self, prefix, trace):
+        self._call("scans", trace)
+
+    def log_observations(self, prefix, trace):
+        self._call("observations", trace)
+
+    def log_bias_truth(self, prefix, steps, truth):
+        self._call("bias_truth", {"step": steps, "truth": truth})
 
     def log_metrics(self, prefix, trace):
         self._call("metrics", trace)
@@ -117,13 +125,18 @@ def test_sends_are_capped_by_the_rate_and_every_steps_metrics_still_arrive():
     rec = FakeRecording()
     live = observer(rec, clock, rate_hz=10.0)
     run(paced(source, clock, 0.04), slam, live)
-    sent = [t["step"][0] for t in rec.sent("steps")]
+    sent = [t["step"][-1] for t in rec.sent("scans")]
     assert sent == list(range(0, 31, 3))  # 30 is both due and the last step
-    steps = np.concatenate([t["step"] for t in rec.sent("metrics")])
-    np.testing.assert_array_equal(steps, np.arange(31))
+    # every step is sent once, scans with the next send, metrics with the next detail send
+    for layer in ("scans", "observations", "metrics"):
+        steps = np.concatenate([t["step"] for t in rec.sent(layer)])
+        np.testing.assert_array_equal(steps, np.arange(31))
     # the map goes with a send when it changed: with every scan a keyframe, with every send
     assert [t["map_step"][0] for t in rec.sent("maps")] == sent
-    assert live.sends == len(sent)
+    assert live.sends == len(sent) + 1  # and the final one, of what remained
+    # detail (metrics, observations) at most once a second of the clock, and at the end
+    detail = [t["step"][-1] for t in rec.sent("metrics")]
+    assert len(detail) == 3 and detail[-1] == 30  # 0 s, 1.08 s, the end (1.2 s)
 
 
 def test_sending_takes_at_most_its_budget_of_the_wall_clock():
@@ -137,7 +150,7 @@ def test_sending_takes_at_most_its_budget_of_the_wall_clock():
     rec = FakeRecording(clock, cost=0.0125)
     live = observer(rec, clock, rate_hz=30.0, budget=0.1)
     run(paced(source, clock, 0.04), slam, live)
-    starts = [t for (name, _), t in zip(rec.calls, rec.times, strict=True) if name == "steps"]
+    starts = [t for (name, _), t in zip(rec.calls, rec.times, strict=True) if name == "scans"]
     ends = []  # the clock after each send's last call
     for i, start in enumerate(starts):
         later = starts[i + 1] if i + 1 < len(starts) else np.inf
@@ -160,11 +173,14 @@ def test_every_scan_is_sent_at_rate_zero_and_the_record_is_what_the_trace_keeps(
     trace = TraceObserver(map_every=1)
     live = observer(rec, time.perf_counter, rate_hz=0)
     run(source, slam, Observers(trace, live))
-    sent = rec.sent("steps")
-    assert [t["step"][0] for t in sent] == list(range(12))
+    sent = rec.sent("scans")
+    assert [list(t["step"]) for t in sent] == [[k] for k in range(12)]
     for k, t in enumerate(sent):
         np.testing.assert_array_equal(t["scan_points"][0], trace.data["scan_points"][k])
         np.testing.assert_array_equal(t["line_classes"][0], trace.data["line_classes"][k])
+    obs = rec.sent("observations")
+    for k, t in enumerate(obs):
+        np.testing.assert_array_equal(t["obs_world"][0], trace.data["obs_world"][k])
     maps = rec.sent("maps")
     np.testing.assert_array_equal(maps[-1]["map_lines"][0], trace.data["map_lines"][-1])
 
@@ -225,10 +241,11 @@ def test_an_online_session_reaches_a_grpc_server_while_it_maps(tmp_path, capsys)
     port = free_port()
     received, link = tmp_path / "received.rrd", tmp_path / "pls0"
     rerun = Path(sys.executable).with_name("rerun")
-    server = subprocess.Popen(
+    server = subprocess.Popen(  # the rerun wrapper starts the server as its child
         [str(rerun), "--save", str(received), "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     emulate = [sys.executable, "-m", "slam.cli", "emulate", "--scenario", "corridor"]
     emulator = subprocess.Popen(
@@ -262,7 +279,7 @@ def test_an_online_session_reaches_a_grpc_server_while_it_maps(tmp_path, capsys)
     finally:
         emulator.terminate()
         emulator.communicate(timeout=10)
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(10)
     summary = json.loads(capsys.readouterr().out)
     assert summary["scans_received"] == 75 and summary["landmarks"] > 0
@@ -289,6 +306,8 @@ def test_a_session_killed_with_sigkill_leaves_a_recording_that_verifies(tmp_path
     while (not rrd.exists() or rrd.stat().st_size < 100_000) and time.monotonic() < deadline:
         assert proc.poll() is None, "the run ended before it could be killed"
         time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    assert not has_footer(rrd)  # mid-run: the file has no footer yet
     proc.kill()  # SIGKILL: no chance to write the footer
     proc.wait(10)
     while not has_footer(rrd) and time.monotonic() < deadline:
@@ -298,3 +317,41 @@ def test_a_session_killed_with_sigkill_leaves_a_recording_that_verifies(tmp_path
     assert verified.returncode == 0, verified.stderr
     scans = entity_rows(read_chunks(rrd), "/inflated/world/scan")
     assert len(scans) >= 2 and all(n > 0 for n in scans.values())
+
+
+def test_a_second_session_cannot_write_the_same_file_and_a_finished_file_is_kept(tmp_path):
+    """The file is locked while a session writes it; after a normal close the watcher leaves
+    it as it was (the footer is there)."""
+    from types import SimpleNamespace
+
+    from features import LineslamError
+    from slam.live_view import LiveView
+    from viz.rrd_guard import has_footer
+
+    rrd = tmp_path / "one.rrd"
+    args = SimpleNamespace(rrd=str(rrd), spawn=False, connect=None, serve=None, view_rate=30.0)
+    first = LiveView(args, "inflated")
+    with pytest.raises(LineslamError, match="being written by another session"):
+        LiveView(args, "inflated")
+    first.close()
+    assert has_footer(rrd)
+    size, inode = rrd.stat().st_size, rrd.stat().st_ino
+    second = LiveView(args, "inflated")  # free again
+    second.close()
+    assert has_footer(rrd) and rrd.stat().st_ino == inode and rrd.stat().st_size >= size - 10**6
+
+
+def test_a_viewer_that_never_answers_is_a_warning_and_the_outputs_are_written(tmp_path, capsys):
+    from slam.cli import main
+
+    out, rrd = tmp_path / "out", tmp_path / "run.rrd"
+    dead = f"rerun+http://127.0.0.1:{free_port()}/proxy"
+    argv = ["run", "--scenario", "corridor", "--steps", "20", "--connect", dead]
+    assert main([*argv, "--rrd", str(rrd), "--out", str(out), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "could not send everything" in captured.err and "Traceback" not in captured.err
+    assert json.loads(captured.out)["steps"] == 20
+    assert (out / "summary.json").is_file() and (out / "map.png").is_file()
+    from viz.rrd_guard import has_footer
+
+    assert has_footer(rrd) and len(entity_rows(read_chunks(rrd), "/inflated/world/scan")) == 20

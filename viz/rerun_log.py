@@ -30,6 +30,13 @@ from pathlib import Path
 import numpy as np
 
 MATCHED, NEW, UNUSED = 0, 1, 2
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 LINE_COLOURS = np.array([[40, 200, 60], [250, 170, 20], [150, 150, 150]], dtype=np.uint8)
 #: the port of the viewer ``--spawn`` starts (rerun's default)
 SPAWN_PORT = 9876
@@ -114,22 +121,29 @@ class Recording:
         self.url = None
         self.memory = self.stream.memory_recording() if memory else None
         sinks = []
+        target = "the recording"
         try:
             if rrd_path is not None:
+                target = str(rrd_path)
                 sinks.append(rr.FileSink(str(rrd_path)))
             if spawn:
-                rr.spawn(port=SPAWN_PORT, connect=False, hide_welcome_screen=True)
+                target = "a spawned rerun viewer"
+                rr.spawn(
+                    port=SPAWN_PORT, connect=False, hide_welcome_screen=True, recording=self.stream
+                )
                 sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"))
             if connect is not None:
+                target = f"the viewer at {connect}"
                 sinks.append(rr.GrpcSink(connect))
             if serve is not None:
+                target = f"a gRPC server on port {serve}"
                 sinks.append(rr.GrpcServerSink(port=serve))
                 self.url = f"rerun+http://127.0.0.1:{serve}/proxy"
             if sinks:
+                target = "the recording's sinks"
                 self.stream.set_sinks(*sinks, default_blueprint=blueprint)
         except (RuntimeError, OSError, ValueError) as exc:
-            target = rrd_path if rrd_path is not None else connect or "the rerun viewer"
-            raise LineslamError(f"cannot open {target} for the recording: {exc}") from None
+            raise LineslamError(f"cannot open {target}: {one_line(exc)}") from None
 
     def warm_up(self) -> None:
         """Load rerun's converters now (they load on first use, in about a second), so that
@@ -142,10 +156,18 @@ class Recording:
         rr.Scalars.columns(scalars=[0.0])
         rr.TimeColumn("step", sequence=np.zeros(1, dtype=np.int64))
 
-    def close(self) -> None:
-        """Flush and close (writes the .rrd footer)."""
-        self.stream.flush()
-        self.stream.disconnect()
+    def close(self, timeout_s: float = 10.0) -> str | None:
+        """Flush (waiting at most ``timeout_s``) and close, which writes the .rrd footer;
+        returns None, or a one-line reason why not everything could be sent (a viewer that
+        never answered, for example) — closing never raises."""
+        problem = None
+        try:
+            self.stream.flush(timeout_sec=timeout_s)
+        except (RuntimeError, OSError, ValueError) as exc:
+            problem = one_line(exc)
+        finally:
+            self.stream.disconnect()
+        return problem
 
     def _steps(self, k):
         return [self.rr.TimeColumn("step", sequence=np.asarray(k, dtype=np.int64))]
@@ -172,16 +194,19 @@ class Recording:
         self.log_metrics(prefix, trace)
         self.log_bias(prefix, trace)
 
-    def log_steps(self, prefix: str, trace: dict, observations: bool = True) -> None:
-        """The scan, the extracted lines, the robot (heading and 2σ ellipse) and (with
-        ``observations``) the observations in line space of the steps ``trace["step"]`` (one
-        list entry per step of ``scan_points``, ``line_segments``, ``line_classes``,
-        ``obs_world``, ``obs_covs``; ``pose`` (K, 3), ``pose_cov`` (K, 3, 3))."""
+    def log_steps(self, prefix: str, trace: dict) -> None:
+        """:meth:`log_scans` and :meth:`log_observations` of the same steps."""
+        self.log_scans(prefix, trace)
+        self.log_observations(prefix, trace)
+
+    def log_scans(self, prefix: str, trace: dict) -> None:
+        """The scan, the extracted lines and the robot (heading and 2σ ellipse) of the steps
+        ``trace["step"]`` (one list entry per step of ``scan_points``, ``line_segments``,
+        ``line_classes``; ``pose`` (K, 3), ``pose_cov`` (K, 3, 3))."""
         rr = self.rr
         steps = np.asarray(trace["step"])
         if len(steps) == 0:
             return
-        to_deg = np.diag([np.degrees(1.0), 1.0])
         scan = trace["scan_points"]
         self._columns(
             f"{prefix}/world/scan",
@@ -222,8 +247,15 @@ class Recording:
             ones,
             strips=ellipse_polylines(pose[:, :2], cov[:, :2, :2]),
         )
-        if not observations:
+
+    def log_observations(self, prefix: str, trace: dict) -> None:
+        """The observations of the steps ``trace["step"]`` in line space (α [deg], d) with
+        their 2σ ellipses (``obs_world``, ``obs_covs``: one list entry per step)."""
+        rr = self.rr
+        steps = np.asarray(trace["step"])
+        if len(steps) == 0:
             return
+        to_deg = np.diag([np.degrees(1.0), 1.0])
         obs_lens = [len(o) for o in trace["obs_world"]]
         obs = np.array([o for step in trace["obs_world"] for o in step]).reshape(-1, 2) @ to_deg
         obs_cov = np.array([c for step in trace["obs_covs"] for c in step]).reshape(-1, 2, 2)
@@ -366,12 +398,19 @@ class Recording:
                 ("plus_2sigma", estimate + 2 * sd),
             ):
                 self._columns(f"{prefix}/bias/{name}/{label}", steps, rr.Scalars, scalars=series)
-            if values.get("truth") is not None:
+        self.log_bias_truth(
+            prefix, steps, {n: v.get("truth") for n, v in trace.get("bias", {}).items()}
+        )
+
+    def log_bias_truth(self, prefix: str, steps, truth: dict) -> None:
+        """The true scanner parameters (``{name: value or None}``) as series over ``steps``."""
+        for name, value in truth.items():
+            if value is not None:
                 self._columns(
                     f"{prefix}/bias/{name}/truth",
-                    steps,
-                    rr.Scalars,
-                    scalars=np.full(len(steps), values["truth"]),
+                    np.asarray(steps),
+                    self.rr.Scalars,
+                    scalars=np.full(len(steps), value),
                 )
 
 

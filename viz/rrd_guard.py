@@ -9,15 +9,27 @@ looks at the file, and if it has no footer it rewrites it with ``rerun rrd merge
 --continue-on-error``, which keeps every complete chunk and writes the footer. A session that
 closed its recording normally has its footer and is left as it is.
 
+Two sessions never write one file: the mapping process holds an exclusive ``flock`` on it for
+as long as it writes (a second session asking for the same file gets a one-line error), and the
+watcher takes that lock before it rewrites anything; if another session holds it, or the path
+is no longer the file it watched, the watcher leaves it alone.
+
 Run as ``python -m viz.rrd_guard PATH`` by :class:`RrdGuard`; not meant to be called by hand.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import subprocess
 import sys
 from pathlib import Path
+
+from features import LineslamError
+
+
+class RrdBusyError(LineslamError):
+    """The recording file is being written by another session."""
 
 
 def has_footer(path: Path) -> bool:
@@ -47,14 +59,22 @@ def finish(path: Path) -> bool:
 
 
 class RrdGuard:
-    """Watches ``path`` for as long as this process lives (see the module docstring).
-    :meth:`close` after the recording was closed ends the watch and waits for it."""
+    """Locks ``path`` for this process and watches it for as long as this process lives (see
+    the module docstring); create it before the recording opens the file. :meth:`release`
+    after the recording was closed gives up the lock, ends the watch and waits for it."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self._lock = open(self.path, "ab")  # noqa: SIM115  (held until release)
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise RrdBusyError(f"{self.path} is being written by another session") from None
+        inode = os.fstat(self._lock.fileno()).st_ino
         read, self._write = os.pipe()
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "viz.rrd_guard", str(self.path.resolve())],
+            [sys.executable, "-m", "viz.rrd_guard", str(self.path.resolve()), str(inode)],
             stdin=read,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -62,19 +82,31 @@ class RrdGuard:
         )
         os.close(read)
 
-    def close(self, timeout: float = 600.0) -> None:
+    def release(self, timeout: float = 600.0) -> None:
         if self._write is None:
             return
+        self._lock.close()  # the lock goes with it
         os.close(self._write)
         self._write = None
         self.process.wait(timeout=timeout)
 
 
-def main() -> None:
-    path = Path(sys.argv[1])
+def watch(path: Path, inode: int) -> None:
+    """Wait for the mapping process to end, then finish ``path`` if it is still its file."""
     sys.stdin.buffer.read()  # returns when the mapping process closed its end or died
-    finish(path)
+    try:
+        lock = open(path, "rb")  # noqa: SIM115
+    except OSError:
+        return
+    with lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return  # another session writes it now
+        if os.fstat(lock.fileno()).st_ino != inode:
+            return  # replaced since: not the file this watch was for
+        finish(path)
 
 
 if __name__ == "__main__":
-    main()
+    watch(Path(sys.argv[1]), int(sys.argv[2]))
