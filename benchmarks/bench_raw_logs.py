@@ -5,9 +5,11 @@ rotational error, relations matched), with the landmarks, the run time and the r
 factor. The matrix is every back end x noise policy with replay's defaults otherwise (the ICP
 front end, keyframes, loop closure where the back end holds it), and the EKF on the odometry
 alone (no front end, every scan) for reference; ``--backends``, ``--noise`` and ``--logs``
-narrow it, ``--workers`` replays that many at once (the times are then pessimistic). Writes
-the ``slam.raw_logs`` section of ``benchmarks/results.json``; skips when ../shared/datasets is
-absent."""
+narrow it (``--no-reference`` drops the odometry rows), ``--workers`` replays that many at once
+(the times are then pessimistic). Batch rows also carry the relative-pose NEES of the relations
+against χ²(3): its mean, median and the fraction inside the 95 % interval. Writes the
+``slam.raw_logs`` section of ``benchmarks/results.json`` (``--section`` another); skips when
+../shared/datasets is absent."""
 
 from __future__ import annotations
 
@@ -63,6 +65,11 @@ def replay(
         "front_end": s.get("front_end"),
         "keyframes": s.get("keyframes"),
         "loop_closure": s.get("loop_closure"),
+        # the relative-pose NEES against chi2(3) (batch: from the joint marginals)
+        "relative_nees_mean": (r.get("nees") or {}).get("mean"),
+        "relative_nees_median": (r.get("nees") or {}).get("median"),
+        "relative_nees_in_95_fraction": (r.get("nees") or {}).get("in_interval_fraction"),
+        "relative_nees_above_fraction": (r.get("nees") or {}).get("above_fraction"),
     }
 
 
@@ -74,11 +81,17 @@ def describe(r: dict) -> str:
         return f"{head} stopped after {r['timed_out_after_s']:.0f} s"
     if "error" in r:
         return f"{head} failed: {r['error']}"
+    nees = ""
+    if r.get("relative_nees_mean") is not None:
+        nees = (
+            f"  NEES mean {r['relative_nees_mean']:.2f}, "
+            f"{r['relative_nees_in_95_fraction']:.0%} in its 95 % interval"
+        )
     return (
         f"{head} relations {r['trans_abs_mean_m']:.3f} ± {r['trans_abs_std_m']:.3f} m, "
         f"{r['rot_abs_mean_deg']:.2f} ± {r['rot_abs_std_deg']:.2f}° "
         f"({r['relations_matched']}/{r['relations_total']})  {r['landmarks']} landmarks  "
-        f"{r['runtime_s']:.0f} s ({r['real_time_factor']:.1f}x real time)"
+        f"{r['runtime_s']:.0f} s ({r['real_time_factor']:.1f}x real time){nees}"
     )
 
 
@@ -92,13 +105,18 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="replays at once (1)")
     parser.add_argument("--time-limit", type=float, default=TIME_LIMIT, help="s per replay")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--section", default="slam.raw_logs", help="results.json section")
+    parser.add_argument(
+        "--no-reference", action="store_true", help="without the odometry-alone EKF rows"
+    )
     args = parser.parse_args()
     if not (DATASETS / "carmen-raw").is_dir():
         print(f"bench_raw_logs: skipped, {DATASETS / 'carmen-raw'} is absent", file=sys.stderr)
         return
     jobs = []
     for name in args.logs.split(","):
-        jobs.append((name, "ekf", "inflated", True, args.time_limit))
+        if not args.no_reference:
+            jobs.append((name, "ekf", "inflated", True, args.time_limit))
         for noise in args.noise.split(","):
             jobs += [
                 (name, backend, noise, False, args.time_limit)
@@ -111,7 +129,7 @@ def main() -> None:
             print(describe(r), flush=True)
     write_section(
         args.out,
-        "slam.raw_logs",
+        args.section,
         {
             "logs": "../shared/datasets/carmen-raw (raw wheel odometry), scored by "
             "../shared/datasets/relations",

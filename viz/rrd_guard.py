@@ -11,8 +11,9 @@ closed its recording normally has its footer and is left as it is.
 
 Two sessions never write one file: the mapping process holds an exclusive ``flock`` on it for
 as long as it writes (a second session asking for the same file gets a one-line error), and the
-watcher takes that lock before it rewrites anything; if another session holds it, or the path
-is no longer the file it watched, the watcher leaves it alone.
+watcher waits for that lock before it rewrites anything (a session that took the file since
+keeps it until it closes it, footer written); if the path is no longer the file it watched, or
+has its footer by then, the watcher leaves it alone.
 
 Run as ``python -m viz.rrd_guard PATH`` by :class:`RrdGuard`; not meant to be called by hand.
 """
@@ -99,10 +100,9 @@ def watch(path: Path, inode: int) -> None:
     except OSError:
         return
     with lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return  # another session writes it now
+        # wait for the lock: the dying process may close the pipe before its lock, and a
+        # session that took the file since keeps it until it ends (with its own footer)
+        fcntl.flock(lock, fcntl.LOCK_EX)
         if os.fstat(lock.fileno()).st_ino != inode:
             return  # replaced since: not the file this watch was for
         finish(path)
