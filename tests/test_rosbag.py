@@ -240,8 +240,8 @@ def test_a_bag_maps_like_the_same_data_as_a_carmen_log(tmp_path, run):
         assert a.scan.stamp == b.scan.stamp
         assert np.array_equal(a.scan.ranges, b.scan.ranges, equal_nan=True)
     config = SlamConfig(backend="ekf")
-    from_bag, bag_summary, _ = replay_log(bag, config)
-    from_carmen, carmen_summary, _ = replay_log(carmen, config)
+    from_bag, bag_summary, _, _ = replay_log(bag, config)
+    from_carmen, carmen_summary, _, _ = replay_log(carmen, config)
     assert bag_summary["landmarks"] == carmen_summary["landmarks"] >= 4
     np.testing.assert_array_equal(from_bag.stamps, from_carmen.stamps)
     # the 7e-8 rad bearing differences move the lines and the poses by about 1e-7
@@ -413,7 +413,7 @@ def test_lineslam_replay_maps_a_bag_and_says_which_topic_it_needs(tmp_path, run,
     assert main(argv + ["--out", str(tmp_path / "out")]) == 0
     summary = json.loads(capsys.readouterr().out)
     config = SlamConfig(backend="ekf", front_end="icp", keyframes=(0.5, np.radians(20.0)))
-    result, _, _ = replay_log(read_bag(path), config)
+    result, _, _, _ = replay_log(read_bag(path), config)
     assert summary["steps"] == STEPS == len(result.stamps)
     assert summary["landmarks"] == len(result.landmarks)
     assert summary["read"]["clock"] == "bag"
