@@ -7,6 +7,7 @@ eq. 1 of Diosi & Kleeman (2003) is ``x cos(alpha) + y sin(alpha) = d`` with ``d 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,9 @@ TWO_PI = 2.0 * np.pi
 
 def wrap_angle(angle):
     """Wrap angles (radians, scalar or array) to the half-open interval (-pi, pi]."""
+    if isinstance(angle, float):  # a scalar without numpy: Python's % follows np.mod
+        wrapped = math.pi - (math.pi - angle) % TWO_PI
+        return wrapped + TWO_PI if wrapped <= -math.pi else wrapped
     wrapped = np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), TWO_PI)
     # rounding can land an input just above -pi on -pi itself: that is +pi in (-pi, pi]
     wrapped = np.where(wrapped <= -np.pi, wrapped + TWO_PI, wrapped)

@@ -63,7 +63,9 @@ def true_line_ids(lines_world: np.ndarray, tol: float = 1e-6) -> np.ndarray:
 
 
 class SimulatedSource:
-    """Steps of a scenario: true poses, noisy odometry and simulated PLS scans (seeded)."""
+    """Steps of a scenario: true poses, noisy odometry and simulated PLS scans (seeded). The
+    steps are simulated on the first pass and kept: iterating again replays the same data
+    (several estimators or policies on one Monte Carlo draw simulate it once)."""
 
     def __init__(self, scenario: Scenario, seed: int, steps: int | None = None, scanner=None):
         self.scenario = scenario
@@ -98,6 +100,16 @@ class SimulatedSource:
         return len(self.poses)
 
     def __iter__(self) -> Iterator[StepInput]:
+        if getattr(self, "_kept", None) is not None:
+            yield from self._kept
+            return
+        kept = []
+        for step in self._simulate():
+            kept.append(step)
+            yield step
+        self._kept = kept  # only a complete pass is kept
+
+    def _simulate(self) -> Iterator[StepInput]:
         walls = self.scenario.world.walls
         for k, pose in enumerate(self.poses):
             T_world_laser = pose.compose(self.T_robot_laser)
