@@ -235,50 +235,32 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
 
     Every candidate pairing is linearised once per scan: the stacked innovation of all of
     them and its covariance ``S = H P H^T + R`` (R block-diagonal per pairing), so that the
-    joint test of any set of pairings is a slice of both, factorised incrementally as the
-    search adds pairings. Two pairings of one line never meet in a set, so the cross-block
-    between them (which would lack the line's own noise) is never read."""
-    from scipy.linalg import solve_triangular
-
+    joint test of any set of pairings is a slice of both. Two pairings of one line never meet
+    in a set, so the cross-block between them (which would lack the line's own noise) is
+    never read."""
     m = z.shape[0]
     candidates = [list(np.argsort(d2[i])[: int(np.sum(d2[i] <= gate))]) for i in range(m)]
     best = {"pairs": [], "d2": np.inf}
     flat = [(i, int(j)) for i in range(m) for j in candidates[i]]
     if not flat:
         return np.full(m, SKIP)
-    row = {pair: 2 * a for a, pair in enumerate(flat)}  # each pairing's first row
+    rows = {pair: (2 * a, 2 * a + 1) for a, pair in enumerate(flat)}  # each pairing's rows
     nu_all, S_all = view.innovation(
         [(j, z[i], R[i]) for i, j in flat],
         None if J_b is None else J_b[[i for i, _ in flat]],
     )
 
-    def extend(state, pair):
-        """The joint test's state (rows, Cholesky factor L of S, whitened innovation w,
-        distance) with one more pairing: L grows by a block row (the Schur complement of
-        the new pairing), w by its whitened innovation — the same L and w as factorising the
-        whole set's S, without redoing it. None when S is not positive definite."""
-        idx, L, w, value = state
-        new = [row[pair], row[pair] + 1]
-        C, nu = S_all[np.ix_(new, new)], nu_all[new]
-        if idx:
-            Y = solve_triangular(L, S_all[np.ix_(idx, new)], lower=True, check_finite=False)
-            C, nu = C - Y.T @ Y, nu - Y.T @ w
-        try:  # a joint covariance that is not positive definite pairs nothing
-            c = np.linalg.cholesky(C)
+    def joint_d2(pairs):
+        idx = np.fromiter((r for pair in pairs for r in rows[pair]), dtype=np.intp)
+        nu = nu_all.take(idx)
+        try:  # a singular joint covariance pairs nothing
+            value = float(nu @ np.linalg.solve(S_all.take(idx, 0).take(idx, 1), nu))
         except np.linalg.LinAlgError:
-            return None
-        w_new = np.linalg.solve(c, nu)
-        if idx:
-            L = np.block([[L, np.zeros((len(idx), 2))], [Y.T, c]])
-        else:
-            L = c
-        value = value + float(w_new @ w_new)
-        if not np.isfinite(value):
-            return None
-        return idx + new, L, np.concatenate((w, w_new)), value
+            return np.inf
+        # S = H P H^T + R is positive definite: a negative distance means it is not
+        return value if np.isfinite(value) and value >= 0.0 else np.inf
 
-    def recurse(i, pairs, state):
-        d2_pairs = state[3]
+    def recurse(i, pairs, d2_pairs):
         if i == m:
             if len(pairs) > len(best["pairs"]) or (
                 len(pairs) == len(best["pairs"]) and d2_pairs < best["d2"]
@@ -290,15 +272,13 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
             return  # cannot beat the best set (the joint distance only grows with more pairs)
         for j in candidates[i]:
             trial = pairs + [(i, int(j))]
-            grown = extend(state, trial[-1])
-            if grown is not None and grown[3] <= chi2_quantile(
-                config.gate_probability, 2 * len(trial)
-            ):
-                recurse(i + 1, trial, grown)
+            value = joint_d2(trial)
+            if value <= chi2_quantile(config.gate_probability, 2 * len(trial)):
+                recurse(i + 1, trial, value)
         if len(pairs) + (m - i - 1) >= len(best["pairs"]):
-            recurse(i + 1, pairs, state)  # line i unpaired
+            recurse(i + 1, pairs, d2_pairs)  # line i unpaired
 
-    recurse(0, [], ([], np.zeros((0, 0)), np.zeros(0), 0.0))
+    recurse(0, [], 0.0)
     assignment = np.full(m, SKIP)
     for i, j in best["pairs"]:
         assignment[i] = j

@@ -75,6 +75,7 @@ class SimulatedSource:
             stamps, poses = stamps[:steps], poses[:steps]
         self.stamps, self.poses = stamps, poses
         self.odometry = simulate_odometry(poses, stamps, scenario.odometry, self.rng)
+        self._scans_rng = self.rng.bit_generator.state  # the scans' draws start here
         self.pls = SimulatedPLS(scenario.scanner if scanner is None else scanner)
         self.T_robot_laser = scenario.T_robot_laser
         self.pose0 = poses[0].as_array()
@@ -103,6 +104,7 @@ class SimulatedSource:
         if getattr(self, "_kept", None) is not None:
             yield from self._kept
             return
+        self.rng.bit_generator.state = self._scans_rng  # a pass cut short replays the same data
         kept = []
         for step in self._simulate():
             kept.append(step)

@@ -156,3 +156,66 @@ def test_association_scoring_counts_correct_made_and_possible():
     got = score_association(step2, wall_ids, wall_line_ids, labels, 0.6)
     assert got == (1, 2, 2)
     assert labels == {0: 0, 1: 1}  # matching creates no label
+
+
+def test_jcbb_finds_the_exhaustive_searchs_best_set():
+    """On random scans of a random map, JCBB (one linearisation per scan, sets as slices)
+    returns the largest jointly compatible set with the smallest joint distance, as an
+    exhaustive search does that linearises every set from scratch (compatible: every prefix
+    of the set, in line order, passes its joint gate — the sets JCBB's tree holds)."""
+    import itertools
+
+    from slam.association import _jcbb, chi2_quantile
+
+    rng = np.random.default_rng(7)
+    sizes = []
+    for trial in range(12):
+        pose = rng.normal(0, 0.3, 3)
+        # three walls, each with a near twin (2° and 15 cm away): individually ambiguous
+        base = np.column_stack((rng.uniform(-np.pi, np.pi, 3), rng.uniform(1.0, 6.0, 3)))
+        lines_w = np.vstack((base, base + [0.035, 0.15]))
+        L = len(lines_w)
+        ekf = LineEKF(pose, np.diag([0.05, 0.05, 0.004]), MOUNT)
+        for line in lines_w:
+            z, _, _ = observe_line(pose, line, MOUNT)
+            ekf.add_landmark(z + rng.normal(0, 0.01, 2), np.diag([1e-3, 4e-3]))
+        m = 4
+        z = np.array([observe_line(pose, lines_w[j], MOUNT)[0] for j in rng.permutation(L)[:m]])
+        z += rng.normal(0, 0.05, z.shape) * rng.uniform(0.5, 4.0, (m, 1))  # some lines far off
+        R = np.array([np.diag([2e-3, 8e-3])] * m)
+        view = ekf
+        gate = chi2_quantile(0.999, 2)
+        d2 = np.array(
+            [
+                [
+                    view.innovation([(j, z[i], R[i])])[0]
+                    @ np.linalg.solve(
+                        view.innovation([(j, z[i], R[i])])[1], view.innovation([(j, z[i], R[i])])[0]
+                    )
+                    for j in range(L)
+                ]
+                for i in range(m)
+            ]
+        )
+        d2[d2 > gate] = np.inf
+        got = _jcbb(view, z, R, d2, gate, AssociationConfig())
+        # exhaustive: every assignment of lines to individually compatible landmarks or none
+        options = [[None] + [j for j in range(L) if d2[i, j] <= gate] for i in range(m)]
+        best = (0, np.inf, None)
+        for combo in itertools.product(*options):
+            pairs = [(i, j) for i, j in enumerate(combo) if j is not None]
+            if not pairs:  # (two lines may pair with one landmark: a wall seen in two pieces)
+                continue
+            values = []
+            for n in range(1, len(pairs) + 1):
+                nu, S = view.innovation([(j, z[i], R[i]) for i, j in pairs[:n]])
+                values.append(float(nu @ np.linalg.solve(S, nu)))
+            if any(v > chi2_quantile(0.999, 2 * (n + 1)) for n, v in enumerate(values)):
+                continue
+            value = values[-1]
+            if len(pairs) > best[0] or (len(pairs) == best[0] and value < best[1]):
+                best = (len(pairs), value, combo)
+        expected = [SKIP if j is None else j for j in best[2]] if best[2] else [SKIP] * m
+        assert list(got) == expected, trial
+        sizes.append(sum(a >= 0 for a in got))
+    assert max(sizes) >= 3 and min(sizes) < max(sizes)  # the trials are not all alike
