@@ -1,5 +1,5 @@
 """Benchmark of ``lineslam compare``: 100 runs of corridor-loop, EKF, naive and
-inflated, on the local process pool (the machine's cores). Target: <= 5 min. Writes the
+inflated, on the local process pool (the machine's cores). Target: <= 120 s. Writes the
 ``slam.compare`` section of ``benchmarks/results.json`` with the time and the verdicts."""
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def main() -> None:
         "command": "compare --scenario corridor-loop --runs 100 --backends ekf "
         "--noise naive,inflated",
         "elapsed_s": elapsed,
-        "target_s": 300.0,
+        "target_s": 120.0,
         "band": summary["band"],
         "pairs": [
             {
@@ -64,7 +64,7 @@ def main() -> None:
             for p in summary["pairs"]
         ],
     }
-    print(f"compare, 100 runs x 2 policies: {elapsed:.0f} s (target 300 s)")
+    print(f"compare, 100 runs x 2 policies: {elapsed:.0f} s (target 120 s)")
     for p in section["pairs"]:
         print(
             f"  {p['noise']}: ANEES {p['anees_pose_mean']:.2f} (band {summary['band'][0]:.2f}-"
