@@ -204,7 +204,8 @@ class PLSDriver:
         self, count: int, timeout: float = 5.0, on_telegram=None, stall: float = 0.5
     ) -> Iterator[Scan]:
         """Up to ``count`` scans with host timestamps (the arrival of the telegram's last byte
-        minus its transmission time); stops after ``timeout`` s without a valid scan. After
+        minus its transmission time); stops after ``timeout`` s of waiting without a valid
+        scan (the time the caller takes between scans does not count). After
         ``stall`` s of silence it checks whether the scanner reset and, if so, recovers.
         ``on_telegram(raw, stamp)`` sees every scan telegram before its scan is yielded."""
         bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
@@ -245,7 +246,7 @@ class PLSDriver:
                 on_telegram(t.raw, stamp)
             self.last_arrival = arrived  # host time the telegram's last byte was read
             produced += 1
-            last = time.monotonic()
             yield Scan(bearings, values.ranges, stamp)
+            last = time.monotonic()  # the silence is counted from here, not the caller's time
         for cause, n in self.parser.dropped.items():
             self.dropped[cause] = n

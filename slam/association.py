@@ -252,13 +252,13 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
 
     def joint_d2(pairs):
         idx = np.fromiter((r for pair in pairs for r in rows[pair]), dtype=np.intp)
-        nu = nu_all.take(idx)
-        try:  # a singular joint covariance pairs nothing
-            value = float(nu @ np.linalg.solve(S_all.take(idx, 0).take(idx, 1), nu))
+        try:  # a joint covariance that is not positive definite pairs nothing
+            c = np.linalg.cholesky(S_all.take(idx, 0).take(idx, 1))
         except np.linalg.LinAlgError:
             return np.inf
-        # S = H P H^T + R is positive definite: a negative distance means it is not
-        return value if np.isfinite(value) and value >= 0.0 else np.inf
+        w = np.linalg.solve(c, nu_all.take(idx))
+        value = float(w @ w)
+        return value if np.isfinite(value) else np.inf
 
     def recurse(i, pairs, d2_pairs):
         if i == m:

@@ -684,28 +684,23 @@ class GraphEstimator:
         return cache[keys]
 
     def _bridged(self, k: int):
-        """Step k as a :class:`slam.keyframe_bridge.BridgedStep` of the finished solution,
-        and its interval's composed covariance (world) or None after the last keyframe."""
-        from slam.keyframe_bridge import bridge, world_spread
+        """Step k as a :class:`slam.keyframe_bridge.BridgedStep` of the finished solution."""
+        from slam.keyframe_bridge import bridge, keyframe_step
 
         key, delta, cov = self._chain[k]
         K_a = self._key_pose(key)
         if key == k:  # a pose variable's own step
-            eye, zero = np.eye(3), np.zeros((3, 3))
-            from slam.keyframe_bridge import BridgedStep
-
-            return BridgedStep(K_a, key, None, eye, zero, K_a, zero, zero), None
+            return keyframe_step(k, K_a)
         if key not in self._next:  # after the last keyframe
-            return bridge(K_a, key, delta, cov), None
+            return bridge(k, K_a, key, delta, cov)
         key_b, delta_ab, cov_ab = self._next[key]
-        step = bridge(K_a, key, delta, cov, self._key_pose(key_b), key_b, delta_ab, cov_ab)
-        return step, world_spread(K_a, cov_ab)
+        return bridge(k, K_a, key, delta, cov, self._key_pose(key_b), key_b, delta_ab, cov_ab)
 
     def step_pose(self, k: int, covariance: bool = False):
         """Step k's pose in the finished solution: a pose variable's estimate, or between two
         keyframes the bridge of the odometry given both (:mod:`slam.keyframe_bridge`); with
         ``covariance`` also its world (x, y, θ) covariance."""
-        step, W_ab = self._bridged(k)
+        step = self._bridged(k)
         if not covariance:
             return step.pose
         from slam.keyframe_bridge import conditional_cov
@@ -713,7 +708,7 @@ class GraphEstimator:
         keys = [step.key_a] + ([step.key_b] if step.key_b is not None else [])
         K = self._keys_cov(keys)
         M = [(step.key_a, step.A)] + ([(step.key_b, step.B)] if step.key_b is not None else [])
-        P = sum(Ma @ K[(a, b)] @ Mb.T for a, Ma in M for b, Mb in M) + conditional_cov(step, W_ab)
+        P = sum(Ma @ K[(a, b)] @ Mb.T for a, Ma in M for b, Mb in M) + conditional_cov(step)
         return step.pose, 0.5 * (P + P.T)
 
     def relative_poses(self, pairs) -> tuple[np.ndarray, np.ndarray]:
@@ -727,14 +722,9 @@ class GraphEstimator:
             raise GraphError("relative poses need the finished batch solution")
         rel, covs = [], []
         for i, j in pairs:
-            first, second = (i, j) if i <= j else (j, i)
-            (s, W_s), (t, W_t) = self._bridged(first), self._bridged(second)
+            s, t = self._bridged(int(i)), self._bridged(int(j))
             keys = [s.key_a, t.key_a] + [b for b in (s.key_b, t.key_b) if b is not None]
-            W = {s.key_a: W_s, t.key_a: W_t}
-            P = joint_of_steps(s, t, self._keys_cov(keys), W)
-            if first != i:  # back to (i, j) order
-                P = np.block([[P[3:, 3:], P[3:, :3]], [P[:3, 3:], P[:3, :3]]])
-                s, t = t, s
+            P = joint_of_steps(s, t, self._keys_cov(keys))
             J_i, J_j = relative_jacobians(s.pose, t.pose)
             J = np.hstack((J_i, J_j))
             c, sn = np.cos(s.pose[2]), np.sin(s.pose[2])
@@ -777,7 +767,8 @@ class GraphEstimator:
                 [marginals.marginalCovariance(L(j)) for j in range(self.n_landmarks)]
             ).reshape(-1, 2, 2)
             bias_cov = marginals.marginalCovariance(self.B) if self.B is not None else None
-        except (RuntimeError, IndexError) as exc:  # an ill-posed or unconstrained system
+        except (RuntimeError, IndexError, GraphError) as exc:  # ill-posed or unconstrained
+            self._solution = None  # no half-read solution is left behind
             raise GraphError(f"batch solve failed: {one_line(exc)}") from None
         self.batch_seconds = {"lm": solved - start, "marginals": time.perf_counter() - solved}
         if self.B is not None:  # the smoothed scanner parameters

@@ -50,11 +50,13 @@ def world_spread(K: np.ndarray, C: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class BridgedStep:
-    """A step's smoothed pose and how it moves with its keyframes: ``dp = A dK_a + B dK_b +
-    η``; ``key_a``/``key_b`` (``key_b`` None after the last keyframe), ``forward`` its forward
-    composition ``K_a ⊕ δ_as``, ``W`` the world covariance of that composition given K_a,
-    ``G`` the gain on the far keyframe."""
+    """Step ``k``'s smoothed pose and how it moves with its keyframes: ``dp = A dK_a + B dK_b
+    + η``; ``key_a``/``key_b`` (``key_b`` None after the last keyframe), ``forward`` its
+    forward composition ``K_a ⊕ δ_as``, ``W`` the world covariance of that composition given
+    K_a, ``G`` the gain on the far keyframe, ``W_ab`` the whole interval's (None without a far
+    keyframe)."""
 
+    k: int
     pose: np.ndarray
     key_a: int
     key_b: int | None
@@ -63,9 +65,17 @@ class BridgedStep:
     forward: np.ndarray
     W: np.ndarray
     G: np.ndarray
+    W_ab: np.ndarray | None = None
+
+
+def keyframe_step(k: int, K: np.ndarray) -> BridgedStep:
+    """A pose variable's own step: it moves with its keyframe alone."""
+    eye, zero = np.eye(3), np.zeros((3, 3))
+    return BridgedStep(k, np.asarray(K, dtype=float), k, None, eye, zero, K, zero, zero)
 
 
 def bridge(
+    k: int,
     K_a: np.ndarray,
     key_a: int,
     delta_as: np.ndarray,
@@ -75,14 +85,15 @@ def bridge(
     delta_ab: np.ndarray | None = None,
     C_ab: np.ndarray | None = None,
 ) -> BridgedStep:
-    """The step reached from keyframe ``K_a`` by the composed odometry ``delta_as`` (covariance
-    ``C_as``), smoothed with the next keyframe ``K_b`` that the whole interval's odometry
-    ``delta_ab`` (``C_ab``) reaches (see the module docstring); without ``K_b`` forward only."""
+    """Step ``k``, reached from keyframe ``K_a`` by the composed odometry ``delta_as``
+    (covariance ``C_as``), smoothed with the next keyframe ``K_b`` that the whole interval's
+    odometry ``delta_ab`` (``C_ab``) reaches (see the module docstring); without ``K_b``
+    forward only."""
     forward, F_as, _ = motion(K_a, delta_as)
     W_as = world_spread(K_a, C_as)
     if K_b is None:
         zero = np.zeros((3, 3))
-        return BridgedStep(forward, key_a, None, F_as, zero, forward, W_as, zero)
+        return BridgedStep(k, forward, key_a, None, F_as, zero, forward, W_as, zero)
     f_b, F_ab, _ = motion(K_a, delta_ab)
     W_ab = world_spread(K_a, C_ab)
     G = W_as @ lever(forward, f_b).T @ np.linalg.inv(W_ab)
@@ -90,23 +101,25 @@ def bridge(
     residual[2] = wrap_angle(residual[2])
     pose = forward + G @ residual
     pose[2] = wrap_angle(pose[2])
-    return BridgedStep(pose, key_a, key_b, F_as - G @ F_ab, G, forward, W_as, G)
+    return BridgedStep(k, pose, key_a, key_b, F_as - G @ F_ab, G, forward, W_as, G, W_ab)
 
 
-def conditional_cross(s: BridgedStep, t: BridgedStep, W_ab: np.ndarray | None) -> np.ndarray:
-    """Cov(η_s, η_t): zero in different intervals; in one interval (s before t) the bridge's
-    conditional cross-covariance (module docstring)."""
-    if s.key_a != t.key_a:
-        return np.zeros((3, 3))
+def conditional_cross(s: BridgedStep, t: BridgedStep) -> np.ndarray:
+    """Cov(η_s, η_t): zero in different intervals; in one interval the bridge's conditional
+    cross-covariance (module docstring), whichever step comes first; Cov(η_s) for s = t."""
+    if s.key_a != t.key_a or s.key_a == s.k or t.key_a == t.k:
+        return np.zeros((3, 3))  # different intervals, or a keyframe's own step (no η)
+    if s.k > t.k:
+        return conditional_cross(t, s).T
     cross = s.W @ lever(s.forward, t.forward).T
     if s.key_b is not None:
-        cross = cross - s.G @ W_ab @ t.G.T
+        cross = cross - s.G @ s.W_ab @ t.G.T
     return cross
 
 
-def conditional_cov(s: BridgedStep, W_ab: np.ndarray | None) -> np.ndarray:
+def conditional_cov(s: BridgedStep) -> np.ndarray:
     """Cov(η_s) = W_as − G W_ab Gᵀ (W_as after the last keyframe)."""
-    return s.W if s.key_b is None else s.W - s.G @ W_ab @ s.G.T
+    return s.W if s.key_b is None else s.W - s.G @ s.W_ab @ s.G.T
 
 
 def relative_jacobians(p_i: np.ndarray, p_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,29 +133,22 @@ def relative_jacobians(p_i: np.ndarray, p_j: np.ndarray) -> tuple[np.ndarray, np
 
 
 def joint_of_steps(
-    s: BridgedStep,
-    t: BridgedStep,
-    keys_cov: dict[tuple[int, int], np.ndarray],
-    W_ab: dict[int, np.ndarray],
+    s: BridgedStep, t: BridgedStep, keys_cov: dict[tuple[int, int], np.ndarray]
 ) -> np.ndarray:
-    """(6, 6) world covariance of (p_s, p_t): ``M Σ_K Mᵀ + Cov(η)``; ``keys_cov[(k, l)]`` the
-    keyframes' joint marginal blocks (world), ``W_ab[a]`` the composed covariance (world) of
-    the interval starting at keyframe a."""
+    """(6, 6) world covariance of (p_s, p_t), in that order: ``M Σ_K Mᵀ + Cov(η)``;
+    ``keys_cov[(k, l)]`` the keyframes' joint marginal blocks (world)."""
     terms = {}
     for row, step in enumerate((s, t)):
         for key, M in ((step.key_a, step.A), (step.key_b, step.B)):
             if key is not None:
-                terms.setdefault((row, key), np.zeros((3, 3)))
-                terms[(row, key)] = terms[(row, key)] + M
+                terms[(row, key)] = terms.get((row, key), np.zeros((3, 3))) + M
     P = np.zeros((6, 6))
     for (r1, k1), M1 in terms.items():
         for (r2, k2), M2 in terms.items():
             P[3 * r1 : 3 * r1 + 3, 3 * r2 : 3 * r2 + 3] += M1 @ keys_cov[(k1, k2)] @ M2.T
-    same = s.key_a == t.key_a and s.forward is not t.forward
-    P[:3, :3] += conditional_cov(s, W_ab.get(s.key_a))
-    P[3:, 3:] += conditional_cov(t, W_ab.get(t.key_a))
-    if same:
-        cross = conditional_cross(s, t, W_ab.get(s.key_a))
-        P[:3, 3:] += cross
-        P[3:, :3] += cross.T
+    P[:3, :3] += conditional_cov(s)
+    P[3:, 3:] += conditional_cov(t)
+    cross = conditional_cov(s) if s.k == t.k else conditional_cross(s, t)
+    P[:3, 3:] += cross
+    P[3:, :3] += cross.T
     return 0.5 * (P + P.T)

@@ -167,7 +167,9 @@ def evaluate_relations(
         "trans_abs_max_m": float(trans.max()),
     }
     if relative is not None:
-        values = relative_nees(relations.delta[ok], *relative(np.column_stack((i[ok], j[ok]))))
+        pairs = np.column_stack((i[ok], j[ok]))
+        values = relative_nees(relations.delta[ok], *relative(pairs))
+        values[pairs[:, 0] == pairs[:, 1]] = np.nan  # both stamps on one pose: no relative pose
         out["nees"] = nees_summary(values)
         out["per_relation"] = {
             "t1": relations.t1[ok],
@@ -181,10 +183,10 @@ def evaluate_relations(
 
 def relative_nees(true_delta: np.ndarray, est_delta: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """(N,) NEES of N estimated relative poses (x, y, θ) with (N, 3, 3) covariances against
-    the true ones (module docstring); inf where a covariance is singular."""
+    the true ones (module docstring); nan where a covariance is singular."""
     e = np.asarray(est_delta, dtype=float) - np.asarray(true_delta, dtype=float)
     e[:, 2] = wrap_angle(e[:, 2])
-    out = np.full(len(e), np.inf)
+    out = np.full(len(e), np.nan)
     for n in range(len(e)):
         try:
             out[n] = float(e[n] @ np.linalg.solve(covs[n], e[n]))
@@ -194,20 +196,25 @@ def relative_nees(true_delta: np.ndarray, est_delta: np.ndarray, covs: np.ndarra
 
 
 def nees_summary(values: np.ndarray, dof: int = 3, probability: float = 0.95) -> dict:
-    """Mean, median and the fraction inside the two-sided ``probability`` interval of
-    chi-square(dof) of per-relation NEES values."""
+    """Mean, median and the fractions inside and above the two-sided ``probability``
+    interval of chi-square(dof), over the finite per-relation NEES values (``undefined``
+    counts the others: a singular covariance, or both stamps on one pose)."""
     from scipy.stats import chi2
 
     tail = 0.5 * (1.0 - probability)
     low, high = (float(v) for v in chi2.ppf([tail, 1.0 - tail], dof))
     values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return {"dof": dof, "count": 0, "undefined": int(values.size), "mean": None}
     return {
         "dof": dof,
-        "count": int(values.size),
-        "mean": float(np.mean(values)),
-        "median": float(np.median(values)),
+        "count": int(finite.size),
+        "undefined": int(values.size - finite.size),
+        "mean": float(np.mean(finite)),
+        "median": float(np.median(finite)),
         "interval": [low, high],
-        "in_interval_fraction": float(np.mean((values >= low) & (values <= high))),
-        "above_fraction": float(np.mean(values > high)),
+        "in_interval_fraction": float(np.mean((finite >= low) & (finite <= high))),
+        "above_fraction": float(np.mean(finite > high)),
         "expected_fraction": probability,
     }

@@ -76,7 +76,7 @@ def describe_replay(summary: dict, out) -> str:
             f"{r['trans_abs_mean_m']:.3f} ± {r['trans_abs_std_m']:.3f} m, rotation "
             f"{r['rot_abs_mean_deg']:.2f} ± {r['rot_abs_std_deg']:.2f}°"
         )
-        if r.get("nees"):
+        if r.get("nees") and r["nees"].get("mean") is not None:
             n = r["nees"]
             lines.append(
                 f"  relative-pose NEES: mean {n['mean']:.2f} (3 if consistent), "

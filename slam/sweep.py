@@ -56,10 +56,14 @@ def run_task(task: RunTask) -> dict:
         },
         "pairs": {},
     }
-    source = SimulatedSource(scenario, seed=task.seed, steps=task.steps, scanner=scanner)
+    source = None
     for backend_name, noise in task.pairs:
         key = f"{backend_name}/{noise}"
         try:  # every pair on the same steps, simulated once
+            if source is None:
+                source = SimulatedSource(
+                    scenario, seed=task.seed, steps=task.steps, scanner=scanner
+                )
             config = SlamConfig(backend=backend_name, noise=noise, ekf_engine=task.ekf_engine)
             result = run(source, build_line_slam(config, source.pose0, source.T_robot_laser))
             summary = summarize(result, config.summary(), source.true_lines)

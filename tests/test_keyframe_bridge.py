@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slam.graph import Pose2_, body_jacobian
-from slam.keyframe_bridge import bridge, joint_of_steps, relative_jacobians, world_spread
+from slam.keyframe_bridge import bridge, joint_of_steps, keyframe_step, relative_jacobians
 from slam.models import motion
 
 
@@ -77,17 +77,22 @@ def test_the_bridge_is_gtsams_posterior_of_the_steps_it_left_out():
     d_as, C_as = deltas[0], covs[0]
     d_at, C_at = compose_cov(d_as, C_as, deltas[1], covs[1])
     d_ab, C_ab = compose_cov(d_at, C_at, deltas[2], covs[2])
-    s = bridge(K_a, 0, d_as, C_as, K_b, 3, d_ab, C_ab)
-    t = bridge(K_a, 0, d_at, C_at, K_b, 3, d_ab, C_ab)
+    s = bridge(1, K_a, 0, d_as, C_as, K_b, 3, d_ab, C_ab)
+    t = bridge(2, K_a, 0, d_at, C_at, K_b, 3, d_ab, C_ab)
     truth = world_joint(marginals, result, X, [1, 2])
     sd = np.sqrt(np.diag(truth[(1, 1)]))
     np.testing.assert_allclose(s.pose, xyt(result.atPose2(X(1))), atol=0.01 * sd.min() + 1e-6)
     np.testing.assert_allclose(t.pose, xyt(result.atPose2(X(2))), atol=0.01 * sd.min() + 1e-6)
     keys = world_joint(marginals, result, X, [0, 3])
-    P = joint_of_steps(s, t, keys, {0: world_spread(K_a, C_ab)})
+    P = joint_of_steps(s, t, keys)
     expected = np.block([[truth[(1, 1)], truth[(1, 2)]], [truth[(2, 1)], truth[(2, 2)]]])
     scale = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))
     np.testing.assert_allclose(P / scale, expected / scale, atol=0.01)
+    # in the other order: the same joint, its blocks swapped; a step with itself: one block
+    swapped = joint_of_steps(t, s, keys)
+    np.testing.assert_allclose(swapped, np.block([[P[3:, 3:], P[3:, :3]], [P[:3, 3:], P[:3, :3]]]))
+    same = joint_of_steps(s, s, keys)
+    np.testing.assert_allclose(same, np.block([[P[:3, :3], P[:3, :3]], [P[:3, :3], P[:3, :3]]]))
 
 
 def test_steps_in_two_intervals_and_a_relative_pose():
@@ -98,13 +103,10 @@ def test_steps_in_two_intervals_and_a_relative_pose():
     K = {k: xyt(result.atPose2(X(k))) for k in (0, 3, 4)}
     d_at, C_at = compose_cov(deltas[0], covs[0], deltas[1], covs[1])
     d_ab, C_ab = compose_cov(d_at, C_at, deltas[2], covs[2])
-    s = bridge(K[0], 0, deltas[0], covs[0], K[3], 3, d_ab, C_ab)
-    eye, zero = np.eye(3), np.zeros((3, 3))
-    from slam.keyframe_bridge import BridgedStep
-
-    t = BridgedStep(K[4], 4, None, eye, zero, K[4], zero, zero)
+    s = bridge(1, K[0], 0, deltas[0], covs[0], K[3], 3, d_ab, C_ab)
+    t = keyframe_step(4, K[4])
     keys = world_joint(marginals, result, X, [0, 3, 4])
-    P = joint_of_steps(s, t, keys, {0: world_spread(K[0], C_ab), 4: None})
+    P = joint_of_steps(s, t, keys)
     truth = world_joint(marginals, result, X, [1, 4])
     expected = np.block([[truth[(1, 1)], truth[(1, 4)]], [truth[(4, 1)], truth[(4, 4)]]])
     scale = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))
@@ -134,7 +136,7 @@ def test_after_the_last_keyframe_the_step_is_the_forward_composition(seed):
     rng = np.random.default_rng(seed)
     K_a = rng.normal(size=3)
     d, C = np.array([0.4, 0.1, 0.2]), np.diag([0.01, 0.02, 0.003])
-    s = bridge(K_a, 0, d, C)
+    s = bridge(5, K_a, 0, d, C)
     np.testing.assert_allclose(s.pose, motion(K_a, d)[0])
     np.testing.assert_allclose(s.A, motion(K_a, d)[1])
     np.testing.assert_allclose(s.B, 0.0)
@@ -163,8 +165,27 @@ def test_a_batch_run_reports_the_bridged_steps_and_their_relative_poses():
     )
     np.testing.assert_allclose(covs, np.swapaxes(covs, 1, 2), atol=1e-12)
     assert np.all(np.linalg.eigvalsh(covs) > 0)
-    # a step's own reported covariance is the bridge's
-    for k in (0, 13, 57, 119):
-        pose, P = estimator.step_pose(k, covariance=True)
-        np.testing.assert_allclose(pose, result.estimate[k], atol=1e-12)
-        np.testing.assert_allclose(P, result.estimate_cov[k], atol=1e-12)
+    # keyframe pairs: the relative pose's covariance from gtsam's own joint marginal
+    gtsam = estimator.gtsam
+    solution, marginals = estimator._solution[0], estimator._solution[1]
+    keys = sorted(estimator._next)[2:9:3]
+    for a, b in ((keys[0], keys[1]), (keys[2], keys[0])):
+        _, (cov,) = estimator.relative_poses(np.array([(a, b)]))
+        pa, pb = solution.atPose2(estimator.X(a)), solution.atPose2(estimator.X(b))
+        joint = marginals.jointMarginalCovariance([estimator.X(a), estimator.X(b)]).fullMatrix()
+        J = np.hstack((-pb.between(pa).AdjointMap(), np.eye(3)))
+        rel = pa.between(pb)
+        G = body_jacobian(rel.theta())
+        np.testing.assert_allclose(cov, G @ (J @ joint @ J.T) @ G.T, rtol=1e-9, atol=1e-15)
+        assert gtsam is not None
+    # a pair and its reverse describe one relative pose: covariances related by its Jacobian
+    _, (forward,) = estimator.relative_poses(np.array([(13, 57)]))
+    _, (reverse,) = estimator.relative_poses(np.array([(57, 13)]))
+    assert np.all(np.linalg.eigvalsh(forward) > 0) and np.all(np.linalg.eigvalsh(reverse) > 0)
+    assert np.trace(forward[:2, :2]) == pytest.approx(np.trace(reverse[:2, :2]), rel=0.5)
+    assert forward[2, 2] == pytest.approx(reverse[2, 2], rel=1e-9)  # the turn's variance
+    # a keyframe's own reported covariance is gtsam's marginal in world coordinates
+    k = keys[1]
+    body = marginals.marginalCovariance(estimator.X(k))
+    G = body_jacobian(result.estimate[k][2])
+    np.testing.assert_allclose(result.estimate_cov[k], G @ body @ G.T, rtol=1e-9, atol=1e-15)

@@ -404,3 +404,25 @@ def test_every_telegram_damaged_in_transit_is_counted_lost_and_garbage_is_not():
     assert len(got) + injected["corrupted"] == 150
     assert driver.telegrams_lost == injected["corrupted"]
     assert driver.dropped["garbage_bytes"] > 0
+
+
+def test_time_the_caller_takes_between_scans_is_not_silence():
+    """A caller busy for longer than the timeout after a scan (a first update compiling its
+    kernels, say) still gets every scan: only the time spent waiting for data counts."""
+    import time
+
+    emulator = Emulator(scan_source(30, 8), baud=500000, scan_period=0.002)
+    emulator.start()
+    driver = PLSDriver(emulator.path, baud=500000, timeout=0.3, retries=5)
+    try:
+        driver.start()
+        got = []
+        for scan in driver.scans(12, timeout=0.5):
+            got.append(scan)
+            if len(got) == 2:
+                time.sleep(1.2)  # longer than the timeout
+        driver.stop()
+    finally:
+        driver.close()
+        emulator.close()
+    assert len(got) == 12

@@ -167,6 +167,10 @@ def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     assert n["count"] == len(pairs) and n["interval"][0] < 3.0 < n["interval"][1]
     table = np.loadtxt(out / "relations.csv", delimiter=",", skiprows=1)
     assert table.shape == (len(pairs), 5) and np.all(np.isfinite(table[:, 4]))
+    assert n["undefined"] == 0
+    # plausible for the simulator's own odometry model and the inflated policy: near 3, not
+    # orders of magnitude off (measured 1.24, 84 % inside the interval)
+    assert 0.3 < n["mean"] < 30
     assert table[:, 4].mean() == pytest.approx(n["mean"])
     inside = (table[:, 4] >= n["interval"][0]) & (table[:, 4] <= n["interval"][1])
     assert inside.mean() == pytest.approx(n["in_interval_fraction"])

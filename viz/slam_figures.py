@@ -116,12 +116,12 @@ def write_relations_nees_figure(path, t1, t2, nees, interval) -> None:
     from scipy.stats import chi2
 
     nees = np.asarray(nees, dtype=float)
-    finite = nees[np.isfinite(nees) & (nees > 0)]
+    finite = nees[np.isfinite(nees)]
     low, high = interval
-    inside = float(np.mean((nees >= low) & (nees <= high))) if nees.size else float("nan")
+    inside = float(np.mean((finite >= low) & (finite <= high))) if finite.size else float("nan")
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     edges = np.logspace(-3, max(3.0, np.log10(finite.max()) + 0.1 if finite.size else 3.0), 60)
-    ax1.hist(finite, bins=edges, density=True, color="0.6", label="relations")
+    ax1.hist(np.clip(finite, 1e-3, None), bins=edges, density=True, color="0.6", label="relations")
     grid = np.sqrt(edges[:-1] * edges[1:])
     ax1.plot(grid, chi2.pdf(grid, 3), color="C3", lw=1.2, label="χ²(3) density")
     for v in (low, high):
@@ -129,10 +129,12 @@ def write_relations_nees_figure(path, t1, t2, nees, interval) -> None:
     ax1.set_xscale("log")
     ax1.set_xlabel("relative-pose NEES")
     ax1.set_ylabel("density")
-    ax1.set_title(f"mean {np.mean(nees):.2f} (3 if consistent), {inside:.0%} inside 95 % interval")
+    mean = float(np.mean(finite)) if finite.size else float("nan")
+    ax1.set_title(f"mean {mean:.2f} (3 if consistent), {inside:.0%} inside 95 % interval")
     ax1.legend(fontsize=7)
     span = np.asarray(t2, dtype=float) - np.asarray(t1, dtype=float)
-    ax2.scatter(span, np.clip(nees, 1e-3, None), s=3, color="0.3")
+    shown = np.isfinite(nees)
+    ax2.scatter(span[shown], np.clip(nees[shown], 1e-3, None), s=3, color="0.3")
     ax2.axhspan(low, high, color="C0", alpha=0.15, label="95 % χ²(3) interval")
     ax2.set_xscale("symlog", linthresh=1.0)
     ax2.set_yscale("log")
