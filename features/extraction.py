@@ -10,7 +10,7 @@ chosen by the noise policy.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -203,11 +203,39 @@ def extract_lines(
         raise FeatureError(f"extract_lines expects a features.Scan, got {type(scan).__name__}")
     config = ExtractionConfig() if config is None else config
     chosen = config.policy if policy is None else NoisePolicy.parse(policy)
+    return lines_with_policy(extract_geometry(scan, config), chosen)
 
+
+@dataclass(frozen=True)
+class LineGeometry:
+    """What the extraction of one scan finds whatever the noise policy: the valid beams, the
+    segments (``seg_s``/``seg_e`` into them), their fits with random covariances, end points,
+    lengths and systematic sources and bounds. :func:`lines_with_policy` turns it into the
+    lines of a policy."""
+
+    beam_index: np.ndarray
+    phi: np.ndarray
+    seg_s: np.ndarray
+    seg_e: np.ndarray
+    alpha: np.ndarray
+    d: np.ndarray
+    cov_random: np.ndarray
+    sigma: np.ndarray
+    endpoints: np.ndarray
+    length: np.ndarray
+    sources: np.ndarray
+    quant: np.ndarray
+    bounds: list
+    worst: np.ndarray
+
+
+def extract_geometry(scan: Scan, config: ExtractionConfig) -> LineGeometry | None:
+    """Steps 1–3 of :func:`extract_lines` that do not depend on the policy; None when the
+    scan has no line."""
     # 1. the valid beams, in scan order
     beam_index = np.flatnonzero(scan.valid_mask(config.min_range, config.max_range))
     if beam_index.size < config.min_points:
-        return []
+        return None
     phi = scan.angles[beam_index]
     r = scan.ranges[beam_index]
     sigma_r = -1.0 if config.sigma_r is None else config.sigma_r
@@ -223,36 +251,81 @@ def extract_lines(
         phi, r, config, sigma_r, sigma_break
     )
     if alpha.size == 0:
-        return []
+        return None
 
-    # 3. systematic bounds and the covariance of the policy
+    # 3. systematic bounds
     sources, quant = systematic_sources_batch(phi, alpha, d, seg_s, seg_e, config.systematic)
     bounds, worst = bounds_from_arrays(sources, quant, config.systematic.tilt != 0.0)
-    deterministic = sources[:, [0, 1, 2, 4], :]
-    cov = line_covariances(cov_random, worst, deterministic, quant, chosen)
-    sensitivity = (
-        bias_sensitivities(phi, alpha, d, seg_s, seg_e)
-        if chosen is NoisePolicy.BIAS_STATE
-        else [None] * alpha.size
+    return LineGeometry(
+        beam_index,
+        phi,
+        seg_s,
+        seg_e,
+        alpha,
+        d,
+        cov_random,
+        sigma,
+        endpoints,
+        length,
+        sources,
+        quant,
+        bounds,
+        worst,
     )
 
+
+def lines_with_policy(geometry: LineGeometry | None, chosen: NoisePolicy) -> list[LineFeature]:
+    """The lines of :func:`extract_geometry`'s result with the covariance of the policy
+    ``chosen`` (and, for ``bias-state``, the sensitivities)."""
+    if geometry is None:
+        return []
+    g = geometry
+    deterministic = g.sources[:, [0, 1, 2, 4], :]
+    cov = line_covariances(g.cov_random, g.worst, deterministic, g.quant, chosen)
+    sensitivity = (
+        bias_sensitivities(g.phi, g.alpha, g.d, g.seg_s, g.seg_e)
+        if chosen is NoisePolicy.BIAS_STATE
+        else [None] * g.alpha.size
+    )
     features = []
-    for j in range(alpha.size):
-        indices = beam_index[seg_s[j] : seg_e[j]]
+    for j in range(g.alpha.size):
+        indices = g.beam_index[g.seg_s[j] : g.seg_e[j]]
         features.append(
             LineFeature(
-                alpha=float(alpha[j]),
-                d=float(d[j]),
-                cov_random=cov_random[j],
-                bound=bounds[j],
+                alpha=float(g.alpha[j]),
+                d=float(g.d[j]),
+                cov_random=g.cov_random[j],
+                bound=g.bounds[j],
                 cov=cov[j],
-                endpoints=endpoints[j],
+                endpoints=g.endpoints[j],
                 indices=indices,
                 n_points=int(indices.size),
-                sigma_r=float(sigma[j]),
-                length=float(length[j]),
+                sigma_r=float(g.sigma[j]),
+                length=float(g.length[j]),
                 policy=chosen,
                 sensitivity=sensitivity[j],
             )
         )
     return features
+
+
+class SharedExtraction:
+    """The same scans extracted under several noise policies (the pairs of one Monte Carlo
+    draw): :func:`extract_geometry` once per scan and profile, :func:`lines_with_policy` per
+    call — the lines are those of :func:`extract_lines`. It holds every scan it has seen (so
+    that a scan's ``id`` cannot be reused while it is kept): one per run of scans."""
+
+    def __init__(self) -> None:
+        self._kept: dict[int, tuple[Scan, ExtractionConfig, LineGeometry | None]] = {}
+        self.computed = 0  # geometries computed (the rest were shared)
+
+    def __call__(self, scan: Scan, config: ExtractionConfig) -> list[LineFeature]:
+        if not isinstance(scan, Scan):
+            raise FeatureError(f"extract_lines expects a features.Scan, got {type(scan).__name__}")
+        profile = replace(config, policy=NoisePolicy.NAIVE)  # everything but the policy
+        entry = self._kept.get(id(scan))
+        if entry is None or entry[0] is not scan or entry[1] != profile:
+            entry = (scan, profile, extract_geometry(scan, config))
+            self._kept[id(scan)] = entry
+            self.computed += 1
+        return lines_with_policy(entry[2], config.policy)

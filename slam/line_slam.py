@@ -97,7 +97,10 @@ class StepRecord:
 
 class LineSlam:
     """Line SLAM, one scan at a time: an estimator, the extraction profile, the association
-    and the map's extents (the interval of each landmark's wall seen so far)."""
+    and the map's extents (the interval of each landmark's wall seen so far). ``extract``
+    (default :func:`features.extract_lines`) extracts a scan's lines with the profile; a
+    :class:`features.extraction.SharedExtraction` shares the work among runs of the same
+    scans under other policies."""
 
     def __init__(
         self,
@@ -108,8 +111,10 @@ class LineSlam:
         front_end: ScanMatcher | None = None,
         loop_closer: LoopCloser | None = None,
         keyframes: tuple[float, float] | None = None,
+        extract=None,
     ):
         self.estimator, self.extraction, self.association = estimator, extraction, association
+        self.extract = extract_lines if extract is None else extract
         self.extents = extents
         self.front_end = front_end
         self.loop_closer = loop_closer
@@ -133,7 +138,7 @@ class LineSlam:
     def register_scan(self, odometry: Odometry | None, scan: Scan) -> StepRecord:
         """Map one scan; ``odometry`` is the motion since the previous scan (None at the
         first)."""
-        lines = extract_lines(scan, self.extraction)  # extract
+        lines = self.extract(scan, self.extraction)  # extract
         if self.front_end is not None:  # the motion from the scans, fused with the odometry
             odometry = self.front_end.increment(odometry, scan)
         if odometry is not None:
@@ -271,9 +276,10 @@ def build_line_slam(
     pose0,
     T_robot_laser: Pose2,
     extraction: ExtractionConfig | None = None,
+    extract=None,
 ) -> LineSlam:
     """The recipe for ``config`` starting at ``pose0``: ``extraction`` defaults to the PLS
-    profile with the config's noise policy."""
+    profile with the config's noise policy; ``extract`` see :class:`LineSlam`."""
     extraction = default_extraction(config.noise) if extraction is None else extraction
     extents = Extents()
     options = EstimatorOptions(config.ekf_engine, config.update, config.robust)
@@ -293,4 +299,5 @@ def build_line_slam(
         front_end,
         closer,
         config.keyframes,
+        extract,
     )

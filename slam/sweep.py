@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from features import LineslamError, SystematicParams
+from features.extraction import SharedExtraction
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
 from slam.evaluation import chi2_band, divergence, per_step_metrics, summarize
@@ -57,6 +58,7 @@ def run_task(task: RunTask) -> dict:
         "pairs": {},
     }
     source = None
+    extract = SharedExtraction()  # the pairs' scans are the same: segmented and fitted once
     for backend_name, noise in task.pairs:
         key = f"{backend_name}/{noise}"
         try:  # every pair on the same steps, simulated once
@@ -65,7 +67,8 @@ def run_task(task: RunTask) -> dict:
                     scenario, seed=task.seed, steps=task.steps, scanner=scanner
                 )
             config = SlamConfig(backend=backend_name, noise=noise, ekf_engine=task.ekf_engine)
-            result = run(source, build_line_slam(config, source.pose0, source.T_robot_laser))
+            slam = build_line_slam(config, source.pose0, source.T_robot_laser, extract=extract)
+            result = run(source, slam)
             summary = summarize(result, config.summary(), source.true_lines)
             why = divergence(summary)
             if why is not None:  # a failure, counted with its seed

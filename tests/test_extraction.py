@@ -339,3 +339,52 @@ def test_sigma_r_estimated_per_line_when_not_given():
     # quantizer output noise: sqrt(1.7^2 + 5^2/12) cm ~ 2.1 cm (eqs. 33-35); generous range
     sig = np.array([line.sigma_r for line in lines if line.n_points > 30])
     assert np.all((sig > 0.012) & (sig < 0.035)), sig
+
+
+def assert_same(a, b):
+    """Equal to the last bit: arrays, dataclasses (field by field), dicts, tuples, scalars."""
+    from dataclasses import fields, is_dataclass
+
+    if is_dataclass(a):
+        assert type(a) is type(b)
+        for f in fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name))
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_same(a[k], b[k])
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same(x, y)
+    elif isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        np.testing.assert_array_equal(a, b)
+    else:
+        assert a == b or (a != a and b != b)  # nan equals nan here
+
+
+def test_a_shared_extraction_gives_every_policy_the_lines_extract_lines_gives():
+    """One scan, every policy: the shared extraction segments and fits it once and returns,
+    field by field, what extract_lines returns for that policy; another scan (or profile) is
+    computed anew."""
+    from dataclasses import replace
+
+    from features import ExtractionConfig, NoisePolicy, extract_lines
+    from features.extraction import SharedExtraction
+
+    rng = np.random.default_rng(11)
+    angles = np.radians(np.arange(-90.0, 90.5, 0.5))
+    ranges = 3.0 / np.maximum(np.cos(angles - 0.3), 0.35) + rng.normal(0, 0.01, angles.size)
+    scan = Scan(angles, ranges)
+    shared = SharedExtraction()
+    for policy in NoisePolicy:
+        config = ExtractionConfig(policy=policy)
+        got, want = shared(scan, config), extract_lines(scan, config)
+        assert len(got) == len(want) > 0
+        for a, b in zip(got, want, strict=True):
+            assert_same(a, b)
+    assert shared.computed == 1  # one geometry for every policy
+    other = Scan(angles, ranges + 0.5)
+    shared(other, ExtractionConfig())
+    shared(scan, replace(ExtractionConfig(), min_length=1.5))  # another profile
+    assert shared.computed == 3
