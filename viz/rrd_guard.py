@@ -15,7 +15,7 @@ watcher waits for that lock before it rewrites anything (a session that took the
 keeps it until it closes it, footer written); if the path is no longer the file it watched, or
 has its footer by then, the watcher leaves it alone.
 
-Run as ``python -m viz.rrd_guard PATH`` by :class:`RrdGuard`; not meant to be called by hand.
+Run as ``python -m viz.rrd_guard PATH INODE`` by :class:`RrdGuard`; not meant to be called by hand.
 """
 
 from __future__ import annotations
