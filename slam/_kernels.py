@@ -153,3 +153,36 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
             if ok:
                 gated[i, j] = d2
     return gated, raw
+
+
+@njit(cache=True)
+def joint_distance(S_all, nu_all, rows):
+    """The joint Mahalanobis distance ``nuᵀ S⁻¹ nu`` of the pairings whose first rows in the
+    stacked ``nu_all`` (n,) / ``S_all`` (n, n) are ``rows`` (each pairing two rows), by a
+    Cholesky factorisation of their block; inf when the block is not positive definite."""
+    k = 2 * rows.size
+    idx = np.empty(k, dtype=np.int64)
+    for a in range(rows.size):
+        idx[2 * a] = rows[a]
+        idx[2 * a + 1] = rows[a] + 1
+    L = np.zeros((k, k))
+    for i in range(k):
+        for j in range(i + 1):
+            s = S_all[idx[i], idx[j]]
+            for m in range(j):
+                s -= L[i, m] * L[j, m]
+            if i == j:
+                if not s > 0.0:
+                    return np.inf
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    total = 0.0
+    w = np.empty(k)
+    for i in range(k):  # forward substitution L w = nu
+        s = nu_all[idx[i]]
+        for m in range(i):
+            s -= L[i, m] * w[m]
+        w[i] = s / L[i, i]
+        total += w[i] * w[i]
+    return total if math.isfinite(total) else np.inf

@@ -235,30 +235,27 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
 
     Every candidate pairing is linearised once per scan: the stacked innovation of all of
     them and its covariance ``S = H P H^T + R`` (R block-diagonal per pairing), so that the
-    joint test of any set of pairings is a slice of both. Two pairings of one line never meet
-    in a set, so the cross-block between them (which would lack the line's own noise) is
-    never read."""
+    joint test of any set of pairings is a slice of both, factorised by a compiled Cholesky
+    (:func:`slam._kernels.joint_distance`). Two pairings of one line never meet in a set, so
+    the cross-block between them (which would lack the line's own noise) is never read."""
+    from slam import _kernels
+
     m = z.shape[0]
     candidates = [list(np.argsort(d2[i])[: int(np.sum(d2[i] <= gate))]) for i in range(m)]
     best = {"pairs": [], "d2": np.inf}
     flat = [(i, int(j)) for i in range(m) for j in candidates[i]]
     if not flat:
         return np.full(m, SKIP)
-    rows = {pair: (2 * a, 2 * a + 1) for a, pair in enumerate(flat)}  # each pairing's rows
+    rows = {pair: 2 * a for a, pair in enumerate(flat)}  # each pairing's first row
     nu_all, S_all = view.innovation(
         [(j, z[i], R[i]) for i, j in flat],
         None if J_b is None else J_b[[i for i, _ in flat]],
     )
 
     def joint_d2(pairs):
-        idx = np.fromiter((r for pair in pairs for r in rows[pair]), dtype=np.intp)
-        try:  # a joint covariance that is not positive definite pairs nothing
-            c = np.linalg.cholesky(S_all.take(idx, 0).take(idx, 1))
-        except np.linalg.LinAlgError:
-            return np.inf
-        w = np.linalg.solve(c, nu_all.take(idx))
-        value = float(w @ w)
-        return value if np.isfinite(value) else np.inf
+        return _kernels.joint_distance(
+            S_all, nu_all, np.fromiter((rows[pair] for pair in pairs), dtype=np.int64)
+        )
 
     def recurse(i, pairs, d2_pairs):
         if i == m:
