@@ -300,7 +300,7 @@ def _cmd_run(args) -> int:
     from scenarios.library import build_scenario
     from slam.evaluation import summarize
     from slam.line_slam import build_line_slam
-    from slam.live_view import open_live_view
+    from slam.live_view import closed_if_failed, open_live_view
     from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver, run
     from slam.report import describe_run
@@ -314,12 +314,8 @@ def _cmd_run(args) -> int:
     view = open_live_view(args, config.noise, config.noise == "bias-state", scenario.world.walls)
     progress = ProgressObserver(len(source), scenario.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper() if out is not None else None
-    try:
+    with closed_if_failed(view):
         result = run(source, slam, Observers(progress, view and view.observer, keeper))
-    except BaseException:
-        if view is not None:
-            view.close()
-        raise
     meta = {
         "scenario": scenario.name,
         **config.summary(),
@@ -491,7 +487,7 @@ def _finish_session(
 def _cmd_online(args) -> int:
     from sensors.pls_driver import PLSDriver
     from sensors.recording import OdometryFollower, Recorder
-    from slam.live_view import open_live_view
+    from slam.live_view import closed_if_failed, open_live_view
     from slam.map_export import ScanKeeper
     from slam.online import StatusObserver, map_live
     from slam.pipeline import Observers
@@ -516,25 +512,21 @@ def _cmd_online(args) -> int:
     status = None
     if not args.quiet:
         status = StatusObserver(write, lambda: f", dropped {sum(driver.parser.dropped.values())}")
-    view = None
     try:
         view = open_live_view(args, "live", config.noise == "bias-state")
-        driver.start()
-        scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
-        # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped
-        result, stats = map_live(
-            scans,
-            slam,
-            follower=follower,
-            observer=Observers(view and view.observer, status, keeper),
-            arrival=lambda: driver.last_arrival,
-        )
-        if not stats["interrupted"]:
-            driver.stop()
-    except BaseException:
-        if view is not None:  # what was sent is kept, the file finished
-            view.close()
-        raise
+        with closed_if_failed(view):
+            driver.start()
+            scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
+            # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped
+            result, stats = map_live(
+                scans,
+                slam,
+                follower=follower,
+                observer=Observers(view and view.observer, status, keeper),
+                arrival=lambda: driver.last_arrival,
+            )
+            if not stats["interrupted"]:
+                driver.stop()
     finally:
         driver.close()
         if recorder is not None:
@@ -586,7 +578,7 @@ def _replay_recording(path: Path, args) -> int:
             f"a recording maps with a live back end ({', '.join(LIVE_ESTIMATORS)}), "
             f"not {args.backend}"
         )
-    from slam.live_view import open_live_view
+    from slam.live_view import closed_if_failed, open_live_view
 
     _outputs(args)
     scans, truncated = recording_scans(path)
@@ -597,14 +589,10 @@ def _replay_recording(path: Path, args) -> int:
     slam = _live_slam(config, mount)
     keeper = ScanKeeper() if args.out else None
     view = open_live_view(args, "live", config.noise == "bias-state")
-    try:
+    with closed_if_failed(view):
         result, stats = map_live(
             iter(scans), slam, observer=Observers(view and view.observer, keeper)
         )
-    except BaseException:
-        if view is not None:
-            view.close()
-        raise
     extra = {
         "log": str(path),
         "truncated_last_record": truncated,
@@ -618,7 +606,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     """A CARMEN log, or a ROS bag read into one (:mod:`sensors.rosbag`)."""
     from sensors.carmen import read_carmen
     from sensors.rosbag import read_bag
-    from slam.live_view import open_live_view
+    from slam.live_view import closed_if_failed, open_live_view
     from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver
     from slam.relations import DEFAULT_TOLERANCE, evaluate_relations, read_relations
@@ -635,7 +623,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     steps = len(log.readings) if args.steps is None else min(args.steps, len(log.readings))
     progress = ProgressObserver(steps, path.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper() if out is not None else None
-    try:
+    with closed_if_failed(view):
         result, summary, source, slam = replay_log(
             log,
             config,
@@ -646,15 +634,11 @@ def _replay_log(path: Path, args, bag: bool) -> int:
             observer=Observers(progress, view and view.observer, keeper),
             provenance={"version": package_version()},
         )
-    except BaseException:
-        if view is not None:
-            view.close()
-        raise
     per_relation = None
     if relations is not None:
         tolerance = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
         relative = getattr(slam.estimator, "relative_poses", None)
-        if relative is not None and getattr(slam.estimator, "_solution", None) is None:
+        if relative is not None and not slam.estimator.solved:
             relative = None  # iSAM2 online: its trajectory is each pose as it stood then
         summary["relations"] = evaluate_relations(
             result.stamps, result.estimate, relations, tolerance, relative=relative

@@ -301,7 +301,7 @@ class GraphEstimator:
         """The current estimate (x, y, theta) of step k's pose (a step between keyframes: its
         keyframe's estimate composed with the odometry since; once the batch solution exists,
         the step's pose in it, :meth:`step_pose`)."""
-        if self._solution is not None:
+        if self.solved:
             return self.step_pose(k)
         if k == self.k:
             return self._pose.copy()
@@ -703,35 +703,40 @@ class GraphEstimator:
         step = self._bridged(k)
         if not covariance:
             return step.pose
-        from slam.keyframe_bridge import conditional_cov
-
-        keys = [step.key_a] + ([step.key_b] if step.key_b is not None else [])
-        K = self._keys_cov(keys)
-        M = [(step.key_a, step.A)] + ([(step.key_b, step.B)] if step.key_b is not None else [])
-        P = sum(Ma @ K[(a, b)] @ Mb.T for a, Ma in M for b, Mb in M) + conditional_cov(step)
-        return step.pose, 0.5 * (P + P.T)
+        return step.pose, self._joint(step, step)[:3, :3]
 
     def relative_poses(self, pairs) -> tuple[np.ndarray, np.ndarray]:
         """For step pairs ``(i, j)``: the pose of j seen from i, (N, 3) as (x, y, θ) in i's
         frame, and its (N, 3, 3) covariance from the joint marginal of the keyframes around
         both and the bridges between (:func:`slam.keyframe_bridge.joint_of_steps`). Needs the
         finished solution (``smooth``: after :meth:`batch`)."""
-        from slam.keyframe_bridge import joint_of_steps, relative_jacobians
+        from slam.keyframe_bridge import relative_jacobians
+        from slam.relations import relative_poses
 
-        if self._solution is None:
+        if not self.solved:
             raise GraphError("relative poses need the finished batch solution")
-        rel, covs = [], []
+        starts, ends, covs = [], [], []
         for i, j in pairs:
             s, t = self._bridged(int(i)), self._bridged(int(j))
-            keys = [s.key_a, t.key_a] + [b for b in (s.key_b, t.key_b) if b is not None]
-            P = joint_of_steps(s, t, self._keys_cov(keys))
-            J_i, J_j = relative_jacobians(s.pose, t.pose)
-            J = np.hstack((J_i, J_j))
-            c, sn = np.cos(s.pose[2]), np.sin(s.pose[2])
-            dx, dy = t.pose[0] - s.pose[0], t.pose[1] - s.pose[1]
-            rel.append([c * dx + sn * dy, -sn * dx + c * dy, wrap_angle(t.pose[2] - s.pose[2])])
-            covs.append(J @ P @ J.T)
-        return np.array(rel).reshape(-1, 3), np.array(covs).reshape(-1, 3, 3)
+            J = np.hstack(relative_jacobians(s.pose, t.pose))
+            covs.append(J @ self._joint(s, t) @ J.T)
+            starts.append(s.pose)
+            ends.append(t.pose)
+        rel = relative_poses(np.reshape(starts, (-1, 3)), np.reshape(ends, (-1, 3)))
+        return rel, np.array(covs).reshape(-1, 3, 3)
+
+    @property
+    def solved(self) -> bool:
+        """Whether the batch solution the steps' poses are read from exists."""
+        return self._solution is not None
+
+    def _joint(self, s, t) -> np.ndarray:
+        """(6, 6) world covariance of two bridged steps (keyframes' joint marginal and
+        bridges, :func:`slam.keyframe_bridge.joint_of_steps`)."""
+        from slam.keyframe_bridge import joint_of_steps
+
+        keys = [s.key_a, t.key_a] + [b for b in (s.key_b, t.key_b) if b is not None]
+        return joint_of_steps(s, t, self._keys_cov(keys))
 
     def batch(self):
         """Levenberg-Marquardt over the whole graph from the iSAM2 estimate; returns

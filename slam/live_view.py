@@ -10,6 +10,7 @@ of them at once. ``--view-rate`` caps the sends a second (:mod:`viz.live`).
 from __future__ import annotations
 
 import sys
+from contextlib import contextmanager
 
 from slam.evaluation import chi2_band, step_metrics
 
@@ -76,6 +77,18 @@ class LiveView:
                     f"lineslam: the live view could not send everything: {problem}", file=sys.stderr
                 )
         self.seconds = before + time.perf_counter() - start
+
+
+@contextmanager
+def closed_if_failed(view: LiveView | None):
+    """Around the mapping: if it fails (or is interrupted), close ``view`` — what was sent is
+    kept and the file gets its footer — and let the failure go on."""
+    try:
+        yield
+    except BaseException:
+        if view is not None:
+            view.close()
+        raise
 
 
 def open_live_view(args, prefix: str, bias: bool = False, walls=None) -> LiveView | None:
