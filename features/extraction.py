@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from features.correlated_bias import bias_roots, observation_geometry
 from features.errors import FeatureError
 from features.noise import NoisePolicy, line_covariances
 from features.polar_fit import MAX_RANGE, as_real
@@ -157,6 +158,15 @@ class LineFeature:
         For the ``bias-state`` policy: d(alpha, d) / d(k, w), the line's Jacobian with respect to
         the scanner parameters the estimator carries (:func:`features.bias_sensitivities`);
         None for the other policies.
+    bias_root : (2, S) ndarray or None
+        For the ``correlated`` policies: ``L``, the signed error of each systematic source at
+        its bound (constant, range, incidence, and tilt when the profile has one), the root of
+        the stationary covariance of the line's systematic error
+        (:func:`features.correlated_bias.bias_roots`); None for the other policies.
+    geometry : (3,) ndarray or None
+        For the ``correlated`` policies: the observation's geometry ``(d, r_1 / sqrt(cos
+        beta_1), r_n / sqrt(cos beta_n))`` that sets the correlation of its systematic error
+        with another observation (:func:`features.correlated_bias.observation_geometry`).
     """
 
     alpha: float
@@ -171,6 +181,8 @@ class LineFeature:
     length: float
     policy: NoisePolicy
     sensitivity: np.ndarray | None = None
+    bias_root: np.ndarray | None = None
+    geometry: np.ndarray | None = None
 
 
 def extract_lines(
@@ -276,7 +288,8 @@ def extract_geometry(scan: Scan, config: ExtractionConfig) -> LineGeometry | Non
 
 def lines_with_policy(geometry: LineGeometry | None, chosen: NoisePolicy) -> list[LineFeature]:
     """The lines of :func:`extract_geometry`'s result with the covariance of the policy
-    ``chosen`` (and, for ``bias-state``, the sensitivities)."""
+    ``chosen`` (and, for ``bias-state``, the sensitivities; for the ``correlated`` policies
+    the roots and geometries)."""
     if geometry is None:
         return []
     g = geometry
@@ -287,6 +300,11 @@ def lines_with_policy(geometry: LineGeometry | None, chosen: NoisePolicy) -> lis
         if chosen is NoisePolicy.BIAS_STATE
         else [None] * g.alpha.size
     )
+    roots = geometry_of = [None] * g.alpha.size
+    if chosen.correlated:
+        with_tilt = "tilt" in g.bounds[0].names  # the profile's sources, in every scan
+        roots = bias_roots(deterministic if with_tilt else deterministic[:, :3])
+        geometry_of = observation_geometry(g.d, g.endpoints)
     features = []
     for j in range(g.alpha.size):
         indices = g.beam_index[g.seg_s[j] : g.seg_e[j]]
@@ -304,6 +322,8 @@ def lines_with_policy(geometry: LineGeometry | None, chosen: NoisePolicy) -> lis
                 length=float(g.length[j]),
                 policy=chosen,
                 sensitivity=sensitivity[j],
+                bias_root=roots[j],
+                geometry=geometry_of[j],
             )
         )
     return features

@@ -22,6 +22,14 @@ The values of :class:`NoisePolicy` are the CLI's ``--noise`` choices.
   source of eq. 20 (``k (r - r_min)``: a PLS's slope resets at every signal band, a sawtooth that
   no single global slope describes), the tilt and quantization. With a bias-free scanner (all
   bounds zero) it is ``cov_random``: the naive policy.
+- ``correlated``: the systematic error of each landmark's lines is a state of the estimator, a
+  unit Gauss-Markov process ``u_j`` per landmark scaled by the line's own bound, ``L u_j``
+  with ``L = diag(bound_alpha, bound_d)`` over the constant, range, incidence (and tilt)
+  sources, correlated between two observations of the landmark by the change of their
+  geometry (:mod:`features.correlated_bias`). The line's covariance keeps what changes from
+  scan to scan: ``cov = cov_random + Q Q^T``.
+- ``correlated-consider``: the same process, tracked in the covariance but never estimated
+  (a Schmidt-Kalman *consider* filter): the update's gain for ``u_j`` is zero.
 """
 
 from __future__ import annotations
@@ -38,6 +46,14 @@ class NoisePolicy(StrEnum):
     INFLATED = "inflated"
     INFLATED_SOURCES = "inflated-sources"
     BIAS_STATE = "bias-state"
+    CORRELATED = "correlated"
+    CORRELATED_CONSIDER = "correlated-consider"
+
+    @property
+    def correlated(self) -> bool:
+        """Whether the policy carries each landmark's systematic error as a correlated
+        process (``L`` and the observation geometry on every line)."""
+        return self in (NoisePolicy.CORRELATED, NoisePolicy.CORRELATED_CONSIDER)
 
     @classmethod
     def parse(cls, value) -> NoisePolicy:
@@ -82,6 +98,8 @@ def line_covariances(
         out[:, 0, 0] += worst[:, 0] ** 2
         out[:, 1, 1] += worst[:, 1] ** 2
         return out
+    if policy.correlated:  # the systematic error is the estimator's process; quantization stays
+        return cov_random + quantization @ np.swapaxes(quantization, 1, 2)
     if policy is NoisePolicy.BIAS_STATE:  # the incidence error is the estimator's state
         sources = sources[:, [0, 1] + list(range(3, sources.shape[1])), :]
     rank_one = np.einsum("msi,msj->mij", sources, sources)

@@ -44,7 +44,11 @@ class SystematicParams:
 
     Defaults are the paper's values (sec. 4.2): ``r_b = 5 cm`` constant bias, ``k = 0.03`` bias
     slope with range, ``w = 2 cm`` incidence coefficient, ``b = 0.17 cm`` quantization bias
-    amplitude, ``q_r = 5 cm`` quantization step, no laser-plane tilt (radians).
+    amplitude, ``q_r = 5 cm`` quantization step, no laser-plane tilt (radians). ``band_width``
+    is the width of the PLS's signal bands in equivalent range (sec. 3.1; 1 m as
+    :class:`sensors.pls_model.ScannerErrorModel` has it, ``inf`` for a scanner with one band):
+    not part of the bounds, it sets how far the ``correlated`` noise policy carries a line's
+    systematic error (:mod:`features.correlated_bias`).
     """
 
     r_b: float = 0.05
@@ -53,6 +57,7 @@ class SystematicParams:
     b: float = 0.0017
     q_r: float = 0.05
     tilt: float = 0.0
+    band_width: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("r_b", "k", "w", "b", "q_r", "tilt"):
@@ -62,6 +67,12 @@ class SystematicParams:
             object.__setattr__(self, name, value)
         if self.q_r <= 0.0:
             raise FeatureError(f"SystematicParams.q_r must be positive, got {self.q_r}")
+        band_width = as_real(self.band_width, "SystematicParams.band_width")
+        if not band_width > 0.0:  # inf (one band) is allowed, nan and <= 0 are not
+            raise FeatureError(
+                f"SystematicParams.band_width must be positive (inf: one band), got {band_width}"
+            )
+        object.__setattr__(self, "band_width", band_width)
         if abs(self.tilt) >= 0.5 * math.pi:
             raise FeatureError(
                 f"SystematicParams.tilt must be within (-pi/2, pi/2), got {self.tilt}"

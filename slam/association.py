@@ -183,6 +183,14 @@ def associate(view, lines, endpoints_world, extents: Extents, config: Associatio
         R_gate = R + J_b @ view.bias_cov @ np.swapaxes(J_b, 1, 2)
     else:
         z_gate, R_gate = z, R
+    roots = geometries = None
+    if lines[0].bias_root is not None:
+        # the correlated bias: the individual gate sees it at its stationary covariance
+        # (conservative: it leaves out how the bias and the landmark it built are correlated);
+        # the joint test reads the view's states where it holds them
+        roots = np.array([ln.bias_root for ln in lines])
+        geometries = np.array([ln.geometry for ln in lines])
+        R_gate = R_gate + roots @ np.swapaxes(roots, 1, 2)
     d2, _ = individual_compatibility(view, z_gate, R_gate, endpoints_world, extents, config)
     compatible = d2.copy()  # for the novelty test, short lines included
     short = np.array([ln.length < config.min_match_length for ln in lines])
@@ -191,7 +199,7 @@ def associate(view, lines, endpoints_world, extents: Extents, config: Associatio
     if config.method == "jcbb" and view.n_landmarks:
         # the joint test needs the cross-covariances of the pose and the candidates
         candidates = np.flatnonzero(np.any(d2 <= gate, axis=0))
-        assignment = _jcbb(view.joint(candidates), z, R, d2, gate, config, J_b)
+        assignment = _jcbb(view.joint(candidates), z, R, d2, gate, config, J_b, roots, geometries)
     else:
         assignment = np.full(m, SKIP)
         for i in range(m):
@@ -230,7 +238,7 @@ def bias_sensitivities(view, lines):
     return np.array([ln.sensitivity for ln in lines])
 
 
-def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
+def _jcbb(view, z, R, d2, gate, config, J_b=None, roots=None, geometries=None) -> np.ndarray:
     """Joint compatibility branch and bound over the individually compatible candidates.
 
     Every candidate pairing is linearised once per scan: the stacked innovation of all of
@@ -247,9 +255,12 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None) -> np.ndarray:
     if not flat:
         return np.full(m, SKIP)
     rows = {pair: 2 * a for a, pair in enumerate(flat)}  # each pairing's first row
+    lines_of = [i for i, _ in flat]
     nu_all, S_all = view.innovation(
         [(j, z[i], R[i]) for i, j in flat],
-        None if J_b is None else J_b[[i for i, _ in flat]],
+        None if J_b is None else J_b[lines_of],
+        None if roots is None else roots[lines_of],
+        None if geometries is None else geometries[lines_of],
     )
 
     def joint_d2(pairs):

@@ -3,7 +3,15 @@
 The state is ``[x, y, theta, b_1..b_B, alpha_1, d_1, ..., alpha_L, d_L]`` (world frame), where
 the optional ``b`` are scanner parameters estimated as random constants (the ``bias-state``
 noise policy: a line observation is ``h(pose, line) + J_b b`` with the line's sensitivity
-``J_b``; ``B = 0`` otherwise). Prediction is
+``J_b``; ``B = 0`` otherwise). Under the ``correlated`` policies the state augmentation goes on
+with ``[u_1, ..., u_L]``, each landmark's unit Gauss-Markov bias state
+(:class:`slam.estimator.CorrelatedBias`): an observation of landmark j is ``h(pose, line_j) +
+L u_j``; before it, ``u_j`` is carried from j's last observation, ``u_j <- rho u_j``, ``P``'s
+rows and columns of ``u_j`` times ``rho`` and ``(1 - rho^2) I`` added to its block (the
+process's transition, O(n)). With ``consider`` the update's gain rows of every ``u_j`` are set
+to zero — the Schmidt-Kalman consider filter, whose covariance, by the Joseph form (valid for
+any gain), is that of the estimate it makes while the ``u_j`` stay at their zero mean.
+Prediction is
 block-sparse (only the robot rows and columns change); an update touches only the robot and the
 observed landmarks through a sparse H; landmark augmentation adds the full cross-covariances
 ``P_new = [[P, P Gx^T], [Gx P, Gx Pxx Gx^T + Gz R Gz^T]]`` in one place (:meth:`add_landmark`).
@@ -42,6 +50,7 @@ from features import Pose2, wrap_angle
 from sensors.odometry import Odometry
 from slam.estimator import (
     Correction,
+    CorrelatedBias,
     EstimatorError,
     GaussianMap,
     Observation,
@@ -81,6 +90,8 @@ class LineEKF(GaussianMap):
         Prior of the scanner parameters carried as states (none by default).
     fej : bool
         First-estimates Jacobians (see the module docstring).
+    correlated : CorrelatedBias, optional
+        Carry each landmark's correlated bias state (see the module docstring).
     """
 
     def __init__(
@@ -93,6 +104,7 @@ class LineEKF(GaussianMap):
         bias0=None,
         bias_cov0=None,
         fej: bool = False,
+        correlated: CorrelatedBias | None = None,
     ):
         pose0 = np.asarray(pose0, dtype=float)
         P0 = np.asarray(P0, dtype=float)
@@ -115,7 +127,11 @@ class LineEKF(GaussianMap):
         P = np.zeros((3 + nb, 3 + nb))
         P[:3, :3] = P0
         P[3:, 3:] = bias_cov0
-        super().__init__(np.concatenate((pose0, bias0)), P, 3 + nb, T_robot_laser)
+        if correlated is not None and correlated.consider and engine == "filterpy":
+            raise FilterError(
+                "the consider update needs the sparse engine (filterpy's gain is its own)"
+            )
+        super().__init__(np.concatenate((pose0, bias0)), P, 3 + nb, T_robot_laser, correlated)
         self.fej = bool(fej)
         if self.fej:
             self.first_landmarks = np.zeros((0, 2))
@@ -153,9 +169,11 @@ class LineEKF(GaussianMap):
 
     # --- update --------------------------------------------------------------------------------
 
-    def update(self, pairs, sensitivities=None) -> float:
+    def update(self, pairs, sensitivities=None, roots=None, geometries=None) -> float:
         """One stacked EKF update with ``pairs = [(landmark j, z (2,), R (2, 2)), ...]`` (and,
-        with bias states, each line's sensitivity (2, B) in ``sensitivities``).
+        with bias states, each line's sensitivity (2, B) in ``sensitivities``; with correlated
+        bias states, each line's root (2, 2) and geometry (3,) in ``roots`` and
+        ``geometries``).
 
         Returns the normalised innovation squared (NIS, with ``2 len(pairs)`` dof). Raises
         :class:`FilterError` and leaves the state untouched if the update is not possible.
@@ -169,8 +187,44 @@ class LineEKF(GaussianMap):
                 raise FilterError("each update pair needs a (2,) line and a (2, 2) covariance")
             if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R_i))):
                 raise FilterError("update got a non-finite measurement or covariance")
+        if self.correlated is not None and (roots is None or geometries is None):
+            raise FilterError("an update with correlated bias states needs roots and geometries")
+        committed = (self.x, self.P)
+        if self.correlated is not None:  # the update reads the states carried to this scan
+            self.x, self.P = self._carried(pairs, geometries)
         try:
-            nu, cols, H, R, z_hat = self.linearise(pairs, sensitivities)
+            x_new, P_new, nis, dof = self._updated(pairs, sensitivities, roots)
+        finally:
+            self.x, self.P = committed
+        self.x, self.P = x_new, P_new
+        if self.correlated is not None:
+            for (j, _, _), g in zip(pairs, geometries, strict=True):
+                self.last_geometry[int(j)] = g
+        self.last_nis, self.last_dof = nis, dof
+        return nis
+
+    def _carried(self, pairs, geometries):
+        """``(x, P)`` with each observed landmark's correlated bias state carried to this
+        observation (from the geometry of its last one to that of its first line in
+        ``pairs``), as new arrays."""
+        rho: dict[int, float] = {}
+        for (j, _, _), g in zip(pairs, geometries, strict=True):
+            if int(j) not in rho:
+                rho[int(j)] = self.correlated.rho(g, self.last_geometry[int(j)])
+        idx = self.correlated_index(np.fromiter(rho, dtype=int)).ravel()
+        f = np.repeat(np.fromiter(rho.values(), dtype=float), self.correlated.sources)
+        x, P = self.x.copy(), self.P.copy()
+        x[idx] *= f
+        P[idx, :] *= f[:, None]
+        P[:, idx] *= f[None, :]
+        P[idx, idx] += 1.0 - f**2
+        return x, P
+
+    def _updated(self, pairs, sensitivities, roots):
+        """The updated ``(x, P)``, NIS and dof from the current state (which it leaves as it
+        is); :class:`FilterError` where the update is not possible."""
+        try:
+            nu, cols, H, R, z_hat = self.linearise(pairs, sensitivities, roots)
         except EstimatorError as exc:
             raise FilterError(str(exc)) from None
         S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
@@ -185,12 +239,10 @@ class LineEKF(GaussianMap):
         else:
             x_new, P_new, S = self._sparse_update(nu, cols, H, R)
         x_new[2] = wrap_angle(x_new[2])
-        x_new[self.offset :: 2] = wrap_angle(x_new[self.offset :: 2])
+        alphas = slice(self.offset, self.lines_end, 2)
+        x_new[alphas] = wrap_angle(x_new[alphas])
         self._check(x_new, P_new)
-        nis = float(nu @ np.linalg.solve(S, nu))
-        self.x, self.P = x_new, P_new
-        self.last_nis, self.last_dof = nis, nu.size
-        return nis
+        return x_new, P_new, float(nu @ np.linalg.solve(S, nu)), nu.size
 
     def _sparse_update(self, nu, cols, H, R):
         PHt = self.P[:, cols] @ H.T  # (n, 2k)
@@ -202,6 +254,8 @@ class LineEKF(GaussianMap):
             raise FilterError("innovation covariance is not positive definite") from None
         del L  # S is positive definite: its (small) inverse is well defined
         K = PHt @ np.linalg.inv(S)
+        if self.correlated is not None and self.correlated.consider:
+            K[self.lines_end :] = 0.0  # consider: the bias states are never estimated
         x_new = self.x + K @ nu
         # Joseph form, expanded: P - K H P - (K H P)^T + K S K^T. With A = K (H P - S K^T / 2)
         # this is P - A - A^T: one n x 2k x n product, and exactly symmetric.
@@ -231,13 +285,17 @@ class LineEKF(GaussianMap):
 
     # --- augmentation --------------------------------------------------------------------------
 
-    def add_landmark(self, z, R, sensitivity=None) -> int:
+    def add_landmark(self, z, R, sensitivity=None, root=None, geometry=None) -> int:
         """Add the landmark seen as sensor line ``z`` with covariance ``R`` (and, with bias
-        states, the line's sensitivity (2, B)); returns its index.
+        states, the line's sensitivity (2, B); with correlated bias states, its root ``L``
+        (2, 2) and geometry (3,)); returns its index.
 
         The new line is ``g(pose, z - J_b b)``, so ``P_new = [[P, P Gx^T], [Gx P, Gx P_xx Gx^T +
         Gz R Gz^T]]`` where Gx = [G_pose, -G_z J_b] touches only the robot pose and the bias
-        states (the new line depends on them and the measurement only).
+        states (the new line depends on them and the measurement only). With correlated bias
+        states the line was seen with the error ``L u`` of a new state ``u ~ N(0, I_S)``: the line
+        gets ``Gz L L^T Gz^T`` more and the cross-covariance ``-Gz L`` with ``u``, which joins
+        the state after the other landmarks' ``u``.
         """
         z, R = _checked(z, R, 2, "add_landmark: the line")
         o, nb = self.offset, self.n_bias
@@ -249,23 +307,63 @@ class LineEKF(GaussianMap):
                 )
             J_b = np.asarray(sensitivity, dtype=float)
             z = z - J_b @ self.x[3:o]
+        if self.correlated is not None:
+            if root is None or geometry is None:
+                raise FilterError(
+                    "a landmark with a correlated bias state needs a root and a geometry"
+                )
+            root, geometry = np.asarray(root, dtype=float), np.asarray(geometry, dtype=float)
+            S = self.correlated.sources
+            if root.shape != (2, S) or geometry.shape != (3,):
+                raise FilterError(f"add_landmark needs a (2, {S}) bias root and a (3,) geometry")
+            if not (np.all(np.isfinite(root)) and np.all(np.isfinite(geometry))):
+                raise FilterError("add_landmark: the bias root or geometry is not finite")
         line_w, G_pose, G_z = line_to_world(self.x[:3], z, self.T_robot_laser)
         G = np.hstack((G_pose, -G_z @ J_b))  # w.r.t. [pose, bias]
         n = self.x.size
         cross = G @ self.P[:o, :]  # Gx P, (2, n)
         P_ll = G @ self.P[:o, :o] @ G.T + G_z @ R @ G_z.T
-        P_new = np.empty((n + 2, n + 2))
-        P_new[:n, :n] = self.P
-        P_new[n:, :n] = cross
-        P_new[:n, n:] = cross.T
-        P_new[n:, n:] = 0.5 * (P_ll + P_ll.T)
-        self.x = np.concatenate((self.x, line_w))
+        if self.correlated is None:
+            P_new = np.empty((n + 2, n + 2))
+            P_new[:n, :n] = self.P
+            P_new[n:, :n] = cross
+            P_new[:n, n:] = cross.T
+            P_new[n:, n:] = 0.5 * (P_ll + P_ll.T)
+            self.x = np.concatenate((self.x, line_w))
+        else:
+            G_u = -G_z @ root  # d line / d u
+            P_ll = P_ll + G_u @ G_u.T
+            self.x, P_new = _with_landmark(self.x, self.P, self.lines_end, line_w, cross, P_ll, G_u)
+            self.last_geometry = np.vstack((self.last_geometry, geometry))
         self.P = P_new
         if self.first_landmarks is not None:
             self.first_landmarks = np.vstack((self.first_landmarks, line_w))
         if self._kf is not None:
             self._kf.resize(self.x.size)
         return self.n_landmarks - 1
+
+
+def _with_landmark(x, P, a: int, line_w, cross, P_ll, G_u):
+    """The state ``[head and lines (a), u's]`` grown to ``[head and lines, new line, u's,
+    new u]``: the new line's covariance ``P_ll``, its cross-covariance ``cross`` (2, n) with
+    the old state and ``G_u`` (2, S) with the new ``u ~ N(0, I_S)``, independent of everything
+    else."""
+    n, S = x.size, G_u.shape[1]
+    m = n + 2 + S
+    P_new = np.zeros((m, m))
+    old = np.r_[0:a, a + 2 : n + 2]  # where the old state goes
+    P_new[:a, :a] = P[:a, :a]
+    P_new[:a, a + 2 : n + 2] = P[:a, a:]
+    P_new[a + 2 : n + 2, :a] = P[a:, :a]
+    P_new[a + 2 : n + 2, a + 2 : n + 2] = P[a:, a:]
+    P_new[a : a + 2, old] = cross
+    P_new[old, a : a + 2] = cross.T
+    P_new[a : a + 2, a : a + 2] = 0.5 * (P_ll + P_ll.T)
+    P_new[n + 2 :, n + 2 :] = np.eye(S)
+    P_new[a : a + 2, n + 2 :] = G_u
+    P_new[n + 2 :, a : a + 2] = G_u.T
+    x_new = np.concatenate((x[:a], line_w, x[a:], np.zeros(S)))
+    return x_new, P_new
 
 
 class _FilterpyEKF:
@@ -335,6 +433,7 @@ class EKFEstimator:
         fej: bool = False,
         engine: str = "sparse",
         update_mode: str = "stacked",
+        correlated: CorrelatedBias | None = None,
     ):
         if update_mode not in UPDATE_MODES:
             raise FilterError(
@@ -342,7 +441,14 @@ class EKFEstimator:
             )
         b0, B0 = (None, None) if bias_prior is None else bias_prior
         self.filter = LineEKF(
-            pose0, P0, T_robot_laser, engine=engine, bias0=b0, bias_cov0=B0, fej=fej
+            pose0,
+            P0,
+            T_robot_laser,
+            engine=engine,
+            bias0=b0,
+            bias_cov0=B0,
+            fej=fej,
+            correlated=correlated,
         )
         self.T_robot_laser = T_robot_laser
         self.update_mode = update_mode
@@ -361,7 +467,9 @@ class EKFEstimator:
 
     def correct(self, observations: Sequence[Observation]) -> Correction:
         ekf = self.filter
-        check_observations(observations, ekf.n_landmarks, ekf.n_bias)
+        correlated = ekf.correlated is not None
+        sources = ekf.correlated.sources if correlated else 0
+        check_observations(observations, ekf.n_landmarks, ekf.n_bias, sources)
         k = len(observations)
         landmarks = np.full(k, -1)
         created = np.zeros(k, dtype=bool)
@@ -373,24 +481,35 @@ class EKFEstimator:
         sens = None
         if ekf.n_bias:
             sens = np.array([observations[i].sensitivity for i in used]).reshape(-1, 2, ekf.n_bias)
+        roots = geometries = None
+        if correlated:
+            roots = np.array([observations[i].root for i in used]).reshape(-1, 2, sources)
+            geometries = np.array([observations[i].geometry for i in used]).reshape(-1, 3)
         nis, dof = 0.0, 0
         if pairs:
             if self.update_mode == "stacked":
-                nis, dof = ekf.update(pairs, sens), 2 * len(pairs)
+                nis, dof = ekf.update(pairs, sens, roots, geometries), 2 * len(pairs)
             else:  # line by line, all or nothing: a failed line undoes the ones before it
                 x0, P0 = ekf.x.copy(), ekf.P.copy()
+                geometry0 = ekf.last_geometry.copy()
                 try:
                     for m, pair in enumerate(pairs):
-                        nis += ekf.update([pair], None if sens is None else sens[m : m + 1])
+                        one = slice(m, m + 1)
+                        nis += ekf.update(
+                            [pair],
+                            None if sens is None else sens[one],
+                            None if roots is None else roots[one],
+                            None if geometries is None else geometries[one],
+                        )
                         dof += 2
                 except FilterError:
-                    ekf.x, ekf.P = x0, P0
+                    ekf.x, ekf.P, ekf.last_geometry = x0, P0, geometry0
                     raise
         for i in used:
             landmarks[i] = observations[i].landmark
         for i, o in enumerate(observations):
             if o.landmark is None:
-                landmarks[i] = ekf.add_landmark(o.z, o.R, o.sensitivity)
+                landmarks[i] = ekf.add_landmark(o.z, o.R, o.sensitivity, o.root, o.geometry)
                 created[i] = True
                 initial[i] = ekf.landmark(landmarks[i])
         return Correction(landmarks, created, initial, nis, dof)

@@ -44,12 +44,41 @@ class Observation:
     ``z`` (2,) is the sensor-frame line ``(alpha, d)``, ``R`` (2, 2) its covariance under the
     noise policy, ``sensitivity`` (2, B) its Jacobian w.r.t. the bias states (None without
     any), and ``landmark`` the index of the landmark it observes, or None for a new one.
+    Under the ``correlated`` policies ``root`` (2, S) is ``L``, the signed error of each
+    systematic source at its bound (the root of the stationary covariance of the line's
+    systematic error), and ``geometry`` (3,) the
+    observation's geometry (:mod:`features.correlated_bias`); None otherwise.
     """
 
     z: np.ndarray
     R: np.ndarray
     sensitivity: np.ndarray | None = None
     landmark: int | None = None
+    root: np.ndarray | None = None
+    geometry: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class CorrelatedBias:
+    """The ``correlated`` policies' model, as an estimator carries it: each landmark j has a
+    unit Gauss-Markov state ``u_j`` (``sources``,: one coefficient per systematic source), an
+    observation of it is ``h(pose, line_j) + L u_j`` (``L`` (2, sources) the observation's
+    ``root``), and between two observations of j with geometries
+    ``g_a`` and ``g_b``, ``u_j <- rho u_j + sqrt(1 - rho^2) xi`` with ``rho =``
+    :func:`features.correlated_bias.bias_correlation` ``(g_a, g_b, band_width)``.
+    ``consider``: the states are tracked in the covariance but never estimated (Schmidt-Kalman;
+    a filter's treatment)."""
+
+    band_width: float = 1.0
+    consider: bool = False
+    sources: int = 3
+
+    def rho(self, g_new, g_last) -> float:
+        """The correlation between the systematic errors of two observations of one
+        landmark."""
+        from features.correlated_bias import bias_correlation
+
+        return float(bias_correlation(g_new, g_last, self.band_width))
 
 
 @dataclass(frozen=True)
@@ -69,11 +98,15 @@ class Correction:
     dof: int
 
 
-def check_observations(observations: Sequence[Observation], n_landmarks: int, n_bias: int):
+def check_observations(
+    observations: Sequence[Observation], n_landmarks: int, n_bias: int, correlated: int = 0
+):
     """Refuse, before anything changes, a correction no estimator can make: a line or
     covariance of the wrong shape or not finite, a covariance that is not symmetric positive
     definite, a landmark index that does not exist, a sensitivity missing or of the wrong
-    shape for ``n_bias`` bias states. Raises :class:`EstimatorError`."""
+    shape for ``n_bias`` bias states, and for an estimator with correlated bias states of
+    ``correlated`` sources a missing, non-finite or misshapen root or geometry. Raises
+    :class:`EstimatorError`."""
     for i, o in enumerate(observations):
         z, R = np.asarray(o.z, dtype=float), np.asarray(o.R, dtype=float)
         if z.shape != (2,) or R.shape != (2, 2):
@@ -91,12 +124,27 @@ def check_observations(observations: Sequence[Observation], n_landmarks: int, n_
             raise EstimatorError(
                 f"observation {i} needs a (2, {n_bias}) sensitivity to the bias states"
             )
+        if correlated:
+            root, geometry = np.asarray(o.root, dtype=float), np.asarray(o.geometry, dtype=float)
+            if (
+                o.root is None
+                or o.geometry is None
+                or root.shape != (2, correlated)
+                or geometry.shape != (3,)
+            ):
+                raise EstimatorError(
+                    f"observation {i} needs a (2, {correlated}) bias root and a (3,) geometry "
+                    "(lines extracted with a correlated policy and the same sources)"
+                )
+            if not (np.all(np.isfinite(root)) and np.all(np.isfinite(geometry))):
+                raise EstimatorError(f"observation {i} has a non-finite bias root or geometry")
 
 
 class GaussianMap:
     """A Gaussian over ``[x, y, theta, b_1..b_B, alpha_1, d_1, ..., alpha_L, d_L]`` (world
-    frame): the state layout of the EKF and what the association's gate reads of any
-    estimator.
+    frame), followed under the ``correlated`` policies by ``[u_1, ..., u_L]`` (2 each, the
+    landmarks' correlated bias states, :class:`CorrelatedBias`): the state layout of the EKF
+    and what the association's gate reads of any estimator.
 
     Parameters
     ----------
@@ -108,13 +156,29 @@ class GaussianMap:
         Where the landmarks start in ``x`` (3 + B).
     T_robot_laser : Pose2
         The laser's mounting pose on the robot.
+    correlated : CorrelatedBias, optional
+        The landmarks' correlated bias model when the state carries ``u_1..u_L``.
+    last_geometry : (L, 3) array, optional
+        With ``correlated``: the geometry of each landmark's last observation.
     """
 
-    def __init__(self, x, P, offset: int, T_robot_laser: Pose2):
+    def __init__(
+        self,
+        x,
+        P,
+        offset: int,
+        T_robot_laser: Pose2,
+        correlated: CorrelatedBias | None = None,
+        last_geometry=None,
+    ):
         self.x, self.P, self.offset, self.T_robot_laser = x, P, int(offset), T_robot_laser
         #: each landmark's first estimate; the measurement Jacobians are taken there when set
         #: (first-estimates Jacobians), else at the current estimate
         self.first_landmarks: np.ndarray | None = None
+        self.correlated = correlated
+        self.last_geometry = (
+            np.zeros((0, 3)) if last_geometry is None else np.asarray(last_geometry, dtype=float)
+        )
 
     @property
     def n_bias(self) -> int:
@@ -122,7 +186,19 @@ class GaussianMap:
 
     @property
     def n_landmarks(self) -> int:
-        return (self.x.size - self.offset) // 2
+        per = 2 if self.correlated is None else 2 + self.correlated.sources
+        return (self.x.size - self.offset) // per
+
+    @property
+    def lines_end(self) -> int:
+        """Where the landmarks end in ``x`` (and the correlated bias states start)."""
+        return self.offset + 2 * self.n_landmarks
+
+    def correlated_index(self, j) -> np.ndarray:
+        """The indices in ``x`` of landmark j's correlated bias state (S,), or of several."""
+        j = np.asarray(j, dtype=int)
+        S = self.correlated.sources
+        return self.lines_end + S * j[..., None] + np.arange(S)
 
     @property
     def pose(self) -> np.ndarray:
@@ -145,7 +221,7 @@ class GaussianMap:
         return self.x[k : k + 2].copy()
 
     def landmarks(self) -> np.ndarray:
-        return self.x[self.offset :].reshape(-1, 2).copy()
+        return self.x[self.offset : self.lines_end].reshape(-1, 2).copy()
 
     def landmark_cov(self, j: int) -> np.ndarray:
         k = self.offset + 2 * j
@@ -162,11 +238,18 @@ class GaussianMap:
         it holds less (the graph's marginals); this one already holds it all."""
         return self
 
-    def linearise(self, pairs, sensitivities=None):
+    def linearise(self, pairs, sensitivities=None, roots=None, geometries=None):
         """The stacked observation of ``pairs = [(landmark j, z (2,), R (2, 2)), ...]``:
         innovation (2k,), the non-zero columns of H, H restricted to them (2k, c), R (2k, 2k)
         and the prediction (2k,). ``sensitivities`` (k, 2, B): each observation's Jacobian
-        w.r.t. the bias states (required when B > 0)."""
+        w.r.t. the bias states (required when B > 0).
+
+        ``roots`` (k, 2, S): each observation's correlated-bias root ``L``. With correlated
+        states, observation i of landmark j sees ``rho_i L_i u_j`` plus the fresh part of the
+        process, ``(1 - rho_i^2) L_i L_i^T`` added to its R, where ``rho_i`` correlates its
+        ``geometries[i]`` with j's last observation (``rho = 1`` without ``geometries``: the
+        states already carried to this observation). Without the states (a view that does not
+        hold them) the bias is noise at its stationary covariance: ``R_i + L_i L_i^T``."""
         k = len(pairs)
         o, nb = self.offset, self.n_bias
         ids = np.array([int(j) for j, _, _ in pairs])
@@ -194,15 +277,40 @@ class GaussianMap:
         H[rows, :, o + 2 * slot] = H_line[:, :, 0]
         H[rows, :, o + 1 + 2 * slot] = H_line[:, :, 1]
         z = np.array([z for _, z, _ in pairs], dtype=float)
+        R_blocks = np.array([R_i for _, _, R_i in pairs], dtype=float).reshape(k, 2, 2)
+        if roots is not None:
+            roots = np.asarray(roots, dtype=float).reshape(k, 2, -1)
+            outer = roots @ np.swapaxes(roots, 1, 2)
+            if self.correlated is None:
+                R_blocks = R_blocks + outer
+            else:
+                rho = np.ones(k)
+                if geometries is not None:
+                    rho = np.array(
+                        [
+                            self.correlated.rho(g, self.last_geometry[j])
+                            for j, g in zip(ids, geometries, strict=True)
+                        ]
+                    )
+                R_blocks = R_blocks + (1.0 - rho**2)[:, None, None] * outer
+                u_cols = self.correlated_index(landmarks).ravel()
+                first_u = cols.size
+                cols = np.concatenate((cols, u_cols))
+                H_u = rho[:, None, None] * roots
+                S = roots.shape[2]
+                H = np.concatenate((H, np.zeros((k, 2, u_cols.size))), axis=2)
+                for c in range(S):
+                    H[rows, :, first_u + S * slot + c] = H_u[:, :, c]
+                z_hat = z_hat + np.einsum("kij,kj->ki", H_u, self.x[self.correlated_index(ids)])
         nu = line_residual(z, z_hat).ravel()
         R = np.zeros((2 * k, 2 * k))
-        for i, (_, _, R_i) in enumerate(pairs):
-            R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_i
+        for i in range(k):
+            R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_blocks[i]
         return nu, cols, H.reshape(2 * k, cols.size), R, z_hat.ravel()
 
-    def innovation(self, pairs, sensitivities=None):
+    def innovation(self, pairs, sensitivities=None, roots=None, geometries=None):
         """``(nu, S)`` of a stacked observation, without changing anything (for gating)."""
-        nu, cols, H, R, _ = self.linearise(pairs, sensitivities)
+        nu, cols, H, R, _ = self.linearise(pairs, sensitivities, roots, geometries)
         S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
         return nu, S
 

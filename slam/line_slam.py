@@ -44,7 +44,7 @@ from slam.association import (
     endpoints_to_world,
     project_on_lines,
 )
-from slam.estimator import Estimator, Observation
+from slam.estimator import CorrelatedBias, Estimator, Observation
 from slam.loop_closure import LoopCloser
 from slam.models import line_to_world
 from slam.registry import EstimatorOptions, build_estimator, estimator_spec
@@ -206,6 +206,8 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
         line.cov,
         None if assoc.sensitivities is None else assoc.sensitivities[i],
         None if j == NEW else j,
+        line.bias_root,
+        line.geometry,
     )
 
 
@@ -236,6 +238,14 @@ class SlamConfig:
                 )
         estimator_spec(self.backend)  # a clear error for an unknown name
         NoisePolicy.parse(self.noise)
+        if (
+            NoisePolicy.parse(self.noise) is NoisePolicy.CORRELATED_CONSIDER
+            and not estimator_spec(self.backend).consider
+        ):
+            raise LineslamError(
+                f"the {self.backend} back end cannot consider the correlated bias (a filter's "
+                "Schmidt-Kalman treatment): use ekf or ekf-fej, or --noise correlated"
+            )
         if self.loop_closure and not estimator_spec(self.backend).pose_constraints:
             raise LineslamError(
                 f"loop closure adds pose constraints, which the {self.backend} back end cannot "
@@ -266,6 +276,19 @@ def bias_prior(extraction: ExtractionConfig):
     return np.zeros(bounds.size), np.diag(bounds**2)
 
 
+def correlated_bias(extraction: ExtractionConfig) -> CorrelatedBias | None:
+    """The landmarks' correlated bias model under the extraction's policy (its band width the
+    extraction's scanner model's, :attr:`features.SystematicParams.band_width`); None unless
+    the policy is ``correlated`` or ``correlated-consider``."""
+    if not extraction.policy.correlated:
+        return None
+    return CorrelatedBias(
+        extraction.systematic.band_width,
+        extraction.policy is NoisePolicy.CORRELATED_CONSIDER,
+        4 if extraction.systematic.tilt != 0.0 else 3,  # the sources of features.bias_roots
+    )
+
+
 def default_extraction(policy: str | NoisePolicy) -> ExtractionConfig:
     """The PLS extraction profile with the noise policy ``policy``."""
     return ExtractionConfig(policy=NoisePolicy.parse(policy))
@@ -284,7 +307,13 @@ def build_line_slam(
     extents = Extents()
     options = EstimatorOptions(config.ekf_engine, config.update, config.robust)
     estimator = build_estimator(
-        config.backend, pose0, T_robot_laser, bias_prior(extraction), options, extents
+        config.backend,
+        pose0,
+        T_robot_laser,
+        bias_prior(extraction),
+        options,
+        extents,
+        correlated_bias(extraction),
     )
     front_end = None
     if config.front_end == "icp":

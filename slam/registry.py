@@ -14,7 +14,7 @@ import numpy as np
 from features import LineslamError, Pose2
 from slam.association import Extents
 from slam.ekf import EKFEstimator
-from slam.estimator import INITIAL_POSE_COV, Estimator
+from slam.estimator import INITIAL_POSE_COV, CorrelatedBias, Estimator
 from slam.graph import GraphEstimator
 
 
@@ -32,18 +32,23 @@ class EstimatorOptions:
 class EstimatorSpec:
     """A named estimator: what it is, which :class:`EstimatorOptions` it reads, whether
     ``lineslam online`` offers it (``live``), whether it holds past poses and so takes loop
-    constraints (``pose_constraints``), and how it is built."""
+    constraints (``pose_constraints``), whether it can *consider* the correlated bias states
+    (``consider``: a filter's Schmidt-Kalman gain; a graph estimates every variable it holds),
+    and how it is built."""
 
     name: str
     description: str
     reads: frozenset[str]
     live: bool
     pose_constraints: bool
+    consider: bool
     build: Callable[..., Estimator]
 
 
 def _ekf(fej: bool):
-    def build(pose0, T_robot_laser, bias_prior, options: EstimatorOptions, extents) -> Estimator:
+    def build(
+        pose0, T_robot_laser, bias_prior, options: EstimatorOptions, extents, correlated
+    ) -> Estimator:
         return EKFEstimator(
             pose0,
             INITIAL_POSE_COV,
@@ -52,13 +57,21 @@ def _ekf(fej: bool):
             fej=fej,
             engine=options.ekf_engine,
             update_mode=options.update_mode,
+            correlated=correlated,
         )
 
     return build
 
 
 def _graph(smooth: bool):
-    def build(pose0, T_robot_laser, bias_prior, options: EstimatorOptions, extents) -> Estimator:
+    def build(
+        pose0, T_robot_laser, bias_prior, options: EstimatorOptions, extents, correlated
+    ) -> Estimator:
+        if correlated is not None and correlated.consider:
+            raise LineslamError(
+                "the consider treatment of the correlated bias is a filter's (Schmidt-Kalman): "
+                "use the ekf or ekf-fej back end, or --noise correlated"
+            )
         return GraphEstimator(
             pose0,
             T_robot_laser,
@@ -66,6 +79,7 @@ def _graph(smooth: bool):
             bias_prior=bias_prior,
             smooth=smooth,
             extents=extents,
+            correlated=correlated,
         )
 
     return build
@@ -76,22 +90,26 @@ _GRAPH_OPTIONS = frozenset({"robust"})
 ESTIMATORS: dict[str, EstimatorSpec] = {
     spec.name: spec
     for spec in (
-        EstimatorSpec("ekf", "the EKF", _EKF_OPTIONS, True, False, _ekf(False)),
+        EstimatorSpec("ekf", "the EKF", _EKF_OPTIONS, True, False, True, _ekf(False)),
         EstimatorSpec(
             "ekf-fej",
             "the EKF with first-estimates Jacobians",
             _EKF_OPTIONS,
             True,
             False,
+            True,
             _ekf(True),
         ),
-        EstimatorSpec("isam2", "gtsam iSAM2 (online)", _GRAPH_OPTIONS, True, True, _graph(False)),
+        EstimatorSpec(
+            "isam2", "gtsam iSAM2 (online)", _GRAPH_OPTIONS, True, True, False, _graph(False)
+        ),
         EstimatorSpec(
             "batch",
             "gtsam iSAM2, then the whole graph by batch Levenberg-Marquardt",
             _GRAPH_OPTIONS,
             False,
             True,
+            False,
             _graph(True),
         ),
     )
@@ -119,10 +137,12 @@ def build_estimator(
     bias_prior: tuple | None = None,
     options: EstimatorOptions | None = None,
     extents: Extents | None = None,
+    correlated: CorrelatedBias | None = None,
 ) -> Estimator:
     """The estimator ``name`` starting at ``pose0`` (its covariance
     :data:`~slam.estimator.INITIAL_POSE_COV`); ``extents`` is the map's, which the graph
-    reads to choose the marginals it refreshes."""
+    reads to choose the marginals it refreshes; ``correlated`` the landmarks' correlated bias
+    model (the ``correlated`` policies)."""
     spec = estimator_spec(name)
     return spec.build(
         np.asarray(pose0, dtype=float),
@@ -130,4 +150,5 @@ def build_estimator(
         bias_prior,
         EstimatorOptions() if options is None else options,
         Extents() if extents is None else extents,
+        correlated,
     )
