@@ -6,9 +6,9 @@ noise policy: a line observation is ``h(pose, line) + J_b b`` with the line's se
 ``J_b``; ``B = 0`` otherwise). Under the ``correlated`` policies the state augmentation goes on
 with ``[u_1, ..., u_L]``, each landmark's unit Gauss-Markov bias state
 (:class:`slam.estimator.CorrelatedBias`): an observation of landmark j is ``h(pose, line_j) +
-L u_j``; before it, ``u_j`` is carried from j's last observation, ``u_j <- rho u_j``, ``P``'s
-rows and columns of ``u_j`` times ``rho`` and ``(1 - rho^2) I`` added to its block (the
-process's transition, O(n)). With ``consider`` the update's gain rows of every ``u_j`` are set
+L u_j``; before it, ``u_j`` is carried from j's last observation, ``u_j <- diag(rho) u_j``,
+``P``'s rows and columns of ``u_j`` times ``rho`` and ``diag(1 - rho^2)`` added to its block
+(the process's transition, O(n)). With ``consider`` the update's gain rows of every ``u_j`` are set
 to zero — the Schmidt-Kalman consider filter, whose covariance, by the Joseph form (valid for
 any gain), is that of the estimate it makes while the ``u_j`` stay at their zero mean.
 Prediction is
@@ -207,12 +207,12 @@ class LineEKF(GaussianMap):
         """``(x, P)`` with each observed landmark's correlated bias state carried to this
         observation (from the geometry of its last one to that of its first line in
         ``pairs``), as new arrays."""
-        rho: dict[int, float] = {}
+        rho: dict[int, np.ndarray] = {}
         for (j, _, _), g in zip(pairs, geometries, strict=True):
             if int(j) not in rho:
                 rho[int(j)] = self.correlated.rho(g, self.last_geometry[int(j)])
         idx = self.correlated_index(np.fromiter(rho, dtype=int)).ravel()
-        f = np.repeat(np.fromiter(rho.values(), dtype=float), self.correlated.sources)
+        f = np.concatenate(list(rho.values()))
         x, P = self.x.copy(), self.P.copy()
         x[idx] *= f
         P[idx, :] *= f[:, None]

@@ -61,11 +61,17 @@ class Observation:
 @dataclass(frozen=True)
 class CorrelatedBias:
     """The ``correlated`` policies' model, as an estimator carries it: each landmark j has a
-    unit Gauss-Markov state ``u_j`` (``sources``,: one coefficient per systematic source), an
-    observation of it is ``h(pose, line_j) + L u_j`` (``L`` (2, sources) the observation's
-    ``root``), and between two observations of j with geometries
-    ``g_a`` and ``g_b``, ``u_j <- rho u_j + sqrt(1 - rho^2) xi`` with ``rho =``
+    unit Gauss-Markov state ``u_j`` (``sources``,: one coefficient per systematic source, in
+    the order of :func:`features.correlated_bias.bias_roots`), an observation of it is
+    ``h(pose, line_j) + L u_j`` (``L`` (2, sources) the observation's ``root``), and between
+    two observations of j with geometries ``g_a`` and ``g_b`` every coefficient moves as
+    ``u <- rho u + sqrt(1 - rho^2) xi`` with ``rho =``
     :func:`features.correlated_bias.bias_correlation` ``(g_a, g_b, band_width)``.
+
+    One law for every source: holding the constant and incidence coefficients fixed per
+    landmark (``rho = 1``, as if their columns of ``L`` described the error exactly) made the
+    filter far more optimistic in simulation (ANEES 20 against 8 over six corridor-loop runs),
+    since it then fits those columns' change with the geometry as if it were exact.
     ``consider``: the states are tracked in the covariance but never estimated (Schmidt-Kalman;
     a filter's treatment)."""
 
@@ -73,12 +79,12 @@ class CorrelatedBias:
     consider: bool = False
     sources: int = 3
 
-    def rho(self, g_new, g_last) -> float:
-        """The correlation between the systematic errors of two observations of one
-        landmark."""
+    def rho(self, g_new, g_last) -> np.ndarray:
+        """(sources,) the correlation of each source's coefficient between two observations
+        of one landmark."""
         from features.correlated_bias import bias_correlation
 
-        return float(bias_correlation(g_new, g_last, self.band_width))
+        return np.full(self.sources, float(bias_correlation(g_new, g_last, self.band_width)))
 
 
 @dataclass(frozen=True)
@@ -245,11 +251,12 @@ class GaussianMap:
         w.r.t. the bias states (required when B > 0).
 
         ``roots`` (k, 2, S): each observation's correlated-bias root ``L``. With correlated
-        states, observation i of landmark j sees ``rho_i L_i u_j`` plus the fresh part of the
-        process, ``(1 - rho_i^2) L_i L_i^T`` added to its R, where ``rho_i`` correlates its
-        ``geometries[i]`` with j's last observation (``rho = 1`` without ``geometries``: the
-        states already carried to this observation). Without the states (a view that does not
-        hold them) the bias is noise at its stationary covariance: ``R_i + L_i L_i^T``."""
+        states, observation i of landmark j sees ``L_i diag(rho_i) u_j`` plus the fresh part of
+        the process, ``L_i diag(1 - rho_i^2) L_i^T`` added to its R, where ``rho_i`` (S,)
+        correlates its ``geometries[i]`` with j's last observation (``rho = 1`` without
+        ``geometries``: the states already carried to this observation). Without the states (a
+        view that does not hold them) the bias is noise at its stationary covariance:
+        ``R_i + L_i L_i^T``."""
         k = len(pairs)
         o, nb = self.offset, self.n_bias
         ids = np.array([int(j) for j, _, _ in pairs])
@@ -284,7 +291,7 @@ class GaussianMap:
             if self.correlated is None:
                 R_blocks = R_blocks + outer
             else:
-                rho = np.ones(k)
+                rho = np.ones(roots.shape[::2])
                 if geometries is not None:
                     rho = np.array(
                         [
@@ -292,11 +299,12 @@ class GaussianMap:
                             for j, g in zip(ids, geometries, strict=True)
                         ]
                     )
-                R_blocks = R_blocks + (1.0 - rho**2)[:, None, None] * outer
+                fresh = roots * (1.0 - rho**2)[:, None, :]
+                R_blocks = R_blocks + fresh @ np.swapaxes(roots, 1, 2)
                 u_cols = self.correlated_index(landmarks).ravel()
                 first_u = cols.size
                 cols = np.concatenate((cols, u_cols))
-                H_u = rho[:, None, None] * roots
+                H_u = roots * rho[:, None, :]
                 S = roots.shape[2]
                 H = np.concatenate((H, np.zeros((k, 2, u_cols.size))), axis=2)
                 for c in range(S):

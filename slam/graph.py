@@ -9,6 +9,13 @@ line factor per scan over the scan's pose and all the landmarks it observes (a
 ``CustomFactor`` costs ~12 µs a call, so one per scan instead of one per line), whitened by
 the block-diagonal line covariances of the noise policy.
 
+Under the ``correlated`` policy (:class:`slam.estimator.CorrelatedBias`) every observation of
+landmark j has its own bias variable ``U(n)`` (S,): the line factor predicts ``h(pose, line_j)
++ L U(n)``, the first ``U`` of a landmark has the prior ``N(0, I)`` and each later one is
+joined to the one before by the Gauss-Markov transition ``U(n) - diag(rho) U(n') ~ N(0,
+diag(1 - rho^2))`` (:func:`markov_factor`), ``rho`` from the change of the observation
+geometry.
+
 :class:`GraphEstimator` is an :class:`~slam.estimator.Estimator`: the recipe's association
 runs on its Gaussian view (:meth:`GraphEstimator.view`): the predicted pose with its marginal
 (carried forward through the odometry like an EKF prediction) and each landmark's iSAM2
@@ -30,6 +37,7 @@ from slam.association import Extents
 from slam.estimator import (
     INITIAL_POSE_COV,
     Correction,
+    CorrelatedBias,
     EstimatorError,
     GaussianMap,
     check_observations,
@@ -72,12 +80,16 @@ def scan_factor(
     robust="none",
     bias_key=None,
     sensitivities=None,
+    correlated_keys=None,
+    roots=None,
 ):
-    """One CustomFactor over ``[pose_key, *landmark_keys(, bias_key)]``: observation i sees
-    landmark ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance ``covs[i]``; ``robust``
-    wraps the Gaussian in a Huber (k = 1.345) or Cauchy (k = 2.3849) kernel on the whitened
-    error. With ``bias_key`` the scanner-parameter variable adds ``sensitivities[i] @ b`` to
-    observation i's prediction (the bias-state policy)."""
+    """One CustomFactor over ``[pose_key, *landmark_keys(, bias_key)(, *correlated_keys)]``:
+    observation i sees landmark ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance
+    ``covs[i]``; ``robust`` wraps the Gaussian in a Huber (k = 1.345) or Cauchy (k = 2.3849)
+    kernel on the whitened error. With ``bias_key`` the scanner-parameter variable adds
+    ``sensitivities[i] @ b`` to observation i's prediction (the bias-state policy); with
+    ``correlated_keys`` observation i's bias variable adds ``roots[i] @ u_i`` (the correlated
+    policy)."""
     import gtsam
 
     k = len(z)
@@ -98,6 +110,7 @@ def scan_factor(
         raise GraphError(f"unknown robust kernel {robust!r}; choose one of {ROBUST_KERNELS}")
     slots = np.asarray(slots)
     J_bias = None if bias_key is None else np.asarray(sensitivities, dtype=float).reshape(2 * k, -1)
+    roots = None if correlated_keys is None else np.asarray(roots, dtype=float).reshape(k, 2, -1)
 
     def error(this, values, jacobians):
         pose = values.atPose2(pose_key)
@@ -106,6 +119,10 @@ def scan_factor(
         err, J_pose, J_line = line_scan_error(xyt, lines, z, T_robot_laser)
         if J_bias is not None:
             err = err + J_bias @ values.atVector(bias_key)
+        if roots is not None:
+            u = np.array([values.atVector(key) for key in correlated_keys])
+            err = err + np.einsum("kij,kj->ki", roots, u).ravel()
+        if J_bias is not None or roots is not None:
             err[0::2] = wrap_angle(err[0::2])
         if jacobians is not None:
             jacobians[0] = J_pose
@@ -114,12 +131,38 @@ def scan_factor(
                 for i in np.flatnonzero(slots == m):
                     J[2 * i : 2 * i + 2] = J_line[i]
                 jacobians[m + 1] = J
+            first = len(landmark_keys) + 1
             if J_bias is not None:
-                jacobians[len(landmark_keys) + 1] = J_bias
+                jacobians[first] = J_bias
+                first += 1
+            if roots is not None:
+                for i in range(k):
+                    J = np.zeros((2 * k, roots.shape[2]))
+                    J[2 * i : 2 * i + 2] = roots[i]
+                    jacobians[first + i] = J
         return err
 
     keys = [pose_key, *landmark_keys] + ([] if bias_key is None else [bias_key])
+    keys += [] if correlated_keys is None else list(correlated_keys)
     return gtsam.CustomFactor(noise, keys, error)
+
+
+def markov_factor(key_new, key_old, rho):
+    """The Gauss-Markov transition of a landmark's bias between two observations: the linear
+    factor ``u_new - diag(rho) u_old ~ N(0, diag(1 - rho^2))`` (each variance floored at
+    1e-9: a coefficient with ``rho = 1`` is the same in both)."""
+    import gtsam
+
+    rho = np.asarray(rho, dtype=float)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.maximum(1.0 - rho * rho, 1e-9)))
+    J_new, J_old = np.eye(rho.size), -np.diag(rho)
+
+    def error(this, values, jacobians):
+        if jacobians is not None:
+            jacobians[0], jacobians[1] = J_new, J_old
+        return values.atVector(key_new) - rho * values.atVector(key_old)
+
+    return gtsam.CustomFactor(noise, [key_new, key_old], error)
 
 
 def same_line_factor(key_a, key_b, sigma: float = 1e-3):
@@ -209,6 +252,8 @@ class GraphEstimator:
     #: ... and is re-solved in batch at most this many times: a graph that keeps diverging
     #: ends the run with a one-line error instead of re-solving all of itself at every scan
     max_recoveries: int = 3
+    #: the landmarks' correlated bias model (the correlated policy), or None
+    correlated: CorrelatedBias | None = None
 
     def __post_init__(self) -> None:
         import gtsam
@@ -258,6 +303,11 @@ class GraphEstimator:
                 gtsam.PriorFactorVector(self.B, mean, gtsam.noiseModel.Gaussian.Covariance(cov))
             )
             self._new_values.insert(self.B, mean)
+        if self.correlated is not None and self.correlated.consider:
+            raise GraphError("a factor graph estimates every variable: it cannot consider one")
+        #: per landmark: the key and the geometry of its last observation's bias variable
+        self._last_bias: dict[int, tuple[int, np.ndarray]] = {}
+        self._n_bias_keys = 0
         self.timings: list[tuple[float, float]] = []  # per step: (iSAM2 update, marginals) s
         self.batch_seconds: dict = {}
         #: the last estimated pose's step and heading, and the Jacobian of the prediction
@@ -503,13 +553,14 @@ class GraphEstimator:
         line's landmark starts from the line as a bias-free scanner would have seen it from
         the predicted pose. Then one iSAM2 update."""
         L = self.L
-        check_observations(observations, self.n_landmarks, self._bias.size)
+        sources = 0 if self.correlated is None else self.correlated.sources
+        check_observations(observations, self.n_landmarks, self._bias.size, sources)
         self._materialise()
         k = len(observations)
         landmarks = np.full(k, -1)
         created = np.zeros(k, dtype=bool)
         initial = np.full((k, 2), np.nan)
-        keys, slots, zs, covs, sens = [], [], [], [], []
+        keys, slots, zs, covs, sens, u_keys = [], [], [], [], [], []
         for i, o in enumerate(observations):
             j = o.landmark
             if j is None:
@@ -530,6 +581,8 @@ class GraphEstimator:
             covs.append(o.R)
             if o.sensitivity is not None:
                 sens.append(o.sensitivity)
+            if sources:
+                u_keys.append(self._bias_variable(int(j), o.geometry))
         if zs:
             self._new_graph.add(
                 scan_factor(
@@ -542,10 +595,36 @@ class GraphEstimator:
                     self.robust,
                     self.B,
                     sens if sens else None,
+                    u_keys if sources else None,
+                    [o.root for o in observations] if sources else None,
                 )
             )
         self._update(observed=[int(j) for j in landmarks])
         return Correction(landmarks, created, initial, float("nan"), 0)
+
+    def _bias_variable(self, j: int, geometry) -> int:
+        """A new bias variable for an observation of landmark j with ``geometry``: a prior
+        ``N(0, I)`` for its first, else the Gauss-Markov factor from its last one (and that
+        one's estimate times ``rho`` to start from). Returns its key."""
+        gtsam, S = self.gtsam, self.correlated.sources
+        from gtsam.symbol_shorthand import U
+
+        key = U(self._n_bias_keys)
+        self._n_bias_keys += 1
+        last = self._last_bias.get(j)
+        start = np.zeros(S)
+        if last is None:
+            self._new_graph.add(
+                gtsam.PriorFactorVector(key, start, gtsam.noiseModel.Isotropic.Sigma(S, 1.0))
+            )
+        else:
+            rho = self.correlated.rho(geometry, last[1])
+            self._new_graph.add(markov_factor(key, last[0], rho))
+            if self._estimate is not None and self._estimate.exists(last[0]):
+                start = rho * np.asarray(self._estimate.atVector(last[0]), dtype=float)
+        self._new_values.insert(key, start)
+        self._last_bias[j] = (key, np.asarray(geometry, dtype=float))
+        return key
 
     def _update(self, observed=(), relinearize: bool = False) -> None:
         try:
