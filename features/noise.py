@@ -69,6 +69,10 @@ class NoisePolicy(StrEnum):
             ) from None
 
 
+#: the policies ``lineslam demo`` and ``lineslam compare`` run side by side by default
+COMPARED_POLICIES = ("naive", "inflated", "bias-state", "correlated")
+
+
 def line_covariances(
     cov_random: np.ndarray,
     worst: np.ndarray,

@@ -18,11 +18,12 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from features.errors import LineslamError
+from features.noise import COMPARED_POLICIES as POLICIES
 from features.noise import NoisePolicy
 from slam.association import ASSOCIATION_METHODS
 from slam.ekf import EKF_ENGINES, UPDATE_MODES
 from slam.graph import ROBUST_KERNELS
-from slam.line_slam import FRONT_ENDS, REAL_BACKENDS, REAL_KEYFRAMES
+from slam.line_slam import FRONT_ENDS, REAL_BACKENDS, REAL_KEYFRAMES, SlamConfig
 from slam.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
 from slam.sources import ODOMETRY_MODES
 
@@ -159,8 +160,6 @@ def _outputs(args):
 
 
 def _config(args, backend=None, noise=None):
-    from slam.line_slam import SlamConfig
-
     return SlamConfig(
         backend=backend or args.backend,
         noise=noise or args.noise,
@@ -343,6 +342,8 @@ def _cmd_compare(args) -> int:
     build_scenario(args.scenario)  # a clear error for an unknown name, before any work
     out = writable_folder(args.out)
     pairs = tuple((b, n) for b in args.backends for n in args.noise)
+    for backend, noise in pairs:  # a clear error for a pair no run can map, before any work
+        SlamConfig(backend=backend, noise=noise)
     tasks = [
         RunTask(args.scenario, args.seed + i, pairs, args.steps, args.ekf_engine)
         for i in range(args.runs)
@@ -833,7 +834,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser(
         "demo",
         parents=[P["seeded"], P["output"], P["engine"]],
-        help="the main job: naive vs inflated vs bias-state SLAM on the default scenario",
+        help="the main job: naive vs inflated vs bias-state vs correlated SLAM on the default "
+        "scenario",
         description="Run the EKF (and the other --backends) with each noise policy on the same "
         "simulated corridor-loop data; print a table and write demo.rrd, summary.json, "
         "report.md and PNG figures (the recording and figures show the EKF runs).",
@@ -848,8 +850,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--noise",
         type=choice_list(NOISE_CHOICES),
-        default=("naive", "inflated", "bias-state"),
-        help="noise policies (default naive,inflated,bias-state; also inflated-sources)",
+        default=POLICIES,
+        help="noise policies (default " + ",".join(POLICIES) + "; also inflated-sources, "
+        "correlated-consider)",
     )
     demo.set_defaults(func=_cmd_demo)
 
@@ -886,8 +889,8 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument(
         "--noise",
         type=choice_list(NOISE_CHOICES),
-        default=("naive", "inflated"),
-        help="comma-separated: " + ", ".join(NOISE_CHOICES),
+        default=POLICIES,
+        help="comma-separated (default " + ",".join(POLICIES) + "): " + ", ".join(NOISE_CHOICES),
     )
     cmp_.add_argument("--seed", type=non_negative_int, default=0)
     cmp_.add_argument(

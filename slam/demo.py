@@ -1,7 +1,8 @@
 """The main job, ``lineslam demo``: the noise policies side by side on the default scenario.
 
 The same simulated data (scenario, seed) is run through each back end asked for (the EKF and
-iSAM2 by default) with each noise policy (naive, inflated and bias-state by default); the demo
+iSAM2 by default) with each noise policy (naive, inflated, bias-state and correlated by
+default); the demo
 writes ``demo.rrd`` (the first back end's runs, one prefix per policy, one blueprint),
 ``summary.json`` (one object per run, the keys of ``lineslam run``), ``report.md`` with the
 table, and PNG figures (maps with 2σ bands and trajectories, NEES over time with the χ² band).
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from features.noise import COMPARED_POLICIES
 from scenarios.library import DEFAULT_SCENARIO, build_scenario
 from slam.evaluation import summarize
 from slam.line_slam import SlamConfig, build_line_slam
@@ -23,7 +25,7 @@ from slam.report import demo_report, demo_table
 from slam.sources import SimulatedSource
 from viz.trace import TraceObserver
 
-POLICIES = ("naive", "inflated", "bias-state")
+POLICIES = COMPARED_POLICIES
 
 
 def run_policies(

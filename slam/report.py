@@ -159,6 +159,7 @@ def demo_report(summaries: list[dict], overhead: float) -> str:
     shown = summaries[0]["backend"]  # the back end whose runs the recording shows
     by = {s["noise"]: s for s in summaries if s["backend"] == shown}
     naive, inflated, bias = by.get("naive"), by.get("inflated"), by.get("bias-state")
+    correlated = by.get("correlated")
     lines = [
         "# lineslam demo",
         "",
@@ -197,6 +198,16 @@ def demo_report(summaries: list[dict], overhead: float) -> str:
             f"{k['std']:.4f}, w = {100 * w['estimate']:.2f} ± {100 * w['std']:.2f} cm): mean NEES "
             f"{bias['nees_pose_mean']:.1f} with {bias['nees_pose_in_band_fraction']:.0%} of the "
             f"steps in the band, ATE {bias['ate_rmse_m']:.3f} m, {bias['landmarks']} landmarks.",
+        ]
+    if correlated and correlated.get("nees_pose_mean") is not None:
+        lines += [
+            "",
+            f"The correlated filter carries each landmark's systematic error as a state that "
+            f"stays the same while the robot's view of the wall stays the same and decorrelates "
+            f"as it changes (one band width of equivalent range): mean NEES "
+            f"{correlated['nees_pose_mean']:.1f} with "
+            f"{correlated['nees_pose_in_band_fraction']:.0%} of the steps in the band, ATE "
+            f"{correlated['ate_rmse_m']:.3f} m, {correlated['landmarks']} landmarks.",
         ]
     lines += [
         "",
