@@ -340,10 +340,10 @@ def _cmd_compare(args) -> int:
 
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     build_scenario(args.scenario)  # a clear error for an unknown name, before any work
-    out = writable_folder(args.out)
     pairs = tuple((b, n) for b in args.backends for n in args.noise)
     for backend, noise in pairs:  # a clear error for a pair no run can map, before any work
         SlamConfig(backend=backend, noise=noise)
+    out = writable_folder(args.out)
     tasks = [
         RunTask(args.scenario, args.seed + i, pairs, args.steps, args.ekf_engine)
         for i in range(args.runs)

@@ -111,3 +111,20 @@ def test_corridor_loop_targets_and_naive_vs_inflated(capsys):
     assert inflated["association_precision"] >= 0.99
     assert inflated["ate_rmse_m"] < 0.1 * inflated["odometry_ate_rmse_m"]
     assert naive["nees_pose_mean"] > 5 * inflated["nees_pose_mean"]
+
+
+def test_correlated_policies_map_and_a_consider_graph_is_a_one_line_error(capsys):
+    """Both correlated policies map the office's first steps with the EKF (the recorded
+    association precision >= 99 %: the same walls as the inflated filter), and the graph back
+    ends refuse the consider treatment with one line and exit code 1, before any work."""
+    for noise in ("correlated", "correlated-consider"):
+        argv = ["run", "--scenario", "office", "--steps", "150", "--noise", noise, "--json"]
+        assert main(argv) == 0
+        summary = json.loads(capsys.readouterr().out)
+        assert summary["noise"] == noise and summary["association_precision"] >= 0.99
+    assert main(["run", "--backend", "isam2", "--noise", "correlated-consider"]) == 1
+    err = capsys.readouterr().err
+    assert "consider" in err and err.count("\n") == 1
+    assert main(["compare", "--backends", "batch", "--noise", "correlated-consider"]) == 1
+    err = capsys.readouterr().err
+    assert "consider" in err and err.count("\n") == 1
