@@ -1,9 +1,12 @@
-"""Benchmark of ``lineslam compare``: 100 runs of corridor-loop, EKF, naive and
-inflated, on the local process pool (the machine's cores). Target: <= 120 s. Writes the
-``slam.compare`` section of ``benchmarks/results.json`` with the time and the verdicts."""
+"""Benchmark of ``lineslam compare``: by default 100 runs of corridor-loop, EKF, naive and
+inflated, on the local process pool (the machine's cores), against the target of <= 120 s,
+written to the ``slam.compare`` section of ``benchmarks/results.json`` with the time and the
+verdicts. ``--scenario``, ``--backends``, ``--noise``, ``--seed``, ``--workers`` and
+``--section`` run and record another comparison (e.g. the correlated policies' 100 runs)."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -13,65 +16,64 @@ from pathlib import Path
 
 from bench_features import RESULTS, write_section
 
+TARGET_S = 120.0
+PAIR_KEYS = (
+    "backend",
+    "noise",
+    "anees_pose_mean",
+    "in_band_fraction",
+    "first_exceed_step",
+    "nis_per_dof_mean",
+    "ate_rmse_m_mean",
+    "ate_rmse_m_p90",
+    "map_d_median_m_mean",
+    "verdict",
+)
+
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="corridor-loop")
+    parser.add_argument("--runs", type=int, default=100)
+    parser.add_argument("--backends", default="ekf")
+    parser.add_argument("--noise", default="naive,inflated")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=None, help="default: the machine's cores")
+    parser.add_argument("--section", default="slam.compare")
+    args = parser.parse_args()
+    argv = ["compare", "--scenario", args.scenario, "--runs", str(args.runs)]
+    argv += ["--backends", args.backends, "--noise", args.noise, "--seed", str(args.seed)]
+    if args.workers is not None:
+        argv += ["--workers", str(args.workers)]
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
         subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "slam.cli",
-                "compare",
-                "--scenario",
-                "corridor-loop",
-                "--runs",
-                "100",
-                "--backends",
-                "ekf",
-                "--noise",
-                "naive,inflated",
-                "--out",
-                out,
-                "--quiet",
-            ],
+            [sys.executable, "-m", "slam.cli", *argv, "--out", out, "--quiet"],
             check=True,
             capture_output=True,
         )
         elapsed = time.perf_counter() - start
         summary = json.loads((Path(out) / "summary.json").read_text())
+    default = args.section == "slam.compare"
     section = {
-        "command": "compare --scenario corridor-loop --runs 100 --backends ekf "
-        "--noise naive,inflated",
+        "command": "lineslam " + " ".join(argv),
         "elapsed_s": elapsed,
-        "target_s": 120.0,
+        **({"target_s": TARGET_S} if default else {}),
         "band": summary["band"],
         "pairs": [
-            {
-                k: p[k]
-                for k in (
-                    "backend",
-                    "noise",
-                    "anees_pose_mean",
-                    "in_band_fraction",
-                    "first_exceed_step",
-                    "ate_rmse_m_mean",
-                    "ate_rmse_m_p90",
-                    "verdict",
-                )
-            }
-            | {"failures": len(p["failures"])}
+            {k: p.get(k) for k in PAIR_KEYS} | {"failures": len(p["failures"])}
             for p in summary["pairs"]
         ],
     }
-    print(f"compare, 100 runs x 2 policies: {elapsed:.0f} s (target 120 s)")
+    target = f" (target {TARGET_S:.0f} s)" if default else ""
+    print(f"compare, {args.runs} runs of {args.scenario}: {elapsed:.0f} s{target}")
     for p in section["pairs"]:
         print(
-            f"  {p['noise']}: ANEES {p['anees_pose_mean']:.2f} (band {summary['band'][0]:.2f}-"
-            f"{summary['band'][1]:.2f}), {p['in_band_fraction']:.0%} of steps in band, "
-            f"ATE {p['ate_rmse_m_mean']:.3f} m: {p['verdict']}"
+            f"  {p['backend']} / {p['noise']}: ANEES {p['anees_pose_mean']:.2f} (band "
+            f"{summary['band'][0]:.2f}-{summary['band'][1]:.2f}), {p['in_band_fraction']:.0%} "
+            f"of steps in band, ATE {p['ate_rmse_m_mean']:.3f} m: {p['verdict']}"
         )
-    write_section(RESULTS, "slam.compare", section)
+    write_section(RESULTS, args.section, section)
 
 
 if __name__ == "__main__":

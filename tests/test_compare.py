@@ -158,6 +158,8 @@ def test_compare_command_writes_its_files(tmp_path, capsys):
     assert [(p["backend"], p["noise"]) for p in summary["pairs"]] == [
         ("ekf", "naive"),
         ("ekf", "inflated"),
+        ("ekf", "bias-state"),
+        ("ekf", "correlated"),
     ]
     for p in summary["pairs"]:
         assert p["runs_ok"] == 2 and p["failures"] == [] and p["band"] == summary["band"]

@@ -56,7 +56,7 @@ def test_demo_writes_every_file(demo):
     assert [(s["backend"], s["noise"]) for s in summaries] == [
         (backend, noise)
         for backend in ("ekf", "isam2")
-        for noise in ("naive", "inflated", "bias-state")
+        for noise in ("naive", "inflated", "bias-state", "correlated")
     ]
     assert set(summaries[2]["bias"]) == {"k", "w"}
     assert all(s["steps"] == 60 and "nees_pose_mean" in s for s in summaries)
@@ -94,7 +94,7 @@ def test_demo_figures_are_images_of_the_expected_size(demo):
     from viz.rerun_log import RUN_COLOURS
 
     maps, nees = mpimg.imread(demo / "maps.png"), mpimg.imread(demo / "nees.png")
-    assert maps.shape[:2] == (495, 2310) and nees.shape[:2] == (440, 880)  # 3 maps
+    assert maps.shape[:2] == (495, 3080) and nees.shape[:2] == (440, 880)  # 4 maps
     # not blank: many distinct colours were drawn
     assert np.unique(maps.reshape(-1, maps.shape[2]), axis=0).shape[0] > 50
     assert np.unique(nees.reshape(-1, nees.shape[2]), axis=0).shape[0] > 50
@@ -106,8 +106,8 @@ def test_demo_figures_are_images_of_the_expected_size(demo):
         return int(np.sum(np.all(np.abs(image[:, :, :3] - colour) < 2 / 255, axis=2)))
 
     # one map per policy, side by side, each drawn in its own run's colour and no other's
-    runs = ("naive", "inflated", "bias-state")
-    width = maps.shape[1] // 3
+    runs = ("naive", "inflated", "bias-state", "correlated")
+    width = maps.shape[1] // 4
     for k, run in enumerate(runs):
         panel = maps[:, k * width : (k + 1) * width]
         assert pixels_of(panel, run) > 200, run

@@ -45,6 +45,8 @@ RUN_COLOURS = {
     "inflated": [60, 120, 230],
     "inflated-sources": [140, 60, 200],
     "bias-state": [40, 160, 80],
+    "correlated": [230, 150, 30],
+    "correlated-consider": [170, 110, 40],
 }
 
 
