@@ -266,6 +266,18 @@ class GraphEstimator:
         self.gtsam, self.X, self.L = gtsam, X, L
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
+        if self.correlated is not None:
+            # the bias variables enter every factor linearly (their Jacobians are L, I and
+            # -rho I whatever their values): their moving never calls for a relinearisation,
+            # and without this threshold iSAM2 relinearised most of the graph at every update
+            # (three times the time, the same estimates to 1e-10)
+            thresholds = gtsam.ISAM2ThresholdMap()
+            thresholds.insert(("x", np.full(3, 0.01)))
+            thresholds.insert(("l", np.full(2, 0.01)))
+            thresholds.insert(("u", np.full(self.correlated.sources, np.inf)))
+            if self.bias_prior is not None:
+                thresholds.insert(("b", np.full(np.size(self.bias_prior[0]), 0.01)))
+            params.setRelinearizeThreshold(thresholds)
         # check every update for variables to relinearise (gtsam's default is every 10th):
         # with the default, the ACES log's graph diverged (poses 30 km off) at a keyframe
         # whose only new factor was an odometry between; checked at every update it does not
