@@ -1,7 +1,8 @@
 """The estimator interface of the per-scan recipe, and the values that cross it.
 
-An estimator holds the robot pose, the line landmarks (world-frame ``(alpha, d)``) and, under
-the ``bias-state`` policy, the scanner parameters. :class:`slam.line_slam.LineSlam` calls it in
+An estimator holds the robot pose, the line landmarks (world-frame ``(alpha, d)``), under the
+``bias-state`` policy the scanner parameters and under the ``correlated`` policies each
+landmark's correlated bias (:class:`CorrelatedBias`). :class:`slam.line_slam.LineSlam` calls it in
 this order every scan::
 
     predict(odometry)        # move the pose (not at the first scan)
