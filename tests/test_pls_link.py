@@ -283,7 +283,9 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
     odom_path = tmp_path / "odom.log"
     with open(odom_path, "w", encoding="utf-8") as odom_out:
         emulator = Emulator(
-            scans, baud=500000, scan_period=0.002, odometry=odometry, odometry_out=odom_out
+            # the PLS's own 40 ms: online keeps up, so each scan is paired with the odometry
+            # logged with it (at 2 ms a loaded machine fell behind and paired later poses)
+            scans, baud=500000, scan_period=0.04, odometry=odometry, odometry_out=odom_out
         )
         threading.Thread(target=emulator.serve, daemon=True).start()
         try:
