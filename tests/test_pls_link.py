@@ -285,7 +285,11 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
         emulator = Emulator(
             # the PLS's own 40 ms: online keeps up, so each scan is paired with the odometry
             # logged with it (at 2 ms a loaded machine fell behind and paired later poses)
-            scans, baud=500000, scan_period=0.04, odometry=odometry, odometry_out=odom_out
+            scans,
+            baud=500000,
+            scan_period=0.04,
+            odometry=odometry,
+            odometry_out=odom_out,
         )
         threading.Thread(target=emulator.serve, daemon=True).start()
         try:
