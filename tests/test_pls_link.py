@@ -283,8 +283,8 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
     odom_path = tmp_path / "odom.log"
     with open(odom_path, "w", encoding="utf-8") as odom_out:
         emulator = Emulator(
-            # the PLS's own 40 ms: online keeps up, so each scan is paired with the odometry
-            # logged with it (at 2 ms a loaded machine fell behind and paired later poses)
+            # the PLS's own 40 ms: online keeps up with the scans (at 2 ms they outran the
+            # mapping, and which logged pose a scan was paired with depended on the load)
             scans,
             baud=500000,
             scan_period=0.04,
