@@ -172,7 +172,7 @@ class LineEKF(GaussianMap):
     def update(self, pairs, sensitivities=None, roots=None, geometries=None) -> float:
         """One stacked EKF update with ``pairs = [(landmark j, z (2,), R (2, 2)), ...]`` (and,
         with bias states, each line's sensitivity (2, B) in ``sensitivities``; with correlated
-        bias states, each line's root (2, 2) and geometry (3,) in ``roots`` and
+        bias states, each line's root (2, S) and geometry (3,) in ``roots`` and
         ``geometries``).
 
         Returns the normalised innovation squared (NIS, with ``2 len(pairs)`` dof). Raises
@@ -288,7 +288,7 @@ class LineEKF(GaussianMap):
     def add_landmark(self, z, R, sensitivity=None, root=None, geometry=None) -> int:
         """Add the landmark seen as sensor line ``z`` with covariance ``R`` (and, with bias
         states, the line's sensitivity (2, B); with correlated bias states, its root ``L``
-        (2, 2) and geometry (3,)); returns its index.
+        (2, S) and geometry (3,)); returns its index.
 
         The new line is ``g(pose, z - J_b b)``, so ``P_new = [[P, P Gx^T], [Gx P, Gx P_xx Gx^T +
         Gz R Gz^T]]`` where Gx = [G_pose, -G_z J_b] touches only the robot pose and the bias

@@ -106,13 +106,16 @@ class Correction:
 
 
 def check_observations(
-    observations: Sequence[Observation], n_landmarks: int, n_bias: int, correlated: int = 0
+    observations: Sequence[Observation],
+    n_landmarks: int,
+    n_bias: int,
+    correlated_sources: int = 0,
 ):
     """Refuse, before anything changes, a correction no estimator can make: a line or
     covariance of the wrong shape or not finite, a covariance that is not symmetric positive
     definite, a landmark index that does not exist, a sensitivity missing or of the wrong
     shape for ``n_bias`` bias states, and for an estimator with correlated bias states of
-    ``correlated`` sources a missing, non-finite or misshapen root or geometry. Raises
+    ``correlated_sources`` sources a missing, non-finite or misshapen root or geometry. Raises
     :class:`EstimatorError`."""
     for i, o in enumerate(observations):
         z, R = np.asarray(o.z, dtype=float), np.asarray(o.R, dtype=float)
@@ -131,17 +134,17 @@ def check_observations(
             raise EstimatorError(
                 f"observation {i} needs a (2, {n_bias}) sensitivity to the bias states"
             )
-        if correlated:
+        if correlated_sources:
             root, geometry = np.asarray(o.root, dtype=float), np.asarray(o.geometry, dtype=float)
             if (
                 o.root is None
                 or o.geometry is None
-                or root.shape != (2, correlated)
+                or root.shape != (2, correlated_sources)
                 or geometry.shape != (3,)
             ):
                 raise EstimatorError(
-                    f"observation {i} needs a (2, {correlated}) bias root and a (3,) geometry "
-                    "(lines extracted with a correlated policy and the same sources)"
+                    f"observation {i} needs a (2, {correlated_sources}) bias root and a (3,) "
+                    "geometry (lines extracted with a correlated policy and the same sources)"
                 )
             if not (np.all(np.isfinite(root)) and np.all(np.isfinite(geometry))):
                 raise EstimatorError(f"observation {i} has a non-finite bias root or geometry")

@@ -619,9 +619,7 @@ class GraphEstimator:
         ``N(0, I)`` for its first, else the Gauss-Markov factor from its last one (and that
         one's estimate times ``rho`` to start from). Returns its key."""
         gtsam, S = self.gtsam, self.correlated.sources
-        from gtsam.symbol_shorthand import U
-
-        key = U(self._n_bias_keys)
+        key = gtsam.symbol("u", self._n_bias_keys)
         self._n_bias_keys += 1
         last = self._last_bias.get(j)
         start = np.zeros(S)
