@@ -186,3 +186,25 @@ def joint_distance(S_all, nu_all, rows):
         w[i] = s / L[i, i]
         total += w[i] * w[i]
     return total if math.isfinite(total) else np.inf
+
+
+@njit(cache=True)
+def covariance_fault(C):
+    """What is wrong with the small covariance ``C`` (n, n): 0 nothing, 1 not finite, 2 not
+    symmetric (``|C - Cᵀ| <= 1e-15 + 1e-9 |Cᵀ|`` elementwise fails), 3 not positive
+    semi-definite (its least eigenvalue below ``-1e-12 max(1, max |C|)``)."""
+    n = C.shape[0]
+    scale = 1.0
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(C[i, j]):
+                return 1
+            scale = max(scale, abs(C[i, j]))
+    for i in range(n):
+        for j in range(n):
+            if abs(C[i, j] - C[j, i]) > 1e-15 + 1e-9 * abs(C[j, i]):
+                return 2
+    sym = 0.5 * (C + C.T)
+    if np.linalg.eigvalsh(sym)[0] < -1e-12 * scale:
+        return 3
+    return 0

@@ -249,7 +249,9 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None, roots=None, geometries=None) -
     from slam import _kernels
 
     m = z.shape[0]
-    candidates = [list(np.argsort(d2[i])[: int(np.sum(d2[i] <= gate))]) for i in range(m)]
+    order = np.argsort(d2, axis=1)
+    counts = np.count_nonzero(d2 <= gate, axis=1)
+    candidates = [order[i, : counts[i]].tolist() for i in range(m)]
     best = {"pairs": [], "d2": np.inf}
     flat = [(i, int(j)) for i in range(m) for j in candidates[i]]
     if not flat:

@@ -48,6 +48,7 @@ import numpy as np
 
 from features import Pose2, wrap_angle
 from sensors.odometry import Odometry
+from slam._kernels import covariance_fault
 from slam.estimator import (
     Correction,
     CorrelatedBias,
@@ -528,13 +529,14 @@ class EKFEstimator:
 
 
 def _check_covariance(C: np.ndarray, what: str) -> None:
-    """A small covariance must be finite, symmetric and positive semi-definite."""
-    if not np.all(np.isfinite(C)):
-        raise FilterError(f"{what} is not finite")
-    if not np.allclose(C, C.T, rtol=1e-9, atol=1e-15):
-        raise FilterError(f"{what} is not symmetric")
-    if np.min(np.linalg.eigvalsh(0.5 * (C + C.T))) < -1e-12 * max(1.0, float(np.max(np.abs(C)))):
-        raise FilterError(f"{what} is not positive semi-definite")
+    """A small covariance must be finite, symmetric and positive semi-definite
+    (:func:`slam._kernels.covariance_fault` states the tolerances)."""
+    fault = covariance_fault(np.ascontiguousarray(C, dtype=float))
+    if fault:
+        raise FilterError(f"{what} is {_COVARIANCE_FAULTS[fault]}")
+
+
+_COVARIANCE_FAULTS = {1: "not finite", 2: "not symmetric", 3: "not positive semi-definite"}
 
 
 def _checked(v, C, n: int, what: str) -> tuple[np.ndarray, np.ndarray]:

@@ -117,37 +117,71 @@ def check_observations(
     shape for ``n_bias`` bias states, and for an estimator with correlated bias states of
     ``correlated_sources`` sources a missing, non-finite or misshapen root or geometry. Raises
     :class:`EstimatorError`."""
-    for i, o in enumerate(observations):
-        z, R = np.asarray(o.z, dtype=float), np.asarray(o.R, dtype=float)
-        if z.shape != (2,) or R.shape != (2, 2):
-            raise EstimatorError(f"observation {i} needs a (2,) line and a (2, 2) covariance")
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
-            raise EstimatorError(f"observation {i} has a non-finite line or covariance")
-        if R[0, 1] != R[1, 0] or R[0, 0] <= 0.0 or np.linalg.det(R) <= 0.0:
-            raise EstimatorError(f"observation {i}'s covariance is not symmetric positive definite")
-        if o.landmark is not None and not 0 <= int(o.landmark) < n_landmarks:
-            raise EstimatorError(
-                f"observation {i} refers to landmark {o.landmark}, which does not exist "
-                f"({n_landmarks} landmarks)"
-            )
-        if n_bias and np.shape(o.sensitivity) != (2, n_bias):
-            raise EstimatorError(
-                f"observation {i} needs a (2, {n_bias}) sensitivity to the bias states"
-            )
-        if correlated_sources:
-            root, geometry = np.asarray(o.root, dtype=float), np.asarray(o.geometry, dtype=float)
-            if (
-                o.root is None
-                or o.geometry is None
-                or root.shape != (2, correlated_sources)
-                or geometry.shape != (3,)
-            ):
-                raise EstimatorError(
-                    f"observation {i} needs a (2, {correlated_sources}) bias root and a (3,) "
-                    "geometry (lines extracted with a correlated policy and the same sources)"
-                )
-            if not (np.all(np.isfinite(root)) and np.all(np.isfinite(geometry))):
-                raise EstimatorError(f"observation {i} has a non-finite bias root or geometry")
+    k = len(observations)
+    if k == 0:
+        return
+    try:  # one stacked screen of every observation; the first that fails is named
+        Z = np.array([o.z for o in observations], dtype=float)
+        R = np.array([o.R for o in observations], dtype=float)
+    except (ValueError, TypeError):
+        Z = R = None
+    if Z is None or Z.shape != (k, 2) or R.shape != (k, 2, 2):
+        i = next(
+            i
+            for i, o in enumerate(observations)
+            if np.shape(o.z) != (2,) or np.shape(o.R) != (2, 2)
+        )
+        raise EstimatorError(f"observation {i} needs a (2,) line and a (2, 2) covariance")
+    ids = np.array([-1 if o.landmark is None else int(o.landmark) for o in observations])
+    new = np.array([o.landmark is None for o in observations])
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(Z).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
+        det = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0]
+        spd = (R[:, 0, 1] == R[:, 1, 0]) & (R[:, 0, 0] > 0.0) & (det > 0.0)
+    exists = new | ((ids >= 0) & (ids < n_landmarks))
+    sensitive = np.ones(k, dtype=bool)
+    if n_bias:
+        sensitive = np.array([np.shape(o.sensitivity) == (2, n_bias) for o in observations])
+    rooted = np.ones(k, dtype=bool)
+    rooted_finite = np.ones(k, dtype=bool)
+    if correlated_sources:
+        rooted = np.array(
+            [
+                o.root is not None
+                and o.geometry is not None
+                and np.shape(o.root) == (2, correlated_sources)
+                and np.shape(o.geometry) == (3,)
+                for o in observations
+            ]
+        )
+        rooted_finite = np.array(
+            [
+                not ok or bool(np.all(np.isfinite(o.root)) and np.all(np.isfinite(o.geometry)))
+                for o, ok in zip(observations, rooted, strict=True)
+            ]
+        )
+    rules = (
+        (finite, "observation {i} has a non-finite line or covariance"),
+        (finite & spd, "observation {i}'s covariance is not symmetric positive definite"),
+        (
+            exists,
+            "observation {i} refers to landmark {landmark}, which does not exist "
+            f"({n_landmarks} landmarks)",
+        ),
+        (sensitive, f"observation {{i}} needs a (2, {n_bias}) sensitivity to the bias states"),
+        (
+            rooted,
+            f"observation {{i}} needs a (2, {correlated_sources}) bias root and a (3,) "
+            "geometry (lines extracted with a correlated policy and the same sources)",
+        ),
+        (rooted_finite, "observation {i} has a non-finite bias root or geometry"),
+    )
+    valid = np.logical_and.reduce([ok for ok, _ in rules])
+    if valid.all():
+        return
+    i = int(np.flatnonzero(~valid)[0])
+    message = next(text for ok, text in rules if not ok[i])
+    raise EstimatorError(message.format(i=i, landmark=observations[i].landmark))
 
 
 class GaussianMap:
@@ -263,12 +297,14 @@ class GaussianMap:
         ``R_i + L_i L_i^T``."""
         k = len(pairs)
         o, nb = self.offset, self.n_bias
-        ids = np.array([int(j) for j, _, _ in pairs])
+        ids = np.array([int(j) for j, _, _ in pairs], dtype=np.int64)
         if np.any(ids < 0) or np.any(ids >= self.n_landmarks):
             raise EstimatorError("an observation refers to a landmark that does not exist")
-        landmarks, slot = np.unique(ids, return_inverse=True)
+        order = sorted(set(ids.tolist()))  # the observed landmarks, each once, ascending
+        landmarks = np.array(order, dtype=np.int64)
+        slot = np.searchsorted(landmarks, ids)
         cols = np.concatenate((np.arange(o), (o + 2 * landmarks[:, None] + np.arange(2)).ravel()))
-        lines = self.landmarks()[ids]
+        lines = self.x[o + 2 * ids[:, None] + np.arange(2)]
         z_hat, H_pose, H_line = observe_lines(self.x[:3], lines, self.T_robot_laser)
         if self.first_landmarks is not None:  # Jacobians at each landmark's first estimate
             _, H_pose, H_line = observe_lines(
@@ -315,10 +351,9 @@ class GaussianMap:
                     H[rows, :, first_u + S * slot + c] = H_u[:, :, c]
                 z_hat = z_hat + np.einsum("kij,kj->ki", H_u, self.x[self.correlated_index(ids)])
         nu = line_residual(z, z_hat).ravel()
-        R = np.zeros((2 * k, 2 * k))
-        for i in range(k):
-            R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_blocks[i]
-        return nu, cols, H.reshape(2 * k, cols.size), R, z_hat.ravel()
+        R = np.zeros((k, 2, k, 2))
+        R[rows, :, rows, :] = R_blocks  # block-diagonal
+        return nu, cols, H.reshape(2 * k, cols.size), R.reshape(2 * k, 2 * k), z_hat.ravel()
 
     def innovation(self, pairs, sensitivities=None, roots=None, geometries=None):
         """``(nu, S)`` of a stacked observation, without changing anything (for gating)."""

@@ -126,8 +126,7 @@ def score_association(
         hits = hits[hits >= 0]
         if hits.size == 0:
             continue
-        values, counts = np.unique(hits, return_counts=True)
-        true_line = int(wall_line_ids[values[np.argmax(counts)]])
+        true_line = int(wall_line_ids[np.argmax(np.bincount(hits))])  # the most hit wall
         if record.created[i]:
             labels[int(record.landmarks[i])] = true_line
         if true_line in known and line.length >= min_length:
