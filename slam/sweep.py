@@ -17,6 +17,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from features import LineslamError, SystematicParams
 from features.extraction import SharedExtraction
@@ -43,7 +44,14 @@ class RunTask:
 
 def run_task(task: RunTask) -> dict:
     """One Monte Carlo run: a drawn scanner and noise from ``task.seed``, every pair on the
-    same data. Never raises for a back end's failure: it is recorded per pair."""
+    same data, with one BLAS thread (the matrices are small and the runs are the parallel
+    work: a worker's own BLAS threads only contend with the other workers). Never raises for a
+    back end's failure: it is recorded per pair."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run_task(task)
+
+
+def _run_task(task: RunTask) -> dict:
     scenario = build_scenario(task.scenario)
     scanner = ScannerErrorModel.draw(np.random.default_rng([task.seed, 1]), SystematicParams())
     out = {
