@@ -78,6 +78,56 @@ def observe_many(pose, lines, mount):
 
 
 @njit(cache=True)
+def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, mount, jac_lines):
+    """The stacked observation of k lines ``z`` (k, 2) of landmarks ``ids`` (k,) in the state
+    ``x`` (pose first, landmark j at ``offset + 2 j``): the prediction ``z_hat`` (k, 2) plus
+    ``z_extra`` (k, 2) (what the caller's other states add), the innovation ``nu`` (2k,) with
+    the angles wrapped, ``H`` (2k, n_cols) with the pose in columns 0-2 and landmark ``ids[i]``
+    in columns ``offset + 2 slot[i]`` (other columns zero, for the caller's states), and the
+    block-diagonal ``R`` (2k, 2k). With ``jac_lines`` (k, 2) non-empty the Jacobians are taken
+    at those lines (first estimates) instead of the current ones."""
+    k = ids.size
+    z_hat = np.empty((k, 2))
+    nu = np.empty(2 * k)
+    H = np.zeros((2 * k, n_cols))
+    R = np.zeros((2 * k, 2 * k))
+    H_pose = np.empty((2, 3))
+    H_line = np.empty((2, 2))
+    fej = jac_lines.shape[0] > 0
+    for i in range(k):
+        j = offset + 2 * ids[i]
+        a, d = observe(
+            x[0], x[1], x[2], mount[0], mount[1], mount[2], x[j], x[j + 1], H_pose, H_line
+        )
+        if fej:
+            observe(
+                x[0],
+                x[1],
+                x[2],
+                mount[0],
+                mount[1],
+                mount[2],
+                jac_lines[i, 0],
+                jac_lines[i, 1],
+                H_pose,
+                H_line,
+            )
+        z_hat[i, 0] = a + z_extra[i, 0]
+        z_hat[i, 1] = d + z_extra[i, 1]
+        nu[2 * i] = _wrap(z[i, 0] - z_hat[i, 0])
+        nu[2 * i + 1] = z[i, 1] - z_hat[i, 1]
+        c = offset + 2 * slot[i]
+        for r in range(2):
+            for q in range(3):
+                H[2 * i + r, q] = H_pose[r, q]
+            H[2 * i + r, c] = H_line[r, 0]
+            H[2 * i + r, c + 1] = H_line[r, 1]
+            R[2 * i + r, 2 * i] = R_blocks[i, r, 0]
+            R[2 * i + r, 2 * i + 1] = R_blocks[i, r, 1]
+    return z_hat, nu, H, R
+
+
+@njit(cache=True)
 def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset, sigmas, offset):
     """Individual compatibility of m observed lines with L landmarks (landmark j's state starts
     at ``offset + 2 j``).

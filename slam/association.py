@@ -38,6 +38,7 @@ from functools import lru_cache
 import numpy as np
 
 from features import FeatureError, Pose2
+from slam.models import mount_array
 
 NEW = -1  # a new landmark
 SKIP = -2  # ambiguous or too weak: not used
@@ -148,7 +149,6 @@ def individual_compatibility(view, z, R, endpoints_world, extents: Extents, conf
     if L == 0:
         return np.full((m, 0), np.inf), np.full((m, 0), np.inf)
     lo, hi = extents.arrays()
-    mount = view.T_robot_laser
     return _kernels.compatibility(
         np.ascontiguousarray(view.x[:3]),
         view.P,
@@ -158,7 +158,7 @@ def individual_compatibility(view, z, R, endpoints_world, extents: Extents, conf
         view.landmarks(),
         lo,
         hi,
-        np.array([mount.x, mount.y, mount.theta]),
+        mount_array(view.T_robot_laser),
         float(config.max_gap),
         float(config.max_offset),
         float(config.offset_sigmas),

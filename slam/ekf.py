@@ -228,12 +228,12 @@ class LineEKF(GaussianMap):
             nu, cols, H, R, z_hat = self.linearise(pairs, sensitivities, roots)
         except EstimatorError as exc:
             raise FilterError(str(exc)) from None
-        S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
-        try:  # both engines: the innovation covariance must be positive definite
-            np.linalg.cholesky(0.5 * (S + S.T))
-        except np.linalg.LinAlgError:
-            raise FilterError("innovation covariance is not positive definite") from None
         if self._kf is not None:
+            S = H @ self.P[np.ix_(cols, cols)] @ H.T + R
+            try:  # the innovation covariance must be positive definite (as the sparse one's)
+                np.linalg.cholesky(0.5 * (S + S.T))
+            except np.linalg.LinAlgError:
+                raise FilterError("innovation covariance is not positive definite") from None
             H_full = np.zeros((H.shape[0], self.x.size))
             H_full[:, cols] = H
             x_new, P_new, S = self._kf.update(self.x, self.P, z_hat + nu, H_full, z_hat, R)

@@ -24,7 +24,8 @@ import numpy as np
 
 from features import LineslamError, Pose2
 from sensors.odometry import Odometry
-from slam.models import line_residual, observe_lines
+from slam import _kernels
+from slam.models import mount_array
 from slam.result import RunResult
 
 #: The start pose's covariance (x, y in m², theta in rad²): the start defines the world frame,
@@ -300,36 +301,24 @@ class GaussianMap:
         ids = np.array([int(j) for j, _, _ in pairs], dtype=np.int64)
         if np.any(ids < 0) or np.any(ids >= self.n_landmarks):
             raise EstimatorError("an observation refers to a landmark that does not exist")
-        order = sorted(set(ids.tolist()))  # the observed landmarks, each once, ascending
-        landmarks = np.array(order, dtype=np.int64)
+        landmarks = np.array(sorted(set(ids.tolist())), dtype=np.int64)  # each once, ascending
         slot = np.searchsorted(landmarks, ids)
         cols = np.concatenate((np.arange(o), (o + 2 * landmarks[:, None] + np.arange(2)).ravel()))
-        lines = self.x[o + 2 * ids[:, None] + np.arange(2)]
-        z_hat, H_pose, H_line = observe_lines(self.x[:3], lines, self.T_robot_laser)
-        if self.first_landmarks is not None:  # Jacobians at each landmark's first estimate
-            _, H_pose, H_line = observe_lines(
-                self.x[:3], self.first_landmarks[ids], self.T_robot_laser
-            )
-        H = np.zeros((k, 2, cols.size))
-        H[:, :, :3] = H_pose
+        z = np.array([z for _, z, _ in pairs], dtype=float).reshape(k, 2)
+        R_blocks = np.array([R_i for _, _, R_i in pairs], dtype=float).reshape(k, 2, 2)
+        z_extra = np.zeros((k, 2))  # what the bias states add to the prediction
+        H_corr = None  # the correlated states' Jacobian (2k, their columns at the end of cols)
         if nb:
             if sensitivities is None or np.shape(sensitivities) != (k, 2, nb):
                 raise EstimatorError(
                     f"an update with {nb} bias states needs (k, 2, {nb}) sensitivities"
                 )
             J_b = np.asarray(sensitivities, dtype=float)
-            H[:, :, 3:o] = J_b
-            z_hat = z_hat + J_b @ self.x[3:o]
-        rows = np.arange(k)
-        H[rows, :, o + 2 * slot] = H_line[:, :, 0]
-        H[rows, :, o + 1 + 2 * slot] = H_line[:, :, 1]
-        z = np.array([z for _, z, _ in pairs], dtype=float)
-        R_blocks = np.array([R_i for _, _, R_i in pairs], dtype=float).reshape(k, 2, 2)
+            z_extra += J_b @ self.x[3:o]
         if roots is not None:
             roots = np.asarray(roots, dtype=float).reshape(k, 2, -1)
-            outer = roots @ np.swapaxes(roots, 1, 2)
             if self.correlated is None:
-                R_blocks = R_blocks + outer
+                R_blocks = R_blocks + roots @ np.swapaxes(roots, 1, 2)
             else:
                 rho = np.ones(roots.shape[::2])
                 if geometries is not None:
@@ -341,19 +330,32 @@ class GaussianMap:
                     )
                 fresh = roots * (1.0 - rho**2)[:, None, :]
                 R_blocks = R_blocks + fresh @ np.swapaxes(roots, 1, 2)
-                u_cols = self.correlated_index(landmarks).ravel()
-                first_u = cols.size
-                cols = np.concatenate((cols, u_cols))
-                H_u = roots * rho[:, None, :]
                 S = roots.shape[2]
-                H = np.concatenate((H, np.zeros((k, 2, u_cols.size))), axis=2)
+                H_u = roots * rho[:, None, :]
+                z_extra += np.einsum("kij,kj->ki", H_u, self.x[self.correlated_index(ids)])
+                u_cols = self.correlated_index(landmarks).ravel()
+                H_corr = np.zeros((k, 2, u_cols.size))
                 for c in range(S):
-                    H[rows, :, first_u + S * slot + c] = H_u[:, :, c]
-                z_hat = z_hat + np.einsum("kij,kj->ki", H_u, self.x[self.correlated_index(ids)])
-        nu = line_residual(z, z_hat).ravel()
-        R = np.zeros((k, 2, k, 2))
-        R[rows, :, rows, :] = R_blocks  # block-diagonal
-        return nu, cols, H.reshape(2 * k, cols.size), R.reshape(2 * k, 2 * k), z_hat.ravel()
+                    H_corr[np.arange(k), :, S * slot + c] = H_u[:, :, c]
+                cols = np.concatenate((cols, u_cols))
+        first = np.zeros((0, 2)) if self.first_landmarks is None else self.first_landmarks[ids]
+        z_hat, nu, H, R = _kernels.stacked_observation(
+            self.x,
+            o,
+            ids,
+            slot,
+            cols.size,
+            z,
+            np.ascontiguousarray(R_blocks),
+            z_extra,
+            mount_array(self.T_robot_laser),
+            np.ascontiguousarray(first, dtype=float),
+        )
+        if nb:
+            H[:, 3:o] = J_b.reshape(2 * k, nb)
+        if H_corr is not None:
+            H[:, cols.size - H_corr.shape[2] :] = H_corr.reshape(2 * k, -1)
+        return nu, cols, H, R, z_hat.ravel()
 
     def innovation(self, pairs, sensitivities=None, roots=None, geometries=None):
         """``(nu, S)`` of a stacked observation, without changing anything (for gating)."""

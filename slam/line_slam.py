@@ -160,12 +160,21 @@ class LineSlam:
         landmarks = np.full(len(lines), -1)
         created = np.zeros(len(lines), dtype=bool)
         landmarks[used], created[used] = correction.landmarks, correction.created
-        for m, i in enumerate(used):  # extents: a new wall starts, a known one grows
-            j = int(correction.landmarks[m])
+        lines_world = np.array(  # each used line's landmark: as created, or as updated
+            [
+                correction.initial_lines[m]
+                if correction.created[m]
+                else self.estimator.landmark(int(correction.landmarks[m]))
+                for m in range(used.size)
+            ]
+        ).reshape(-1, 2)
+        m_used = np.arange(used.size)
+        intervals = project_on_lines(ends_world[used], lines_world)[m_used, m_used]
+        for m in m_used:  # extents: a new wall starts, a known one grows
             if correction.created[m]:  # ids are given in line order: extents stay aligned
-                self.extents.add(self._interval(ends_world[i], correction.initial_lines[m]))
+                self.extents.add(intervals[m])
             else:
-                self.extents.extend(j, self._interval(ends_world[i], self.estimator.landmark(j)))
+                self.extents.extend(int(correction.landmarks[m]), intervals[m])
         if self.loop_closer is not None:  # close loops: constraints to places seen before
             closures = self.loop_closer.observe(self.steps, scan, self.estimator)
             if closures:
@@ -183,10 +192,6 @@ class LineSlam:
         return StepRecord(
             lines, assignment, landmarks, created, pose, cov, nis, dof, e.bias, e.bias_cov, keyframe
         )
-
-    @staticmethod
-    def _interval(ends_world: np.ndarray, line_world) -> np.ndarray:
-        return project_on_lines(ends_world[None], np.asarray(line_world)[None])[0, 0]
 
     def lines_in_world(self, lines: list[LineFeature], pose) -> tuple[list, list]:
         """The lines (sensor frame) seen from robot ``pose`` as world lines with their

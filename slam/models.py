@@ -32,7 +32,8 @@ def sensor_pose(pose, T_robot_laser: Pose2) -> tuple[np.ndarray, np.ndarray]:
     return xs, dxy_dth
 
 
-def _mount(T_robot_laser: Pose2) -> np.ndarray:
+def mount_array(T_robot_laser: Pose2) -> np.ndarray:
+    """The mounting pose as the compiled kernels take it: ``[x, y, theta]``."""
     return np.array([T_robot_laser.x, T_robot_laser.y, T_robot_laser.theta])
 
 
@@ -44,7 +45,7 @@ def observe_lines(pose, lines_world, T_robot_laser: Pose2):
 
     lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
     pose = np.ascontiguousarray(pose, dtype=float)
-    return _kernels.observe_many(pose, lines_world, _mount(T_robot_laser))
+    return _kernels.observe_many(pose, lines_world, mount_array(T_robot_laser))
 
 
 def observe_line(pose, line_world, T_robot_laser: Pose2):
