@@ -2,12 +2,14 @@
 
 Each wall is tested only against the beams inside the bearing interval it subtends from the
 sensor (found with ``searchsorted`` on the sorted bearings), so the work grows with the number
-of (beam, wall) pairs that can hit rather than with beams x walls.
+of (beam, wall) pairs that can hit rather than with beams x walls; the test itself is compiled
+(numba).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from features.errors import FeatureError
 from features.geometry import Pose2, wrap_angle
@@ -21,14 +23,29 @@ def pls_bearings(n_beams: int = 361, fov: float = np.pi) -> np.ndarray:
     return np.linspace(-0.5 * fov, 0.5 * fov, n_beams)
 
 
-def _candidate_pairs(bearings, lo, hi):
-    """(beam, wall) index pairs with the beam bearing in [lo_w, hi_w] (both within (-pi, pi])."""
-    first = np.searchsorted(bearings, lo, side="left")
-    last = np.searchsorted(bearings, hi, side="right")
-    counts = np.maximum(last - first, 0)
-    walls = np.repeat(np.arange(lo.size), counts)
-    offsets = np.arange(walls.size) - np.repeat(np.cumsum(counts) - counts, counts)
-    return np.repeat(first, counts) + offsets, walls
+@njit(cache=True)
+def _nearest_hits(rel, first_a, last_a, first_b, last_b, ux, uy, max_range, ranges, wall_ids):
+    """Each beam's nearest wall hit, into ``ranges`` (inf where none) and ``wall_ids``.
+
+    Wall w is tested against the beams ``first_a[w]:last_a[w]`` and ``first_b[w]:last_b[w]``
+    (its bearing interval, and the same shifted by 2 pi) with the beam directions ``(ux, uy)``
+    and its end points ``rel[w]`` relative to the sensor. A hit lies ahead of the beam (t > 0)
+    and on the wall (0 <= s <= 1); among equally near hits the first tested wins."""
+    for first, last in ((first_a, last_a), (first_b, last_b)):
+        for w in range(rel.shape[0]):
+            px, py = rel[w, 0, 0], rel[w, 0, 1]
+            ex = rel[w, 1, 0] - px
+            ey = rel[w, 1, 1] - py
+            for beam in range(first[w], last[w]):
+                denom = ux[beam] * ey - uy[beam] * ex  # u x e
+                if not abs(denom) > 1e-12:
+                    continue
+                t = (px * ey - py * ex) / denom  # distance along the beam
+                s = (px * uy[beam] - py * ux[beam]) / denom  # position along the wall, 0..1
+                if t > 1e-9 and s >= -1e-12 and s <= 1 + 1e-12 and t <= max_range:
+                    if t < ranges[beam]:
+                        ranges[beam] = t
+                        wall_ids[beam] = w
 
 
 def cast_rays(
@@ -76,30 +93,19 @@ def cast_rays(
     base = bearings[0]
     shift = np.floor((lo - base) / (2 * np.pi)) * 2 * np.pi
     lo, hi = lo - shift, hi - shift
-    beam_a, wall_a = _candidate_pairs(bearings, lo, hi)
-    beam_b, wall_b = _candidate_pairs(bearings, lo - 2 * np.pi, hi - 2 * np.pi)
-    beam = np.concatenate((beam_a, beam_b))
-    wall = np.concatenate((wall_a, wall_b))
-    if beam.size:
-        heading = T_world_sensor.theta + bearings[beam]
-        ux, uy = np.cos(heading), np.sin(heading)
-        px, py = rel[wall, 0, 0], rel[wall, 0, 1]
-        ex = rel[wall, 1, 0] - px
-        ey = rel[wall, 1, 1] - py
-        denom = ux * ey - uy * ex  # u x e
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (px * ey - py * ex) / denom  # distance along the beam
-            s = (px * uy - py * ux) / denom  # position along the wall, 0..1
-        hit = (np.abs(denom) > 1e-12) & (t > 1e-9) & (s >= -1e-12) & (s <= 1 + 1e-12)
-        hit &= t <= max_range
-        beam, wall, t = beam[hit], wall[hit], t[hit]
-        # nearest hit per beam: sort by (beam, t) and keep each beam's first
-        order = np.lexsort((t, beam))
-        beam, wall, t = beam[order], wall[order], t[order]
-        first = np.ones(beam.size, dtype=bool)
-        first[1:] = beam[1:] != beam[:-1]
-        ranges[beam[first]] = t[first]
-        wall_ids[beam[first]] = wall[first]
+    heading = T_world_sensor.theta + bearings
+    _nearest_hits(
+        rel,
+        np.searchsorted(bearings, lo, side="left"),
+        np.searchsorted(bearings, hi, side="right"),
+        np.searchsorted(bearings, lo - 2 * np.pi, side="left"),
+        np.searchsorted(bearings, hi - 2 * np.pi, side="right"),
+        np.cos(heading),
+        np.sin(heading),
+        float(max_range),
+        ranges,
+        wall_ids,
+    )
     no_return = ~np.isfinite(ranges)
     ranges[no_return] = np.nan
     return ranges, wall_ids
