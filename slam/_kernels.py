@@ -258,3 +258,96 @@ def covariance_fault(C):
     if np.linalg.eigvalsh(sym)[0] < -1e-12 * scale:
         return 3
     return 0
+
+
+@njit(cache=True)
+def joseph_update(x, P, cols, H, R, nu, frozen_from):
+    """The EKF update of ``(x, P)`` (n,) / (n, n) by the innovation ``nu`` (m,) with the
+    Jacobian ``H`` (m, c) on the columns ``cols`` (c,) of the state and the noise ``R``:
+    ``S = H P_cc Hᵀ + R`` (symmetrised), ``K = P Hᵀ S⁻¹`` with the rows from ``frozen_from``
+    on zeroed (states that are considered, not estimated), ``x + K nu`` and the Joseph form
+    ``P - K H P - (K H P)ᵀ + K S Kᵀ``, written ``P - A - Aᵀ`` with ``A = K (H P - S Kᵀ / 2)``
+    and computed on one triangle (exactly symmetric). Returns ``(x_new, P_new, S, nis, ok)``;
+    ``ok`` is False (and the rest unset) when S is not positive definite."""
+    n = x.size
+    m = nu.size
+    c = cols.size
+    PHt = np.zeros((n, m))
+    for i in range(n):
+        for q in range(c):
+            p = P[i, cols[q]]
+            if p != 0.0:
+                for a in range(m):
+                    PHt[i, a] += p * H[a, q]
+    S = np.empty((m, m))
+    for a in range(m):
+        for b in range(m):
+            s = R[a, b]
+            for q in range(c):
+                s += H[a, q] * PHt[cols[q], b]
+            S[a, b] = s
+    S = 0.5 * (S + S.T)
+    L = np.zeros((m, m))  # Cholesky factor of S
+    for i in range(m):
+        for j in range(i + 1):
+            s = S[i, j]
+            for q in range(j):
+                s -= L[i, q] * L[j, q]
+            if i == j:
+                if not s > 0.0:
+                    return x, P, S, np.inf, False
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    S_inv = np.zeros((m, m))  # S⁻¹ = L⁻ᵀ L⁻¹, column by column
+    for col in range(m):
+        w = np.zeros(m)
+        for i in range(m):  # L w = e_col
+            s = 1.0 if i == col else 0.0
+            for q in range(i):
+                s -= L[i, q] * w[q]
+            w[i] = s / L[i, i]
+        for i in range(m - 1, -1, -1):  # Lᵀ v = w
+            s = w[i]
+            for q in range(i + 1, m):
+                s -= L[q, i] * S_inv[q, col]
+            S_inv[i, col] = s / L[i, i]
+    K = PHt @ S_inv
+    K[frozen_from:] = 0.0
+    x_new = x + K @ nu
+    M = PHt.T - 0.5 * (S @ K.T)  # (m, n)
+    P_new = np.empty((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            a_ij = 0.0
+            a_ji = 0.0
+            for a in range(m):
+                a_ij += K[i, a] * M[a, j]
+                a_ji += K[j, a] * M[a, i]
+            P_new[i, j] = P[i, j] - a_ij - a_ji
+            P_new[j, i] = P_new[i, j]
+    nis = 0.0
+    for a in range(m):
+        for b in range(m):
+            nis += nu[a] * S_inv[a, b] * nu[b]
+    return x_new, P_new, S, nis, True
+
+
+@njit(cache=True)
+def state_fault(x, P):
+    """What is wrong with an updated state: 0 nothing, 1 a non-finite value, 2 a variance
+    below ``-1e-12 max(1, max |diag P|)``."""
+    n = x.size
+    for i in range(n):
+        if not math.isfinite(x[i]):
+            return 1
+        for j in range(n):
+            if not math.isfinite(P[i, j]):
+                return 1
+    scale = 1.0
+    for i in range(n):
+        scale = max(scale, abs(P[i, i]))
+    for i in range(n):
+        if P[i, i] < -1e-12 * scale:
+            return 2
+    return 0

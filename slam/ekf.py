@@ -48,7 +48,7 @@ import numpy as np
 
 from features import Pose2, wrap_angle
 from sensors.odometry import Odometry
-from slam._kernels import covariance_fault
+from slam._kernels import covariance_fault, joseph_update, state_fault
 from slam.estimator import (
     Correction,
     CorrelatedBias,
@@ -237,46 +237,45 @@ class LineEKF(GaussianMap):
             H_full = np.zeros((H.shape[0], self.x.size))
             H_full[:, cols] = H
             x_new, P_new, S = self._kf.update(self.x, self.P, z_hat + nu, H_full, z_hat, R)
+            nis = float(nu @ np.linalg.solve(S, nu))
         else:
-            x_new, P_new, S = self._sparse_update(nu, cols, H, R)
+            x_new, P_new, S, nis = self._sparse_update(nu, cols, H, R)
         x_new[2] = wrap_angle(x_new[2])
         alphas = slice(self.offset, self.lines_end, 2)
         x_new[alphas] = wrap_angle(x_new[alphas])
         self._check(x_new, P_new)
-        return x_new, P_new, float(nu @ np.linalg.solve(S, nu)), nu.size
+        return x_new, P_new, nis, nu.size
 
     def _sparse_update(self, nu, cols, H, R):
-        PHt = self.P[:, cols] @ H.T  # (n, 2k)
-        S = H @ PHt[cols] + R
-        S = 0.5 * (S + S.T)
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            raise FilterError("innovation covariance is not positive definite") from None
-        del L  # S is positive definite: its (small) inverse is well defined
-        K = PHt @ np.linalg.inv(S)
-        if self.correlated is not None and self.correlated.consider:
-            K[self.lines_end :] = 0.0  # consider: the bias states are never estimated
-        x_new = self.x + K @ nu
-        # Joseph form, expanded: P - K H P - (K H P)^T + K S K^T. With A = K (H P - S K^T / 2)
-        # this is P - A - A^T: one n x 2k x n product, and exactly symmetric.
-        A = K @ (PHt.T - 0.5 * (S @ K.T))
-        P_new = self.P - A
-        P_new -= A.T
-        return x_new, P_new, S
+        """The update touching only the observed columns (:func:`slam._kernels.joseph_update`);
+        a consider filter's bias states keep their estimate (their gain rows are zero)."""
+        consider = self.correlated is not None and self.correlated.consider
+        x_new, P_new, S, nis, ok = joseph_update(
+            self.x,
+            self.P,
+            np.asarray(cols, dtype=np.int64),
+            np.ascontiguousarray(H),
+            np.ascontiguousarray(R),
+            nu,
+            self.lines_end if consider else self.x.size,
+        )
+        if not ok:
+            raise FilterError("innovation covariance is not positive definite")
+        return x_new, P_new, S, nis
 
     def _check(self, x_new, P_new) -> None:
         if self.psd_check == "off":
             return
-        if not (np.all(np.isfinite(x_new)) and np.all(np.isfinite(P_new))):
+        fault = state_fault(x_new, P_new)
+        if fault == 1:
             raise FilterError("update produced non-finite values; state left unchanged")
-        diag = np.diag(P_new)
-        if np.any(diag < -1e-12 * max(1.0, float(np.max(np.abs(diag))))):
+        if fault == 2:
             raise FilterError(
                 "covariance lost positive semi-definiteness (negative variance); "
                 "state left unchanged"
             )
         if self.psd_check == "full":
+            diag = np.diag(P_new)
             try:
                 np.linalg.cholesky(P_new + 1e-12 * np.eye(P_new.shape[0]) * max(1.0, diag.max()))
             except np.linalg.LinAlgError:
