@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -329,6 +330,12 @@ def lines_with_policy(geometry: LineGeometry | None, chosen: NoisePolicy) -> lis
     return features
 
 
+@lru_cache(maxsize=64)
+def _profile(config: ExtractionConfig) -> ExtractionConfig:
+    """Everything of ``config`` but the policy (what the lines' geometry depends on)."""
+    return replace(config, policy=NoisePolicy.NAIVE)
+
+
 class SharedExtraction:
     """The same scans extracted under several noise policies (the pairs of one Monte Carlo
     draw): :func:`extract_geometry` once per scan and profile, :func:`lines_with_policy` per
@@ -342,7 +349,7 @@ class SharedExtraction:
     def __call__(self, scan: Scan, config: ExtractionConfig) -> list[LineFeature]:
         if not isinstance(scan, Scan):
             raise FeatureError(f"extract_lines expects a features.Scan, got {type(scan).__name__}")
-        profile = replace(config, policy=NoisePolicy.NAIVE)  # everything but the policy
+        profile = _profile(config)
         entry = self._kept.get(id(scan))
         if entry is None or entry[0] is not scan or entry[1] != profile:
             entry = (scan, profile, extract_geometry(scan, config))

@@ -42,6 +42,7 @@ linearised at its prediction, its first estimate. Innovations still use the late
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -186,8 +187,8 @@ class LineEKF(GaussianMap):
                 raise FilterError(f"landmark ids must be integers, got {j!r}")
             if np.shape(z) != (2,) or np.shape(R_i) != (2, 2):
                 raise FilterError("each update pair needs a (2,) line and a (2, 2) covariance")
-            if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R_i))):
-                raise FilterError("update got a non-finite measurement or covariance")
+        if not all(math.isfinite(v) for _, z, R_i in pairs for v in (*z, *np.ravel(R_i))):
+            raise FilterError("update got a non-finite measurement or covariance")
         if self.correlated is not None and (roots is None or geometries is None):
             raise FilterError("an update with correlated bias states needs roots and geometries")
         committed = (self.x, self.P)
