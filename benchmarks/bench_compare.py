@@ -2,12 +2,15 @@
 inflated, on the local process pool (the machine's cores), against the target of <= 120 s,
 written to the ``slam.compare`` section of ``benchmarks/results.json`` with the time and the
 verdicts. ``--scenario``, ``--backends``, ``--noise``, ``--seed``, ``--workers`` and
-``--section`` run and record another comparison (e.g. the correlated policies' 100 runs)."""
+``--section`` run and record another comparison (e.g. the correlated policies' 100 runs);
+``--repeats`` times it that many times (the median is recorded, and every repeat's figures
+must agree: the same seeds give the same numbers)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -40,24 +43,32 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=None, help="default: the machine's cores")
     parser.add_argument("--section", default="slam.compare")
+    parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args()
     argv = ["compare", "--scenario", args.scenario, "--runs", str(args.runs)]
     argv += ["--backends", args.backends, "--noise", args.noise, "--seed", str(args.seed)]
     if args.workers is not None:
         argv += ["--workers", str(args.workers)]
-    with tempfile.TemporaryDirectory() as out:
-        start = time.perf_counter()
-        subprocess.run(
-            [sys.executable, "-m", "slam.cli", *argv, "--out", out, "--quiet"],
-            check=True,
-            capture_output=True,
-        )
-        elapsed = time.perf_counter() - start
-        summary = json.loads((Path(out) / "summary.json").read_text())
+    times, summaries = [], []
+    for _ in range(max(1, args.repeats)):
+        with tempfile.TemporaryDirectory() as out:
+            start = time.perf_counter()
+            subprocess.run(
+                [sys.executable, "-m", "slam.cli", *argv, "--out", out, "--quiet"],
+                check=True,
+                capture_output=True,
+            )
+            times.append(time.perf_counter() - start)
+            summaries.append(json.loads((Path(out) / "summary.json").read_text()))
+    summary = summaries[0]
+    if any(s["pairs"] != summary["pairs"] for s in summaries[1:]):
+        raise SystemExit("bench_compare: the repeats disagree (the same seeds must agree)")
+    elapsed = statistics.median(times)
     default = args.section == "slam.compare"
     section = {
         "command": "lineslam " + " ".join(argv),
         "elapsed_s": elapsed,
+        "elapsed_s_repeats": times,
         **({"target_s": TARGET_S} if default else {}),
         "band": summary["band"],
         "pairs": [

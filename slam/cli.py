@@ -610,7 +610,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     from slam.live_view import closed_if_failed, open_live_view
     from slam.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver
-    from slam.relations import DEFAULT_TOLERANCE, evaluate_relations, read_relations
+    from slam.relations import DEFAULT_TOLERANCE, read_relations
     from slam.replay import parse_odometry_noise, replay_log
     from slam.report import describe_replay
 
@@ -634,23 +634,12 @@ def _replay_log(path: Path, args, bag: bool) -> int:
             steps=args.steps,
             observer=Observers(progress, view and view.observer, keeper),
             provenance={"version": package_version()},
+            relations=relations,
+            tolerance=DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance,
         )
     per_relation = None
     if relations is not None:
-        tolerance = DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance
-        relative = getattr(slam.estimator, "relative_poses", None)
-        if relative is not None and not slam.estimator.solved:
-            relative = None  # iSAM2 online: its trajectory is each pose as it stood then
-        summary["relations"] = evaluate_relations(
-            result.stamps, result.estimate, relations, tolerance, relative=relative
-        )
         per_relation = summary["relations"].pop("per_relation", None)
-        if relative is None:
-            summary["relations"]["nees"] = None
-            summary["relations"]["nees_unavailable"] = (
-                "the relative-pose NEES needs the joint covariance of past poses, which the "
-                f"{config.backend} back end does not keep; use --backend batch"
-            )
     if view is not None:
         view.close(result)
     return _report_run(

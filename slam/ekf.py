@@ -138,6 +138,7 @@ class LineEKF(GaussianMap):
         if self.fej:
             self.first_landmarks = np.zeros((0, 2))
         self.first_position = pose0[:2].copy()  # FEJ: p_{k|k-1}, the last predicted position
+        self.clones = PoseClones(self.x.size)
         self.engine = engine
         self.psd_check = psd_check
         self.last_nis: float = float("nan")
@@ -159,6 +160,7 @@ class LineEKF(GaussianMap):
             self.first_position = new_pose[:2].copy()
         self.last_F = F  # the propagation Jacobian used (for analyses such as observability)
         Q = Fu @ cov_delta @ Fu.T
+        self.clones.propagate(F)
         if self._kf is not None:
             self.x, self.P = self._kf.predict(self.x, self.P, new_pose, F, Q)
             return
@@ -192,13 +194,16 @@ class LineEKF(GaussianMap):
         if self.correlated is not None and (roots is None or geometries is None):
             raise FilterError("an update with correlated bias states needs roots and geometries")
         committed = (self.x, self.P)
+        cross = self.clones.cross
         if self.correlated is not None:  # the update reads the states carried to this scan
-            self.x, self.P = self._carried(pairs, geometries)
+            self.x, self.P, idx, f = self._carried(pairs, geometries)
+            cross = self.clones.scaled(idx, f)
         try:
-            x_new, P_new, nis, dof = self._updated(pairs, sensitivities, roots)
+            x_new, P_new, nis, dof, gain = self._updated(pairs, sensitivities, roots)
         finally:
             self.x, self.P = committed
         self.x, self.P = x_new, P_new
+        self.clones.cross = self.clones.updated(cross, *gain) if gain is not None else cross
         if self.correlated is not None:
             for (j, _, _), g in zip(pairs, geometries, strict=True):
                 self.last_geometry[int(j)] = g
@@ -206,9 +211,9 @@ class LineEKF(GaussianMap):
         return nis
 
     def _carried(self, pairs, geometries):
-        """``(x, P)`` with each observed landmark's correlated bias state carried to this
-        observation (from the geometry of its last one to that of its first line in
-        ``pairs``), as new arrays."""
+        """``(x, P, idx, f)``: the state with each observed landmark's correlated bias state
+        carried to this observation (from the geometry of its last one to that of its first
+        line in ``pairs``), as new arrays, and the transition ``u[idx] <- f u[idx]`` itself."""
         rho: dict[int, np.ndarray] = {}
         for (j, _, _), g in zip(pairs, geometries, strict=True):
             if int(j) not in rho:
@@ -220,11 +225,12 @@ class LineEKF(GaussianMap):
         P[idx, :] *= f[:, None]
         P[:, idx] *= f[None, :]
         P[idx, idx] += 1.0 - f**2
-        return x, P
+        return x, P, idx, f
 
     def _updated(self, pairs, sensitivities, roots):
         """The updated ``(x, P)``, NIS and dof from the current state (which it leaves as it
-        is); :class:`FilterError` where the update is not possible."""
+        is), and with pose clones the update's ``(cols, H, K)`` (else None);
+        :class:`FilterError` where the update is not possible."""
         try:
             nu, cols, H, R, z_hat = self.linearise(pairs, sensitivities, roots)
         except EstimatorError as exc:
@@ -245,7 +251,13 @@ class LineEKF(GaussianMap):
         alphas = slice(self.offset, self.lines_end, 2)
         x_new[alphas] = wrap_angle(x_new[alphas])
         self._check(x_new, P_new)
-        return x_new, P_new, nis, nu.size
+        gain = None
+        if len(self.clones):  # the gain the update used, for the clones' cross-covariance
+            K = (self.P[:, cols] @ H.T) @ np.linalg.inv(S)
+            if self.correlated is not None and self.correlated.consider:
+                K[self.lines_end :] = 0.0
+            gain = (cols, H, K)
+        return x_new, P_new, nis, nu.size, gain
 
     def _sparse_update(self, nu, cols, H, R):
         """The update touching only the observed columns (:func:`slam._kernels.joseph_update`);
@@ -283,6 +295,27 @@ class LineEKF(GaussianMap):
                 raise FilterError(
                     "covariance lost positive semi-definiteness; state left unchanged"
                 ) from None
+
+    # --- pose clones -------------------------------------------------------------------------
+
+    def clone_pose(self) -> int:
+        """Keep the current pose estimate and covariance as they are now, and from now on the
+        cross-covariance of their error with the state's (:class:`PoseClones`); returns the
+        clone's id."""
+        return self.clones.add(self.x[:3], self.P[:3, :3], self.P[:3, :])
+
+    def clone_joint(self, clone: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(pose then, pose now, (6, 6) joint covariance of their errors)`` of a clone."""
+        pose, cov, cross = self.clones.get(clone)
+        joint = np.empty((6, 6))
+        joint[:3, :3] = cov
+        joint[:3, 3:] = cross[:, :3]
+        joint[3:, :3] = cross[:, :3].T
+        joint[3:, 3:] = self.P[:3, :3]
+        return pose, self.x[:3].copy(), joint
+
+    def release_clone(self, clone: int) -> None:
+        self.clones.remove(clone)
 
     # --- augmentation --------------------------------------------------------------------------
 
@@ -324,6 +357,7 @@ class LineEKF(GaussianMap):
         n = self.x.size
         cross = G @ self.P[:o, :]  # Gx P, (2, n)
         P_ll = G @ self.P[:o, :o] @ G.T + G_z @ R @ G_z.T
+        self.clones.add_landmark(G, o, self.lines_end, 0 if self.correlated is None else S)
         if self.correlated is None:
             P_new = np.empty((n + 2, n + 2))
             P_new[:n, :n] = self.P
@@ -365,6 +399,79 @@ def _with_landmark(x, P, a: int, line_w, cross, P_ll, G_u):
     P_new[n + 2 :, a : a + 2] = G_u.T
     x_new = np.concatenate((x[:a], line_w, x[a:], np.zeros(S)))
     return x_new, P_new
+
+
+class PoseClones:
+    """Past pose estimates of a filter, frozen as the filter reported them, with the
+    cross-covariance ``C = Cov(e_clone, e_state)`` of their errors with the state's error.
+
+    A frozen clone is a state the filter never corrects (its gain rows are zero), so its own
+    covariance stays as it was and only ``C`` (3 rows per clone) moves with the filter: a
+    prediction ``e_pose <- F e_pose + w`` gives ``C[:, pose] <- C[:, pose] Fᵀ``; an update
+    ``e <- (I - K H) e - K v``, for any gain K, gives ``C <- C - (C Hᵀ) Kᵀ`` (H on the
+    observed columns); a new landmark ``e_line = G e_head + (noise)`` gets the columns ``C_head
+    Gᵀ``, a new correlated bias state zero columns (independent of the past); the correlated
+    states' transition ``u <- f u + noise`` scales their columns by f. The joint covariance of
+    a clone and the current pose, ``[[P_clone, C_pose], [C_poseᵀ, P_pose]]``, is then that of
+    the two poses as reported (the relative-pose NEES of a filter)."""
+
+    def __init__(self, n: int):
+        self.ids: list[int] = []
+        self.poses = np.zeros((0, 3))
+        self.covs = np.zeros((0, 3, 3))
+        self.cross = np.zeros((0, n))
+        self._next = 0
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def add(self, pose, cov, cross) -> int:
+        self.ids.append(self._next)
+        self.poses = np.vstack((self.poses, pose))
+        self.covs = np.concatenate((self.covs, np.asarray(cov)[None]))
+        self.cross = np.vstack((self.cross, cross))
+        self._next += 1
+        return self.ids[-1]
+
+    def _slot(self, clone: int) -> int:
+        try:
+            return self.ids.index(int(clone))
+        except ValueError:
+            raise FilterError(f"no pose clone {clone}") from None
+
+    def get(self, clone: int):
+        k = self._slot(clone)
+        return self.poses[k].copy(), self.covs[k].copy(), self.cross[3 * k : 3 * k + 3].copy()
+
+    def remove(self, clone: int) -> None:
+        k = self._slot(clone)
+        del self.ids[k]
+        self.poses = np.delete(self.poses, k, axis=0)
+        self.covs = np.delete(self.covs, k, axis=0)
+        self.cross = np.delete(self.cross, np.s_[3 * k : 3 * k + 3], axis=0)
+
+    def propagate(self, F) -> None:
+        if self.ids:
+            self.cross[:, :3] = self.cross[:, :3] @ F.T
+
+    def scaled(self, idx, f) -> np.ndarray:
+        """The cross-covariance with the states ``idx`` scaled by ``f`` (a new array)."""
+        cross = self.cross.copy()
+        if self.ids:
+            cross[:, idx] *= f
+        return cross
+
+    def updated(self, cross, cols, H, K) -> np.ndarray:
+        return cross - (cross[:, cols] @ H.T) @ K.T
+
+    def add_landmark(self, G, head: int, lines_end: int, sources: int) -> None:
+        """The columns of a new landmark (``G`` its Jacobian w.r.t. the state's first
+        ``head`` entries) inserted at ``lines_end``, and ``sources`` zero columns of its
+        correlated bias state at the end."""
+        C = self.cross
+        line = C[:, :head] @ G.T
+        tail = np.zeros((C.shape[0], sources))
+        self.cross = np.hstack((C[:, :lines_end], line, C[:, lines_end:], tail))
 
 
 class _FilterpyEKF:
@@ -463,6 +570,16 @@ class EKFEstimator:
     def predict(self, odometry: Odometry) -> None:
         self.filter.predict(odometry.delta, odometry.cov)
 
+    def clone_pose(self) -> int:
+        """:meth:`LineEKF.clone_pose` (for the relative poses of a filter)."""
+        return self.filter.clone_pose()
+
+    def clone_joint(self, clone: int):
+        return self.filter.clone_joint(clone)
+
+    def release_clone(self, clone: int) -> None:
+        self.filter.release_clone(clone)
+
     def view(self) -> GaussianMap:
         return self.filter  # the filter's own joint Gaussian: exact
 
@@ -493,6 +610,7 @@ class EKFEstimator:
             else:  # line by line, all or nothing: a failed line undoes the ones before it
                 x0, P0 = ekf.x.copy(), ekf.P.copy()
                 geometry0 = ekf.last_geometry.copy()
+                cross0 = ekf.clones.cross
                 try:
                     for m, pair in enumerate(pairs):
                         one = slice(m, m + 1)
@@ -505,6 +623,7 @@ class EKFEstimator:
                         dof += 2
                 except FilterError:
                     ekf.x, ekf.P, ekf.last_geometry = x0, P0, geometry0
+                    ekf.clones.cross = cross0
                     raise
         for i in used:
             landmarks[i] = observations[i].landmark

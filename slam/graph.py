@@ -799,20 +799,17 @@ class GraphEstimator:
         frame, and its (N, 3, 3) covariance from the joint marginal of the keyframes around
         both and the bridges between (:func:`slam.keyframe_bridge.joint_of_steps`). Needs the
         finished solution (``smooth``: after :meth:`batch`)."""
-        from slam.keyframe_bridge import relative_jacobians
-        from slam.relations import relative_poses
+        from slam.keyframe_bridge import relative_with_covariance
 
         if not self.solved:
             raise GraphError("relative poses need the finished batch solution")
-        starts, ends, covs = [], [], []
+        rels, covs = [], []
         for i, j in pairs:
             s, t = self._bridged(int(i)), self._bridged(int(j))
-            J = np.hstack(relative_jacobians(s.pose, t.pose))
-            covs.append(J @ self._joint(s, t) @ J.T)
-            starts.append(s.pose)
-            ends.append(t.pose)
-        rel = relative_poses(np.reshape(starts, (-1, 3)), np.reshape(ends, (-1, 3)))
-        return rel, np.array(covs).reshape(-1, 3, 3)
+            rel, cov = relative_with_covariance(s.pose, t.pose, self._joint(s, t))
+            rels.append(rel)
+            covs.append(cov)
+        return np.reshape(rels, (-1, 3)), np.reshape(covs, (-1, 3, 3))
 
     @property
     def solved(self) -> bool:

@@ -9,7 +9,9 @@ squared translational (m, m²) and rotational (deg, deg²) errors and the larges
 error, over the relations whose two stamps match an estimated pose within a tolerance.
 
 **Consistency.** Where the estimator gives the covariance of its relative poses (the joint
-marginal of the two poses, :meth:`slam.graph.GraphEstimator.relative_poses`), each relation also
+marginal of the two poses, :meth:`slam.graph.GraphEstimator.relative_poses`; for a filter,
+the joint covariance of the two poses as it reported them, kept by :class:`FilterRelations`
+from pose clones), each relation also
 gets its relative-pose NEES ``eᵀ Σ⁻¹ e`` with ``e = δ_est − δ_ref`` ((x, y, θ) in the frame of
 the pose at t1, θ wrapped) against χ²(3): reported are its mean (3 when consistent) and the
 fraction of relations inside χ²(3)'s two-sided 95 % interval (95 % when consistent).
@@ -218,3 +220,69 @@ def nees_summary(values: np.ndarray, dof: int = 3, probability: float = 0.95) ->
         "above_fraction": float(np.mean(finite > high)),
         "expected_fraction": probability,
     }
+
+
+class FilterRelations:
+    """A filter's relative poses for the relations' pairs, with their covariance: an observer
+    of the run (:func:`slam.pipeline.run`) that clones the estimator's pose at each relation's
+    earlier step (``clone_pose``), reads the joint covariance of that clone and the pose at
+    the later step (``clone_joint``) and releases a clone after its last relation. The poses
+    are those the filter reported at the two steps (the trajectory the relations score).
+
+    ``stamps`` are the steps' stamps (all of the run's, known before it starts); pairs are
+    matched as :func:`evaluate_relations` matches them."""
+
+    def __init__(self, stamps, relations: Relations, tolerance: float = DEFAULT_TOLERANCE):
+        stamps = np.asarray(stamps, dtype=float)
+        i = match_stamps(stamps, relations.t1, tolerance)
+        j = match_stamps(stamps, relations.t2, tolerance)
+        ok = (i >= 0) & (j >= 0) & (i != j)
+        early, late = np.minimum(i, j)[ok], np.maximum(i, j)[ok]
+        self._clone_at = set(early.tolist())
+        self._read_at: dict[int, set[int]] = {}
+        self._release_at: dict[int, list[int]] = {}
+        last: dict[int, int] = {}
+        for e, l in zip(early.tolist(), late.tolist(), strict=True):
+            self._read_at.setdefault(l, set()).add(e)
+            last[e] = max(last.get(e, l), l)
+        for e, l in last.items():
+            self._release_at.setdefault(l, []).append(e)
+        self._open: dict[int, int] = {}
+        self._joints: dict[tuple[int, int], tuple] = {}
+        self.max_open = 0  # the most clones held at once
+
+    def on_step(self, k, step, record, slam) -> None:
+        estimator = slam.estimator
+        if k in self._clone_at:
+            self._open[k] = estimator.clone_pose()
+            self.max_open = max(self.max_open, len(self._open))
+        for e in self._read_at.get(k, ()):
+            self._joints[(e, k)] = estimator.clone_joint(self._open[e])
+        for e in self._release_at.get(k, ()):
+            estimator.release_clone(self._open.pop(e))
+
+    def finish(self, slam) -> None:
+        pass
+
+    def relative_poses(self, pairs) -> tuple[np.ndarray, np.ndarray]:
+        """For step pairs ``(i, j)``: the pose of j seen from i (N, 3) and its (N, 3, 3)
+        covariance; nan for a pair that was not tracked (its steps were not both mapped, or
+        they are one step)."""
+        from slam.keyframe_bridge import relative_with_covariance
+
+        pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
+        rels = np.full((len(pairs), 3), np.nan)
+        covs = np.full((len(pairs), 3, 3), np.nan)
+        swap = np.r_[3:6, 0:3]
+        for n, (i, j) in enumerate(pairs.tolist()):
+            found = self._joints.get((min(i, j), max(i, j)))
+            if found is None:
+                continue
+            pose_early, pose_late, joint = found
+            if i < j:
+                rels[n], covs[n] = relative_with_covariance(pose_early, pose_late, joint)
+            else:  # the relation runs back in time: the same joint, the other way round
+                rels[n], covs[n] = relative_with_covariance(
+                    pose_late, pose_early, joint[np.ix_(swap, swap)]
+                )
+        return rels, covs

@@ -15,7 +15,8 @@ from sensors.carmen import CarmenLog
 from sensors.odometry import OdometryModel
 from slam.evaluation import summarize
 from slam.line_slam import LineSlam, SlamConfig, build_line_slam
-from slam.pipeline import run
+from slam.pipeline import Observers, run
+from slam.relations import DEFAULT_TOLERANCE, FilterRelations, Relations, evaluate_relations
 from slam.result import RunResult
 from slam.sources import REPLAY_ODOMETRY, LogSource
 
@@ -89,14 +90,25 @@ def replay_log(
     steps: int | None = None,
     observer=None,
     provenance: dict | None = None,
+    relations: Relations | None = None,
+    tolerance: float = DEFAULT_TOLERANCE,
 ) -> tuple[RunResult, dict, LogSource, LineSlam]:
     """Map ``log`` (its first ``steps`` scans) with ``config``; returns the result, its
     summary (provenance, the reader's report, the log's duration and the real-time factor), the
-    source and the finished recipe (its estimator answers for the relative poses)."""
+    source and the finished recipe.
+
+    With ``relations`` the summary also has ``relations`` (:func:`evaluate_relations`, its
+    ``per_relation`` arrays included), with the relative-pose NEES where the estimator gives
+    the joint covariance of two poses: a smoother's finished solution, or a filter's pose
+    clones (:class:`slam.relations.FilterRelations`, tracked during the run)."""
     model = REPLAY_ODOMETRY if model is None else model
     source = LogSource(log, odometry, model, seed=seed, steps=steps)
     extraction, scanner = log_extraction(log, config.noise)
     slam = build_line_slam(config, source.pose0, source.T_robot_laser, extraction)
+    tracker = None
+    if relations is not None and hasattr(slam.estimator, "clone_pose"):
+        tracker = FilterRelations(source.stamps, relations, tolerance)
+        observer = tracker if observer is None else Observers(observer, tracker)
     result = run(source, slam, observer)
     duration = log.duration_s
     if duration is not None and steps is not None:
@@ -113,8 +125,32 @@ def replay_log(
         "read": log.report(),
     }
     summary = summarize(result, meta)
+    if relations is not None:
+        summary["relations"] = _relations(result, slam, tracker, relations, tolerance, config)
     summary["log_duration_s"] = duration
     summary["real_time_factor"] = (
         duration / result.runtime_s if duration is not None and result.runtime_s > 0 else None
     )
     return result, summary, source, slam
+
+
+def _relations(result, slam, tracker, relations, tolerance, config) -> dict:
+    """The relations metric of a replay, with the relative-pose NEES where it is defined."""
+    relative = getattr(slam.estimator, "relative_poses", None)
+    if relative is not None and not slam.estimator.solved:
+        relative = None  # iSAM2 online: its trajectory is each pose as it stood then
+    if tracker is not None:
+        relative = tracker.relative_poses
+    out = evaluate_relations(
+        result.stamps, result.estimate, relations, tolerance, relative=relative
+    )
+    if relative is None:
+        out["nees"] = None
+        out["nees_unavailable"] = (
+            "the relative-pose NEES needs the joint covariance of two poses as the trajectory "
+            f"reports them, which the {config.backend} back end does not keep; use --backend "
+            "batch or ekf"
+        )
+    if tracker is not None:
+        out["clones_max"] = tracker.max_open
+    return out

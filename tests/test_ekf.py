@@ -173,3 +173,99 @@ def test_filter_is_consistent_on_data_from_its_own_model():
     low, high = stats.chi2.ppf([0.025, 0.975], 3 * runs) / runs
     assert low <= np.mean(nees) <= high, (np.mean(nees), low, high)
     assert np.all(np.linalg.eigvalsh(ekf.P) > 0)
+
+
+# --- pose clones: the joint covariance of a past and the current pose ----------------------
+
+
+class AugmentedReference:
+    """The filter with a frozen copy of its pose as three more states that no update corrects
+    (their gain rows zero), by the dense textbook formulas: ``F P Fᵀ + Q`` over the whole
+    state, the Joseph form ``(I - K H) P (I - K H)ᵀ + K R Kᵀ`` for that gain, and a new line's
+    rows ``G P_head``. Its first three rows are what the clone's must be."""
+
+    def __init__(self, ekf):
+        n = ekf.x.size
+        self.P = np.zeros((n + 3, n + 3))
+        self.P[:3, :3] = ekf.P[:3, :3]
+        self.P[:3, 3:] = ekf.P[:3, :]
+        self.P[3:, :3] = ekf.P[:, :3]
+        self.P[3:, 3:] = ekf.P
+
+    def predict(self, pose, delta, Q):
+        _, F_pose, F_delta = motion(pose, delta)
+        m = self.P.shape[0]
+        F, G = np.eye(m), np.zeros((m, 3))
+        F[3:6, 3:6], G[3:6] = F_pose, F_delta
+        self.P = F @ self.P @ F.T + G @ Q @ G.T
+
+    def update(self, ekf, pairs):
+        nu, cols, H, R, _ = ekf.linearise(pairs)  # the filter's own linearisation, before
+        m = self.P.shape[0]
+        H_aug = np.zeros((H.shape[0], m))
+        H_aug[:, 3 + cols] = H
+        S = H_aug @ self.P @ H_aug.T + R
+        K = self.P @ H_aug.T @ np.linalg.inv(S)
+        K[:3] = 0.0  # the clone is never corrected
+        A = np.eye(m) - K @ H_aug
+        self.P = A @ self.P @ A.T + K @ R @ K.T
+
+    def add_landmark(self, ekf, z, R):
+        _, G_pose, G_z = line_to_world(ekf.x[:3], z, MOUNT)
+        m = self.P.shape[0]
+        J = np.zeros((m + 2, m))
+        J[:m] = np.eye(m)
+        J[m:, 3:6] = G_pose
+        self.P = J @ self.P @ J.T
+        self.P[m:, m:] += G_z @ R @ G_z.T
+
+
+def test_a_clone_keeps_the_cross_covariance_of_the_dense_augmented_filter():
+    """Through predictions, stacked updates and a new landmark, the clone's cross-covariance
+    with the state equals that of the pose copied into the state as three never-corrected
+    states (AugmentedReference), and its own covariance stays as it was; round-off only."""
+    rng = np.random.default_rng(11)
+    ekf = filter_with_landmarks(seed=4)
+    clone = ekf.clone_pose()
+    ref = AugmentedReference(ekf)
+    P_then = ekf.P[:3, :3].copy()
+    for step in range(4):
+        delta, Q = np.array([0.2, 0.02, 0.1]), np.diag([2e-3, 1e-3, 4e-4])
+        ref.predict(ekf.x[:3], delta, Q)
+        ekf.predict(delta, Q)
+        pairs = pairs_for(ekf, rng, which=(0, 1, 3) if step % 2 else (2, 3))
+        ref.update(ekf, pairs)
+        ekf.update(pairs)
+        if step == 1:
+            z, R = np.array([0.7, 2.5]), np.diag([4e-4, 9e-4])
+            ref.add_landmark(ekf, z, R)
+            ekf.add_landmark(z, R)
+    np.testing.assert_allclose(ref.P[3:, 3:], ekf.P, atol=1e-12)  # the same filter
+    _, _, cross = ekf.clones.get(clone)
+    np.testing.assert_allclose(cross, ref.P[:3, 3:], atol=1e-12)
+    then, now, joint = ekf.clone_joint(clone)
+    np.testing.assert_array_equal(joint[:3, :3], P_then)
+    np.testing.assert_allclose(joint[3:, 3:], ekf.P[:3, :3], atol=0)
+    assert np.all(np.linalg.eigvalsh(joint) > 0)
+
+
+def test_the_relative_pose_over_one_prediction_has_the_odometry_covariance():
+    """Known answer: with only a prediction between the two poses, the pose seen from the
+    clone is the odometry increment and its covariance is the increment's (first order: the
+    relative pose's Jacobian cancels the start pose's uncertainty exactly)."""
+    from slam.keyframe_bridge import relative_with_covariance
+
+    ekf = filter_with_landmarks(seed=2)
+    clone = ekf.clone_pose()
+    delta, Q = (
+        np.array([0.3, -0.05, 0.2]),
+        np.array([[2e-3, 3e-4, 0], [3e-4, 1e-3, 0], [0, 0, 5e-4]]),
+    )
+    ekf.predict(delta, Q)
+    then, now, joint = ekf.clone_joint(clone)
+    rel, cov = relative_with_covariance(then, now, joint)
+    np.testing.assert_allclose(rel, delta, atol=1e-12)
+    np.testing.assert_allclose(cov, Q, atol=1e-15)
+    ekf.release_clone(clone)
+    with pytest.raises(FilterError, match="no pose clone"):
+        ekf.clone_joint(clone)

@@ -177,6 +177,33 @@ def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     assert (out / "relations_nees.png").stat().st_size > 0
 
 
+def test_the_ekf_reports_the_relative_pose_nees_from_its_pose_clones(tmp_path, capsys):
+    """A filter keeps the joint covariance of the two poses of each relation (pose clones):
+    replay with the EKF gives every relation its NEES, plausible for the simulator's own
+    odometry model, and holds fewer clones than relations at once."""
+    from slam.relations import relations_from_trajectory, write_relations
+
+    path = tmp_path / "raw.log"
+    source, truth = write_simulated_log(path, "odometry")
+    stamps = 1000.0 + np.asarray(source.stamps)
+    pairs = [(k, k + 40) for k in range(0, STEPS - 40, 3)] + [(60, 20)]  # one back in time
+    write_relations(tmp_path / "sim.relations", relations_from_trajectory(stamps, truth, pairs))
+    sim = "alpha1=0.002,alpha2=0.0005,alpha3=0.002,alpha4=0.0001"
+    argv = ["replay", str(path), "--relations", str(tmp_path / "sim.relations"), "--backend"]
+    argv += ["ekf", "--odometry-noise", sim, "--out", str(tmp_path / "out"), "--json"]
+    assert main(argv) == 0
+    r = json.loads(capsys.readouterr().out)["relations"]
+    n = r["nees"]
+    assert n["count"] == len(pairs) and n["undefined"] == 0
+    # near 3 for its own odometry model, not orders of magnitude off (measured 0.89, 89 %)
+    assert 0.3 < n["mean"] < 30
+    # a clone per relation start, released after its last end: 14 starts fall in a span of
+    # 40 steps, and the relation back in time holds one from step 20 to 60
+    assert r["clones_max"] == 15
+    table = np.loadtxt(tmp_path / "out" / "relations.csv", delimiter=",", skiprows=1)
+    assert np.all(np.isfinite(table[:, 4]))
+
+
 def test_replay_errors_are_one_line(tmp_path, capsys):
     garbage = tmp_path / "garbage.log"
     garbage.write_bytes(b"\x00\x01 not a log at all\n" * 20)
