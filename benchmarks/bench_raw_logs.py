@@ -6,10 +6,11 @@ factor. The matrix is every back end x noise policy with replay's defaults other
 front end, keyframes, loop closure where the back end holds it), and the EKF on the odometry
 alone (no front end, every scan) for reference; ``--backends``, ``--noise`` and ``--logs``
 narrow it (``--no-reference`` drops the odometry rows), ``--workers`` replays that many at once
-(the times are then pessimistic). Batch rows also carry the relative-pose NEES of the relations
-against χ²(3): its mean, median and the fraction inside the 95 % interval. Writes the
-``slam.raw_logs`` section of ``benchmarks/results.json`` (``--section`` another); skips when
-../shared/datasets is absent."""
+(the times are then pessimistic). Batch and EKF rows also carry the relative-pose NEES of the
+relations against χ²(3) (batch: from the joint marginals; EKF: from its pose clones), its mean,
+median and the fraction inside the 95 % interval, and EKF rows the most clones held at once.
+Writes the ``slam.raw_logs`` section of ``benchmarks/results.json`` (``--section`` another);
+skips when ../shared/datasets is absent."""
 
 from __future__ import annotations
 
@@ -65,7 +66,8 @@ def replay(
         "front_end": s.get("front_end"),
         "keyframes": s.get("keyframes"),
         "loop_closure": s.get("loop_closure"),
-        # the relative-pose NEES against chi2(3) (batch: from the joint marginals)
+        # the relative-pose NEES against chi2(3) (batch: the joint marginals; EKF: its clones)
+        "clones_max": r.get("clones_max"),
         "relative_nees_mean": (r.get("nees") or {}).get("mean"),
         "relative_nees_median": (r.get("nees") or {}).get("median"),
         "relative_nees_in_95_fraction": (r.get("nees") or {}).get("in_interval_fraction"),
