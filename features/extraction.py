@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from statistics import NormalDist
 
 import numpy as np
 
@@ -126,6 +127,12 @@ class ExtractionConfig:
     def merge_chi2(self) -> float:
         """The chi-square(2) quantile: -2 ln(1 - p)."""
         return -2.0 * math.log1p(-self.merge_probability)
+
+    @property
+    def trim_chi2(self) -> float:
+        """The chi-square quantile (1 dof) at ``merge_probability``: a segment's end beam
+        whose range misses the line of the others by more is cut off (10.8 at 0.999)."""
+        return NormalDist().inv_cdf(0.5 * (1.0 + self.merge_probability)) ** 2
 
 
 @dataclass(frozen=True, slots=True)

@@ -141,4 +141,5 @@ def segment_scan(phi: np.ndarray, r: np.ndarray, config, sigma_r: float, sigma_b
         int(config.boundary_window),
         FIT_TOL,
         FIT_MAX_ITER,
+        float(config.trim_chi2),
     )

@@ -10,6 +10,7 @@ argument is one line and exit code 2.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -396,9 +397,15 @@ def _cmd_emulate(args) -> int:
     pls_sim = SimulatedPLS(scenario.scanner)
     rng = np.random.default_rng(args.seed)
 
-    def scans():
+    def simulated():
         for stamp, pose in zip(stamps, scenario.laser_poses(poses), strict=True):
             yield pls_sim.measure(scenario.world.walls, pose, rng, float(stamp)).scan.ranges
+
+    # the first scan before the link opens: it loads the compiled ray caster, which would
+    # otherwise stall the serial loop for most of a second in the middle of the handshake
+    stream = simulated()
+    first = next(stream)
+    scans = itertools.chain([first], stream)
 
     odometry = odometry_out = None
     if args.odometry_out:  # the laser's noisy dead reckoning: online puts it at the robot's origin
@@ -414,7 +421,7 @@ def _cmd_emulate(args) -> int:
         except OSError as exc:
             raise LineslamError(f"cannot write to {args.odometry_out}: {exc.strerror}") from None
     emulator = Emulator(
-        scans(),
+        scans,
         baud=args.baud,
         model=args.model,
         faults=args.faults,

@@ -388,3 +388,57 @@ def test_a_shared_extraction_gives_every_policy_the_lines_extract_lines_gives():
     shared(other, ExtractionConfig())
     shared(scan, replace(ExtractionConfig(), min_length=1.5))  # another profile
     assert shared.computed == 3
+
+
+def corner_seen_end_on():
+    """A wall along y = 1 seen at grazing incidence from the origin up to x = 6, where a
+    10 cm face across it (a door frame, x = 6) catches one beam; a far wall behind."""
+    return np.array(
+        [
+            [[-1.0, 1.0], [6.0, 1.0]],  # the grazing wall
+            [[6.0, 0.9], [6.0, 1.0]],  # the face across its end, seen end-on
+            [[15.0, -8.0], [15.0, 8.0]],  # far behind
+        ]
+    )
+
+
+def test_an_end_beam_on_the_next_wall_is_cut_from_a_grazing_line():
+    """Known answer: the one beam on the face across the wall's end lies 5 cm from the wall's
+    line but 30 cm off in range, and a polar fit of the grazing beams passes through it; it is
+    cut (an outlier of the line through the others), and the wall's line is then within its
+    own noise of the truth."""
+    walls = corner_seen_end_on()
+    rng = np.random.default_rng(0)
+    scan, wall_ids, _, truth = simulated_scan(walls, Pose2(0.0, 0.0, 0.0), rng, 1e-4, 1e-4)
+    lines = [ln for ln in extract_lines(scan) if majority_wall(ln, wall_ids) == 0]
+    assert len(lines) == 1
+    (line,) = lines
+    assert np.all(wall_ids[line.indices] == 0)  # the face's beam is not in it
+    err = np.array([wrap_angle(line.alpha - truth[0][0]), line.d - truth[0][1]])
+    assert np.all(np.abs(err) <= 5.0 * np.sqrt(np.diag(line.cov_random)) + 1e-9), err
+
+
+def test_the_end_beam_test_has_its_false_alarm_rate():
+    """The cut is a 0.999 test of each end beam against the line through the others: on
+    noisy beams of one straight wall (Gaussian range noise of the sigma the fit assumes) it
+    cuts one end beam in a thousand. 1000 segments, 2000 end beams tested: the expected count
+    is 2, more than 10 has probability < 1e-5."""
+    from features.polar_fit import FIT_MAX_ITER, FIT_TOL
+
+    k = kernels()
+    sigma = 0.02
+    chi2 = ExtractionConfig().trim_chi2
+    assert chi2 == pytest.approx(10.828, abs=1e-3)
+    cut = 0
+    for seed in range(1000):
+        rng = np.random.default_rng(seed)
+        phi, r = segment(0.3, 3.0, -70.0 + 0.01 * seed, 40.0, step_deg=2.0)
+        r = r + rng.normal(0.0, sigma, r.size)
+        starts, ends = np.array([0]), np.array([r.size])
+        alpha, d, cov, sig, status, _ = k.fit_segments(
+            phi, r, starts, ends, sigma, FIT_TOL, FIT_MAX_ITER
+        )
+        cut += k.trim_ends(
+            phi, r, starts, ends, alpha, d, cov, sig, status, sigma, chi2, FIT_TOL, FIT_MAX_ITER
+        )
+    assert cut <= 10, cut  # measured: 1
