@@ -2,9 +2,9 @@
 
 The recipe, one step a call:
 valid beams -> runs (adaptive breakpoints) -> pieces (iterative end-point split) -> merged
-collinear neighbours, each fitted in polar coordinates (eqs. 7-11) -> filtered by size ->
-boundary points moved to the closer neighbour -> systematic bounds (sec. 2.2) -> covariance
-chosen by the noise policy.
+collinear neighbours, each fitted in polar coordinates (eqs. 7-11) -> boundary points moved to
+the closer neighbour -> end beams that are outliers of the line through the others cut ->
+filtered by size -> systematic bounds (sec. 2.2) -> covariance chosen by the noise policy.
 """
 
 from __future__ import annotations

@@ -45,7 +45,7 @@ from functools import lru_cache
 import numpy as np
 
 from features import FeatureError, Pose2
-from slam.models import line_to_world, mount_array, observe_lines
+from slam.models import mount_array, observe_lines, sensor_pose
 
 NEW = -1  # a new landmark
 SKIP = -2  # ambiguous or too weak: not used
@@ -244,8 +244,10 @@ def too_near_to_tell_the_side(view, z, sigmas: float) -> np.ndarray:
     standard deviations of the sensor's position across them (from the view's pose covariance,
     the heading through the laser's lever arm included)."""
     pose, mount = view.x[:3], view.T_robot_laser
-    lines_world = np.array([line_to_world(pose, zi, mount)[0] for zi in z]).reshape(-1, 2)
-    _, H_pose, _ = observe_lines(pose, lines_world, mount)
+    (xs, ys, ths), _ = sensor_pose(pose, mount)
+    alpha_w = z[:, 0] + ths  # the lines in the world, as seen from the estimated pose
+    d_w = z[:, 1] + xs * np.cos(alpha_w) + ys * np.sin(alpha_w)
+    _, H_pose, _ = observe_lines(pose, np.column_stack((alpha_w, d_w)), mount)
     h = H_pose[:, 1, :]  # d's sensitivity to the pose
     var = np.einsum("mi,ij,mj->m", h, view.P[:3, :3], h)
     return z[:, 1] ** 2 <= sigmas**2 * var
