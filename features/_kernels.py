@@ -583,60 +583,6 @@ def refine_boundaries(
 
 
 @njit(cache=True)
-def _outlying_end(phi, r, s, e, i, sigma_r, chi2, tol, max_iter):
-    """Whether beam i (the first or the last of the segment ``s:e``) is an outlier of the
-    line fitted to the segment's other beams: its range against that line's prediction
-    ``d / cos(phi_i - alpha)``, squared, above ``chi2`` times the variance of the difference
-    (the range noise plus the prediction's, from the fit's eq. 11 covariance) — the deleted
-    residual, which sees an end point of high leverage that the full fit passes through."""
-    fs, fe = (s + 1, e) if i == s else (s, e - 1)
-    a, dd, caa, cad, cdd, sg, st, _ = _fit_one(phi, r, fs, fe, sigma_r, tol, max_iter)
-    if st != FIT_OK:
-        return False
-    c = math.cos(phi[i] - a)
-    if c <= 0.0:
-        return True  # the beam does not meet the others' line
-    j_a = -dd * math.sin(phi[i] - a) / (c * c)
-    j_d = 1.0 / c
-    var = j_a * j_a * caa + 2.0 * j_a * j_d * cad + j_d * j_d * cdd + sg * sg
-    res = r[i] - dd / c
-    return res * res > chi2 * var
-
-
-@njit(cache=True)
-def trim_ends(phi, r, starts, ends, alpha, d, cov, sig, status, sigma_r, chi2, tol, max_iter):
-    """Cut a fitted segment's end beam off while it is an outlier of the line through the
-    segment's other beams (:func:`_outlying_end`), refitting after each cut (a segment left
-    with too few beams is dropped by the caller); returns the beams cut.
-
-    The iterative end-point split cannot do this: its chord passes through the end points. At
-    grazing incidence a run often ends on a beam of the next wall (a corner seen end-on, too
-    few points to be a segment of its own): a point of high leverage that the polar fit of the
-    few grazing points passes through, moving the line by several centimetres."""
-    cut = 0
-    for j in range(starts.size):
-        while ends[j] - starts[j] > 3 and status[j] == FIT_OK:
-            s, e = starts[j], ends[j]
-            if _outlying_end(phi, r, s, e, s, sigma_r, chi2, tol, max_iter):
-                starts[j] += 1
-            elif _outlying_end(phi, r, s, e, e - 1, sigma_r, chi2, tol, max_iter):
-                ends[j] -= 1
-            else:
-                break
-            _store_fit(
-                j,
-                _fit_one(phi, r, starts[j], ends[j], sigma_r, tol, max_iter),
-                alpha,
-                d,
-                cov,
-                sig,
-                status,
-            )
-            cut += 1
-    return cut
-
-
-@njit(cache=True)
 def find_runs(phi, r, lambda_rad, sigma):
     """Adaptive breakpoint detection (Borges & Aldon 2004) over the valid points, in order.
 
@@ -687,13 +633,11 @@ def segment_scan(
     window,
     tol,
     max_iter,
-    trim_chi2,
 ):
     """The whole segmentation and fit of one scan's valid points, in one compiled call.
 
     runs -> split -> merge -> boundary refinement (-> merge again) -> final Gauss-Newton fits of
-    the segments with at least ``min_points`` points -> outlying end points cut
-    (:func:`trim_ends`) -> end points and length -> filters.
+    the segments with at least ``min_points`` points -> end points and length -> filters.
     Returns (starts, ends, alpha, d, cov, sigma, endpoints (m, 2, 2), length).
     """
     x = np.empty(phi.size)
@@ -733,7 +677,6 @@ def segment_scan(
     seg_e = seg_e[big]
     alpha, d, cov, sig, status, iters = fit_segments(phi, r, seg_s, seg_e, sigma_r, tol, max_iter)
     m = seg_s.size
-    trim_ends(phi, r, seg_s, seg_e, alpha, d, cov, sig, status, sigma_r, trim_chi2, tol, max_iter)
     endpoints = np.empty((m, 2, 2))
     length = np.empty(m)
     for j in range(m):
@@ -747,9 +690,7 @@ def segment_scan(
         length[j] = math.hypot(
             endpoints[j, 1, 0] - endpoints[j, 0, 0], endpoints[j, 1, 1] - endpoints[j, 0, 1]
         )
-    keep = np.flatnonzero(
-        (status == FIT_OK) & (length >= min_length) & (seg_e - seg_s >= min_points)
-    )
+    keep = np.flatnonzero((status == FIT_OK) & (length >= min_length))
     return (
         seg_s[keep],
         seg_e[keep],

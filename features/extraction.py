@@ -2,9 +2,9 @@
 
 The recipe, one step a call:
 valid beams -> runs (adaptive breakpoints) -> pieces (iterative end-point split) -> merged
-collinear neighbours, each fitted in polar coordinates (eqs. 7-11) -> boundary points moved to
-the closer neighbour -> end beams that are outliers of the line through the others cut ->
-filtered by size -> systematic bounds (sec. 2.2) -> covariance chosen by the noise policy.
+collinear neighbours, each fitted in polar coordinates (eqs. 7-11) -> filtered by size ->
+boundary points moved to the closer neighbour -> systematic bounds (sec. 2.2) -> covariance
+chosen by the noise policy.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from statistics import NormalDist
 
 import numpy as np
 
@@ -127,12 +126,6 @@ class ExtractionConfig:
     def merge_chi2(self) -> float:
         """The chi-square(2) quantile: -2 ln(1 - p)."""
         return -2.0 * math.log1p(-self.merge_probability)
-
-    @property
-    def trim_chi2(self) -> float:
-        """The chi-square quantile (1 dof) at ``merge_probability``: a segment's end beam
-        whose range misses the line of the others by more is cut off (10.8 at 0.999)."""
-        return NormalDist().inv_cdf(0.5 * (1.0 + self.merge_probability)) ** 2
 
 
 @dataclass(frozen=True, slots=True)

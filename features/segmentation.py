@@ -23,11 +23,7 @@ A full-circle scan is first rotated to start at a breakpoint (:func:`seam_start`
 wall seen across the seam between the last and the first beam stays one run.
 
 The final lines are fitted by Gauss-Newton (eqs. 7-11) in :func:`segment_scan`, which composes
-the stages in one compiled call per scan; then a segment's first or last beam that is an
-outlier of the line through its other beams (the deleted residual in range, chi-square(1) at
-``ExtractionConfig.trim_chi2``) is cut and the segment refitted, while one is
-(``features._kernels.trim_ends``: the split cannot cut an end point, its chord passes through
-it; at grazing incidence a run often ends on one beam of the next wall). Index bookkeeping: half-open ranges ``[start, end)``
+the stages in one compiled call per scan. Index bookkeeping: half-open ranges ``[start, end)``
 into the arrays of valid points; the segments of one scan are disjoint and in scan order.
 """
 
@@ -145,5 +141,4 @@ def segment_scan(phi: np.ndarray, r: np.ndarray, config, sigma_r: float, sigma_b
         int(config.boundary_window),
         FIT_TOL,
         FIT_MAX_ITER,
-        float(config.trim_chi2),
     )

@@ -15,13 +15,6 @@ Individual compatibility of a line i and a landmark j needs both
    behind pass, because a short segment's angle is uncertain; in Cartesian terms its end points
    are plainly off the line.
 
-A line that passes the sensor nearer than ``side_sigmas`` (3) standard deviations of the
-sensor's position across it is not used at all (neither matched nor new): the (alpha, d) model
-is singular at d = 0 (a line through the sensor flips to (alpha + pi, -d)), so a wall a few
-centimetres away, within the pose's uncertainty, is on either side of the sensor and no
-linearisation of the model holds there (passing a door frame 13 cm away, one such line threw
-iSAM2 off by 87 degrees in simulation).
-
 ``nn`` picks, for each line, the compatible landmark with the smallest distance, and skips a line
 whose best two candidates are both compatible and within ``ambiguity_margin`` of each other.
 ``jcbb`` (Neira & Tardós 2001) finds the largest jointly compatible set of pairings for the whole
@@ -45,7 +38,7 @@ from functools import lru_cache
 import numpy as np
 
 from features import FeatureError, Pose2
-from slam.models import mount_array, observe_lines, sensor_pose
+from slam.models import mount_array
 
 NEW = -1  # a new landmark
 SKIP = -2  # ambiguous or too weak: not used
@@ -73,7 +66,6 @@ class AssociationConfig:
     min_new_length: float = 0.8
     min_new_points: int = 12
     min_match_length: float = 0.6
-    side_sigmas: float = 3.0
 
     def __post_init__(self) -> None:
         if self.method not in ASSOCIATION_METHODS:
@@ -203,8 +195,6 @@ def associate(view, lines, endpoints_world, extents: Extents, config: Associatio
     compatible = d2.copy()  # for the novelty test, short lines included
     short = np.array([ln.length < config.min_match_length for ln in lines])
     d2[short] = np.inf  # too short to tell a wall from a parallel one a recess behind it
-    near = too_near_to_tell_the_side(view, z, config.side_sigmas)
-    d2[near] = np.inf
     gate = config.gate
     if config.method == "jcbb" and view.n_landmarks:
         # the joint test needs the cross-covariances of the pose and the candidates
@@ -230,27 +220,11 @@ def associate(view, lines, endpoints_world, extents: Extents, config: Associatio
             continue
         matched_loosely = bool(np.any(compatible[i] <= config.novelty_gate))
         strong = (
-            lines[i].length >= config.min_new_length
-            and lines[i].n_points >= config.min_new_points
-            and not near[i]
+            lines[i].length >= config.min_new_length and lines[i].n_points >= config.min_new_points
         )
         if strong and not matched_loosely:
             assignment[i] = NEW
     return Association(assignment, d2, J_b)
-
-
-def too_near_to_tell_the_side(view, z, sigmas: float) -> np.ndarray:
-    """(m,) which sensor-frame lines ``z`` (m, 2) pass the sensor nearer than ``sigmas``
-    standard deviations of the sensor's position across them (from the view's pose covariance,
-    the heading through the laser's lever arm included)."""
-    pose, mount = view.x[:3], view.T_robot_laser
-    (xs, ys, ths), _ = sensor_pose(pose, mount)
-    alpha_w = z[:, 0] + ths  # the lines in the world, as seen from the estimated pose
-    d_w = z[:, 1] + xs * np.cos(alpha_w) + ys * np.sin(alpha_w)
-    _, H_pose, _ = observe_lines(pose, np.column_stack((alpha_w, d_w)), mount)
-    h = H_pose[:, 1, :]  # d's sensitivity to the pose
-    var = np.einsum("mi,ij,mj->m", h, view.P[:3, :3], h)
-    return z[:, 1] ** 2 <= sigmas**2 * var
 
 
 def bias_sensitivities(view, lines):

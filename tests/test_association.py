@@ -219,22 +219,3 @@ def test_jcbb_finds_the_exhaustive_searchs_best_set():
         assert list(got) == expected, trial
         sizes.append(sum(a >= 0 for a in got))
     assert max(sizes) >= 3 and min(sizes) < max(sizes)  # the trials are not all alike
-
-
-def test_a_wall_within_the_poses_uncertainty_of_the_sensor_is_not_used():
-    """The side rule's known answer: with the sensor's position known to 5 cm across a wall
-    (sd of d 5 cm), the wall 10 cm away (2 sd) may be on either side and is neither matched
-    nor made a landmark; 20 cm away (4 sd) it is matched as usual."""
-    from slam.association import too_near_to_tell_the_side
-
-    pose = np.array([0.0, 0.0, 0.0])
-    for d_wall, expected in ((0.10, SKIP), (0.20, 0)):
-        wall = np.array([np.pi / 2, d_wall])  # y = d_wall, along the robot's heading
-        ekf, extents = map_with([(wall, (-3.0, 3.0))], pose)
-        ekf.P[1, 1] = 0.05**2  # the sensor's position across the wall: sd 5 cm
-        line = feature(pose, wall, -2.0, 2.0)
-        near = too_near_to_tell_the_side(ekf, np.array([[line.alpha, line.d]]), 3.0)
-        assert near[0] == (expected == SKIP)
-        assert run(ekf, extents, [line])[0] == expected
-        empty = LineEKF(pose, np.diag([1e-4, 0.05**2, 1e-6]), MOUNT)  # no map: new, or not
-        assert run(empty, Extents(), [line])[0] == (SKIP if expected == SKIP else NEW)

@@ -99,9 +99,8 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
     s = json.loads(capsys.readouterr().out)
     assert s["scanner"] == "pls" and s["odometry"] == "synthetic" and s["steps"] == STEPS
     assert s["read"]["malformed_lines"] == 0 and s["read"]["clock"] == "ipc"
-    # replay's default (batch) on this draw: 10.3 cm against the synthetic odometry's 33.4 cm
-    # (over nine draws, logs seeds 0-2 x odometry seeds 1-3: 9.5 cm on average)
-    assert s["ate_rmse_m"] < 0.15 and s["ate_rmse_m"] < 0.35 * s["odometry_ate_rmse_m"]
+    # the EKF on the simulated corridor: ~3 cm; the synthetic odometry alone drifts ~1 m
+    assert s["ate_rmse_m"] < 0.15 and s["ate_rmse_m"] < 0.3 * s["odometry_ate_rmse_m"]
     # the log's duration over the run time (its speed is measured in make bench, not here)
     assert s["real_time_factor"] == pytest.approx(s["log_duration_s"] / s["runtime_s"])
     assert set(s["files"]) == {
