@@ -199,14 +199,16 @@ class AugmentedReference:
         F[3:6, 3:6], G[3:6] = F_pose, F_delta
         self.P = F @ self.P @ F.T + G @ Q @ G.T
 
-    def update(self, ekf, pairs):
-        nu, cols, H, R, _ = ekf.linearise(pairs)  # the filter's own linearisation, before
+    def update(self, ekf, pairs, roots=None, zero_from=None):
+        nu, cols, H, R, _ = ekf.linearise(pairs, None, roots)  # the filter's own, before
         m = self.P.shape[0]
         H_aug = np.zeros((H.shape[0], m))
         H_aug[:, 3 + cols] = H
         S = H_aug @ self.P @ H_aug.T + R
         K = self.P @ H_aug.T @ np.linalg.inv(S)
         K[:3] = 0.0  # the clone is never corrected
+        if zero_from is not None:
+            K[3 + zero_from :] = 0.0  # a consider filter's bias states are not either
         A = np.eye(m) - K @ H_aug
         self.P = A @ self.P @ A.T + K @ R @ K.T
 
@@ -218,6 +220,25 @@ class AugmentedReference:
         J[m:, 3:6] = G_pose
         self.P = J @ self.P @ J.T
         self.P[m:, m:] += G_z @ R @ G_z.T
+
+    def add_correlated_landmark(self, ekf, z, R, root):
+        """The new line enters after the lines, its bias state ``u ~ N(0, I)`` at the end:
+        ``line = g(head, z)`` with the error ``G e_head + G_z e_z - G_z L u``."""
+        _, G_pose, G_z = line_to_world(ekf.x[:3], z, MOUNT)
+        m, S = self.P.shape[0], root.shape[1]
+        a = 3 + ekf.lines_end  # where the new line goes in the augmented state
+        Sigma = np.zeros((m + 2 + S, m + 2 + S))  # [old, e_z, u_new]
+        Sigma[:m, :m] = self.P
+        Sigma[m : m + 2, m : m + 2] = R
+        Sigma[m + 2 :, m + 2 :] = np.eye(S)
+        J = np.zeros((m + 2 + S, m + 2 + S))
+        old = np.r_[0:a, a + 2 : m + 2]
+        J[old, np.arange(m)] = 1.0
+        J[a : a + 2, 3:6] = G_pose
+        J[a : a + 2, m : m + 2] = G_z
+        J[a : a + 2, m + 2 :] = -G_z @ root
+        J[m + 2 :, m + 2 :] = np.eye(S)
+        self.P = J @ Sigma @ J.T
 
 
 def test_a_clone_keeps_the_cross_covariance_of_the_dense_augmented_filter():
@@ -269,3 +290,54 @@ def test_the_relative_pose_over_one_prediction_has_the_odometry_covariance():
     ekf.release_clone(clone)
     with pytest.raises(FilterError, match="no pose clone"):
         ekf.clone_joint(clone)
+
+
+def test_a_clone_follows_the_correlated_bias_states_too():
+    """The same with correlated bias states (and the consider filter): the carried states'
+    transition, their columns, and a new landmark's line and bias state, against the dense
+    filter with the pose copied in as never-corrected states; round-off only."""
+    from slam.estimator import CorrelatedBias
+
+    for consider in (False, True):
+        rng = np.random.default_rng(5)
+        model = CorrelatedBias(band_width=1.0, consider=consider)
+        ekf = LineEKF([0.3, 0.1, 0.2], np.diag([0.02, 0.03, 0.01]), MOUNT, correlated=model)
+
+        def root_and_geometry(rng=rng):
+            return rng.normal(0.0, [[0.01, 0.005, 0.003], [0.02, 0.01, 0.004]]), rng.uniform(
+                1.0, 4.0, 3
+            )
+
+        for line in LANDMARKS[:3]:
+            z, _, _ = observe_line(ekf.x[:3], line, MOUNT)
+            ekf.add_landmark(z, np.diag([4e-4, 9e-4]), None, *root_and_geometry())
+        clone = ekf.clone_pose()
+        ref = AugmentedReference(ekf)
+        for step in range(3):
+            delta, Q = np.array([0.2, 0.02, 0.1]), np.diag([2e-3, 1e-3, 4e-4])
+            ref.predict(ekf.x[:3], delta, Q)
+            ekf.predict(delta, Q)
+            pairs = pairs_for(ekf, rng, which=(0, 2) if step != 1 else (1, 2))
+            roots, geometries = zip(*(root_and_geometry() for _ in pairs), strict=True)
+            roots, geometries = np.array(roots), np.array(geometries)
+            # the reference: carry the observed states, then the textbook update on them
+            x_c, P_c, idx, f = ekf._carried(pairs, geometries)
+            m = ref.P.shape[0]
+            A = np.eye(m)
+            A[3 + idx, 3 + idx] = f
+            ref.P = A @ ref.P @ A.T
+            ref.P[3 + idx, 3 + idx] += 1.0 - f**2
+            np.testing.assert_allclose(ref.P[3:, 3:], P_c, atol=1e-12)
+            x_now, P_now = ekf.x, ekf.P
+            ekf.x, ekf.P = x_c, P_c
+            ref.update(ekf, pairs, roots, zero_from=ekf.lines_end if consider else None)
+            ekf.x, ekf.P = x_now, P_now
+            ekf.update(pairs, roots=roots, geometries=geometries)
+            if step == 0:  # a new landmark: its line and its bias state join
+                z, R = np.array([0.7, 2.5]), np.diag([4e-4, 9e-4])
+                root, geometry = root_and_geometry()
+                ref.add_correlated_landmark(ekf, z, R, root)
+                ekf.add_landmark(z, R, None, root, geometry)
+        np.testing.assert_allclose(ref.P[3:, 3:], ekf.P, atol=1e-11)
+        _, _, cross = ekf.clones.get(clone)
+        np.testing.assert_allclose(cross, ref.P[:3, 3:], atol=1e-11)
