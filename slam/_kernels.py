@@ -1,9 +1,12 @@
 """Compiled inner loops of the SLAM back end (numba, cached on disk).
 
 The measurement model lives here once (:func:`observe`): :func:`slam.models.observe_line` and
-``observe_lines`` call it, and so does the association's gating loop, which evaluates every
+``observe_lines`` call it, and so do the association's gating loop, which evaluates every
 (line, landmark) pair of a scan — a few hundred small 2x2 problems that cost far more in numpy
-call overhead than in arithmetic.
+call overhead than in arithmetic — and :func:`stacked_observation`, every estimator's stacked
+linearisation. The EKF's update (:func:`joseph_update`) and its checks
+(:func:`covariance_fault`, :func:`state_fault`) are here for the same reason: small matrices,
+many calls.
 """
 
 from __future__ import annotations
@@ -267,8 +270,9 @@ def joseph_update(x, P, cols, H, R, nu, frozen_from):
     ``S = H P_cc Hᵀ + R`` (symmetrised), ``K = P Hᵀ S⁻¹`` with the rows from ``frozen_from``
     on zeroed (states that are considered, not estimated), ``x + K nu`` and the Joseph form
     ``P - K H P - (K H P)ᵀ + K S Kᵀ``, written ``P - A - Aᵀ`` with ``A = K (H P - S Kᵀ / 2)``
-    and computed on one triangle (exactly symmetric). Returns ``(x_new, P_new, S, nis, ok)``;
-    ``ok`` is False (and the rest unset) when S is not positive definite."""
+    and computed on one triangle (exactly symmetric). Returns ``(x_new, P_new, K, nis, ok)``;
+    when S is not positive definite ``ok`` is False and the rest is meaningless (the inputs, an
+    empty gain and an infinite NIS)."""
     n = x.size
     m = nu.size
     c = cols.size
@@ -295,7 +299,7 @@ def joseph_update(x, P, cols, H, R, nu, frozen_from):
                 s -= L[i, q] * L[j, q]
             if i == j:
                 if not s > 0.0:
-                    return x, P, S, np.inf, False
+                    return x, P, np.zeros((0, m)), np.inf, False
                 L[i, i] = math.sqrt(s)
             else:
                 L[i, j] = s / L[j, j]
@@ -330,7 +334,7 @@ def joseph_update(x, P, cols, H, R, nu, frozen_from):
     for a in range(m):
         for b in range(m):
             nis += nu[a] * S_inv[a, b] * nu[b]
-    return x_new, P_new, S, nis, True
+    return x_new, P_new, K, nis, True
 
 
 @njit(cache=True)

@@ -245,25 +245,21 @@ class LineEKF(GaussianMap):
             H_full[:, cols] = H
             x_new, P_new, S = self._kf.update(self.x, self.P, z_hat + nu, H_full, z_hat, R)
             nis = float(nu @ np.linalg.solve(S, nu))
+            K = self._kf.kf.K.copy()
         else:
-            x_new, P_new, S, nis = self._sparse_update(nu, cols, H, R)
+            x_new, P_new, nis, K = self._sparse_update(nu, cols, H, R)
         x_new[2] = wrap_angle(x_new[2])
         alphas = slice(self.offset, self.lines_end, 2)
         x_new[alphas] = wrap_angle(x_new[alphas])
         self._check(x_new, P_new)
-        gain = None
-        if len(self.clones):  # the gain the update used, for the clones' cross-covariance
-            K = (self.P[:, cols] @ H.T) @ np.linalg.inv(S)
-            if self.correlated is not None and self.correlated.consider:
-                K[self.lines_end :] = 0.0
-            gain = (cols, H, K)
+        gain = (cols, H, K) if len(self.clones) else None  # for the clones' cross-covariance
         return x_new, P_new, nis, nu.size, gain
 
     def _sparse_update(self, nu, cols, H, R):
         """The update touching only the observed columns (:func:`slam._kernels.joseph_update`);
         a consider filter's bias states keep their estimate (their gain rows are zero)."""
         consider = self.correlated is not None and self.correlated.consider
-        x_new, P_new, S, nis, ok = joseph_update(
+        x_new, P_new, K, nis, ok = joseph_update(
             self.x,
             self.P,
             np.asarray(cols, dtype=np.int64),
@@ -274,7 +270,7 @@ class LineEKF(GaussianMap):
         )
         if not ok:
             raise FilterError("innovation covariance is not positive definite")
-        return x_new, P_new, S, nis
+        return x_new, P_new, nis, K
 
     def _check(self, x_new, P_new) -> None:
         if self.psd_check == "off":
@@ -357,7 +353,7 @@ class LineEKF(GaussianMap):
         n = self.x.size
         cross = G @ self.P[:o, :]  # Gx P, (2, n)
         P_ll = G @ self.P[:o, :o] @ G.T + G_z @ R @ G_z.T
-        self.clones.add_landmark(G, o, self.lines_end, 0 if self.correlated is None else S)
+        lines_end, sources = self.lines_end, 0 if self.correlated is None else S
         if self.correlated is None:
             P_new = np.empty((n + 2, n + 2))
             P_new[:n, :n] = self.P
@@ -371,6 +367,7 @@ class LineEKF(GaussianMap):
             self.x, P_new = _with_landmark(self.x, self.P, self.lines_end, line_w, cross, P_ll, G_u)
             self.last_geometry = np.vstack((self.last_geometry, geometry))
         self.P = P_new
+        self.clones.add_landmark(G, o, lines_end, sources)
         if self.first_landmarks is not None:
             self.first_landmarks = np.vstack((self.first_landmarks, line_w))
         if self._kf is not None:

@@ -127,11 +127,14 @@ def check_observations(
     except (ValueError, TypeError):
         Z = R = None
     if Z is None or Z.shape != (k, 2) or R.shape != (k, 2, 2):
-        i = next(
+        misshapen = (
             i
             for i, o in enumerate(observations)
             if np.shape(o.z) != (2,) or np.shape(o.R) != (2, 2)
         )
+        i = next(misshapen, None)
+        if i is None:  # the shapes are right: what they hold is not numbers
+            raise EstimatorError("an observation's line or covariance is not numeric")
         raise EstimatorError(f"observation {i} needs a (2,) line and a (2, 2) covariance")
     ids = np.array([-1 if o.landmark is None else int(o.landmark) for o in observations])
     new = np.array([o.landmark is None for o in observations])

@@ -265,8 +265,8 @@ def test_a_clone_keeps_the_cross_covariance_of_the_dense_augmented_filter():
     _, _, cross = ekf.clones.get(clone)
     np.testing.assert_allclose(cross, ref.P[:3, 3:], atol=1e-12)
     then, now, joint = ekf.clone_joint(clone)
-    np.testing.assert_array_equal(joint[:3, :3], P_then)
-    np.testing.assert_allclose(joint[3:, 3:], ekf.P[:3, :3], atol=0)
+    np.testing.assert_array_equal(joint[:3, :3], P_then)  # frozen
+    np.testing.assert_allclose(joint, ref.P[:6, :6], atol=1e-12)  # clone and pose, jointly
     assert np.all(np.linalg.eigvalsh(joint) > 0)
 
 

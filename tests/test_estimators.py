@@ -68,8 +68,16 @@ def _state(estimator):
         Observation(np.array([0.1, 2.0]), 1e-4 * np.eye(2), landmark=7),  # no landmark 7
         Observation(np.array([np.nan, 2.0]), 1e-4 * np.eye(2), landmark=0),
         Observation(np.array([0.1, 2.0]), -1e-4 * np.eye(2)),  # not a covariance
+        Observation(("a", "b"), 1e-4 * np.eye(2)),  # the right shape, not numbers
+        Observation(np.array([0.1, 2.0, 3.0]), 1e-4 * np.eye(2)),  # the wrong shape
     ],
-    ids=["unknown landmark", "non-finite line", "negative covariance"],
+    ids=[
+        "unknown landmark",
+        "non-finite line",
+        "negative covariance",
+        "non-numeric line",
+        "misshapen line",
+    ],
 )
 def test_a_failed_correction_leaves_the_estimator_untouched(name, bad):
     estimator = build_estimator(name, np.zeros(3), MOUNT)
