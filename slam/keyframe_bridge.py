@@ -28,6 +28,7 @@ import numpy as np
 
 from features import wrap_angle
 from slam.models import motion
+from slam.relations import relative_poses
 
 
 def lever(p_from: np.ndarray, p_to: np.ndarray) -> np.ndarray:
@@ -135,8 +136,6 @@ def relative_jacobians(p_i: np.ndarray, p_j: np.ndarray) -> tuple[np.ndarray, np
 def relative_with_covariance(p_i, p_j, joint) -> tuple[np.ndarray, np.ndarray]:
     """``p_i⁻¹ p_j`` as (x, y, θ) in p_i's frame and its (3, 3) covariance, first order, from
     the (6, 6) joint covariance of (p_i, p_j) (world frame, in that order)."""
-    from slam.relations import relative_poses
-
     J = np.hstack(relative_jacobians(p_i, p_j))
     rel = relative_poses(np.reshape(p_i, (1, 3)), np.reshape(p_j, (1, 3)))[0]
     return rel, J @ joint @ J.T

@@ -118,6 +118,31 @@ def match_stamps(stamps: np.ndarray, query: np.ndarray, tolerance: float) -> np.
     return np.where(ok, order[nearest], -1)
 
 
+def matched_pairs(
+    stamps, relations: Relations, tolerance: float, min_fraction: float = MIN_MATCHED_FRACTION
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The steps ``(i, j)`` whose stamps match each relation's ``(t1, t2)`` (-1 where none)
+    and which relations matched both; raises :class:`RelationsError` for a negative tolerance
+    or when fewer than ``min_fraction`` of the relations match (so a replay can refuse them
+    before it runs)."""
+    stamps = np.asarray(stamps, dtype=float)
+    if not tolerance >= 0.0:
+        raise RelationsError(f"the stamp tolerance must be non-negative, got {tolerance}")
+    i = match_stamps(stamps, relations.t1, tolerance)
+    j = match_stamps(stamps, relations.t2, tolerance)
+    ok = (i >= 0) & (j >= 0)
+    total, matched = len(relations), int(ok.sum())
+    if matched < min_fraction * total:
+        raise RelationsError(
+            f"only {matched} of {total} relations ({matched / total:.0%}) have both stamps "
+            f"within {tolerance:g} s of an estimated pose (trajectory {stamps.min():.3f} to "
+            f"{stamps.max():.3f} s, relations {relations.t1.min():.3f} to "
+            f"{relations.t2.max():.3f} s); at least {min_fraction:.0%} are needed — is the "
+            "trajectory from the log these relations belong to, stamped with its ipc timestamps?"
+        )
+    return i, j, ok
+
+
 def evaluate_relations(
     stamps,
     poses,
@@ -136,20 +161,8 @@ def evaluate_relations(
         raise RelationsError(
             f"a trajectory needs N stamps and (N, 3) poses, got {stamps.shape} and {poses.shape}"
         )
-    if not tolerance >= 0.0:
-        raise RelationsError(f"the stamp tolerance must be non-negative, got {tolerance}")
-    i = match_stamps(stamps, relations.t1, tolerance)
-    j = match_stamps(stamps, relations.t2, tolerance)
-    ok = (i >= 0) & (j >= 0)
+    i, j, ok = matched_pairs(stamps, relations, tolerance, min_fraction)
     total, matched = len(relations), int(ok.sum())
-    if matched < min_fraction * total:
-        raise RelationsError(
-            f"only {matched} of {total} relations ({matched / total:.0%}) have both stamps "
-            f"within {tolerance:g} s of an estimated pose (trajectory {stamps.min():.3f} to "
-            f"{stamps.max():.3f} s, relations {relations.t1.min():.3f} to "
-            f"{relations.t2.max():.3f} s); at least {min_fraction:.0%} are needed — is the "
-            "trajectory from the log these relations belong to, stamped with its ipc timestamps?"
-        )
     est = relative_poses(poses[i[ok]], poses[j[ok]])
     err = relative_poses(relations.delta[ok], est)
     trans = np.hypot(err[:, 0], err[:, 1])
@@ -233,10 +246,8 @@ class FilterRelations:
     matched as :func:`evaluate_relations` matches them."""
 
     def __init__(self, stamps, relations: Relations, tolerance: float = DEFAULT_TOLERANCE):
-        stamps = np.asarray(stamps, dtype=float)
-        i = match_stamps(stamps, relations.t1, tolerance)
-        j = match_stamps(stamps, relations.t2, tolerance)
-        ok = (i >= 0) & (j >= 0) & (i != j)
+        i, j, ok = matched_pairs(stamps, relations, tolerance, min_fraction=0.0)
+        ok &= i != j
         early, late = np.minimum(i, j)[ok], np.maximum(i, j)[ok]
         self._clone_at = set(early.tolist())
         self._read_at: dict[int, set[int]] = {}

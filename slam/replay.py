@@ -16,7 +16,13 @@ from sensors.odometry import OdometryModel
 from slam.evaluation import summarize
 from slam.line_slam import LineSlam, SlamConfig, build_line_slam
 from slam.pipeline import Observers, run
-from slam.relations import DEFAULT_TOLERANCE, FilterRelations, Relations, evaluate_relations
+from slam.relations import (
+    DEFAULT_TOLERANCE,
+    FilterRelations,
+    Relations,
+    evaluate_relations,
+    matched_pairs,
+)
 from slam.result import RunResult
 from slam.sources import REPLAY_ODOMETRY, LogSource
 
@@ -106,6 +112,8 @@ def replay_log(
     extraction, scanner = log_extraction(log, config.noise)
     slam = build_line_slam(config, source.pose0, source.T_robot_laser, extraction)
     tracker = None
+    if relations is not None:  # refused now, not after the whole log, if they cannot match
+        matched_pairs(source.stamps, relations, tolerance)
     if relations is not None and hasattr(slam.estimator, "clone_pose"):
         tracker = FilterRelations(source.stamps, relations, tolerance)
         observer = tracker if observer is None else Observers(observer, tracker)

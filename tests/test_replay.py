@@ -294,3 +294,31 @@ def test_replay_records_to_rerun_and_writes_evo_readable_tum(tmp_path, capsys):
         assert np.all(qx == 0.0) and np.all(qy == 0.0)
         yaw = 2.0 * np.arctan2(qz, w)
         np.testing.assert_allclose(wrap_angle(yaw - poses[:, 2]), 0.0, atol=2e-6)
+
+
+def test_relations_that_cannot_match_are_refused_before_the_log_is_mapped(tmp_path):
+    """Relations stamped outside the log are refused before the first scan is mapped (a
+    replay of a whole log takes minutes), with the metric's own message."""
+    from slam.line_slam import SlamConfig
+    from slam.relations import Relations, RelationsError
+    from slam.replay import replay_log
+
+    path = tmp_path / "raw.log"
+    write_simulated_log(path, "odometry", steps=20)
+    far = Relations(np.array([5.0e6]), np.array([5.0e6 + 1.0]), np.zeros((1, 3)))
+
+    class Watch:
+        steps = 0
+
+        def on_step(self, k, step, record, slam):
+            Watch.steps += 1
+
+        def finish(self, slam):
+            pass
+
+    for backend in ("ekf", "batch"):
+        with pytest.raises(RelationsError, match="only 0 of 1 relations"):
+            replay_log(
+                read_carmen(path), SlamConfig(backend=backend), observer=Watch(), relations=far
+            )
+    assert Watch.steps == 0
