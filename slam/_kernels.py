@@ -269,10 +269,10 @@ def joseph_update(x, P, cols, H, R, nu, frozen_from):
     Jacobian ``H`` (m, c) on the columns ``cols`` (c,) of the state and the noise ``R``:
     ``S = H P_cc Hᵀ + R`` (symmetrised), ``K = P Hᵀ S⁻¹`` with the rows from ``frozen_from``
     on zeroed (states that are considered, not estimated), ``x + K nu`` and the Joseph form
-    ``P - K H P - (K H P)ᵀ + K S Kᵀ``, written ``P - A - Aᵀ`` with ``A = K (H P - S Kᵀ / 2)``
-    and computed on one triangle (exactly symmetric). Returns ``(x_new, P_new, K, nis, ok)``;
-    when S is not positive definite ``ok`` is False and the rest is meaningless (the inputs, an
-    empty gain and an infinite NIS)."""
+    ``P - K H P - (K H P)ᵀ + K S Kᵀ``, written ``P - (A + Aᵀ)`` with ``A = K (H P - S Kᵀ / 2)``
+    (one matrix product; exactly symmetric when ``P`` is). Returns ``(x_new, P_new, K, nis,
+    ok)``; when S is not positive definite ``ok`` is False and the rest is meaningless (the
+    inputs, an empty gain and an infinite NIS)."""
     n = x.size
     m = nu.size
     c = cols.size
@@ -319,17 +319,8 @@ def joseph_update(x, P, cols, H, R, nu, frozen_from):
     K = PHt @ S_inv
     K[frozen_from:] = 0.0
     x_new = x + K @ nu
-    M = PHt.T - 0.5 * (S @ K.T)  # (m, n)
-    P_new = np.empty((n, n))
-    for i in range(n):
-        for j in range(i + 1):
-            a_ij = 0.0
-            a_ji = 0.0
-            for a in range(m):
-                a_ij += K[i, a] * M[a, j]
-                a_ji += K[j, a] * M[a, i]
-            P_new[i, j] = P[i, j] - a_ij - a_ji
-            P_new[j, i] = P_new[i, j]
+    A = K @ (PHt.T - 0.5 * (S @ K.T))  # (n, n), one matrix product
+    P_new = P - (A + A.T)  # A + Aᵀ is exactly symmetric: so is P_new when P is
     nis = 0.0
     for a in range(m):
         for b in range(m):
