@@ -1,4 +1,5 @@
-"""The PLS range quantizer (Diosi & Kleeman 2003, sec. 3.2, eqs. 33-35).
+"""The PLS range quantizer (Diosi & Kleeman 2003, sec. 3.2, eqs. 33-35), and reading a
+recorded scanner's quantum off its ranges (:func:`range_quantum`).
 
 The true range plus white Gaussian noise ``N(0, sigma_n^2)`` enters an ideal *truncating*
 quantizer of step ``q_r``. The truncation's mean offset of ``-q_r/2`` is assumed compensated by
@@ -66,3 +67,40 @@ def quantizer_error_moments(
     mean = np.sum(err * p, axis=1)  # eq. 34
     var = np.sum(err**2 * p, axis=1) - mean**2  # eq. 35
     return mean, np.sqrt(np.maximum(var, 0.0))
+
+
+#: The range steps SICK scanners report in (m), coarsest first: the PLS's 5 cm, an LMS's 1 cm
+#: (centimetre mode) and 1 mm (millimetre mode).
+RANGE_QUANTA = (0.05, 0.01, 0.001)
+#: A quantum is read off a log when at least this fraction of its steps are multiples of it.
+QUANTUM_FRACTION = 0.5
+
+
+def range_quantum(scans, max_step: float = 0.5) -> float | None:
+    """The quantum (m) a recorded scanner's ranges come in: the coarsest of
+    :data:`RANGE_QUANTA` of which at least :data:`QUANTUM_FRACTION` of the steps between
+    neighbouring beams' ranges are whole multiples; ``None`` when none is (unquantized ranges)
+    or there are no steps.
+
+    ``scans`` is an iterable of range arrays (m, ``nan`` for no return). Only non-zero steps of
+    at most ``max_step`` are read (neighbours on one surface). Steps rather than the ranges
+    themselves are read because a range-dependent calibration can shift the grid's offset and
+    keep its step. Ranges on a finer grid make few of their steps multiples of a coarser
+    quantum: for 1 cm data against 5 cm, the 1/5 of a random step, fewer where small steps
+    dominate (7-10 % on the shipped LMS logs, 88 % on ACES's).
+    """
+    parts = []
+    for ranges in scans:
+        parts.append(np.asarray(ranges, dtype=float).ravel())
+        parts.append(np.array([np.nan]))  # no step across two scans
+    if not parts:
+        return None
+    steps = np.abs(np.diff(np.concatenate(parts)))
+    steps = steps[np.isfinite(steps) & (steps > 1e-9) & (steps <= max_step)]
+    if steps.size == 0:
+        return None
+    for quantum in RANGE_QUANTA:
+        k = steps / quantum
+        if np.mean(np.abs(k - np.round(k)) < 1e-3) >= QUANTUM_FRACTION:
+            return quantum
+    return None

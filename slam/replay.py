@@ -1,18 +1,21 @@
 """Replaying a recorded CARMEN log: the log's scanner profile, the odometry-noise option, and
 :func:`replay_log`, the whole-log replay of ``lineslam replay``.
 
-The scanners of the shipped logs are SICK LMS 2xx reporting centimetres; :func:`lms_extraction`
-is their extraction profile. The odometry modes are those of
-:class:`slam.sources.LogSource`.
+The scanners of the shipped logs are SICK LMS 2xx; :func:`lms_extraction` is their extraction
+profile, for the range quantum read off each log (1 cm on Intel and FR079, 5 cm on ACES). The
+odometry modes are those of :class:`slam.sources.LogSource`.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields, replace
 
 from features import ExtractionConfig, LineslamError, NoisePolicy, SystematicParams
+from features.extraction import PLS_SIGMA_R
 from sensors.carmen import CarmenLog
 from sensors.odometry import OdometryModel
+from sensors.quantizer import range_quantum
 from slam.evaluation import summarize
 from slam.line_slam import LineSlam, SlamConfig, build_line_slam
 from slam.pipeline import Observers, run
@@ -33,6 +36,9 @@ from slam.sources import REPLAY_ODOMETRY, LogSource
 #: 3 cm is twice the data sheet's typical +-15 mm: the reference poses' own errors and the
 #: clutter of real rooms add to the scanner's.
 LMS_SYSTEMATIC = SystematicParams(r_b=0.03, k=0.02, w=0.014, b=0.0, q_r=0.01)
+#: The range step (m) of an LMS 2xx in centimetre mode, and of the PLS.
+LMS_QUANTUM = 0.01
+PLS_QUANTUM = SystematicParams().q_r
 #: Range noise (m) of an LMS 2xx in centimetre mode: 5 mm (1 sigma, data sheet) and the 1 cm
 #: quantum's 2.9 mm, with margin for the clutter of real rooms.
 LMS_SIGMA_R = 0.01
@@ -44,20 +50,33 @@ class ReplayError(LineslamError):
 
 def log_extraction(log: CarmenLog, policy: str | NoisePolicy) -> tuple[ExtractionConfig, str]:
     """The extraction profile for a log's scanner and its name: a PLS when ``PARAM
-    laser_front_laser_type`` says so, else an LMS (the scanner of every shipped log)."""
+    laser_front_laser_type`` says so, else an LMS whose range quantum is read off the log's
+    ranges (:func:`sensors.quantizer.range_quantum`; 1 cm when it cannot be read)."""
     if log.params.get("laser_front_laser_type", "").upper() == "PLS":
         return ExtractionConfig(policy=NoisePolicy.parse(policy)), "pls"
-    return lms_extraction(policy), "lms"
+    quantum = range_quantum(reading.scan.ranges for reading in log.readings)
+    return lms_extraction(policy, quantum=LMS_QUANTUM if quantum is None else quantum), "lms"
 
 
-def lms_extraction(policy: str | NoisePolicy, max_range: float = 50.0) -> ExtractionConfig:
-    """The extraction profile of a SICK LMS 2xx (1 cm quanta, 0.5° or 1° beams). The split
-    threshold of 5 cm is three times the LMS's noise plus its systematic spread."""
+def lms_extraction(
+    policy: str | NoisePolicy, max_range: float = 50.0, quantum: float = LMS_QUANTUM
+) -> ExtractionConfig:
+    """The extraction profile of a SICK LMS 2xx (0.5° or 1° beams) reporting ranges in steps
+    of ``quantum`` (m): the systematic errors :data:`LMS_SYSTEMATIC` with ``q_r = quantum``,
+    and the range noise :data:`LMS_SIGMA_R` for steps of 1 cm or finer; for steps of 5 cm
+    (the PLS's range resolution) the quantizer dominates the noise, and it is the paper's
+    2.4 cm for the quantizer's output (sec. 4.2). The split threshold stays 5 cm, three times
+    the LMS's noise plus its systematic spread, whatever the quantum: a split that noise
+    causes is undone by the merge's chi-square test, which reads the noise, while a corner the
+    split misses is never found."""
+    quantum = float(quantum)
+    if not (math.isfinite(quantum) and quantum > 0.0):
+        raise ReplayError(f"a range quantum must be a positive number of metres, got {quantum}")
     return ExtractionConfig(
         max_range=max_range,
-        sigma_r=LMS_SIGMA_R,
+        sigma_r=PLS_SIGMA_R if quantum >= PLS_QUANTUM else LMS_SIGMA_R,
         split_threshold=0.05,
-        systematic=LMS_SYSTEMATIC,
+        systematic=replace(LMS_SYSTEMATIC, q_r=quantum),
         policy=NoisePolicy.parse(policy),
     )
 
@@ -125,6 +144,7 @@ def replay_log(
         "log": str(log.path),
         **config.summary(),
         "scanner": scanner,
+        "range_quantum_m": extraction.systematic.q_r,
         "odometry": odometry,
         "odometry_noise": model.describe(),
         "reference": "the poses logged on the laser lines" if odometry == "synthetic" else None,

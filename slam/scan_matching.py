@@ -34,6 +34,9 @@ from numba import njit
 from features import LineslamError, Pose2, Scan, wrap_angle
 from sensors.odometry import Odometry
 
+#: How many covariance floors a match's position sd may be and still replace the odometry.
+MAX_SD_FLOORS = 5.0
+
 
 class ScanMatchError(LineslamError):
     """A scan matcher configured with impossible parameters."""
@@ -187,9 +190,15 @@ class ScanMatchConfig:
         """The configuration for a scanner whose ranges come in steps of ``quantum`` (m): the
         position floor is the quantum, and at least 1 cm (the LMS's 1 cm quanta gave the
         honest covariances quoted in the module docstring; a PLS's 5 cm quanta move a match
-        by up to a few cm)."""
+        by up to a few cm). A match is no surer than its floor, so the position sd up to which
+        a match may replace disagreeing odometry is five floors (the default's 5 cm at the
+        1 cm floor)."""
         floor = max(0.01, float(quantum))
-        return cls(floor_sd=(floor, floor, math.radians(0.25)), **overrides)
+        values = {
+            "floor_sd": (floor, floor, math.radians(0.25)),
+            "max_sd": (MAX_SD_FLOORS * floor, cls.max_sd[1]),
+        }
+        return cls(**{**values, **overrides})
 
     def match(self, src, ref, seed, max_distance: float | None = None):
         """:func:`pl_icp` of ``src`` against ``ref`` from ``seed`` with these parameters
