@@ -10,41 +10,51 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from features import Pose2, wrap_angle
+from features import ExtractionConfig, Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.carmen import read_carmen
 from sensors.odometry import OdometryModel
+from sensors.pls_model import ScannerErrorModel
 from slam.cli import main
 from slam.evaluation import ate_rmse
 from slam.outputs import read_tum
 from slam.pipeline import dead_reckoning
-from slam.replay import ReplayError, parse_odometry_noise
+from slam.replay import ReplayError, lms_extraction, log_extraction, parse_odometry_noise
 from slam.sources import REPLAY_ODOMETRY, LogSource, SimulatedSource, SourceError
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen"
 STEPS = 250  # the corridor-loop's first 250 steps: 100 m with loop-free corridor driving
 
 
-def write_simulated_log(path: Path, robot_poses: str, seed: int = 0, steps: int = STEPS):
+def write_simulated_log(
+    path: Path,
+    robot_poses: str,
+    seed: int = 0,
+    steps: int = STEPS,
+    laser_type: str | None = "PLS",
+    decimals: int = 3,
+    scanner: ScannerErrorModel | None = None,
+):
     """A CARMEN log of the simulated PLS on corridor-loop: FLASER lines (361 beams, no return as
-    81.91 m) whose robot pose is the truth (``robot_poses="truth"``, like a corrected log) or the
-    dead-reckoned noisy odometry (``"odometry"``, like a raw log). Returns the source."""
+    81.91 m, ranges with ``decimals`` decimals) whose robot pose is the truth
+    (``robot_poses="truth"``, like a corrected log) or the dead-reckoned noisy odometry
+    (``"odometry"``, like a raw log); ``laser_type`` is the PARAM line's scanner (``None``: no
+    such line); ``scanner`` replaces the scenario's. Returns the source."""
     scenario = build_scenario("corridor-loop")
-    source = SimulatedSource(scenario, seed=seed, steps=steps)
+    source = SimulatedSource(scenario, seed=seed, steps=steps, scanner=scanner)
     truth = np.array([p.as_array() for p in source.poses])
     robot = truth if robot_poses == "truth" else dead_reckoning(truth[0], source.odometry)
     mount = scenario.T_robot_laser
-    lines = [
-        "# written by lineslam's tests\n",
-        "PARAM laser_front_laser_type PLS host 0\n",
-        f"PARAM robot_frontlaser_offset {mount.x} host 0\n",
-    ]
+    lines = ["# written by lineslam's tests\n"]
+    if laser_type is not None:
+        lines.append(f"PARAM laser_front_laser_type {laser_type} host 0\n")
+    lines.append(f"PARAM robot_frontlaser_offset {mount.x} host 0\n")
     for k, step in enumerate(source):
         ranges = np.where(np.isfinite(step.scan.ranges), step.scan.ranges, 81.91)
         laser = Pose2(*robot[k]).compose(mount).as_array()
         t = 1000.0 + step.stamp
         lines.append(
-            f"FLASER 361 {' '.join(f'{r:.3f}' for r in ranges)} "
+            f"FLASER 361 {' '.join(f'{r:.{decimals}f}' for r in ranges)} "
             f"{' '.join(f'{v:.6f}' for v in (*laser, *robot[k]))} {t:.6f} sim {t:.6f}\n"
         )
     path.write_text("".join(lines))
@@ -204,6 +214,30 @@ def test_the_ekf_reports_the_relative_pose_nees_from_its_pose_clones(tmp_path, c
     assert np.all(np.isfinite(table[:, 4]))
 
 
+@pytest.mark.parametrize(
+    ("q_r", "decimals", "quantum"), [(0.05, 3, 0.05), (0.0, 2, 0.01), (0.0, 3, 0.001)]
+)
+def test_a_log_that_does_not_name_its_scanner_gets_the_quantum_its_ranges_show(
+    tmp_path, q_r, decimals, quantum
+):
+    """Known answers: in a log without the scanner PARAM line, the simulated PLS's ranges
+    (5 cm quanta) read as a 5 cm LMS (the quantizer's noise, 2.4 cm); an unquantized scanner's
+    written with 2 or 3 decimals read as a 1 cm or 1 mm LMS (1 cm noise). With the PARAM line
+    the log is a PLS's whatever its ranges."""
+    path = tmp_path / "sim.log"
+    scanner = ScannerErrorModel(q_r=q_r)
+    write_simulated_log(path, "truth", 5, 5, None, decimals, scanner)
+    extraction, name = log_extraction(read_carmen(path), "inflated")
+    assert name == "lms" and extraction.systematic.q_r == quantum
+    assert extraction == lms_extraction("inflated", quantum=quantum)
+    assert extraction.sigma_r == (0.024 if quantum == 0.05 else 0.01)
+    assert extraction.split_threshold == 0.05
+    write_simulated_log(path, "truth", 5, 5, "PLS", decimals, scanner)
+    assert log_extraction(read_carmen(path), "inflated") == (ExtractionConfig(), "pls")
+    with pytest.raises(ReplayError, match="quantum"):
+        lms_extraction("inflated", quantum=0.0)
+
+
 def test_replay_errors_are_one_line(tmp_path, capsys):
     garbage = tmp_path / "garbage.log"
     garbage.write_bytes(b"\x00\x01 not a log at all\n" * 20)
@@ -239,6 +273,7 @@ def test_a_stretch_of_the_aces_log_beats_its_synthetic_odometry(capsys):
     assert main(argv) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["scanner"] == "lms" and s["steps"] == 120
+    assert s["range_quantum_m"] == 0.05  # ACES's ranges sit on a 5 cm grid
     assert s["ate_rmse_m"] < 0.5 * s["odometry_ate_rmse_m"]
 
 

@@ -144,3 +144,19 @@ def test_impossible_parameters_are_refused():
         ScanMatchConfig(trim=0.0)
     with pytest.raises(ScanMatchError):
         ScanMatchConfig(floor_sd=(0.0, 0.01, 0.01))
+
+
+def test_the_scanners_quantum_sets_the_floor_and_how_sure_a_replacing_match_must_be():
+    """The 1 cm LMS keeps the defaults; at 5 cm the floor is 5 cm and a match 6 cm sure that
+    disagrees with the odometry replaces it, as a 1.2-floor match does at 1 cm (at 1 cm a 6 cm
+    match is six floors and the odometry is kept)."""
+    assert ScanMatchConfig.for_scanner(0.01) == ScanMatchConfig()
+    pls = ScanMatchConfig.for_scanner(0.05)
+    assert pls.floor_sd[:2] == (0.05, 0.05) and pls.max_sd == (0.25, ScanMatchConfig().max_sd[1])
+    z, C = np.array([0.5, 0.0, 0.0]), np.diag([0.06**2, 0.06**2, math.radians(0.5) ** 2])
+    slipped = Odometry(0.0, np.array([0.0, 0.0, 0.0]), np.diag([1e-6, 1e-6, 1e-6]))
+    for config, used in ((pls, "match"), (ScanMatchConfig.for_scanner(0.01), "odometry")):
+        front = ScanMatcher(MOUNT, config)
+        delta, _ = front._fuse(z.copy(), C, slipped)
+        assert front.counts[used] == 1
+        np.testing.assert_array_equal(delta, z if used == "match" else slipped.delta)

@@ -11,7 +11,7 @@ from features import FeatureError, Pose2, SystematicParams, wrap_angle
 from scenarios.world import World, polyline
 from sensors.odometry import OdometryModel, delta_to_rtr, relative_pose, simulate_odometry
 from sensors.pls_model import ScannerErrorModel
-from sensors.quantizer import quantize_ranges, quantizer_error_moments
+from sensors.quantizer import quantize_ranges, quantizer_error_moments, range_quantum
 from sensors.raycast import cast_rays, pls_bearings
 from sensors.simulated_pls import SimulatedPLS
 
@@ -35,6 +35,26 @@ def test_quantizer_matches_eqs_33_to_35():
     # compensation removes the -q_r/2
     comp = quantize_ranges(np.repeat(r[:, None], 20000, axis=1), rng, 0.017, 0.05, True)
     assert np.mean(comp - r[:, None]) == pytest.approx(0.0, abs=5e-4)
+
+
+def test_the_range_quantum_is_read_off_the_ranges():
+    """Known answers: walls seen by the simulated PLS through its 5 cm quantizer (compensated,
+    so the grid sits 2.5 cm off whole quanta), the same with a 3 cm calibration shift below
+    2.5 m (the steps keep the quantum), and the same walls written as a CARMEN log writes them
+    (text with 2 or 3 decimals) on 1 cm and 1 mm grids; unquantized and empty input has none."""
+    rng = np.random.default_rng(7)
+    walls = polyline([(-1.0, 4.0), (9.0, 4.0), (9.0, -3.0), (-1.0, -3.0)], closed=True)
+    bearings = pls_bearings()
+    true = [cast_rays(Pose2(x, 0.3 * x - 1.0, 0.1 * x), bearings, walls)[0] for x in range(6)]
+    pls = [quantize_ranges(r, rng, 0.017, 0.05) for r in true]
+    assert range_quantum(pls) == 0.05
+    shifted = [np.where(r < 2.5, r + 0.03, r) for r in pls]
+    assert range_quantum(shifted) == 0.05
+    for quantum, digits in ((0.01, 2), (0.001, 3)):
+        text = [np.array([float(f"{v:.{digits}f}") for v in r]) for r in true]
+        assert range_quantum(text) == quantum
+    assert range_quantum(true) is None  # ray-cast ranges: no grid
+    assert range_quantum([]) is None and range_quantum([np.full(5, np.nan)]) is None
 
 
 def _brute_force_ranges(T, bearings, walls, max_range=50.0):
