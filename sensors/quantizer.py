@@ -87,7 +87,8 @@ def range_quantum(scans, max_step: float = 0.5) -> float | None:
     themselves are read because a range-dependent calibration can shift the grid's offset and
     keep its step. Ranges on a finer grid make few of their steps multiples of a coarser
     quantum: for 1 cm data against 5 cm, the 1/5 of a random step, fewer where small steps
-    dominate (7-10 % on the shipped LMS logs, 88 % on ACES's).
+    dominate (7-10 % on the shipped LMS logs, 88 % on ACES's); unquantized ranges come within
+    the 2 % tolerance of a whole multiple 4 % of the time.
     """
     parts = []
     for ranges in scans:
@@ -100,7 +101,7 @@ def range_quantum(scans, max_step: float = 0.5) -> float | None:
     if steps.size == 0:
         return None
     for quantum in RANGE_QUANTA:
-        k = steps / quantum
-        if np.mean(np.abs(k - np.round(k)) < 1e-3) >= QUANTUM_FRACTION:
+        k = steps / quantum  # within 2 % of a whole multiple: float32 ranges (ROS) to 50 m pass
+        if np.mean(np.abs(k - np.round(k)) < 0.02) >= QUANTUM_FRACTION:
             return quantum
     return None

@@ -224,6 +224,8 @@ class LineEKF(GaussianMap):
         x[idx] *= f
         P[idx, :] *= f[:, None]
         P[:, idx] *= f[None, :]
+        block = np.ix_(idx, idx)  # scaled twice, in either order: symmetrised to the last bit
+        P[block] = 0.5 * (P[block] + P[block].T)
         P[idx, idx] += 1.0 - f**2
         return x, P, idx, f
 

@@ -60,9 +60,9 @@ class LoopClosureConfig:
     #: how a closing match is made and judged: a wider pairing distance and more pairs than
     #: the front end's; ``max_sd`` (position) refuses a match not constrained in every
     #: direction; ``gate_probability`` is the gate against the estimated relative pose; and the
-    #: covariance floor is three times the front end's, because between scans taken from
-    #: different viewpoints the scanner's systematic range errors (incidence, range) do not
-    #: cancel as between consecutive scans
+    #: covariance floor is three times the LMS front end's (whatever the range quantum),
+    #: because between scans taken from different viewpoints the scanner's systematic range
+    #: errors (incidence, range) do not cancel as between consecutive scans
     match: ScanMatchConfig = field(
         default_factory=lambda: ScanMatchConfig(
             max_distance=0.6,

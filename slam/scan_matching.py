@@ -34,8 +34,9 @@ from numba import njit
 from features import LineslamError, Pose2, Scan, wrap_angle
 from sensors.odometry import Odometry
 
-#: How many covariance floors a match's position sd may be and still replace the odometry.
-MAX_SD_FLOORS = 5.0
+#: The largest least-squares position sd (m) of a match that may replace the odometry:
+#: sqrt(5² - 1²) cm, the default 5 cm limit less its 1 cm floor.
+MAX_GEOMETRIC_SD = math.sqrt(0.05**2 - 0.01**2)
 
 
 class ScanMatchError(LineslamError):
@@ -179,8 +180,9 @@ class ScanMatchConfig:
     #: the gate of the odometry against the match (chi-square with 3 dof)
     gate_probability: float = 0.999
     #: a match that disagrees with the odometry replaces it only if it is constrained in every
-    #: direction: its largest position sd and its heading sd at most these (m, rad)
-    max_sd: tuple[float, float] = (0.05, math.radians(1.0))
+    #: direction: its largest position sd and its heading sd at most these (m, rad); 5 cm,
+    #: the 1 cm floor combined with MAX_GEOMETRIC_SD
+    max_sd: tuple[float, float] = (math.hypot(0.01, MAX_GEOMETRIC_SD), math.radians(1.0))
     #: added to the odometry's covariance in the fusion (x, y in m, theta in rad)
     odometry_floor_sd: tuple[float, float, float] = (0.02, 0.02, 0.02)
     min_range: float = 0.05
@@ -190,13 +192,14 @@ class ScanMatchConfig:
         """The configuration for a scanner whose ranges come in steps of ``quantum`` (m): the
         position floor is the quantum, and at least 1 cm (the LMS's 1 cm quanta gave the
         honest covariances quoted in the module docstring; a PLS's 5 cm quanta move a match
-        by up to a few cm). A match is no surer than its floor, so the position sd up to which
-        a match may replace disagreeing odometry is five floors (the default's 5 cm at the
-        1 cm floor)."""
+        by up to a few cm). The position sd up to which a match may replace disagreeing
+        odometry is the floor combined with :data:`MAX_GEOMETRIC_SD`, the least-squares part
+        the default's 5 cm leaves at the 1 cm floor: how well the scan's geometry constrains a
+        match does not depend on the quantum, and a match is never surer than its floor."""
         floor = max(0.01, float(quantum))
         values = {
             "floor_sd": (floor, floor, math.radians(0.25)),
-            "max_sd": (MAX_SD_FLOORS * floor, cls.max_sd[1]),
+            "max_sd": (math.hypot(floor, MAX_GEOMETRIC_SD), cls.max_sd[1]),
         }
         return cls(**{**values, **overrides})
 

@@ -147,12 +147,14 @@ def test_impossible_parameters_are_refused():
 
 
 def test_the_scanners_quantum_sets_the_floor_and_how_sure_a_replacing_match_must_be():
-    """The 1 cm LMS keeps the defaults; at 5 cm the floor is 5 cm and a match 6 cm sure that
-    disagrees with the odometry replaces it, as a 1.2-floor match does at 1 cm (at 1 cm a 6 cm
-    match is six floors and the odometry is kept)."""
+    """The 1 cm LMS keeps the defaults; at 5 cm the floor is 5 cm and the limit 7 cm (the same
+    4.9 cm least-squares part on the larger floor): a match 6 cm sure that disagrees with the
+    odometry replaces it at 5 cm but not at 1 cm, where the limit is 5 cm."""
     assert ScanMatchConfig.for_scanner(0.01) == ScanMatchConfig()
+    assert ScanMatchConfig().max_sd[0] == pytest.approx(0.05, abs=1e-15)
     pls = ScanMatchConfig.for_scanner(0.05)
-    assert pls.floor_sd[:2] == (0.05, 0.05) and pls.max_sd == (0.25, ScanMatchConfig().max_sd[1])
+    assert pls.floor_sd[:2] == (0.05, 0.05)
+    assert pls.max_sd == (pytest.approx(math.hypot(0.05, 0.049), abs=1e-4), math.radians(1.0))
     z, C = np.array([0.5, 0.0, 0.0]), np.diag([0.06**2, 0.06**2, math.radians(0.5) ** 2])
     slipped = Odometry(0.0, np.array([0.0, 0.0, 0.0]), np.diag([1e-6, 1e-6, 1e-6]))
     for config, used in ((pls, "match"), (ScanMatchConfig.for_scanner(0.01), "odometry")):

@@ -53,6 +53,7 @@ def test_the_range_quantum_is_read_off_the_ranges():
     for quantum, digits in ((0.01, 2), (0.001, 3)):
         text = [np.array([float(f"{v:.{digits}f}") for v in r]) for r in true]
         assert range_quantum(text) == quantum
+        assert range_quantum([r.astype(np.float32) for r in text]) == quantum  # a ROS bag's
     assert range_quantum(true) is None  # ray-cast ranges: no grid
     assert range_quantum([]) is None and range_quantum([np.full(5, np.nan)]) is None
 
