@@ -224,6 +224,30 @@ def test_zero_roots_make_the_correlated_filter_the_naive_one():
     np.testing.assert_allclose(estimates[1], estimates[0], rtol=0, atol=1e-10)
 
 
+def test_the_correlated_filters_covariance_stays_exactly_symmetric():
+    """Carrying the correlated states scales their rows and columns of P in turn; with the
+    block between them symmetrised, every update of a corridor run (policy and consider
+    filter, 80 steps) leaves P symmetric to the last bit (without it a quarter of the updates
+    left a 1e-17 asymmetry)."""
+    from scenarios.library import build_scenario
+    from slam.pipeline import run
+    from slam.sources import SimulatedSource
+
+    source = SimulatedSource(build_scenario("corridor-loop"), seed=1, steps=80)
+    for policy in ("correlated", "correlated-consider"):
+        slam = build_line_slam(SlamConfig(noise=policy), source.pose0, source.T_robot_laser)
+        checked = []
+        update = slam.estimator.filter._check
+
+        def check(x_new, P_new, update=update, checked=checked):
+            checked.append(np.array_equal(P_new, P_new.T))
+            return update(x_new, P_new)
+
+        slam.estimator.filter._check = check
+        run(source, slam)
+        assert len(checked) >= 70 and all(checked)
+
+
 def test_refusals():
     """Missing roots, a misshapen root, a consider graph and a consider isam2 configuration
     are refused with clear errors, and a refused correction leaves the filter as it was."""
