@@ -4,6 +4,7 @@ data written as a CARMEN log, interpolate odometry, fall back to /tf, and fail i
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -224,9 +225,10 @@ def write_carmen(path: Path, log) -> None:
 
 def test_a_bag_maps_like_the_same_data_as_a_carmen_log(tmp_path, run):
     """361 beams over 180° (the simulated PLS) is CARMEN's FLASER convention, so the only
-    difference between the two logs is the bag's float32 angle_min and angle_increment (bearings
-    off by up to 7e-8 rad): the EKF's map and trajectory agree to 1e-6 (measured: 1.3e-7; with
-    CARMEN's bearings put on the bag's scans the two runs are identical)."""
+    difference between the two logs is the bag's float32 angle_min and angle_increment: bearings
+    off by at most 1e-7 rad, the rest equal. With CARMEN's bearings put on the bag's scans the
+    two replays are identical (the bag's own bearings move the poses by about 1e-7 m, until a
+    segmentation decision on a tie goes the other way)."""
     scans, stamps, poses = run
     path = bag_path(tmp_path, "ros1")
     write_run(path, "ros1", scans, stamps, poses, Pose2(0.2, 0.0, 0.0))
@@ -239,14 +241,19 @@ def test_a_bag_maps_like_the_same_data_as_a_carmen_log(tmp_path, run):
     for a, b in zip(bag.readings, carmen.readings, strict=True):
         assert a.scan.stamp == b.scan.stamp
         assert np.array_equal(a.scan.ranges, b.scan.ranges, equal_nan=True)
+        np.testing.assert_allclose(a.scan.angles, b.scan.angles, rtol=0, atol=1e-7)
+    bag.readings = [
+        replace(a, scan=replace(a.scan, angles=b.scan.angles))
+        for a, b in zip(bag.readings, carmen.readings, strict=True)
+    ]
     config = SlamConfig(backend="ekf")
     from_bag, bag_summary, _, _ = replay_log(bag, config)
     from_carmen, carmen_summary, _, _ = replay_log(carmen, config)
     assert bag_summary["landmarks"] == carmen_summary["landmarks"] >= 4
+    assert bag_summary["range_quantum_m"] == carmen_summary["range_quantum_m"] == 0.05
     np.testing.assert_array_equal(from_bag.stamps, from_carmen.stamps)
-    # the 7e-8 rad bearing differences move the lines and the poses by about 1e-7
-    np.testing.assert_allclose(from_bag.estimate, from_carmen.estimate, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(from_bag.landmarks, from_carmen.landmarks, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(from_bag.estimate, from_carmen.estimate)
+    np.testing.assert_array_equal(from_bag.landmarks, from_carmen.landmarks)
     assert bag_summary["log_duration_s"] == pytest.approx(carmen_summary["log_duration_s"])
 
 
