@@ -50,6 +50,17 @@ def describe_bias(bias: dict) -> str:
     return "  scanner parameters (bias states): " + ", ".join(parts)
 
 
+def _scanner(summary: dict) -> str:
+    """ ", scanner lms (5 cm range steps)" for a summary that names them, else ""."""
+    if "scanner" not in summary:
+        return ""
+    quantum = summary.get("range_quantum_m")
+    if quantum is None:
+        return f", scanner {summary['scanner']}"
+    step = f"{quantum * 100:g} cm" if quantum >= 0.01 else f"{quantum * 1000:g} mm"
+    return f", scanner {summary['scanner']} ({step} range steps)"
+
+
 def describe_replay(summary: dict, out) -> str:
     s = summary
     read = s["read"]
@@ -57,7 +68,7 @@ def describe_replay(summary: dict, out) -> str:
     lines = [
         f"lineslam replay: {Path(s['log']).name} ({read['scans']} scans, clock {read['clock']}, "
         f"{read['malformed_lines']} malformed lines), {s['backend']}, noise {s['noise']}, "
-        f"odometry {s['odometry']}",
+        f"odometry {s['odometry']}" + _scanner(s),
         f"  {s['steps']} steps, {s['landmarks']} landmarks in {s['runtime_s']:.1f} s "
         + (f"({rt:.0f}x real time)" if rt is not None else "(the log's duration is unknown)"),
     ]

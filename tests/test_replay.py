@@ -135,7 +135,8 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
 def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     """The log carries noisy odometry (raw log); relations from the simulator's truth at the
     log's ipc stamps score the replay: SLAM's relative poses beat the odometry's."""
-    from slam.relations import relations_from_trajectory, write_relations
+    from slam.report import _scanner
+from slam.relations import relations_from_trajectory, write_relations
 
     path = tmp_path / "raw.log"
     source, truth = write_simulated_log(path, "odometry")
@@ -232,6 +233,10 @@ def test_a_log_that_does_not_name_its_scanner_gets_the_quantum_its_ranges_show(
     assert extraction == lms_extraction("inflated", quantum=quantum)
     assert extraction.sigma_r == (0.024 if quantum == 0.05 else 0.01)
     assert extraction.split_threshold == 0.05
+    steps = {0.05: "5 cm", 0.01: "1 cm", 0.001: "1 mm"}[quantum]
+    assert _scanner({"scanner": name, "range_quantum_m": quantum}) == (
+        f", scanner lms ({steps} range steps)"
+    )
     write_simulated_log(path, "truth", 5, 5, "PLS", decimals, scanner)
     assert log_extraction(read_carmen(path), "inflated") == (ExtractionConfig(), "pls")
     with pytest.raises(ReplayError, match="quantum"):
