@@ -20,6 +20,7 @@ from slam.evaluation import ate_rmse
 from slam.outputs import read_tum
 from slam.pipeline import dead_reckoning
 from slam.replay import ReplayError, lms_extraction, log_extraction, parse_odometry_noise
+from slam.report import _scanner
 from slam.sources import REPLAY_ODOMETRY, LogSource, SimulatedSource, SourceError
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen"
@@ -135,8 +136,7 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
 def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     """The log carries noisy odometry (raw log); relations from the simulator's truth at the
     log's ipc stamps score the replay: SLAM's relative poses beat the odometry's."""
-    from slam.report import _scanner
-from slam.relations import relations_from_trajectory, write_relations
+    from slam.relations import relations_from_trajectory, write_relations
 
     path = tmp_path / "raw.log"
     source, truth = write_simulated_log(path, "odometry")
