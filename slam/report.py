@@ -51,7 +51,8 @@ def describe_bias(bias: dict) -> str:
 
 
 def _scanner(summary: dict) -> str:
-    """ ", scanner lms (5 cm range steps)" for a summary that names them, else ""."""
+    """The scanner part of a replay's first line, e.g. ``, scanner lms (5 cm range steps)``;
+    empty for a summary that names no scanner."""
     if "scanner" not in summary:
         return ""
     quantum = summary.get("range_quantum_m")
