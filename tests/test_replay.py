@@ -227,7 +227,7 @@ def test_a_log_that_does_not_name_its_scanner_gets_the_quantum_its_ranges_show(
     the log is a PLS's whatever its ranges."""
     path = tmp_path / "sim.log"
     scanner = ScannerErrorModel(q_r=q_r)
-    write_simulated_log(path, "truth", 5, 5, None, decimals, scanner)
+    write_simulated_log(path, "truth", steps=5, laser_type=None, decimals=decimals, scanner=scanner)
     extraction, name = log_extraction(read_carmen(path), "inflated")
     assert name == "lms" and extraction.systematic.q_r == quantum
     assert extraction == lms_extraction("inflated", quantum=quantum)
@@ -237,7 +237,9 @@ def test_a_log_that_does_not_name_its_scanner_gets_the_quantum_its_ranges_show(
     assert _scanner({"scanner": name, "range_quantum_m": quantum}) == (
         f", scanner lms ({steps} range steps)"
     )
-    write_simulated_log(path, "truth", 5, 5, "PLS", decimals, scanner)
+    write_simulated_log(
+        path, "truth", steps=5, laser_type="PLS", decimals=decimals, scanner=scanner
+    )
     assert log_extraction(read_carmen(path), "inflated") == (ExtractionConfig(), "pls")
     with pytest.raises(ReplayError, match="quantum"):
         lms_extraction("inflated", quantum=0.0)
