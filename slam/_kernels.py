@@ -209,36 +209,99 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
 
 
 @njit(cache=True)
-def joint_distance(S_all, nu_all, rows):
-    """The joint Mahalanobis distance ``nuᵀ S⁻¹ nu`` of the pairings whose first rows in the
-    stacked ``nu_all`` (n,) / ``S_all`` (n, n) are ``rows`` (each pairing two rows), by a
-    Cholesky factorisation of their block; inf when the block is not positive definite."""
-    k = 2 * rows.size
-    idx = np.empty(k, dtype=np.int64)
-    for a in range(rows.size):
-        idx[2 * a] = rows[a]
-        idx[2 * a + 1] = rows[a] + 1
-    L = np.zeros((k, k))
-    for i in range(k):
+def _extend_joint(S_all, nu_all, idx, L, w, first, row, total):
+    """Append the pairing whose rows in ``S_all`` / ``nu_all`` start at ``row`` as rows
+    ``first`` and ``first + 1`` of the Cholesky factor ``L`` of the set's block (rows before
+    ``first`` hold the set so far, Cholesky–Banachiewicz: a row reads only the rows above it)
+    and of ``w = L⁻¹ nu``; returns the set's joint distance, ``total`` (the set's so far) plus
+    the two new ``w²`` — inf when the block is not positive definite."""
+    for t in range(2):
+        i = first + t
+        idx[i] = row + t
         for j in range(i + 1):
             s = S_all[idx[i], idx[j]]
-            for m in range(j):
-                s -= L[i, m] * L[j, m]
+            for q in range(j):
+                s -= L[i, q] * L[j, q]
             if i == j:
                 if not s > 0.0:
                     return np.inf
                 L[i, i] = math.sqrt(s)
             else:
                 L[i, j] = s / L[j, j]
-    total = 0.0
-    w = np.empty(k)
-    for i in range(k):  # forward substitution L w = nu
+    for t in range(2):
+        i = first + t
         s = nu_all[idx[i]]
-        for m in range(i):
-            s -= L[i, m] * w[m]
+        for q in range(i):
+            s -= L[i, q] * w[q]
         w[i] = s / L[i, i]
         total += w[i] * w[i]
     return total if math.isfinite(total) else np.inf
+
+
+@njit(cache=True)
+def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
+    """Joint compatibility branch and bound over m lines: line i may pair with its candidates
+    ``0 .. n_cand[i] - 1``, whose rows in the stacked ``nu_all`` / ``S_all`` start at
+    ``cand_rows[i, c]``, or stay unpaired. A set of p pairings is jointly compatible when its
+    distance ``nuᵀ S⁻¹ nu`` over their block is at most ``thresholds[p]`` for it and for every
+    prefix in line order. Returns (m,) the chosen candidate of each line (-1: unpaired) of the
+    largest compatible set, the smallest distance among equals, the first found in the order
+    candidates first (as given), unpaired last.
+
+    Depth first with an explicit stack; the set's Cholesky factor grows by two rows per
+    pairing, so each test costs the new rows only, with the arithmetic of a factorisation
+    from scratch (the same bits)."""
+    m = n_cand.size
+    k = 2 * m
+    L = np.zeros((k, k))
+    w = np.zeros(k)
+    idx = np.zeros(k, dtype=np.int64)
+    chosen = np.full(m, -1, dtype=np.int64)
+    best = np.full(m, -1, dtype=np.int64)
+    best_n = 0
+    best_d2 = np.inf
+    option = np.zeros(m + 1, dtype=np.int64)  # the next option to try at each line
+    n_at = np.zeros(m + 1, dtype=np.int64)  # pairings in the set when line i is reached
+    d2_at = np.zeros(m + 1)  # and their joint distance
+    i = 0
+    entering = True
+    while i >= 0:
+        p = n_at[i]
+        d2 = d2_at[i]
+        if entering:
+            entering = False
+            if i == m:
+                if p > best_n or (p == best_n and d2 < best_d2):
+                    best[:] = chosen
+                    best_n = p
+                    best_d2 = d2
+                i -= 1
+                continue
+            bound = p + (m - i)
+            if bound < best_n or (bound == best_n and d2 >= best_d2):
+                i -= 1  # cannot beat the best set (the joint distance only grows)
+                continue
+            option[i] = 0
+        c = option[i]
+        option[i] = c + 1
+        if c < n_cand[i]:
+            value = _extend_joint(S_all, nu_all, idx, L, w, 2 * p, cand_rows[i, c], d2)
+            if value <= thresholds[p + 1]:
+                chosen[i] = c
+                n_at[i + 1] = p + 1
+                d2_at[i + 1] = value
+                i += 1
+                entering = True
+        elif c == n_cand[i]:
+            if p + (m - i - 1) >= best_n:  # line i unpaired
+                chosen[i] = -1
+                n_at[i + 1] = p
+                d2_at[i + 1] = d2
+                i += 1
+                entering = True
+        else:
+            i -= 1
+    return best
 
 
 @njit(cache=True)

@@ -243,53 +243,41 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None, roots=None, geometries=None) -
 
     Every candidate pairing is linearised once per scan: the stacked innovation of all of
     them and its covariance ``S = H P H^T + R`` (R block-diagonal per pairing), so that the
-    joint test of any set of pairings is a slice of both, factorised by a compiled Cholesky
-    (:func:`slam._kernels.joint_distance`). Two pairings of one line never meet in a set, so
-    the cross-block between them (which would lack the line's own noise) is never read."""
+    joint test of any set of pairings is a slice of both. The search is compiled
+    (:func:`slam._kernels.jcbb_search`): each line's candidates in the order of their
+    individual distance, then the line unpaired; a set's Cholesky factor grows by the rows of
+    its newest pairing. Two pairings of one line never meet in a set, so the cross-block
+    between them (which would lack the line's own noise) is never read."""
     from slam import _kernels
 
     m = z.shape[0]
     order = np.argsort(d2, axis=1)
     counts = np.count_nonzero(d2 <= gate, axis=1)
-    candidates = [order[i, : counts[i]].tolist() for i in range(m)]
-    best = {"pairs": [], "d2": np.inf}
-    flat = [(i, int(j)) for i in range(m) for j in candidates[i]]
-    if not flat:
+    if not counts.any():
         return np.full(m, SKIP)
-    rows = {pair: 2 * a for a, pair in enumerate(flat)}  # each pairing's first row
-    lines_of = [i for i, _ in flat]
+    flat_lines = np.repeat(np.arange(m), counts)
+    flat_landmarks = np.concatenate([order[i, : counts[i]] for i in range(m)])
+    cand_rows = np.full((m, max(1, int(counts.max()))), -1, dtype=np.int64)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    for i in range(m):  # each pairing's first row in the stacked innovation
+        cand_rows[i, : counts[i]] = 2 * (starts[i] + np.arange(counts[i]))
     nu_all, S_all = view.innovation(
-        [(j, z[i], R[i]) for i, j in flat],
-        None if J_b is None else J_b[lines_of],
-        None if roots is None else roots[lines_of],
-        None if geometries is None else geometries[lines_of],
+        [(int(j), z[i], R[i]) for i, j in zip(flat_lines, flat_landmarks, strict=True)],
+        None if J_b is None else J_b[flat_lines],
+        None if roots is None else roots[flat_lines],
+        None if geometries is None else geometries[flat_lines],
     )
-
-    def joint_d2(pairs):
-        return _kernels.joint_distance(
-            S_all, nu_all, np.fromiter((rows[pair] for pair in pairs), dtype=np.int64)
-        )
-
-    def recurse(i, pairs, d2_pairs):
-        if i == m:
-            if len(pairs) > len(best["pairs"]) or (
-                len(pairs) == len(best["pairs"]) and d2_pairs < best["d2"]
-            ):
-                best["pairs"], best["d2"] = list(pairs), d2_pairs
-            return
-        bound = len(pairs) + (m - i)
-        if bound < len(best["pairs"]) or (bound == len(best["pairs"]) and d2_pairs >= best["d2"]):
-            return  # cannot beat the best set (the joint distance only grows with more pairs)
-        for j in candidates[i]:
-            trial = pairs + [(i, int(j))]
-            value = joint_d2(trial)
-            if value <= chi2_quantile(config.gate_probability, 2 * len(trial)):
-                recurse(i + 1, trial, value)
-        if len(pairs) + (m - i - 1) >= len(best["pairs"]):
-            recurse(i + 1, pairs, d2_pairs)  # line i unpaired
-
-    recurse(0, [], 0.0)
+    thresholds = np.array(
+        [np.inf] + [chi2_quantile(config.gate_probability, 2 * p) for p in range(1, m + 1)]
+    )
+    chosen = _kernels.jcbb_search(
+        np.ascontiguousarray(S_all, dtype=float),
+        np.ascontiguousarray(nu_all, dtype=float),
+        cand_rows,
+        counts.astype(np.int64),
+        thresholds,
+    )
     assignment = np.full(m, SKIP)
-    for i, j in best["pairs"]:
-        assignment[i] = j
+    paired = chosen >= 0
+    assignment[paired] = order[np.flatnonzero(paired), chosen[paired]]
     return assignment
