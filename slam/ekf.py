@@ -43,6 +43,7 @@ linearised at its prediction, its first estimate. Innovations still use the late
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -141,6 +142,7 @@ class LineEKF(GaussianMap):
         self.clones = PoseClones(self.x.size)
         self.engine = engine
         self.psd_check = psd_check
+        self._spare: np.ndarray | None = None  # the covariance the last update replaced
         self.last_nis: float = float("nan")
         self.last_dof: int = 0
         self._kf = _FilterpyEKF(self.x.size) if engine == "filterpy" else None
@@ -203,6 +205,7 @@ class LineEKF(GaussianMap):
         finally:
             self.x, self.P = committed
         self.x, self.P = x_new, P_new
+        self._spare = committed[1]  # the next update's output, if nothing else holds it then
         self.clones.cross = self.clones.updated(cross, *gain) if gain is not None else cross
         if self.correlated is not None:
             for (j, _, _), g in zip(pairs, geometries, strict=True):
@@ -269,10 +272,21 @@ class LineEKF(GaussianMap):
             np.ascontiguousarray(R),
             nu,
             self.lines_end if consider else self.x.size,
+            self._covariance_buffer(),
         )
         if not ok:
             raise FilterError("innovation covariance is not positive definite")
         return x_new, P_new, nis, K
+
+    def _covariance_buffer(self) -> np.ndarray:
+        """An array shaped as P to write the updated covariance into: the one the last update
+        replaced, when nothing but the filter holds it, else a new one. Once P runs to
+        megabytes, touching a new array's pages costs more than the update's arithmetic (at
+        n = 537 about 1,500 page faults, 3.5 ms, against 1.1 ms for the update itself)."""
+        spare, self._spare = self._spare, None
+        if spare is not None and spare.shape == self.P.shape and sys.getrefcount(spare) == 2:
+            return spare  # two references: `spare` and getrefcount's own argument
+        return np.empty_like(self.P)
 
     def _check(self, x_new, P_new) -> None:
         if self.psd_check == "off":

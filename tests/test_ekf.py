@@ -60,6 +60,29 @@ def test_stacked_and_sequential_updates_gain_the_same_information():
     assert np.trace(stacked.P) < np.trace(filter_with_landmarks().P)
 
 
+def test_updates_reuse_a_covariance_only_the_filter_holds():
+    """The update writes into the covariance the update before it replaced, unless something
+    outside the filter holds that array: a covariance read off the filter keeps its values."""
+    ekf, rng = filter_with_landmarks(), np.random.default_rng(4)
+    ekf.update(pairs_for(ekf, rng))
+    first = id(ekf.P)
+    ekf.update(pairs_for(ekf, rng))
+    ekf.update(pairs_for(ekf, rng))
+    assert id(ekf.P) == first  # two arrays, taking turns
+    held = ekf.P
+    kept = held.copy()
+    for _ in range(3):
+        ekf.update(pairs_for(ekf, rng))
+    assert ekf.P is not held
+    np.testing.assert_array_equal(held, kept)
+    twin = filter_with_landmarks()  # the same updates, each covariance a new array
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        twin.update(pairs_for(twin, rng))
+        twin._spare = None
+    np.testing.assert_array_equal(twin.P, ekf.P)
+
+
 def test_block_sparse_prediction_equals_the_dense_one():
     ekf = filter_with_landmarks()
     x0, P0 = ekf.x.copy(), ekf.P.copy()
