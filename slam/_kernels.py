@@ -81,6 +81,36 @@ def observe_many(pose, lines, mount):
 
 
 @njit(cache=True)
+def facing(alpha_meas, alpha_hat):
+    """+1, or -1 where a prediction ``(alpha_hat, d_hat)`` is to be compared with a measured
+    line in its other normal form ``(alpha_hat + pi, -d_hat)``: the form whose angle is the
+    nearer to the measured one. The two describe one line (eq. 1); :func:`observe` reports
+    ``d >= 0``, which flips the angle by pi where the predicted sensor crosses the line, so
+    near ``d = 0`` (the robot in a doorway, its sensor a few centimetres from the wall's
+    plane) a prediction on the other side would miss the measurement by pi. Facing the
+    measurement, the innovation runs smoothly through ``d = 0``; elsewhere it is as before
+    (a pairing more than pi / 2 off in angle is never compatible)."""
+    return -1.0 if abs(_wrap(alpha_meas - alpha_hat)) > 0.5 * math.pi else 1.0
+
+
+@njit(cache=True)
+def observe_facing(pose, lines, mount, z):
+    """:func:`observe_many` for (k, 2) landmarks, each prediction in the normal form that faces
+    its measured line ``z`` (k, 2) (:func:`facing`: a flipped form has its angle plus pi,
+    wrapped, its d and the d-rows of its Jacobians negated)."""
+    z_hat, H_pose, H_line = observe_many(pose, lines, mount)
+    for j in range(z_hat.shape[0]):
+        if facing(z[j, 0], z_hat[j, 0]) < 0.0:
+            z_hat[j, 0] = _wrap(z_hat[j, 0] + math.pi)
+            z_hat[j, 1] = -z_hat[j, 1]
+            for c in range(3):
+                H_pose[j, 1, c] = -H_pose[j, 1, c]
+            for c in range(2):
+                H_line[j, 1, c] = -H_line[j, 1, c]
+    return z_hat, H_pose, H_line
+
+
+@njit(cache=True)
 def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, mount, jac_lines):
     """The stacked observation of k lines ``z`` (k, 2) of landmarks ``ids`` (k,) in the state
     ``x`` (pose first, landmark j at ``offset + 2 j``): the prediction ``z_hat`` (k, 2) plus
@@ -115,6 +145,13 @@ def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, moun
                 H_pose,
                 H_line,
             )
+        if facing(z[i, 0], a) < 0.0:  # the normal form that faces the measurement
+            a = _wrap(a + math.pi)
+            d = -d
+            for q in range(3):
+                H_pose[1, q] = -H_pose[1, q]
+            for q in range(2):
+                H_line[1, q] = -H_line[1, q]
         z_hat[i, 0] = a + z_extra[i, 0]
         z_hat[i, 1] = d + z_extra[i, 1]
         nu[2 * i] = _wrap(z[i, 0] - z_hat[i, 0])
@@ -175,14 +212,15 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
             ca * ca * P[0, 0] + 2.0 * ca * sa * P[0, 1] + sa * sa * P[1, 1] + P[idx[4], idx[4]]
         )
         for i in range(m):
+            side = facing(z[i, 0], a_hat)  # -1: the prediction's other normal form
             s00 = h00 + R[i, 0, 0]
-            s01 = h01 + R[i, 0, 1]
+            s01 = side * h01 + R[i, 0, 1]
             s11 = h11 + R[i, 1, 1]
             det = s00 * s11 - s01 * s01
             if not det > 0.0:
                 continue
-            na = _wrap(z[i, 0] - a_hat)
-            nd = z[i, 1] - d_hat
+            na = _wrap(z[i, 0] - a_hat) if side > 0.0 else _wrap(z[i, 0] - a_hat - math.pi)
+            nd = z[i, 1] - side * d_hat
             d2 = (s11 * na * na - 2.0 * s01 * na * nd + s00 * nd * nd) / det
             raw[i, j] = d2
             # overlap rule: the segment's interval along the landmark's direction (-sin, cos)

@@ -43,7 +43,7 @@ from slam.estimator import (
     check_observations,
 )
 from slam.evaluation import nees
-from slam.models import line_to_world, motion, observe_lines
+from slam.models import line_to_world, motion, observe_facing
 from slam.result import RunResult
 
 #: robust kernels on the whitened line errors: none, Huber (k = 1.345), Cauchy (k = 2.3849)
@@ -62,9 +62,13 @@ def body_jacobian(theta: float) -> np.ndarray:
 
 def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
     """Stacked error ``h(pose, line_j) - z_j`` (alpha wrapped) of k observations, with the
-    Jacobians (2k, 3) w.r.t. the pose's body tangent and (k, 2, 2) w.r.t. each line."""
-    z_hat, H_pose, H_line = observe_lines(pose_xyt, lines_world, T_robot_laser)
-    err = z_hat - np.asarray(z, dtype=float)
+    Jacobians (2k, 3) w.r.t. the pose's body tangent and (k, 2, 2) w.r.t. each line; each
+    prediction in the normal form that faces its measurement
+    (:func:`slam._kernels.facing`), so that an iterate whose sensor crosses a wall's plane
+    does not meet an error of pi."""
+    z = np.ascontiguousarray(z, dtype=float).reshape(-1, 2)
+    z_hat, H_pose, H_line = observe_facing(pose_xyt, lines_world, T_robot_laser, z)
+    err = z_hat - z
     err[:, 0] = wrap_angle(err[:, 0])
     J_body = H_pose @ body_jacobian(pose_xyt[2])  # (k, 2, 3)
     return err.ravel(), J_body.reshape(-1, 3), H_line

@@ -48,6 +48,18 @@ def observe_lines(pose, lines_world, T_robot_laser: Pose2):
     return _kernels.observe_many(pose, lines_world, mount_array(T_robot_laser))
 
 
+def observe_facing(pose, lines_world, T_robot_laser: Pose2, z):
+    """:func:`observe_lines`, each prediction in the normal form that faces its measured line
+    ``z`` (m, 2) (:func:`slam._kernels.facing`): where the other form's angle is nearer the
+    measurement's, the angle plus pi (wrapped) and d and its Jacobians' d-rows negated."""
+    from slam import _kernels
+
+    lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
+    pose = np.ascontiguousarray(pose, dtype=float)
+    z = np.ascontiguousarray(z, dtype=float).reshape(-1, 2)
+    return _kernels.observe_facing(pose, lines_world, mount_array(T_robot_laser), z)
+
+
 def observe_line(pose, line_world, T_robot_laser: Pose2):
     """Predicted sensor-frame line of one world landmark: ``(z, H_pose (2, 3), H_line (2, 2))``."""
     z, H_pose, H_line = observe_lines(pose, line_world, T_robot_laser)

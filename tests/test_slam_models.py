@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from features import Pose2, wrap_angle
-from slam.models import line_residual, line_to_world, motion, observe_line, observe_lines
+from slam.models import (
+    line_residual,
+    line_to_world,
+    motion,
+    observe_line,
+    observe_lines,
+    sensor_pose,
+)
 
 MOUNT = Pose2(0.2, -0.05, 0.1)
 
@@ -84,3 +91,71 @@ def test_vectorised_observation_equals_the_scalar_one():
 
 def test_residual_wraps_the_angle():
     np.testing.assert_allclose(line_residual([3.1, 2.0], [-3.1, 1.5]), [6.2 - 2 * np.pi, 0.5])
+
+
+def test_a_prediction_faces_its_measurement_through_d_zero():
+    """The sensor 2 cm beyond a wall's plane, its measurement (taken 3 cm before it) at
+    d = 3 cm: the prediction, reported as (alpha + pi, 2 cm), is compared in the form that
+    faces the measurement, (alpha, -2 cm), by the graph's error, the EKF's innovation and
+    the association's distance alike; the error runs smoothly through d = 0 and its Jacobians
+    are the central differences of that error."""
+    from slam._kernels import compatibility
+    from slam.ekf import LineEKF
+    from slam.graph import line_scan_error
+
+    wall = np.array([np.pi / 2, 1.0])  # the plane y = 1, seen ahead (MOUNT's lever arm)
+    z = np.array([[-0.1, 0.03]])  # measured: sensor heading 0.1 off the wall's normal
+
+    def pose_at(d_s):  # robot pose whose sensor is d_s before the plane (negative: beyond)
+        p = np.array([0.0, 0.0, np.pi / 2 - MOUNT.theta + 0.1])  # alpha_s = -0.1
+        (_, ys, _), _ = sensor_pose(p, MOUNT)
+        p[1] += 1.0 - d_s - ys
+        return p
+
+    beyond = pose_at(-0.02)
+    reported, _, _ = observe_line(beyond, wall, MOUNT)
+    assert reported[1] == pytest.approx(0.02) and abs(wrap_angle(reported[0] - z[0, 0])) > 3
+    err, J_pose, J_line = line_scan_error(beyond, wall[None], z, MOUNT)
+    np.testing.assert_allclose(err, [0.0, -0.05], atol=1e-12)  # h - z: -2 cm - 3 cm
+    for shift in (-0.001, 0.0, 0.001):  # across d = 0: continuous
+        e, _, _ = line_scan_error(pose_at(shift), wall[None], z, MOUNT)
+        assert e[1] == pytest.approx(shift - 0.03, abs=1e-12) and abs(e[0]) < 1e-12
+
+    def error_at_pose(p):
+        return line_scan_error(p, wall[None], z, MOUNT)[0]
+
+    from slam.graph import body_jacobian
+
+    # the graph's pose Jacobian is on the body tangent: back to (x, y, theta) to compare
+    J_xyt = J_pose @ np.linalg.inv(body_jacobian(beyond[2]))
+    np.testing.assert_allclose(J_xyt, numerical_jacobian(error_at_pose, beyond, 0), atol=1e-6)
+    np.testing.assert_allclose(
+        J_line[0],
+        numerical_jacobian(lambda w: line_scan_error(beyond, w[None], z, MOUNT)[0], wall, 0),
+        atol=1e-6,
+    )
+    # the EKF's innovation: z - h, the same numbers
+    ekf = LineEKF(beyond, np.diag([1e-4, 1e-4, 1e-6]), MOUNT)
+    ekf.add_landmark(observe_line(beyond, wall, MOUNT)[0], np.diag([1e-6, 1e-6]))
+    nu, _ = ekf.innovation([(0, z[0], np.diag([1e-4, 1e-4]))])
+    np.testing.assert_allclose(nu, [0.0, 0.05], atol=1e-9)
+    # the association's distance: the same innovation in the same S, not an angle of pi
+    R = np.diag([1e-4, 1e-4])[None]
+    ends = np.zeros((1, 2, 2))
+    _, raw = compatibility(
+        beyond,
+        ekf.P,
+        z,
+        R,
+        ends,
+        ekf.landmarks(),
+        np.array([-1e9]),
+        np.array([1e9]),
+        np.array([MOUNT.x, MOUNT.y, MOUNT.theta]),
+        1e9,
+        1e9,
+        3.0,
+        ekf.offset,
+    )
+    _, S = ekf.innovation([(0, z[0], R[0])])
+    assert raw[0, 0] == pytest.approx(nu @ np.linalg.solve(S, nu), rel=1e-9)
