@@ -87,9 +87,10 @@ def facing(alpha_meas, alpha_hat):
     nearer to the measured one. The two describe one line (eq. 1); :func:`observe` reports
     ``d >= 0``, which flips the angle by pi where the predicted sensor crosses the line, so
     near ``d = 0`` (the robot in a doorway, its sensor a few centimetres from the wall's
-    plane) a prediction on the other side would miss the measurement by pi. Facing the
-    measurement, the innovation runs smoothly through ``d = 0``; elsewhere it is as before
-    (a pairing more than pi / 2 off in angle is never compatible)."""
+    plane) a prediction on the other side would miss the measurement by pi. The graph's error
+    faces the measurement, so that it runs smoothly through ``d = 0`` while an optimiser's
+    iterate crosses the plane; the gate and the EKF read the reported form, so a pairing
+    whose prediction lies across the plane from its measurement is refused."""
     return -1.0 if abs(_wrap(alpha_meas - alpha_hat)) > 0.5 * math.pi else 1.0
 
 
@@ -145,13 +146,6 @@ def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, moun
                 H_pose,
                 H_line,
             )
-        if facing(z[i, 0], a) < 0.0:  # the normal form that faces the measurement
-            a = _wrap(a + math.pi)
-            d = -d
-            for q in range(3):
-                H_pose[1, q] = -H_pose[1, q]
-            for q in range(2):
-                H_line[1, q] = -H_line[1, q]
         z_hat[i, 0] = a + z_extra[i, 0]
         z_hat[i, 1] = d + z_extra[i, 1]
         nu[2 * i] = _wrap(z[i, 0] - z_hat[i, 0])
@@ -212,15 +206,14 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
             ca * ca * P[0, 0] + 2.0 * ca * sa * P[0, 1] + sa * sa * P[1, 1] + P[idx[4], idx[4]]
         )
         for i in range(m):
-            side = facing(z[i, 0], a_hat)  # -1: the prediction's other normal form
             s00 = h00 + R[i, 0, 0]
-            s01 = side * h01 + R[i, 0, 1]
+            s01 = h01 + R[i, 0, 1]
             s11 = h11 + R[i, 1, 1]
             det = s00 * s11 - s01 * s01
             if not det > 0.0:
                 continue
-            na = _wrap(z[i, 0] - a_hat) if side > 0.0 else _wrap(z[i, 0] - a_hat - math.pi)
-            nd = z[i, 1] - side * d_hat
+            na = _wrap(z[i, 0] - a_hat)
+            nd = z[i, 1] - d_hat
             d2 = (s11 * na * na - 2.0 * s01 * na * nd + s00 * nd * nd) / det
             raw[i, j] = d2
             # overlap rule: the segment's interval along the landmark's direction (-sin, cos)

@@ -93,12 +93,12 @@ def test_residual_wraps_the_angle():
     np.testing.assert_allclose(line_residual([3.1, 2.0], [-3.1, 1.5]), [6.2 - 2 * np.pi, 0.5])
 
 
-def test_a_prediction_faces_its_measurement_through_d_zero():
+def test_the_graphs_error_faces_its_measurement_through_d_zero():
     """The sensor 2 cm beyond a wall's plane, its measurement (taken 3 cm before it) at
-    d = 3 cm: the prediction, reported as (alpha + pi, 2 cm), is compared in the form that
-    faces the measurement, (alpha, -2 cm), by the graph's error, the EKF's innovation and
-    the association's distance alike; the error runs smoothly through d = 0 and its Jacobians
-    are the central differences of that error."""
+    d = 3 cm: the prediction, reported as (alpha + pi, 2 cm), is compared by the graph's error
+    in the form that faces the measurement, (alpha, -2 cm); the error runs smoothly through
+    d = 0 and its Jacobians are the central differences of that error. The EKF and the gate
+    read the reported form: across the plane the pairing misses by pi and is refused."""
     from slam._kernels import compatibility
     from slam.ekf import LineEKF
     from slam.graph import line_scan_error
@@ -134,20 +134,18 @@ def test_a_prediction_faces_its_measurement_through_d_zero():
         numerical_jacobian(lambda w: line_scan_error(beyond, w[None], z, MOUNT)[0], wall, 0),
         atol=1e-6,
     )
-    # the EKF's innovation: z - h, the same numbers
+    # the EKF's innovation and the gate: the reported form, an angle of pi off
     ekf = LineEKF(beyond, np.diag([1e-4, 1e-4, 1e-6]), MOUNT)
     ekf.add_landmark(observe_line(beyond, wall, MOUNT)[0], np.diag([1e-6, 1e-6]))
-    nu, _ = ekf.innovation([(0, z[0], np.diag([1e-4, 1e-4]))])
-    np.testing.assert_allclose(nu, [0.0, 0.05], atol=1e-9)
-    # the association's distance: the same innovation in the same S, not an angle of pi
-    R = np.diag([1e-4, 1e-4])[None]
-    ends = np.zeros((1, 2, 2))
+    R = np.diag([1e-4, 1e-4])
+    nu, S = ekf.innovation([(0, z[0], R)])
+    assert abs(nu[0]) == pytest.approx(np.pi, abs=1e-9) and nu[1] == pytest.approx(0.01)
     _, raw = compatibility(
         beyond,
         ekf.P,
         z,
-        R,
-        ends,
+        R[None],
+        np.zeros((1, 2, 2)),
         ekf.landmarks(),
         np.array([-1e9]),
         np.array([1e9]),
@@ -157,5 +155,5 @@ def test_a_prediction_faces_its_measurement_through_d_zero():
         3.0,
         ekf.offset,
     )
-    _, S = ekf.innovation([(0, z[0], R[0])])
     assert raw[0, 0] == pytest.approx(nu @ np.linalg.solve(S, nu), rel=1e-9)
+    assert raw[0, 0] > 1e4  # far beyond any gate
