@@ -195,6 +195,10 @@ class LineEKF(GaussianMap):
             raise FilterError("update got a non-finite measurement or covariance")
         if self.correlated is not None and (roots is None or geometries is None):
             raise FilterError("an update with correlated bias states needs roots and geometries")
+        return self._update(pairs, sensitivities, roots, geometries)
+
+    def _update(self, pairs, sensitivities, roots, geometries) -> float:
+        """:meth:`update` of pairs already checked (as :func:`check_observations` does)."""
         committed = (self.x, self.P)
         cross = self.clones.cross
         if self.correlated is not None:  # the update reads the states carried to this scan
@@ -618,8 +622,8 @@ class EKFEstimator:
             geometries = np.array([observations[i].geometry for i in used]).reshape(-1, 3)
         nis, dof = 0.0, 0
         if pairs:
-            if self.update_mode == "stacked":
-                nis, dof = ekf.update(pairs, sens, roots, geometries), 2 * len(pairs)
+            if self.update_mode == "stacked":  # checked above: check_observations
+                nis, dof = ekf._update(pairs, sens, roots, geometries), 2 * len(pairs)
             else:  # line by line, all or nothing: a failed line undoes the ones before it
                 x0, P0 = ekf.x.copy(), ekf.P.copy()
                 geometry0 = ekf.last_geometry.copy()
