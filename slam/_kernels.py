@@ -365,10 +365,9 @@ def joseph_update(x, P, cols, H, R, nu, frozen_from, P_new):
     on zeroed (states that are considered, not estimated), ``x + K nu`` and the Joseph form
     ``P - K H P - (K H P)ᵀ + K S Kᵀ``, written ``P - (A + Aᵀ)`` with ``A = K (H P - S Kᵀ / 2)``
     (one matrix product; exactly symmetric when ``P`` is), into ``P_new`` (n, n), which must
-    not be ``P``: entry (i, j) and (j, i) are written together, tile by tile, so that no
-    other n × n array is made. Returns ``(x_new, P_new, K, nis, ok)``; when S is not positive
-    definite ``ok`` is False and the rest is meaningless (the inputs, an empty gain and an
-    infinite NIS)."""
+    not be ``P``: no n × n array is made but ``A``. Returns ``(x_new, P_new, K, nis, ok)``;
+    when S is not positive definite ``ok`` is False and the rest is meaningless (the inputs,
+    an empty gain and an infinite NIS)."""
     n = x.size
     m = nu.size
     c = cols.size
@@ -416,14 +415,9 @@ def joseph_update(x, P, cols, H, R, nu, frozen_from, P_new):
     K[frozen_from:] = 0.0
     x_new = x + K @ nu
     A = K @ (PHt.T - 0.5 * (S @ K.T))  # (n, n), one matrix product
-    tile = 48  # a tile of A and of its transpose stay in the cache together
-    for i0 in range(0, n, tile):
-        for j0 in range(i0, n, tile):
-            for i in range(i0, min(i0 + tile, n)):
-                for j in range(max(j0, i), min(j0 + tile, n)):
-                    a = A[i, j] + A[j, i]  # the same sum both ways: P_new is symmetric if P is
-                    P_new[i, j] = P[i, j] - a
-                    P_new[j, i] = P[j, i] - a
+    for i in range(n):  # P - (A + Aᵀ), row by row (the sum is the same both ways round)
+        for j in range(n):
+            P_new[i, j] = P[i, j] - (A[i, j] + A[j, i])
     nis = 0.0
     for a in range(m):
         for b in range(m):

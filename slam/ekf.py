@@ -285,8 +285,9 @@ class LineEKF(GaussianMap):
     def _covariance_buffer(self) -> np.ndarray:
         """An array shaped as P to write the updated covariance into: the one the last update
         replaced, when nothing but the filter holds it, else a new one. Once P runs to
-        megabytes, touching a new array's pages costs more than the update's arithmetic (at
-        n = 537 about 1,500 page faults, 3.5 ms, against 1.1 ms for the update itself)."""
+        megabytes, a new array's pages can cost more to touch than the update's arithmetic (at
+        n = 603, 2,000 page faults and 4.7 ms for ``P - (A + Aᵀ)`` as a new array, against
+        0.8 ms written into one already touched)."""
         spare, self._spare = self._spare, None
         if spare is not None and spare.shape == self.P.shape and sys.getrefcount(spare) == 2:
             return spare  # two references: `spare` and getrefcount's own argument
