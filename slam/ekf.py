@@ -209,7 +209,8 @@ class LineEKF(GaussianMap):
         finally:
             self.x, self.P = committed
         self.x, self.P = x_new, P_new
-        self._spare = committed[1]  # the next update's output, if nothing else holds it then
+        if self._kf is None:  # the next update's output, if nothing else holds it then
+            self._spare = committed[1]
         self.clones.cross = self.clones.updated(cross, *gain) if gain is not None else cross
         if self.correlated is not None:
             for (j, _, _), g in zip(pairs, geometries, strict=True):
@@ -289,8 +290,13 @@ class LineEKF(GaussianMap):
         n = 603, 2,000 page faults and 4.7 ms for ``P - (A + Aᵀ)`` as a new array, against
         0.8 ms written into one already touched)."""
         spare, self._spare = self._spare, None
-        if spare is not None and spare.shape == self.P.shape and sys.getrefcount(spare) == 2:
-            return spare  # two references: `spare` and getrefcount's own argument
+        alone = object()  # held by one local name, as `spare` is when nothing else holds it
+        if (
+            spare is not None
+            and spare.shape == self.P.shape
+            and sys.getrefcount(spare) == sys.getrefcount(alone)
+        ):
+            return spare
         return np.empty_like(self.P)
 
     def _check(self, x_new, P_new) -> None:

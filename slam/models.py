@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from features import Pose2, wrap_angle
+from features import FeatureError, Pose2, wrap_angle
 
 
 def sensor_pose(pose, T_robot_laser: Pose2) -> tuple[np.ndarray, np.ndarray]:
@@ -57,6 +57,9 @@ def observe_facing(pose, lines_world, T_robot_laser: Pose2, z):
     lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
     pose = np.ascontiguousarray(pose, dtype=float)
     z = np.ascontiguousarray(z, dtype=float).reshape(-1, 2)
+    if z.shape != lines_world.shape:
+        n, k = len(lines_world), len(z)
+        raise FeatureError(f"{n} landmarks need as many measured lines, not {k}")
     return _kernels.observe_facing(pose, lines_world, mount_array(T_robot_laser), z)
 
 

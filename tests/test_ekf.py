@@ -75,9 +75,14 @@ def test_updates_reuse_a_covariance_only_the_filter_holds():
         ekf.update(pairs_for(ekf, rng))
     assert ekf.P is not held
     np.testing.assert_array_equal(held, kept)
+    before = ekf.P.copy()
+    with pytest.raises(FilterError, match="not positive definite"):  # a failed update
+        ekf.update([(0, ekf.landmark(0), -np.eye(2))])
+    np.testing.assert_array_equal(ekf.P, before)
+    ekf.update(pairs_for(ekf, rng))
     twin = filter_with_landmarks()  # the same updates, each covariance a new array
     rng = np.random.default_rng(4)
-    for _ in range(6):
+    for _ in range(7):
         twin.update(pairs_for(twin, rng))
         twin._spare = None
     np.testing.assert_array_equal(twin.P, ekf.P)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from features import Pose2, wrap_angle
+from features import FeatureError, Pose2, wrap_angle
 from slam.models import (
     line_residual,
     line_to_world,
@@ -157,3 +157,5 @@ def test_the_graphs_error_faces_its_measurement_through_d_zero():
     )
     assert raw[0, 0] == pytest.approx(nu @ np.linalg.solve(S, nu), rel=1e-9)
     assert raw[0, 0] > 1e4  # far beyond any gate
+    with pytest.raises(FeatureError, match="2 landmarks need as many measured lines, not 1"):
+        line_scan_error(beyond, np.vstack((wall, wall)), z, MOUNT)
