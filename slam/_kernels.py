@@ -81,27 +81,27 @@ def observe_many(pose, lines, mount):
 
 
 @njit(cache=True)
-def facing(alpha_meas, alpha_hat):
-    """+1, or -1 where a prediction ``(alpha_hat, d_hat)`` is to be compared with a measured
-    line in its other normal form ``(alpha_hat + pi, -d_hat)``: the form whose angle is the
-    nearer to the measured one. The two describe one line (eq. 1); :func:`observe` reports
+def other_form_faces(alpha_meas, alpha_hat):
+    """Whether a prediction ``(alpha_hat, d_hat)`` is to be compared with a measured line in
+    its other normal form ``(alpha_hat + pi, -d_hat)``: the form whose angle is the nearer to
+    the measured one. The two describe one line (eq. 1); :func:`observe` reports
     ``d >= 0``, which flips the angle by pi where the predicted sensor crosses the line, so
     near ``d = 0`` (the robot in a doorway, its sensor a few centimetres from the wall's
     plane) a prediction on the other side would miss the measurement by pi. The graph's error
     faces the measurement, so that it runs smoothly through ``d = 0`` while an optimiser's
     iterate crosses the plane; the gate and the EKF read the reported form, so a pairing
     whose prediction lies across the plane from its measurement is refused."""
-    return -1.0 if abs(_wrap(alpha_meas - alpha_hat)) > 0.5 * math.pi else 1.0
+    return abs(_wrap(alpha_meas - alpha_hat)) > 0.5 * math.pi
 
 
 @njit(cache=True)
 def observe_facing(pose, lines, mount, z):
     """:func:`observe_many` for (k, 2) landmarks, each prediction in the normal form that faces
-    its measured line ``z`` (k, 2) (:func:`facing`: a flipped form has its angle plus pi,
+    its measured line ``z`` (k, 2) (:func:`other_form_faces`: a flipped form has its angle plus pi,
     wrapped, its d and the d-rows of its Jacobians negated)."""
     z_hat, H_pose, H_line = observe_many(pose, lines, mount)
     for j in range(z_hat.shape[0]):
-        if facing(z[j, 0], z_hat[j, 0]) < 0.0:
+        if other_form_faces(z[j, 0], z_hat[j, 0]):
             z_hat[j, 0] = _wrap(z_hat[j, 0] + math.pi)
             z_hat[j, 1] = -z_hat[j, 1]
             for c in range(3):

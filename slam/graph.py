@@ -64,8 +64,8 @@ def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
     """Stacked error ``h(pose, line_j) - z_j`` (alpha wrapped) of k observations, with the
     Jacobians (2k, 3) w.r.t. the pose's body tangent and (k, 2, 2) w.r.t. each line; each
     prediction in the normal form that faces its measurement
-    (:func:`slam._kernels.facing`), so that an iterate whose sensor crosses a wall's plane
-    does not meet an error of pi."""
+    (:func:`slam._kernels.other_form_faces`), so that an iterate whose sensor crosses a wall's
+    plane does not meet an error of pi."""
     z = np.ascontiguousarray(z, dtype=float).reshape(-1, 2)
     z_hat, H_pose, H_line = observe_facing(pose_xyt, lines_world, T_robot_laser, z)
     err = z_hat - z

@@ -50,8 +50,9 @@ def observe_lines(pose, lines_world, T_robot_laser: Pose2):
 
 def observe_facing(pose, lines_world, T_robot_laser: Pose2, z):
     """:func:`observe_lines`, each prediction in the normal form that faces its measured line
-    ``z`` (m, 2) (:func:`slam._kernels.facing`): where the other form's angle is nearer the
-    measurement's, the angle plus pi (wrapped) and d and its Jacobians' d-rows negated."""
+    ``z`` (m, 2) (:func:`slam._kernels.other_form_faces`): where the other form's angle is
+    nearer the measurement's, the angle plus pi (wrapped) and d and its Jacobians' d-rows
+    negated."""
     from slam import _kernels
 
     lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
