@@ -15,9 +15,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
-from bench_features import RESULTS, write_section
+from bench_features import RESULTS, machine, write_section
 
 TARGET_S = 120.0
 PAIR_KEYS = (
@@ -50,6 +51,7 @@ def main() -> None:
     if args.workers is not None:
         argv += ["--workers", str(args.workers)]
     times, summaries = [], []
+    began = datetime.now(UTC)
     for _ in range(max(1, args.repeats)):
         with tempfile.TemporaryDirectory() as out:
             start = time.perf_counter()
@@ -70,6 +72,8 @@ def main() -> None:
         "elapsed_s": elapsed,
         "elapsed_s_repeats": times,
         **({"target_s": TARGET_S} if default else {}),
+        "measured_utc": f"{began:%Y-%m-%d %H:%M}-{datetime.now(UTC):%H:%M}",
+        "machine": machine(),
         "band": summary["band"],
         "pairs": [
             {k: p.get(k) for k in PAIR_KEYS} | {"failures": len(p["failures"])}

@@ -62,6 +62,35 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (/proc/cpuinfo); empty where they cannot be read."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def machine(affinity=None) -> dict:
+    """What a figure was measured on: the CPU (and whether it has AVX-512, which changes the
+    compiled kernels' and BLAS's rounding, and so a chaotic run's last digits), the cores, the
+    versions and the date."""
+    import numba
+
+    return {
+        "cpu": cpu_model(),
+        "avx512": "avx512f" in cpu_flags(),
+        "cores_visible": os.cpu_count(),
+        **({"affinity": affinity} if affinity is not None else {}),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "date": datetime.now(UTC).strftime("%Y-%m-%d"),
+    }
+
+
 def bench_extract_lines(repeats: int) -> dict:
     scans = corridor_scans()
     config = ExtractionConfig()  # inflated policy: every uncertainty term is computed
@@ -99,18 +128,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     pinning = pin_to_one_core()
-    import numba
-
     result = bench_extract_lines(args.repeats)
-    result["machine"] = {
-        "cpu": cpu_model(),
-        "cores_visible": os.cpu_count(),
-        "affinity": pinning,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "numba": numba.__version__,
-        "date": datetime.now(UTC).strftime("%Y-%m-%d"),
-    }
+    result["machine"] = machine(pinning)
     write_section(args.out, "features.extract_lines", result)
     print(
         f"extract_lines: {result['scans_per_s_median']:.0f} scans/s median over "
