@@ -222,12 +222,12 @@ class LineEKF(GaussianMap):
         """``(x, P, idx, f)``: the state with each observed landmark's correlated bias state
         carried to this observation (from the geometry of its last one to that of its first
         line in ``pairs``), as new arrays, and the transition ``u[idx] <- f u[idx]`` itself."""
-        rho: dict[int, np.ndarray] = {}
-        for (j, _, _), g in zip(pairs, geometries, strict=True):
-            if int(j) not in rho:
-                rho[int(j)] = self.correlated.rho(g, self.last_geometry[int(j)])
-        idx = self.correlated_index(np.fromiter(rho, dtype=int)).ravel()
-        f = np.concatenate(list(rho.values()))
+        ids = np.array([int(j) for j, _, _ in pairs], dtype=np.int64)
+        geometries = np.asarray(geometries, dtype=float).reshape(ids.size, 3)
+        _, first = np.unique(ids, return_index=True)
+        first.sort()  # each landmark at its first line, in the order of the pairs
+        f = self.correlated.rho(geometries[first], self.last_geometry[ids[first]]).ravel()
+        idx = self.correlated_index(ids[first]).ravel()
         x, P = self.x.copy(), self.P.copy()
         x[idx] *= f
         P[idx, :] *= f[:, None]

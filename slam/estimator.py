@@ -82,11 +82,12 @@ class CorrelatedBias:
     sources: int = 3
 
     def rho(self, g_new, g_last) -> np.ndarray:
-        """(sources,) the correlation of each source's coefficient between two observations
-        of one landmark."""
+        """(..., sources) the correlation of each source's coefficient between two
+        observations of one landmark, of geometries ``g_new`` and ``g_last`` (..., 3)."""
         from features.correlated_bias import bias_correlation
 
-        return np.full(self.sources, float(bias_correlation(g_new, g_last, self.band_width)))
+        rho = np.asarray(bias_correlation(g_new, g_last, self.band_width), dtype=float)
+        return np.repeat(rho[..., None], self.sources, axis=-1)
 
 
 @dataclass(frozen=True)
@@ -325,12 +326,12 @@ class GaussianMap:
             else:
                 rho = np.ones(roots.shape[::2])
                 if geometries is not None:
-                    rho = np.array(
-                        [
-                            self.correlated.rho(g, self.last_geometry[j])
-                            for j, g in zip(ids, geometries, strict=True)
-                        ]
-                    )
+                    geometries = np.asarray(geometries, dtype=float)
+                    if geometries.shape != (k, 3):
+                        raise EstimatorError(
+                            f"{k} observations need (k, 3) geometries, got {geometries.shape}"
+                        )
+                    rho = self.correlated.rho(geometries, self.last_geometry[ids])
                 fresh = roots * (1.0 - rho**2)[:, None, :]
                 R_blocks = R_blocks + fresh @ np.swapaxes(roots, 1, 2)
                 S = roots.shape[2]

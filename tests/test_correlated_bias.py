@@ -35,12 +35,18 @@ def wall_scan(alpha=0.4, d=2.0, first=-50.0, last=40.0):
 
 def test_correlation_law():
     """rho = exp(-max |dg| / band width): 1 for the same geometry, e^-1 one band width away
-    in any component, 1 for a scanner of one band; a band width <= 0 is refused."""
+    in any component, 1 for a scanner of one band, the estimator's one value per source for
+    one pair or many; a band width <= 0 is refused."""
     g = np.array([2.0, 3.0, 5.0])
     assert bias_correlation(g, g, 1.0) == 1.0
     assert bias_correlation(g, g + [0.0, 1.0, 0.3], 1.0) == pytest.approx(math.exp(-1.0))
     assert bias_correlation(g, g + [0.0, 0.0, -0.7], 0.7) == pytest.approx(math.exp(-1.0))
     assert bias_correlation(g, g + 5.0, math.inf) == 1.0
+    model = CorrelatedBias(band_width=1.0, sources=3)  # one rho per source, for many pairs
+    far = bias_correlation(g, g + [0.0, 1.0, 0.3], 1.0)
+    rows = model.rho(np.stack([g, g]), np.stack([g, g + [0.0, 1.0, 0.3]]))
+    np.testing.assert_array_equal(rows, [[1.0] * 3, [far] * 3])
+    np.testing.assert_array_equal(model.rho(g, g + [0.0, 1.0, 0.3]), [far] * 3)
     with pytest.raises(FeatureError):
         bias_correlation(g, g, 0.0)
     with pytest.raises(FeatureError):
@@ -249,7 +255,8 @@ def test_the_correlated_filters_covariance_stays_exactly_symmetric():
 
 
 def test_refusals():
-    """Missing roots, a misshapen root, a consider graph and a consider isam2 configuration
+    """Missing roots, a misshapen root, geometries that do not match the observations, a
+    consider graph and a consider isam2 configuration
     are refused with clear errors, and a refused correction leaves the filter as it was."""
     ekf = EKFEstimator(np.zeros(3), TINY, Pose2(0, 0, 0), correlated=MODEL)
     z, R = np.array([0.3, 2.0]), np.eye(2) * 1e-4
@@ -258,6 +265,8 @@ def test_refusals():
     with pytest.raises(EstimatorError, match="bias root"):
         ekf.correct([Observation(z, R, None, None, np.zeros((2, 2)), np.ones(3))])
     ekf.correct([Observation(z, R, None, None, np.zeros((2, 3)), np.ones(3))])
+    with pytest.raises(EstimatorError, match="geometries"):  # one geometry per observation
+        ekf.filter.linearise([(0, z, R)], roots=np.zeros((1, 2, 3)), geometries=np.ones((2, 3)))
     x, P = ekf.filter.x.copy(), ekf.filter.P.copy()
     with pytest.raises(FilterError):
         ekf.filter.update([(0, z, R)])  # no roots
