@@ -349,8 +349,12 @@ def _cmd_compare(args) -> int:
         RunTask(args.scenario, args.seed + i, pairs, args.steps, args.ekf_engine)
         for i in range(args.runs)
     ]
-    bar = tqdm(
-        total=args.runs, desc="runs", unit="run", disable=args.quiet or args.json, file=sys.stderr
+    bar = tqdm(  # off with --quiet or --json, and when stderr is not a terminal
+        total=args.runs,
+        desc="runs",
+        unit="run",
+        disable=True if args.quiet or args.json else None,
+        file=sys.stderr,
     )
     executor, close = make_executor(workers, args.scheduler, args.dask_local)
     start = time.perf_counter()

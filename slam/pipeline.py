@@ -50,13 +50,19 @@ class Observers:
 
 
 class ProgressObserver:
-    """A tqdm progress bar over the steps of a run (silent with ``quiet``)."""
+    """A tqdm progress bar over the steps of a run (silent with ``quiet``, and when standard
+    error is not a terminal: a log or a pipe gets no carriage-return updates)."""
 
     def __init__(self, total: int | None, label: str, quiet: bool = False):
         from tqdm import tqdm
 
         self.bar = tqdm(
-            total=total, desc=label, unit="step", disable=quiet, file=sys.stderr, leave=False
+            total=total,
+            desc=label,
+            unit="step",
+            disable=True if quiet else None,  # None: off unless stderr is a terminal
+            file=sys.stderr,
+            leave=False,
         )
 
     def on_step(self, k, step, record, slam) -> None:

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import io
 import json
+import sys
 
 import numpy as np
 import pytest
 
 from slam.cli import main
 from slam.outputs import read_tum
+from slam.pipeline import ProgressObserver
 
 SUMMARY_KEYS = {
     "scenario",
@@ -128,3 +131,24 @@ def test_correlated_policies_map_and_a_consider_graph_is_a_one_line_error(capsys
     assert main(["compare", "--backends", "batch", "--noise", "correlated-consider"]) == 1
     err = capsys.readouterr().err
     assert "consider" in err and err.count("\n") == 1
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_the_progress_bar_draws_only_on_a_terminal(monkeypatch):
+    """A run's bar draws on a terminal; into a log or a pipe (stderr not a terminal) it writes
+    nothing, and ``quiet`` silences it everywhere."""
+    for stream, quiet, drawn in (
+        (_Terminal(), False, True),
+        (io.StringIO(), False, False),
+        (_Terminal(), True, False),
+    ):
+        monkeypatch.setattr(sys, "stderr", stream)
+        bar = ProgressObserver(5, "run", quiet=quiet)
+        for k in range(5):
+            bar.on_step(k, None, None, None)
+        bar.finish(None)
+        assert bool(stream.getvalue()) is drawn
