@@ -230,6 +230,8 @@ def free_port() -> int:
 
 
 @pytest.mark.slow
+# the test reads the server's file while it is being written: it has no footer yet
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_an_online_session_reaches_a_grpc_server_while_it_maps(tmp_path, capsys):
     """``lineslam emulate`` (the corridor at 25 Hz) -> ``online --connect`` a viewer-less
     gRPC server (``rerun --save``): the server holds the session's map before the session
