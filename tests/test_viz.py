@@ -257,3 +257,23 @@ def test_a_recording_path_that_cannot_be_written_is_a_one_line_error(tmp_path, c
     assert main(["run", "--scenario", "corridor", "--steps", "5", "--rrd", str(tmp_path)]) == 1
     err = capsys.readouterr().err
     assert "is a folder" in err and "Traceback" not in err
+
+
+def test_the_relations_nees_histogram_is_fractions_per_bin_against_chi2():
+    """The relations figure's histogram: the fraction of relations per bin against χ²(3)'s
+    probability of that bin. Known answer: values beyond the edges land in the end bins, and
+    non-finite ones are left out. On 20,000 draws of χ²(3) (seed 7) every one of 40
+    logarithmic bins is within 4.5 binomial sd of its probability (a false alarm in any bin
+    has odds below 1e-4), and both sum to 1."""
+    from scipy.stats import chi2
+
+    from viz.slam_figures import nees_histogram
+
+    observed, expected = nees_histogram([1e-9, 5.0, 1e9, np.nan, np.inf], [0.1, 1.0, 10.0])
+    np.testing.assert_allclose(observed, [1 / 3, 2 / 3])
+    np.testing.assert_allclose(expected, [chi2.cdf(1.0, 3), chi2.sf(1.0, 3)])
+    draws = np.random.default_rng(7).chisquare(3, 20_000)
+    observed, expected = nees_histogram(draws, np.logspace(-3, 3, 41))
+    assert observed.sum() == pytest.approx(1.0) and expected.sum() == pytest.approx(1.0)
+    sd = np.sqrt(expected * (1 - expected) / draws.size)
+    assert np.all(np.abs(observed - expected) <= 4.5 * sd + 1 / draws.size)

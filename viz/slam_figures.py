@@ -105,30 +105,51 @@ def write_demo_figures(walls, traces: dict, out_dir) -> list:
     return [out_dir / "maps.png", out_dir / "nees.png"]
 
 
+def nees_histogram(values, edges, dof: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """``(observed, expected)``: the fraction of the finite ``values`` in each bin of
+    ``edges`` (ascending, ``len(edges) - 1`` bins) and the probability of that bin under
+    χ²(dof). The first and last bins also hold everything below and above the edges, so both
+    sum to 1 and compare bin by bin, whatever the bins' widths (on a log axis a density per
+    unit of NEES would make a bin of one relation near 0 look like the bulk)."""
+    from scipy.stats import chi2
+
+    edges = np.asarray(edges, dtype=float)
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values)]
+    inner = np.clip(finite, edges[0], edges[-1])
+    counts, _ = np.histogram(inner, bins=edges)
+    observed = counts / max(finite.size, 1)
+    cdf = chi2.cdf(edges, dof)
+    cdf[0], cdf[-1] = 0.0, 1.0
+    return observed, np.diff(cdf)
+
+
 def write_relations_nees_figure(path, t1, t2, nees, interval) -> None:
-    """``path`` (PNG): the relative-pose NEES of every relation — its distribution against the
-    χ²(3) density (log scale), and against the time the relation spans, with the 95 % interval
-    ``interval`` (low, high)."""
+    """``path`` (PNG): the relative-pose NEES of every relation — the fraction of relations in
+    each logarithmic bin against χ²(3)'s probability of that bin (:func:`nees_histogram`), and
+    the NEES against the time the relation spans, with the 95 % interval ``interval``
+    (low, high)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from scipy.stats import chi2
 
     nees = np.asarray(nees, dtype=float)
     finite = nees[np.isfinite(nees)]
     low, high = interval
     inside = float(np.mean((finite >= low) & (finite <= high))) if finite.size else float("nan")
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    edges = np.logspace(-3, max(3.0, np.log10(finite.max()) + 0.1 if finite.size else 3.0), 60)
-    ax1.hist(np.clip(finite, 1e-3, None), bins=edges, density=True, color="0.6", label="relations")
-    grid = np.sqrt(edges[:-1] * edges[1:])
-    ax1.plot(grid, chi2.pdf(grid, 3), color="C3", lw=1.2, label="χ²(3) density")
+    top = max(3.0, np.log10(finite.max()) + 0.1) if finite.size else 3.0
+    edges = np.logspace(-3, top, 41)
+    observed, expected = nees_histogram(finite, edges)
+    widths = np.diff(edges)
+    ax1.bar(edges[:-1], observed, width=widths, align="edge", color="0.6", label="relations")
+    ax1.stairs(expected, edges, color="C3", lw=1.2, label="χ²(3)")
     for v in (low, high):
         ax1.axvline(v, color="C0", ls="--", lw=0.8)
     ax1.set_xscale("log")
-    ax1.set_xlabel("relative-pose NEES")
-    ax1.set_ylabel("density")
+    ax1.set_xlabel("relative-pose NEES (the end bins hold what lies beyond them)")
+    ax1.set_ylabel("fraction of relations per bin")
     mean = float(np.mean(finite)) if finite.size else float("nan")
     ax1.set_title(f"mean {mean:.2f} (3 if consistent), {inside:.0%} inside 95 % interval")
     ax1.legend(fontsize=7)
