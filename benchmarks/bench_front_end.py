@@ -21,7 +21,7 @@ import numpy as np
 from bench_features import RESULTS, write_section
 
 from sensors.carmen import read_carmen
-from slam.models import motion
+from slam.models import composed_with_covariance
 from slam.relations import (
     DEFAULT_TOLERANCE,
     matched_pairs,
@@ -61,8 +61,7 @@ def composed(increments, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
     """The increments from step i to step j composed (mean and first-order covariance)."""
     pose, cov = np.zeros(3), np.zeros((3, 3))
     for delta, C in increments[i:j]:
-        pose, F, G = motion(pose, delta)
-        cov = F @ cov @ F.T + G @ C @ G.T
+        pose, cov = composed_with_covariance(pose, cov, delta, C)
     return pose, cov
 
 

@@ -43,7 +43,7 @@ from slam.estimator import (
     check_observations,
 )
 from slam.evaluation import nees
-from slam.models import line_to_world, motion, observe_facing
+from slam.models import composed_with_covariance, line_to_world, motion, observe_facing
 from slam.result import RunResult
 
 #: robust kernels on the whitened line errors: none, Huber (k = 1.345), Cauchy (k = 2.3849)
@@ -536,9 +536,7 @@ class GraphEstimator:
         if self._pending is None:
             self._pending = (delta.copy(), cov.copy())
         else:  # compose: (a ⊕ u) and its covariance to first order
-            a, C = self._pending
-            composed, Fa, Fu_ = motion(a, delta)
-            self._pending = (composed, Fa @ C @ Fa.T + Fu_ @ cov @ Fu_.T)
+            self._pending = composed_with_covariance(*self._pending, delta, cov)
         self._chain.append((self._key, *self._pending))
 
     def _materialise(self) -> None:

@@ -105,3 +105,10 @@ def motion(pose, delta):
     F_pose = np.array([[1.0, 0.0, -s * dx - c * dy], [0.0, 1.0, c * dx - s * dy], [0.0, 0.0, 1.0]])
     F_delta = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return new, F_pose, F_delta
+
+
+def composed_with_covariance(pose, cov, delta, delta_cov) -> tuple[np.ndarray, np.ndarray]:
+    """``pose ⊕ delta`` (:func:`motion`) and its first-order covariance
+    ``F_pose cov F_poseᵀ + F_delta delta_cov F_deltaᵀ``."""
+    new, F_pose, F_delta = motion(pose, delta)
+    return new, F_pose @ cov @ F_pose.T + F_delta @ delta_cov @ F_delta.T
