@@ -7,6 +7,7 @@ import pytest
 
 from features import FeatureError, Pose2, wrap_angle
 from slam.models import (
+    composed_with_covariance,
     line_residual,
     line_to_world,
     motion,
@@ -159,3 +160,18 @@ def test_the_graphs_error_faces_its_measurement_through_d_zero():
     assert raw[0, 0] > 1e4  # far beyond any gate
     with pytest.raises(FeatureError, match="2 landmarks need as many measured lines, not 1"):
         line_scan_error(beyond, np.vstack((wall, wall)), z, MOUNT)
+
+
+def test_an_increment_composed_with_its_covariance():
+    """Known answers: a forward step of a robot facing +y turns the step's covariance by 90°
+    (x and y variances swap); the heading's variance of the pose, carried one metre forward,
+    becomes lateral variance correlated with the heading."""
+    pose, cov = composed_with_covariance(
+        [0.0, 0.0, np.pi / 2], np.zeros((3, 3)), [1.0, 0.0, 0.0], np.diag([1.0, 4.0, 9.0])
+    )
+    np.testing.assert_allclose(pose, [0.0, 1.0, np.pi / 2], atol=1e-15)
+    np.testing.assert_allclose(cov, np.diag([4.0, 1.0, 9.0]), atol=1e-15)
+    _, cov = composed_with_covariance(
+        [0.0, 0.0, 0.0], np.diag([0.0, 0.0, 0.01]), [1.0, 0.0, 0.0], np.zeros((3, 3))
+    )
+    np.testing.assert_allclose(cov, [[0, 0, 0], [0, 0.01, 0.01], [0, 0.01, 0.01]], atol=1e-15)
