@@ -186,6 +186,7 @@ def evaluate_relations(
         values = relative_nees(relations.delta[ok], *relative(pairs))
         values[pairs[:, 0] == pairs[:, 1]] = np.nan  # both stamps on one pose: no relative pose
         out["nees"] = nees_summary(values)
+        out["nees_by_span"] = nees_by_span(relations.t2[ok] - relations.t1[ok], values)
         out["per_relation"] = {
             "t1": relations.t1[ok],
             "t2": relations.t2[ok],
@@ -233,6 +234,29 @@ def nees_summary(values: np.ndarray, dof: int = 3, probability: float = 0.95) ->
         "above_fraction": float(np.mean(finite > high)),
         "expected_fraction": probability,
     }
+
+
+#: the edges (s) of :func:`nees_by_span`'s bins: decades of the time a relation spans
+SPAN_EDGES_S = (0.0, 1.0, 10.0, 100.0, np.inf)
+
+
+def nees_by_span(spans, values, edges=SPAN_EDGES_S) -> list[dict]:
+    """:func:`nees_summary` of the relations in each bin ``[edges[i], edges[i + 1])`` of the
+    time they span (s; a relation backwards in time by its absolute span), for the bins that
+    hold any, with the bin as ``span_s`` (``[low, None]`` for one without an upper end):
+    whether an estimate's inconsistency is local (short relations: the front end, the lines
+    of one place) or global (long ones: drift, loop closures)."""
+    spans = np.abs(np.asarray(spans, dtype=float))
+    values = np.asarray(values, dtype=float)
+    if spans.shape != values.shape:
+        raise RelationsError(f"{spans.size} spans for {values.size} NEES values")
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        m = (spans >= lo) & (spans < hi)
+        if m.any():
+            upper = float(hi) if np.isfinite(hi) else None  # JSON has no infinity
+            out.append({"span_s": [float(lo), upper], **nees_summary(values[m])})
+    return out
 
 
 class FilterRelations:

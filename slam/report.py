@@ -94,9 +94,21 @@ def describe_replay(summary: dict, out) -> str:
                 f"  relative-pose NEES: mean {n['mean']:.2f} (3 if consistent), "
                 f"{n['in_interval_fraction']:.0%} of relations inside its 95 % interval"
             )
+            bins = [b for b in r.get("nees_by_span", []) if b.get("mean") is not None]
+            if bins:
+                lines.append(
+                    "    by span (inside / above, relations): " + ", ".join(map(_span_bin, bins))
+                )
     if out is not None:
         lines.append(f"  wrote {', '.join(s['files'])} to {out}/")
     return "\n".join(lines)
+
+
+def _span_bin(b: dict) -> str:
+    lo, hi = b["span_s"]
+    span = f"≥ {lo:g} s" if hi is None else f"{lo:g}–{hi:g} s"
+    inside, above = 100 * b["in_interval_fraction"], 100 * b["above_fraction"]
+    return f"{span} {inside:.0f}/{above:.0f} % ({b['count']})"
 
 
 def describe_eval(r: dict) -> str:

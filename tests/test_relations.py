@@ -184,3 +184,22 @@ def test_lineslam_eval(tmp_path, capsys):
     assert main(["eval", "--relations", str(rel_file), "--trajectory", str(traj)]) == 1
     err = capsys.readouterr().err.strip()
     assert "TUM" in err and "\n" not in err
+
+
+def test_the_nees_by_the_time_a_relation_spans():
+    """Known answer: relations binned by decades of their span (a backwards relation by its
+    absolute span), each bin summarised as the whole is, empty bins left out, the open last
+    bin written without an infinity (summary.json is strict JSON); a count mismatch refused."""
+    from slam.relations import RelationsError, nees_by_span
+
+    spans = [0.5, -0.7, 3.0, 5.0, 7.0, 250.0]
+    values = [1.0, 20.0, 2.0, 0.1, np.nan, 4.0]
+    bins = nees_by_span(spans, values)
+    assert [b["span_s"] for b in bins] == [[0.0, 1.0], [1.0, 10.0], [100.0, None]]
+    assert [b["count"] for b in bins] == [2, 2, 1] and bins[1]["undefined"] == 1
+    assert bins[0]["in_interval_fraction"] == 0.5 and bins[0]["above_fraction"] == 0.5
+    assert bins[1]["in_interval_fraction"] == 0.5 and bins[1]["above_fraction"] == 0.0  # 0.1 below
+    assert bins[2]["mean"] == 4.0
+    json.dumps(bins, allow_nan=False)
+    with pytest.raises(RelationsError):
+        nees_by_span([1.0, 2.0], [1.0])
