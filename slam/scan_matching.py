@@ -120,7 +120,8 @@ def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip
         if finite.size < 10:
             pairs = 0
             break
-        threshold = np.sort(finite)[min(finite.size - 1, int(trim * finite.size))]
+        rank = min(finite.size - 1, int(trim * finite.size))
+        threshold = np.partition(finite, rank)[rank]  # the rank-th smallest, as a sort gives
         c, s = math.cos(x[2]), math.sin(x[2])
         H[:] = 0.0
         g = np.zeros(3)
