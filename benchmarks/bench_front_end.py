@@ -98,9 +98,7 @@ def bench_log(name: str, max_scans: int) -> dict:
                 "nees_mean": summary["mean"],
                 "inside": summary["in_interval_fraction"],
                 "above": summary["above_fraction"],
-                "below": max(
-                    0.0, 1.0 - summary["in_interval_fraction"] - summary["above_fraction"]
-                ),
+                "below": summary["below_fraction"],
             }
         )
     return {

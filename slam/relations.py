@@ -212,7 +212,7 @@ def relative_nees(true_delta: np.ndarray, est_delta: np.ndarray, covs: np.ndarra
 
 
 def nees_summary(values: np.ndarray, dof: int = 3, probability: float = 0.95) -> dict:
-    """Mean, median and the fractions inside and above the two-sided ``probability``
+    """Mean, median and the fractions below, inside and above the two-sided ``probability``
     interval of chi-square(dof), over the finite per-relation NEES values (``undefined``
     counts the others: a singular covariance, or both stamps on one pose)."""
     from scipy.stats import chi2
@@ -231,6 +231,7 @@ def nees_summary(values: np.ndarray, dof: int = 3, probability: float = 0.95) ->
         "median": float(np.median(finite)),
         "interval": [low, high],
         "in_interval_fraction": float(np.mean((finite >= low) & (finite <= high))),
+        "below_fraction": float(np.mean(finite < low)),
         "above_fraction": float(np.mean(finite > high)),
         "expected_fraction": probability,
     }

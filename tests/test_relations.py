@@ -198,7 +198,8 @@ def test_the_nees_by_the_time_a_relation_spans():
     assert [b["span_s"] for b in bins] == [[0.0, 1.0], [1.0, 10.0], [100.0, None]]
     assert [b["count"] for b in bins] == [2, 2, 1] and bins[1]["undefined"] == 1
     assert bins[0]["in_interval_fraction"] == 0.5 and bins[0]["above_fraction"] == 0.5
-    assert bins[1]["in_interval_fraction"] == 0.5 and bins[1]["above_fraction"] == 0.0  # 0.1 below
+    assert bins[1]["in_interval_fraction"] == 0.5 and bins[1]["above_fraction"] == 0.0
+    assert bins[1]["below_fraction"] == 0.5  # 0.1 lies below the interval
     assert bins[2]["mean"] == 4.0
     json.dumps(bins, allow_nan=False)
     with pytest.raises(RelationsError):
