@@ -1,5 +1,5 @@
 """Benchmark of the scan-matching front end's own covariance on the raw Freiburg logs: each log's
-scans through the front end alone (``slam.scan_matching.ScanMatcher`` with the log's range
+scans through the front end alone (``slam.frontend.scan_matching.ScanMatcher`` with the log's range
 quantum, as ``replay`` builds it, fused with the wheel odometry), the increments composed with
 their covariances from each relation's first stamp to its second, and the composed relative
 pose scored against the relation: translational error, the composed covariance's position sd
@@ -21,8 +21,8 @@ import numpy as np
 from bench_features import RESULTS, write_section
 
 from sensors.carmen import read_carmen
-from slam.models import composed_with_covariance
-from slam.relations import (
+from slam.core.models import composed_with_covariance
+from slam.evaluation.relations import (
     DEFAULT_TOLERANCE,
     matched_pairs,
     nees_summary,
@@ -30,8 +30,8 @@ from slam.relations import (
     relative_nees,
     relative_poses,
 )
-from slam.replay import log_extraction
-from slam.scan_matching import ScanMatchConfig, ScanMatcher
+from slam.jobs.replay import log_extraction
+from slam.frontend.scan_matching import ScanMatchConfig, ScanMatcher
 from slam.sources import LogSource
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"

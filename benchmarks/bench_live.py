@@ -75,8 +75,8 @@ def session(link: Path, odometry: Path, scans: int, url: str | None):
     not viewed)."""
     from sensors.pls_driver import PLSDriver
     from slam.cli import _config, _live_slam, build_parser
-    from slam.live_view import open_live_view
-    from slam.online import map_live
+    from slam.jobs.live_view import open_live_view
+    from slam.jobs.online import map_live
     from slam.pipeline import Observers
 
     argv = ["online", "--port", str(link), "--baud", "500000", "--backend", "ekf"]

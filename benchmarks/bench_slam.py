@@ -26,10 +26,10 @@ from bench_features import RESULTS, pin_to_one_core, write_section
 
 from features import Pose2
 from scenarios.library import build_scenario
-from slam.association import AssociationConfig, Extents, individual_compatibility
-from slam.ekf import EKF_ENGINES, LineEKF
+from slam.frontend.association import AssociationConfig, Extents, individual_compatibility
+from slam.backends.ekf import EKF_ENGINES, LineEKF
 from slam.line_slam import SlamConfig, build_line_slam
-from slam.models import observe_line
+from slam.core.models import observe_line
 from slam.pipeline import run
 from slam.sources import SimulatedSource
 
@@ -162,7 +162,7 @@ def main() -> None:
     # rerun logging overhead: tracing every step plus writing the recording, against the run
     import tempfile
 
-    from slam.outputs import run_trace
+    from slam.io.outputs import run_trace
     from viz.rerun_log import Recording, blueprint
     from viz.trace import TraceObserver
 

@@ -32,7 +32,7 @@ the robot poses on those lines move on smoothly: sorted by stamp, its odometry w
 more than 0.4 m 35 times, in line order never); else the logger stamps if they increase
 (``logger``); else the line index, one second per scan (``line-order``: the duration is then
 unknown). :attr:`CarmenLog.clock` says which was used. A consumer that needs stamps in order
-(a TUM file for a tool that sorts) sorts them itself; :func:`slam.relations.match_stamps`
+(a TUM file for a tool that sorts) sorts them itself; :func:`slam.evaluation.relations.match_stamps`
 does.
 """
 

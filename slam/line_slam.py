@@ -13,7 +13,7 @@ lines do not update the map. Consecutive scans of one wall share their systemati
 updating with every scan of a slow robot counts the same error many times over as if it were
 independent; and a graph of keyframes is a fraction of the size.
 
-The estimator behind it is any :class:`~slam.estimator.Estimator` of :mod:`slam.registry`.
+The estimator behind it is any :class:`~slam.core.estimator.Estimator` of :mod:`slam.backends.registry`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from features import (
     wrap_angle,
 )
 from sensors.odometry import Odometry
-from slam.association import (
+from slam.frontend.association import (
     NEW,
     SKIP,
     AssociationConfig,
@@ -44,11 +44,11 @@ from slam.association import (
     endpoints_to_world,
     project_on_lines,
 )
-from slam.estimator import CorrelatedBias, Estimator, Observation
-from slam.loop_closure import LoopCloser
-from slam.models import line_to_world
-from slam.registry import EstimatorOptions, build_estimator, estimator_spec
-from slam.scan_matching import ScanMatchConfig, ScanMatcher
+from slam.core.estimator import CorrelatedBias, Estimator, Observation
+from slam.frontend.loop_closure import LoopCloser
+from slam.core.models import line_to_world
+from slam.backends.registry import EstimatorOptions, build_estimator, estimator_spec
+from slam.frontend.scan_matching import ScanMatchConfig, ScanMatcher
 
 #: the front ends: none (the odometry as it is) or point-to-line ICP fused with the odometry
 FRONT_ENDS = ("none", "icp")
@@ -62,8 +62,8 @@ REAL_BACKENDS = {"replay": "batch", "online": "isam2"}
 @dataclass(frozen=True)
 class StepRecord:
     """What one scan did. ``lines`` are the extracted lines; per line, ``assignment`` is the
-    association's verdict (a landmark index, :data:`~slam.association.NEW` or
-    :data:`~slam.association.SKIP`), ``landmarks`` the landmark it updated or created (-1 for
+    association's verdict (a landmark index, :data:`~slam.frontend.association.NEW` or
+    :data:`~slam.frontend.association.SKIP`), ``landmarks`` the landmark it updated or created (-1 for
     none) and ``created`` whether it created it. ``pose`` (3,) and ``pose_cov`` (3, 3) after
     the correction; ``nis`` with ``nis_dof`` degrees of freedom (``nis_dof`` 0 without an
     update; ``nis`` nan for an estimator that has none); ``bias`` (B,) and ``bias_cov`` (B, B)
@@ -218,7 +218,7 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
 
 @dataclass(frozen=True)
 class SlamConfig:
-    """How a run maps: the estimator (``backend``, a name of :mod:`slam.registry`), the noise
+    """How a run maps: the estimator (``backend``, a name of :mod:`slam.backends.registry`), the noise
     policy, the association method, the EKF's update mode and engine, the graph's robust
     kernel, the front end, loop closure and the keyframe rule (``keyframes``: the distance in
     m and the turn in rad after which a scan updates the map; None: every scan does). Written

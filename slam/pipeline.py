@@ -1,5 +1,5 @@
 """The loop over a source: every step through the recipe, watched by an observer, into a
-:class:`~slam.result.RunResult`.
+:class:`~slam.core.result.RunResult`.
 
 Observers see each finished step (``on_step(k, step, record, slam)``) and the end
 (``finish(slam)``, after the last step of a run that had any); the loop always has one
@@ -18,10 +18,10 @@ from dataclasses import replace
 import numpy as np
 
 from sensors.odometry import Odometry
-from slam.evaluation import score_association
+from slam.evaluation.metrics import score_association
 from slam.line_slam import LineSlam
-from slam.models import motion
-from slam.result import RunResult
+from slam.core.models import motion
+from slam.core.result import RunResult
 
 
 class NullObserver:

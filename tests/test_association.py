@@ -6,9 +6,9 @@ import numpy as np
 
 from features import Pose2
 from features.extraction import LineFeature
-from slam.association import NEW, SKIP, AssociationConfig, Extents, associate, endpoints_to_world
-from slam.ekf import LineEKF
-from slam.models import observe_line
+from slam.frontend.association import NEW, SKIP, AssociationConfig, Extents, associate, endpoints_to_world
+from slam.backends.ekf import LineEKF
+from slam.core.models import observe_line
 
 MOUNT = Pose2(0.0, 0.0, 0.0)
 
@@ -108,7 +108,7 @@ def test_jcbb_rejects_a_set_that_is_only_individually_compatible():
 
 
 def test_association_scoring_counts_correct_made_and_possible():
-    from slam.evaluation import score_association
+    from slam.evaluation.metrics import score_association
     from slam.line_slam import StepRecord
 
     wall_ids = np.array([0] * 30 + [1] * 30 + [2] * 30)
@@ -165,7 +165,7 @@ def test_jcbb_finds_the_exhaustive_searchs_best_set():
     of the set, in line order, passes its joint gate — the sets JCBB's tree holds)."""
     import itertools
 
-    from slam.association import _jcbb, chi2_quantile
+    from slam.frontend.association import _jcbb, chi2_quantile
 
     rng = np.random.default_rng(7)
     sizes = []

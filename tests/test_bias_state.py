@@ -20,10 +20,10 @@ from features import (
 )
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
-from slam.ekf import LineEKF
-from slam.evaluation import summarize
+from slam.backends.ekf import LineEKF
+from slam.evaluation.metrics import summarize
 from slam.line_slam import SlamConfig, build_line_slam
-from slam.models import line_to_world, observe_line
+from slam.core.models import line_to_world, observe_line
 from slam.pipeline import run
 from slam.sources import SimulatedSource
 
@@ -137,7 +137,7 @@ def test_bias_states_converge_to_a_single_band_scanners_parameters(backend):
 def observability_singular_values(fej: bool) -> np.ndarray:
     """Singular values (relative) of the observability matrix [H_k Phi_k ... Phi_1] of 12 steps
     of a robot circling in a room of four walls, as the filter linearised it."""
-    from slam.models import motion
+    from slam.core.models import motion
 
     mount = Pose2(0.0, 0.0, 0.0)
     walls = np.array([[0.0, 3.0], [np.pi / 2, 2.5], [np.pi, 3.5], [-np.pi / 2, 2.0]])

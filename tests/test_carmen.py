@@ -243,7 +243,7 @@ def test_the_raw_logs_as_distributed_match_every_relation(name, scans, clock, re
     too: its lines keep their order and their stamps, though its clock steps back), and in that
     order the robot never jumps (the logged odometry moves less than 0.4 m from scan to scan;
     Intel's lines sorted by stamp would jump by more 35 times, by up to 0.87 m)."""
-    from slam.relations import read_relations
+    from slam.evaluation.relations import read_relations
 
     log = read_carmen(RAW / f"{name}.clf.bz2")
     assert len(log) == scans and log.clock == clock and not log.malformed

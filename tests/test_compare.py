@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from slam.cli import main
-from slam.sweep import RunTask, aggregate, run_sweep, verdict
+from slam.jobs.compare import RunTask, aggregate, run_sweep, verdict
 
 PAIRS = (("ekf", "naive"), ("ekf", "inflated"))
 TIMING = {"runtime_s", "steps_per_s"}
@@ -199,7 +199,7 @@ def test_compare_command_writes_its_files(tmp_path, capsys):
 def test_a_diverged_run_is_a_failure():
     """A run whose ATE is 41 m where its odometry's is 0.9 m diverged; one 2 % off its
     odometry's did not."""
-    from slam.evaluation import divergence
+    from slam.evaluation.metrics import divergence
 
     assert "diverged" in divergence({"ate_rmse_m": 41.0, "odometry_ate_rmse_m": 0.9})
     assert "diverged" in divergence({"ate_rmse_m": float("nan"), "odometry_ate_rmse_m": 0.9})

@@ -7,8 +7,8 @@ import pytest
 from scipy import stats
 
 from features import Pose2, wrap_angle
-from slam.ekf import FilterError, LineEKF
-from slam.models import line_to_world, motion, observe_line
+from slam.backends.ekf import FilterError, LineEKF
+from slam.core.models import line_to_world, motion, observe_line
 
 MOUNT = Pose2(0.2, 0.0, 0.0)
 LANDMARKS = np.array([[0.0, 4.0], [np.pi / 2, 2.0], [-np.pi / 2, 1.5], [2.5, 3.0]])
@@ -302,7 +302,7 @@ def test_the_relative_pose_over_one_prediction_has_the_odometry_covariance():
     """Known answer: with only a prediction between the two poses, the pose seen from the
     clone is the odometry increment and its covariance is the increment's (first order: the
     relative pose's Jacobian cancels the start pose's uncertainty exactly)."""
-    from slam.keyframe_bridge import relative_with_covariance
+    from slam.backends.keyframe_bridge import relative_with_covariance
 
     ekf = filter_with_landmarks(seed=2)
     clone = ekf.clone_pose()
@@ -324,7 +324,7 @@ def test_a_clone_follows_the_correlated_bias_states_too():
     """The same with correlated bias states (and the consider filter): the carried states'
     transition, their columns, and a new landmark's line and bias state, against the dense
     filter with the pose copied in as never-corrected states; round-off only."""
-    from slam.estimator import CorrelatedBias
+    from slam.core.estimator import CorrelatedBias
 
     for consider in (False, True):
         rng = np.random.default_rng(5)

@@ -8,9 +8,9 @@ import pytest
 from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.odometry import Odometry, OdometryModel
-from slam.estimator import EstimatorError
-from slam.evaluation import ate_rmse
-from slam.graph import GraphError, GraphEstimator, Pose2_, scan_factor
+from slam.core.estimator import EstimatorError
+from slam.evaluation.metrics import ate_rmse
+from slam.backends.graph import GraphError, GraphEstimator, Pose2_, scan_factor
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
 from slam.sources import SimulatedSource
@@ -175,7 +175,7 @@ def test_isam2_gates_with_joint_marginals_and_keeps_to_the_ekf_on_office_seed_12
     at 0.18 m) when its gate read block-diagonal marginals: a wrong joint association at step
     60 flipped the heading. With the joint marginal of the pose and the nearby landmarks the
     gate refuses it, and iSAM2 ends as accurate as the EKF (within 50 %)."""
-    from slam.sweep import RunTask, run_task
+    from slam.jobs.compare import RunTask, run_task
 
     out = run_task(RunTask("office", 126, (("isam2", "inflated"), ("ekf", "inflated"))))
     isam2, ekf = (out["pairs"][f"{b}/inflated"]["summary"] for b in ("isam2", "ekf"))
@@ -187,7 +187,7 @@ def test_two_landmarks_of_one_wall_merge_and_a_parallel_wall_does_not():
     """A wall seen from two poses as two new landmarks (as after a drift beyond the gate) is
     merged into one; the merged pair then agrees to 1 mm; a wall 0.3 m behind it, as sure of
     itself, is left alone."""
-    from slam.estimator import Observation
+    from slam.core.estimator import Observation
 
     R = np.diag([1e-4, 1e-4])
     est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0))
@@ -207,7 +207,7 @@ def test_two_landmarks_of_one_wall_merge_and_a_parallel_wall_does_not():
 def contradicting(max_recoveries: int, match: str) -> None:
     """A wall 3 m ahead, then, after 1 m of odometry sure to 1 µm, the same wall 1 km ahead,
     each line sure to 0.1 mm: the last correction must end in a one-line GraphError."""
-    from slam.estimator import Observation
+    from slam.core.estimator import Observation
 
     est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0), max_recoveries=max_recoveries)
     sure = np.diag([1e-8, 1e-8])

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam.graph import Pose2_, body_jacobian
-from slam.keyframe_bridge import bridge, joint_of_steps, keyframe_step, relative_jacobians
-from slam.models import motion
+from slam.backends.graph import Pose2_, body_jacobian
+from slam.backends.keyframe_bridge import bridge, joint_of_steps, keyframe_step, relative_jacobians
+from slam.core.models import motion
 
 
 def compose_cov(delta_a, C_a, delta_b, C_b):
@@ -149,7 +149,7 @@ def test_a_batch_run_reports_the_bridged_steps_and_their_relative_poses():
     from scenarios.library import build_scenario
     from slam.line_slam import SlamConfig, build_line_slam
     from slam.pipeline import run
-    from slam.relations import relative_poses
+    from slam.evaluation.relations import relative_poses
     from slam.sources import SimulatedSource
 
     source = SimulatedSource(build_scenario("corridor-loop"), seed=4, steps=120)

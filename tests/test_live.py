@@ -110,7 +110,7 @@ class paced:  # noqa: N801  (reads as a function)
 
 
 def observer(recording, clock, **kw):
-    from slam.evaluation import chi2_band, step_metrics
+    from slam.evaluation.metrics import chi2_band, step_metrics
 
     return LiveObserver(recording, "inflated", step_metrics, chi2_band(3), clock=clock, **kw)
 
@@ -327,7 +327,7 @@ def test_a_second_session_cannot_write_the_same_file_and_a_finished_file_is_kept
     from types import SimpleNamespace
 
     from features import LineslamError
-    from slam.live_view import LiveView
+    from slam.jobs.live_view import LiveView
     from viz.rrd_guard import has_footer
 
     rrd = tmp_path / "one.rrd"

@@ -12,9 +12,9 @@ from scipy.stats import chi2
 from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.odometry import relative_pose
-from slam.evaluation import ate_rmse
+from slam.evaluation.metrics import ate_rmse
 from slam.line_slam import SlamConfig, build_line_slam
-from slam.loop_closure import LoopClosureConfig, LoopClosureError, LoopConstraint
+from slam.frontend.loop_closure import LoopClosureConfig, LoopClosureError, LoopConstraint
 from slam.pipeline import run
 from slam.sources import SimulatedSource
 
@@ -73,7 +73,7 @@ def test_a_false_closure_on_a_real_log_leaves_the_map_intact():
     """ACES, its first 900 scans with loop closure: a false constraint (scan 800 "is" scan 100,
     several metres away) changes the trajectory by less than 5 cm anywhere."""
     from sensors.carmen import read_carmen
-    from slam.replay import replay_log
+    from slam.jobs.replay import replay_log
 
     log = read_carmen(RAW / "aces.clf.bz2")
     config = SlamConfig(backend="isam2", front_end="icp", loop_closure=True)
@@ -100,7 +100,7 @@ def test_loop_closure_needs_a_back_end_that_holds_past_poses():
 def test_the_gate_allows_for_the_drift_of_the_travel_between_the_scans():
     """A match 0.5 m from an estimate that claims 5 cm: refused right after the keyframe, and
     accepted after 100 m of travel (2 % of it is 2 m of allowance)."""
-    from slam.loop_closure import LoopCloser
+    from slam.frontend.loop_closure import LoopCloser
 
     class Estimate:
         def relative_pose(self, k_from, k_to):
@@ -116,7 +116,7 @@ def test_the_gate_allows_for_the_drift_of_the_travel_between_the_scans():
 def test_a_match_that_needs_the_drift_allowance_waits_for_a_second_one_that_agrees():
     """Two scans' matches that imply the same correction of the map are accepted together; a
     lone one, or one that implies another correction, is not."""
-    from slam.loop_closure import LoopCloser
+    from slam.frontend.loop_closure import LoopCloser
 
     class Estimate:  # keyframe 0 at the origin; the current poses as given
         def pose_at(self, k):

@@ -11,7 +11,7 @@ import yaml
 
 from features import Pose2
 from slam.line_slam import SlamConfig, build_line_slam
-from slam.map_export import (
+from slam.io.map_export import (
     FREE,
     OCCUPIED,
     UNKNOWN,
@@ -21,7 +21,7 @@ from slam.map_export import (
     read_geojson,
     read_pgm,
 )
-from slam.outputs import write_run_outputs
+from slam.io.outputs import write_run_outputs
 from slam.pipeline import run
 from tests.test_estimators import MOUNT, noise_free
 

@@ -11,8 +11,8 @@ import pytest
 
 from features import wrap_angle
 from slam.cli import main
-from slam.outputs import read_tum, write_tum
-from slam.relations import (
+from slam.io.outputs import read_tum, write_tum
+from slam.evaluation.relations import (
     Relations,
     RelationsError,
     evaluate_relations,
@@ -190,7 +190,7 @@ def test_the_nees_by_the_time_a_relation_spans():
     """Known answer: relations binned by decades of their span (a backwards relation by its
     absolute span), each bin summarised as the whole is, empty bins left out, the open last
     bin written without an infinity (summary.json is strict JSON); a count mismatch refused."""
-    from slam.relations import RelationsError, nees_by_span
+    from slam.evaluation.relations import RelationsError, nees_by_span
 
     spans = [0.5, -0.7, 3.0, 5.0, 7.0, 250.0]
     values = [1.0, 20.0, 2.0, 0.1, np.nan, 4.0]

@@ -16,11 +16,11 @@ from sensors.carmen import read_carmen
 from sensors.odometry import OdometryModel
 from sensors.pls_model import ScannerErrorModel
 from slam.cli import main
-from slam.evaluation import ate_rmse
-from slam.outputs import read_tum
+from slam.evaluation.metrics import ate_rmse
+from slam.io.outputs import read_tum
 from slam.pipeline import dead_reckoning
-from slam.replay import ReplayError, lms_extraction, log_extraction, parse_odometry_noise
-from slam.report import _scanner
+from slam.jobs.replay import ReplayError, lms_extraction, log_extraction, parse_odometry_noise
+from slam.io.report import _scanner
 from slam.sources import REPLAY_ODOMETRY, LogSource, SimulatedSource, SourceError
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen"
@@ -136,7 +136,7 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
 def test_replay_of_a_raw_style_log_scored_by_relations(tmp_path, capsys):
     """The log carries noisy odometry (raw log); relations from the simulator's truth at the
     log's ipc stamps score the replay: SLAM's relative poses beat the odometry's."""
-    from slam.relations import relations_from_trajectory, write_relations
+    from slam.evaluation.relations import relations_from_trajectory, write_relations
 
     path = tmp_path / "raw.log"
     source, truth = write_simulated_log(path, "odometry")
@@ -192,7 +192,7 @@ def test_the_ekf_reports_the_relative_pose_nees_from_its_pose_clones(tmp_path, c
     """A filter keeps the joint covariance of the two poses of each relation (pose clones):
     replay with the EKF gives every relation its NEES, plausible for the simulator's own
     odometry model, and holds fewer clones than relations at once."""
-    from slam.relations import relations_from_trajectory, write_relations
+    from slam.evaluation.relations import relations_from_trajectory, write_relations
 
     path = tmp_path / "raw.log"
     source, truth = write_simulated_log(path, "odometry")
@@ -342,8 +342,8 @@ def test_relations_that_cannot_match_are_refused_before_the_log_is_mapped(tmp_pa
     """Relations stamped outside the log are refused before the first scan is mapped (a
     replay of a whole log takes minutes), with the metric's own message."""
     from slam.line_slam import SlamConfig
-    from slam.relations import Relations, RelationsError
-    from slam.replay import replay_log
+    from slam.evaluation.relations import Relations, RelationsError
+    from slam.jobs.replay import replay_log
 
     path = tmp_path / "raw.log"
     write_simulated_log(path, "odometry", steps=20)

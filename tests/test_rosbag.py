@@ -20,7 +20,7 @@ from sensors.carmen import CarmenError, read_carmen
 from sensors.rosbag import BagError, is_bag, read_bag
 from slam.line_slam import SlamConfig
 from slam.pipeline import dead_reckoning
-from slam.replay import replay_log
+from slam.jobs.replay import replay_log
 from slam.sources import SimulatedSource
 
 STEPS = 60
@@ -411,7 +411,7 @@ def test_lineslam_replay_maps_a_bag_and_says_which_topic_it_needs(tmp_path, run,
 
     from slam.cli import main
     from slam.line_slam import SlamConfig
-    from slam.replay import replay_log
+    from slam.jobs.replay import replay_log
 
     scans, stamps, poses = run
     path = bag_path(tmp_path, "db3")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from slam.cli import main
-from slam.outputs import read_tum
+from slam.io.outputs import read_tum
 from slam.pipeline import ProgressObserver
 
 SUMMARY_KEYS = {

@@ -14,7 +14,7 @@ from scenarios.world import polyline
 from sensors.odometry import Odometry, relative_pose
 from sensors.pls_model import ScannerErrorModel
 from sensors.simulated_pls import SimulatedPLS
-from slam.scan_matching import (
+from slam.frontend.scan_matching import (
     ScanMatchConfig,
     ScanMatcher,
     ScanMatchError,

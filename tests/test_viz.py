@@ -203,7 +203,7 @@ def test_lines_are_coloured_by_their_association_class(tmp_path):
 
     from scenarios.library import build_scenario
     from slam.line_slam import SlamConfig, build_line_slam
-    from slam.outputs import run_trace
+    from slam.io.outputs import run_trace
     from slam.pipeline import run
     from slam.sources import SimulatedSource
     from viz.rerun_log import LINE_COLOURS, Recording, blueprint

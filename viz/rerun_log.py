@@ -189,7 +189,7 @@ class Recording:
         )
 
     def log_run(self, prefix: str, trace: dict) -> None:
-        """Log one finished run (the keys of :func:`slam.outputs.run_trace`)."""
+        """Log one finished run (the keys of :func:`slam.io.outputs.run_trace`)."""
         self.log_steps(prefix, trace)
         self.log_maps(prefix, trace)
         self.log_trajectories(prefix, trace)

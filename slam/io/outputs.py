@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from features import BIAS_PARAMETERS, LineslamError, Pose2, wrap_angle
-from slam.evaluation import per_step_metrics
-from slam.result import RunResult
+from slam.evaluation.metrics import per_step_metrics
+from slam.core.result import RunResult
 
 
 def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
@@ -58,13 +58,13 @@ def write_run_outputs(
     per_relation: dict | None = None,
 ) -> list[str]:
     """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum, map.json and
-    the map for robots and GIS tools (:mod:`slam.map_export`: map.pgm + map.yaml, whose free
-    space comes from the kept ``scans`` of a :class:`~slam.map_export.ScanKeeper`, taken with
+    the map for robots and GIS tools (:mod:`slam.io.map_export`: map.pgm + map.yaml, whose free
+    space comes from the kept ``scans`` of a :class:`~slam.io.map_export.ScanKeeper`, taken with
     the laser at ``T_robot_laser``; map.geojson) and map.png (the walls with their ±2σ bands
     and the trajectory) under ``out``; with ``per_relation`` (the relations metric's
     per-relation arrays) relations.csv and, with their NEES, relations_nees.png. Returns the
     file names."""
-    from slam.map_export import MapExportError, map_geojson, occupancy_grid, write_occupancy
+    from slam.io.map_export import MapExportError, map_geojson, occupancy_grid, write_occupancy
     from viz.slam_figures import write_map_figure
 
     out = Path(out)

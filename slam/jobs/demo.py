@@ -17,11 +17,11 @@ import numpy as np
 
 from features.noise import COMPARED_POLICIES
 from scenarios.library import DEFAULT_SCENARIO, build_scenario
-from slam.evaluation import summarize
+from slam.evaluation.metrics import summarize
 from slam.line_slam import SlamConfig, build_line_slam
-from slam.outputs import run_trace, write_json
+from slam.io.outputs import run_trace, write_json
 from slam.pipeline import Observers, ProgressObserver, run
-from slam.report import demo_report, demo_table
+from slam.io.report import demo_report, demo_table
 from slam.sources import SimulatedSource
 from viz.trace import TraceObserver
 

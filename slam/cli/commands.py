@@ -2,7 +2,7 @@
 
 Each subcommand parses its arguments (shared options come from parent parsers, values are
 checked by ``type=`` validators), calls the library, writes the files, and prints a summary
-(the mapping commands' from :mod:`slam.report`; JSON with ``--json``). Deliberate errors
+(the mapping commands' from :mod:`slam.io.report`; JSON with ``--json``). Deliberate errors
 (:class:`features.LineslamError`) become one line on stderr and exit code 1; a malformed
 argument is one line and exit code 2.
 """
@@ -21,11 +21,11 @@ from pathlib import Path
 from features.errors import LineslamError
 from features.noise import COMPARED_POLICIES as POLICIES
 from features.noise import NoisePolicy
-from slam.association import ASSOCIATION_METHODS
-from slam.ekf import EKF_ENGINES, UPDATE_MODES
-from slam.graph import ROBUST_KERNELS
+from slam.frontend.association import ASSOCIATION_METHODS
+from slam.backends.ekf import EKF_ENGINES, UPDATE_MODES
+from slam.backends.graph import ROBUST_KERNELS
 from slam.line_slam import FRONT_ENDS, REAL_BACKENDS, REAL_KEYFRAMES, SlamConfig
-from slam.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
+from slam.backends.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
 from slam.sources import ODOMETRY_MODES
 
 #: the --noise choices: the noise policies of features.noise
@@ -177,7 +177,7 @@ def _config(args, backend=None, noise=None):
 def _loop_closure(args, backend: str) -> bool:
     """--loop-closure as given; unset, on for the real-data commands (those whose front end
     defaults to icp) where the back end holds pose constraints, else off."""
-    from slam.registry import estimator_spec
+    from slam.backends.registry import estimator_spec
 
     if args.loop_closure is not None:
         return args.loop_closure
@@ -198,7 +198,7 @@ def _report_run(
     """Write summary.json, the TUM files and the maps under --out (the occupancy grid's free
     space from the scans ``keeper`` kept; the relations' table and NEES figure with
     ``per_relation``); print JSON or ``describe``."""
-    from slam.outputs import write_run_outputs
+    from slam.io.outputs import write_run_outputs
 
     if out is not None:
         scans = keeper.scans if keeper is not None else ()
@@ -216,7 +216,7 @@ def _report_run(
 
 
 def _cmd_demo(args) -> int:
-    from slam.demo import run_demo
+    from slam.jobs.demo import run_demo
 
     out = writable_folder(args.out)
     result = {}
@@ -298,12 +298,12 @@ def _cmd_paper(args) -> int:
 
 def _cmd_run(args) -> int:
     from scenarios.library import build_scenario
-    from slam.evaluation import summarize
+    from slam.evaluation.metrics import summarize
     from slam.line_slam import build_line_slam
-    from slam.live_view import closed_if_failed, open_live_view
-    from slam.map_export import ScanKeeper
+    from slam.jobs.live_view import closed_if_failed, open_live_view
+    from slam.io.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver, run
-    from slam.report import describe_run
+    from slam.io.report import describe_run
     from slam.sources import SimulatedSource
 
     out = _outputs(args)
@@ -335,8 +335,8 @@ def _cmd_compare(args) -> int:
     from tqdm import tqdm
 
     from scenarios.library import build_scenario
-    from slam.report import compare_markdown, describe_compare
-    from slam.sweep import RunTask, aggregate, make_executor, run_sweep
+    from slam.io.report import compare_markdown, describe_compare
+    from slam.jobs.compare import RunTask, aggregate, make_executor, run_sweep
     from viz.compare_figures import write_compare_figures
 
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
@@ -472,8 +472,8 @@ def _finish_session(
     alone when no scan arrived, else those of a run (trajectory, map, occupancy grid, ...) with
     the scans ``keeper`` kept, taken with ``slam``'s laser mount; the live ``view`` is sent the
     finished session and closed."""
-    from slam.outputs import write_json, write_run_outputs
-    from slam.report import describe_session
+    from slam.io.outputs import write_json, write_run_outputs
+    from slam.io.report import describe_session
 
     mapped = result is not None and len(result.stamps) > 0
     mount = slam.T_robot_laser if slam is not None else None
@@ -499,9 +499,9 @@ def _finish_session(
 def _cmd_online(args) -> int:
     from sensors.pls_driver import PLSDriver
     from sensors.recording import OdometryFollower, Recorder
-    from slam.live_view import closed_if_failed, open_live_view
-    from slam.map_export import ScanKeeper
-    from slam.online import StatusObserver, map_live
+    from slam.jobs.live_view import closed_if_failed, open_live_view
+    from slam.io.map_export import ScanKeeper
+    from slam.jobs.online import StatusObserver, map_live
     from slam.pipeline import Observers
 
     follower = None
@@ -576,8 +576,8 @@ def _replay_recording(path: Path, args) -> int:
     """A recording of ``lineslam online``: mapped by the same pipeline, so bit for bit the
     same map."""
     from sensors.recording import recording_mount
-    from slam.map_export import ScanKeeper
-    from slam.online import map_live
+    from slam.io.map_export import ScanKeeper
+    from slam.jobs.online import map_live
     from slam.pipeline import Observers
     from slam.sources import recording_scans
 
@@ -590,7 +590,7 @@ def _replay_recording(path: Path, args) -> int:
             f"a recording maps with a live back end ({', '.join(LIVE_ESTIMATORS)}), "
             f"not {args.backend}"
         )
-    from slam.live_view import closed_if_failed, open_live_view
+    from slam.jobs.live_view import closed_if_failed, open_live_view
 
     _outputs(args)
     scans, truncated = recording_scans(path)
@@ -618,12 +618,12 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     """A CARMEN log, or a ROS bag read into one (:mod:`sensors.rosbag`)."""
     from sensors.carmen import read_carmen
     from sensors.rosbag import read_bag
-    from slam.live_view import closed_if_failed, open_live_view
-    from slam.map_export import ScanKeeper
+    from slam.jobs.live_view import closed_if_failed, open_live_view
+    from slam.io.map_export import ScanKeeper
     from slam.pipeline import Observers, ProgressObserver
-    from slam.relations import DEFAULT_TOLERANCE, read_relations
-    from slam.replay import parse_odometry_noise, replay_log
-    from slam.report import describe_replay
+    from slam.evaluation.relations import DEFAULT_TOLERANCE, read_relations
+    from slam.jobs.replay import parse_odometry_noise, replay_log
+    from slam.io.report import describe_replay
 
     out = _outputs(args)
     relations = read_relations(args.relations) if args.relations else None
@@ -659,9 +659,9 @@ def _replay_log(path: Path, args, bag: bool) -> int:
 
 
 def _cmd_eval(args) -> int:
-    from slam.outputs import read_tum
-    from slam.relations import evaluate_relations, read_relations
-    from slam.report import describe_eval
+    from slam.io.outputs import read_tum
+    from slam.evaluation.relations import evaluate_relations, read_relations
+    from slam.io.report import describe_eval
 
     relations = read_relations(args.relations)
     stamps, poses = read_tum(args.trajectory)

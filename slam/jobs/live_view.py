@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from contextlib import contextmanager
 
-from slam.evaluation import chi2_band, step_metrics
+from slam.evaluation.metrics import chi2_band, step_metrics
 
 
 def watching(args) -> bool:

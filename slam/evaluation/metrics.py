@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from features import BIAS_PARAMETERS, wrap_angle
-from slam.result import RunResult
+from slam.core.result import RunResult
 
 
 def chi2_band(dof: int, runs: int = 1, probability: float = 0.95) -> tuple[float, float]:

@@ -10,8 +10,8 @@ this order every scan::
     correct(observations)    # matched lines update, new lines become landmarks
     landmark(j)              # the landmarks' current estimates (for their extents)
 
-and once at the end ``finish(result)``. The EKF, the FEJ EKF (:mod:`slam.ekf`), iSAM2 and
-batch Levenberg-Marquardt (:mod:`slam.graph`) implement it; :mod:`slam.registry` names them.
+and once at the end ``finish(result)``. The EKF, the FEJ EKF (:mod:`slam.backends.ekf`), iSAM2 and
+batch Levenberg-Marquardt (:mod:`slam.backends.graph`) implement it; :mod:`slam.backends.registry` names them.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ import numpy as np
 
 from features import LineslamError, Pose2
 from sensors.odometry import Odometry
-from slam import _kernels
-from slam.models import mount_array
-from slam.result import RunResult
+from slam.core import kernels as _kernels
+from slam.core.models import mount_array
+from slam.core.result import RunResult
 
 #: The start pose's covariance (x, y in m², theta in rad²): the start defines the world frame,
 #: so it is known to 1 mm and 0.006°.

@@ -16,7 +16,7 @@ import numpy as np
 from features import ExtractionConfig, Scan, extract_lines
 from slam.line_slam import LineSlam
 from slam.pipeline import Observers, run
-from slam.result import RunResult
+from slam.core.result import RunResult
 from slam.sources import LiveSource
 
 

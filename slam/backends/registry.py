@@ -1,6 +1,6 @@
 """The estimators by name: the one list that the CLI, the sweep and the tests read.
 
-Each :class:`EstimatorSpec` names an :class:`~slam.estimator.Estimator`, says what it is, and
+Each :class:`EstimatorSpec` names an :class:`~slam.core.estimator.Estimator`, says what it is, and
 builds it from plain arguments. Nothing outside this module dispatches on an estimator's name.
 """
 
@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from features import LineslamError, Pose2
-from slam.association import Extents
-from slam.ekf import EKFEstimator
-from slam.estimator import INITIAL_POSE_COV, CorrelatedBias, Estimator
-from slam.graph import GraphEstimator
+from slam.frontend.association import Extents
+from slam.backends.ekf import EKFEstimator
+from slam.core.estimator import INITIAL_POSE_COV, CorrelatedBias, Estimator
+from slam.backends.graph import GraphEstimator
 
 
 @dataclass(frozen=True)
@@ -140,7 +140,7 @@ def build_estimator(
     correlated: CorrelatedBias | None = None,
 ) -> Estimator:
     """The estimator ``name`` starting at ``pose0`` (its covariance
-    :data:`~slam.estimator.INITIAL_POSE_COV`); ``extents`` is the map's, which the graph
+    :data:`~slam.core.estimator.INITIAL_POSE_COV`); ``extents`` is the map's, which the graph
     reads to choose the marginals it refreshes; ``correlated`` the landmarks' correlated bias
     model (the ``correlated`` policies)."""
     spec = estimator_spec(name)

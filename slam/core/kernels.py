@@ -1,6 +1,6 @@
 """Compiled inner loops of the SLAM back end (numba, cached on disk).
 
-The measurement model lives here once (:func:`observe`): :func:`slam.models.observe_line` and
+The measurement model lives here once (:func:`observe`): :func:`slam.core.models.observe_line` and
 ``observe_lines`` call it, and so do the association's gating loop, which evaluates every
 (line, landmark) pair of a scan — a few hundred small 2x2 problems that cost far more in numpy
 call overhead than in arithmetic — and :func:`stacked_observation`, every estimator's stacked
@@ -168,7 +168,7 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
 
     Returns (gated (m, L), raw (m, L)): the Mahalanobis distance of the (alpha, d) innovation
     with ``S = J Sigma J^T + R`` (J = [H_pose | H_line], Sigma the pose-and-landmark block of P),
-    and the same with inf where the overlap or offset rule fails (see slam.association).
+    and the same with inf where the overlap or offset rule fails (see slam.frontend.association).
     """
     m = z.shape[0]
     L = lines.shape[0]

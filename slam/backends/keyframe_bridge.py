@@ -2,7 +2,7 @@
 and the joint covariance of any two steps.
 
 With keyframes the graph holds a pose variable per keyframe; the odometry between two
-keyframes a and b is one between factor, composed from the increments (``slam.graph``). A step
+keyframes a and b is one between factor, composed from the increments (``slam.backends.graph``). A step
 s between them is connected to nothing else, so given the two keyframes its pose is the
 linear-Gaussian *bridge* of the odometry chain a → s → b (a Rauch–Tung–Striebel smoother on
 that chain). In world (x, y, θ) coordinates, with the forward composition ``f_s = K_a ⊕ δ_as``
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from features import wrap_angle
-from slam.models import motion
-from slam.relations import relative_poses
+from slam.core.models import motion
+from slam.evaluation.relations import relative_poses
 
 
 def lever(p_from: np.ndarray, p_to: np.ndarray) -> np.ndarray:

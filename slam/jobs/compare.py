@@ -5,7 +5,7 @@ assumes), odometry noise and measurement noise, all from the seed ``S + i``; the
 data goes through every back end x policy pair (the data are regenerated from the same seed, so
 they are identical). Runs execute on any ``concurrent.futures``-style executor: a local process
 pool, or a Dask cluster's executor (:func:`make_executor`). A run that raises inside a back end,
-or that diverged (:func:`slam.evaluation.divergence`), is recorded as a failure with its seed; a
+or that diverged (:func:`slam.evaluation.metrics.divergence`), is recorded as a failure with its seed; a
 task whose *worker* died is resubmitted.
 """
 
@@ -23,7 +23,7 @@ from features import LineslamError, SystematicParams
 from features.extraction import SharedExtraction
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
-from slam.evaluation import chi2_band, divergence, per_step_metrics, summarize
+from slam.evaluation.metrics import chi2_band, divergence, per_step_metrics, summarize
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
 from slam.sources import SimulatedSource

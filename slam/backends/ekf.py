@@ -5,7 +5,7 @@ the optional ``b`` are scanner parameters estimated as random constants (the ``b
 noise policy: a line observation is ``h(pose, line) + J_b b`` with the line's sensitivity
 ``J_b``; ``B = 0`` otherwise). Under the ``correlated`` policies the state augmentation goes on
 with ``[u_1, ..., u_L]``, each landmark's unit Gauss-Markov bias state
-(:class:`slam.estimator.CorrelatedBias`): an observation of landmark j is ``h(pose, line_j) +
+(:class:`slam.core.estimator.CorrelatedBias`): an observation of landmark j is ``h(pose, line_j) +
 L u_j``; before it, ``u_j`` is carried from j's last observation, ``u_j <- diag(rho) u_j``,
 ``P``'s rows and columns of ``u_j`` times ``rho`` and ``diag(1 - rho^2)`` added to its block
 (the process's transition, O(n)). With ``consider`` the update's gain rows of every ``u_j`` are set
@@ -50,8 +50,8 @@ import numpy as np
 
 from features import Pose2, wrap_angle
 from sensors.odometry import Odometry
-from slam._kernels import covariance_fault, joseph_update, state_fault
-from slam.estimator import (
+from slam.core.kernels import covariance_fault, joseph_update, state_fault
+from slam.core.estimator import (
     Correction,
     CorrelatedBias,
     EstimatorError,
@@ -59,8 +59,8 @@ from slam.estimator import (
     Observation,
     check_observations,
 )
-from slam.models import line_to_world, motion
-from slam.result import RunResult
+from slam.core.models import line_to_world, motion
+from slam.core.result import RunResult
 
 #: the update implementations (see the module docstring)
 EKF_ENGINES = ("sparse", "filterpy")
@@ -266,7 +266,7 @@ class LineEKF(GaussianMap):
         return x_new, P_new, nis, nu.size, gain
 
     def _sparse_update(self, nu, cols, H, R):
-        """The update touching only the observed columns (:func:`slam._kernels.joseph_update`);
+        """The update touching only the observed columns (:func:`slam.core.kernels.joseph_update`);
         a consider filter's bias states keep their estimate (their gain rows are zero)."""
         consider = self.correlated is not None and self.correlated.consider
         x_new, P_new, K, nis, ok = joseph_update(
@@ -552,7 +552,7 @@ class _FilterpyEKF:
 
 
 class EKFEstimator:
-    """The EKF as an :class:`~slam.estimator.Estimator`: a :class:`LineEKF`, updated once per
+    """The EKF as an :class:`~slam.core.estimator.Estimator`: a :class:`LineEKF`, updated once per
     scan with every matched line stacked (``update_mode="stacked"``) or line by line
     (``"sequential"``); new lines are added after the update, from the updated pose."""
 
@@ -673,7 +673,7 @@ class EKFEstimator:
 
 def _check_covariance(C: np.ndarray, what: str) -> None:
     """A small covariance must be finite, symmetric and positive semi-definite
-    (:func:`slam._kernels.covariance_fault` states the tolerances)."""
+    (:func:`slam.core.kernels.covariance_fault` states the tolerances)."""
     fault = covariance_fault(np.ascontiguousarray(C, dtype=float))
     if fault:
         raise FilterError(f"{what} is {_COVARIANCE_FAULTS[fault]}")

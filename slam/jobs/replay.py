@@ -16,17 +16,17 @@ from features.extraction import PLS_SIGMA_R
 from sensors.carmen import CarmenLog
 from sensors.odometry import OdometryModel
 from sensors.quantizer import range_quantum
-from slam.evaluation import summarize
+from slam.evaluation.metrics import summarize
 from slam.line_slam import LineSlam, SlamConfig, build_line_slam
 from slam.pipeline import Observers, run
-from slam.relations import (
+from slam.evaluation.relations import (
     DEFAULT_TOLERANCE,
     FilterRelations,
     Relations,
     evaluate_relations,
     matched_pairs,
 )
-from slam.result import RunResult
+from slam.core.result import RunResult
 from slam.sources import REPLAY_ODOMETRY, LogSource
 
 #: Systematic range errors of a SICK LMS 2xx in centimetre mode (b = 0, q_r = 1 cm: it truncates
@@ -125,7 +125,7 @@ def replay_log(
     With ``relations`` the summary also has ``relations`` (:func:`evaluate_relations`, its
     ``per_relation`` arrays included), with the relative-pose NEES where the estimator gives
     the joint covariance of two poses: a smoother's finished solution, or a filter's pose
-    clones (:class:`slam.relations.FilterRelations`, tracked during the run)."""
+    clones (:class:`slam.evaluation.relations.FilterRelations`, tracked during the run)."""
     model = REPLAY_ODOMETRY if model is None else model
     source = LogSource(log, odometry, model, seed=seed, steps=steps)
     extraction, scanner = log_extraction(log, config.noise)

@@ -9,7 +9,7 @@ squared translational (m, m²) and rotational (deg, deg²) errors and the larges
 error, over the relations whose two stamps match an estimated pose within a tolerance.
 
 **Consistency.** Where the estimator gives the covariance of its relative poses (the joint
-marginal of the two poses, :meth:`slam.graph.GraphEstimator.relative_poses`; for a filter,
+marginal of the two poses, :meth:`slam.backends.graph.GraphEstimator.relative_poses`; for a filter,
 the joint covariance of the two poses as it reported them, kept by :class:`FilterRelations`
 from pose clones), each relation also
 gets its relative-pose NEES ``eᵀ Σ⁻¹ e`` with ``e = δ_est − δ_ref`` ((x, y, θ) in the frame of
@@ -304,7 +304,7 @@ class FilterRelations:
         """For step pairs ``(i, j)``: the pose of j seen from i (N, 3) and its (N, 3, 3)
         covariance; nan for a pair that was not tracked (its steps were not both mapped, or
         they are one step)."""
-        from slam.keyframe_bridge import relative_with_covariance
+        from slam.backends.keyframe_bridge import relative_with_covariance
 
         pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
         rels = np.full((len(pairs), 3), np.nan)

@@ -6,7 +6,7 @@ its own *keyframes* among them — the laser points of a scan every ``keyframe_d
 it sees it looks for keyframes that are old (at least ``min_travel`` of travel ago, so not the
 scans the front end just matched) and near: within ``search_radius`` plus three standard
 deviations of the current position. It matches the current scan against the nearest few by
-point-to-line ICP (:func:`slam.scan_matching.pl_icp`) from the estimated relative pose and from
+point-to-line ICP (:func:`slam.frontend.scan_matching.pl_icp`) from the estimated relative pose and from
 that pose turned by ±``seed_turn`` (drift is mostly heading), and accepts a match only if it is
 good (enough pairs, a low score) and well constrained in every direction (the matched
 covariance's largest standard deviation at most ``max_sd``: a corridor's walls alone do not
@@ -29,7 +29,7 @@ import numpy as np
 
 from features import LineslamError, Pose2, Scan
 from sensors.odometry import relative_pose
-from slam.scan_matching import ScanMatchConfig, conjugate, laser_points
+from slam.frontend.scan_matching import ScanMatchConfig, conjugate, laser_points
 
 
 class LoopClosureError(LineslamError):

@@ -12,7 +12,7 @@ class RunResult:
     """A finished run. Shapes: K steps, L landmarks, B bias states; world frame, SI units.
 
     ``estimate`` (K, 3) and ``estimate_cov`` (K, 3, 3) are each step's pose and covariance
-    (a smoother's after :meth:`~slam.estimator.Estimator.finish`); ``truth`` (K, 3) exists in
+    (a smoother's after :meth:`~slam.core.estimator.Estimator.finish`); ``truth`` (K, 3) exists in
     simulation and for logs with a reference; ``odometry_poses`` (K, 3) is dead reckoning from
     the first estimate; ``nis``/``nis_dof`` (K,) per step; ``landmarks`` (L, 2), their
     ``landmark_covs`` (L, 2, 2), ``extents`` (L, 2) along each line and ``landmark_labels``

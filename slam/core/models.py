@@ -40,8 +40,8 @@ def mount_array(T_robot_laser: Pose2) -> np.ndarray:
 def observe_lines(pose, lines_world, T_robot_laser: Pose2):
     """Predicted sensor-frame lines of (m, 2) world landmarks: z (m, 2) with alpha wrapped to
     (-pi, pi] and d_s >= 0, H_pose (m, 2, 3), H_line (m, 2, 2) (compiled:
-    :func:`slam._kernels.observe`)."""
-    from slam import _kernels
+    :func:`slam.core.kernels.observe`)."""
+    from slam.core import kernels as _kernels
 
     lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
     pose = np.ascontiguousarray(pose, dtype=float)
@@ -50,10 +50,10 @@ def observe_lines(pose, lines_world, T_robot_laser: Pose2):
 
 def observe_facing(pose, lines_world, T_robot_laser: Pose2, z):
     """:func:`observe_lines`, each prediction in the normal form that faces its measured line
-    ``z`` (m, 2) (:func:`slam._kernels.other_form_faces`): where the other form's angle is
+    ``z`` (m, 2) (:func:`slam.core.kernels.other_form_faces`): where the other form's angle is
     nearer the measurement's, the angle plus pi (wrapped) and d and its Jacobians' d-rows
     negated."""
-    from slam import _kernels
+    from slam.core import kernels as _kernels
 
     lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
     pose = np.ascontiguousarray(pose, dtype=float)

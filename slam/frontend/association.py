@@ -38,7 +38,7 @@ from functools import lru_cache
 import numpy as np
 
 from features import FeatureError, Pose2
-from slam.models import mount_array
+from slam.core.models import mount_array
 
 NEW = -1  # a new landmark
 SKIP = -2  # ambiguous or too weak: not used
@@ -142,8 +142,8 @@ class Association:
 
 def individual_compatibility(view, z, R, endpoints_world, extents: Extents, config):
     """(m, L) Mahalanobis distances, inf where the overlap or offset rule fails; and the raw
-    distances (compiled: :func:`slam._kernels.compatibility`)."""
-    from slam import _kernels
+    distances (compiled: :func:`slam.core.kernels.compatibility`)."""
+    from slam.core import kernels as _kernels
 
     m, L = z.shape[0], view.n_landmarks
     if L == 0:
@@ -168,7 +168,7 @@ def individual_compatibility(view, z, R, endpoints_world, extents: Extents, conf
 
 def associate(view, lines, endpoints_world, extents: Extents, config: AssociationConfig):
     """Assign each extracted line (``LineFeature``) to a landmark, NEW or SKIP, against an
-    estimator's Gaussian ``view`` (a :class:`slam.estimator.GaussianMap`)."""
+    estimator's Gaussian ``view`` (a :class:`slam.core.estimator.GaussianMap`)."""
     m = len(lines)
     if m == 0:
         return Association(np.zeros(0, dtype=int), np.zeros((0, view.n_landmarks)))
@@ -244,11 +244,11 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None, roots=None, geometries=None) -
     Every candidate pairing is linearised once per scan: the stacked innovation of all of
     them and its covariance ``S = H P H^T + R`` (R block-diagonal per pairing), so that the
     joint test of any set of pairings is a slice of both. The search is compiled
-    (:func:`slam._kernels.jcbb_search`): each line's candidates in the order of their
+    (:func:`slam.core.kernels.jcbb_search`): each line's candidates in the order of their
     individual distance, then the line unpaired; a set's Cholesky factor grows by the rows of
     its newest pairing. Two pairings of one line never meet in a set, so the cross-block
     between them (which would lack the line's own noise) is never read."""
-    from slam import _kernels
+    from slam.core import kernels as _kernels
 
     m = z.shape[0]
     order = np.argsort(d2, axis=1)

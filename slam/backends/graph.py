@@ -9,14 +9,14 @@ line factor per scan over the scan's pose and all the landmarks it observes (a
 ``CustomFactor`` costs ~12 µs a call, so one per scan instead of one per line), whitened by
 the block-diagonal line covariances of the noise policy.
 
-Under the ``correlated`` policy (:class:`slam.estimator.CorrelatedBias`) every observation of
+Under the ``correlated`` policy (:class:`slam.core.estimator.CorrelatedBias`) every observation of
 landmark j has its own bias variable ``U(n)`` (S,): the line factor predicts ``h(pose, line_j)
 + L U(n)``, the first ``U`` of a landmark has the prior ``N(0, I)`` and each later one is
 joined to the one before by the Gauss-Markov transition ``U(n) - diag(rho) U(n') ~ N(0,
 diag(1 - rho^2))`` (:func:`markov_factor`), ``rho`` from the change of the observation
 geometry.
 
-:class:`GraphEstimator` is an :class:`~slam.estimator.Estimator`: the recipe's association
+:class:`GraphEstimator` is an :class:`~slam.core.estimator.Estimator`: the recipe's association
 runs on its Gaussian view (:meth:`GraphEstimator.view`): the predicted pose with its marginal
 (carried forward through the odometry like an EKF prediction) and each landmark's iSAM2
 marginal (jointly for the landmarks near the robot). ``finish`` reports iSAM2's online
@@ -33,8 +33,8 @@ import numpy as np
 
 from features import Pose2, wrap_angle
 from sensors.odometry import Odometry
-from slam.association import Extents
-from slam.estimator import (
+from slam.frontend.association import Extents
+from slam.core.estimator import (
     INITIAL_POSE_COV,
     Correction,
     CorrelatedBias,
@@ -42,9 +42,9 @@ from slam.estimator import (
     GaussianMap,
     check_observations,
 )
-from slam.evaluation import nees
-from slam.models import composed_with_covariance, line_to_world, motion, observe_facing
-from slam.result import RunResult
+from slam.evaluation.metrics import nees
+from slam.core.models import composed_with_covariance, line_to_world, motion, observe_facing
+from slam.core.result import RunResult
 
 #: robust kernels on the whitened line errors: none, Huber (k = 1.345), Cauchy (k = 2.3849)
 ROBUST_KERNELS = ("none", "huber", "cauchy")
@@ -64,7 +64,7 @@ def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
     """Stacked error ``h(pose, line_j) - z_j`` (alpha wrapped) of k observations, with the
     Jacobians (2k, 3) w.r.t. the pose's body tangent and (k, 2, 2) w.r.t. each line; each
     prediction in the normal form that faces its measurement
-    (:func:`slam._kernels.other_form_faces`), so that an iterate whose sensor crosses a wall's
+    (:func:`slam.core.kernels.other_form_faces`), so that an iterate whose sensor crosses a wall's
     plane does not meet an error of pi."""
     z = np.ascontiguousarray(z, dtype=float).reshape(-1, 2)
     z_hat, H_pose, H_line = observe_facing(pose_xyt, lines_world, T_robot_laser, z)
@@ -217,7 +217,7 @@ class _GraphView(GaussianMap):
 class GraphEstimator:
     """iSAM2 over the poses, the line landmarks and the optional bias variable ``B(0)``.
 
-    ``extents`` is the map's :class:`~slam.association.Extents` (owned by the recipe): the
+    ``extents`` is the map's :class:`~slam.frontend.association.Extents` (owned by the recipe): the
     marginal refresh reads it to find the landmarks near the robot.
     """
 
@@ -393,7 +393,7 @@ class GraphEstimator:
         return np.array([rel.x(), rel.y(), rel.theta()]), G @ body @ G.T
 
     def add_constraints(self, constraints) -> None:
-        """Add loop constraints (:class:`slam.loop_closure.LoopConstraint`: the pose of step
+        """Add loop constraints (:class:`slam.frontend.loop_closure.LoopConstraint`: the pose of step
         ``k_to`` seen from ``k_from``) as between factors under a Cauchy kernel (k = 1 on the
         whitened error), and update; where a constraint moves the graph by more than
         ``relinearize_beyond`` (m, rad) every variable that moved is relinearised at once."""
@@ -484,7 +484,7 @@ class GraphEstimator:
 
     def view(self) -> GaussianMap:
         """Pose, bias and landmarks with their own marginals (block-diagonal); its
-        :meth:`~slam.estimator.GaussianMap.joint` gives, for the gate's candidates, iSAM2's
+        :meth:`~slam.core.estimator.GaussianMap.joint` gives, for the gate's candidates, iSAM2's
         joint marginal of the pose, the bias and those landmarks at the last estimated pose,
         carried through the pending prediction (``P_xl <- F P_xl``), so that the joint test
         sees how the pose and the map it was built from are correlated."""
@@ -775,8 +775,8 @@ class GraphEstimator:
         return cache[keys]
 
     def _bridged(self, k: int):
-        """Step k as a :class:`slam.keyframe_bridge.BridgedStep` of the finished solution."""
-        from slam.keyframe_bridge import bridge, keyframe_step
+        """Step k as a :class:`slam.backends.keyframe_bridge.BridgedStep` of the finished solution."""
+        from slam.backends.keyframe_bridge import bridge, keyframe_step
 
         key, delta, cov = self._chain[k]
         K_a = self._key_pose(key)
@@ -789,7 +789,7 @@ class GraphEstimator:
 
     def step_pose(self, k: int, covariance: bool = False):
         """Step k's pose in the finished solution: a pose variable's estimate, or between two
-        keyframes the bridge of the odometry given both (:mod:`slam.keyframe_bridge`); with
+        keyframes the bridge of the odometry given both (:mod:`slam.backends.keyframe_bridge`); with
         ``covariance`` also its world (x, y, θ) covariance."""
         step = self._bridged(k)
         if not covariance:
@@ -799,9 +799,9 @@ class GraphEstimator:
     def relative_poses(self, pairs) -> tuple[np.ndarray, np.ndarray]:
         """For step pairs ``(i, j)``: the pose of j seen from i, (N, 3) as (x, y, θ) in i's
         frame, and its (N, 3, 3) covariance from the joint marginal of the keyframes around
-        both and the bridges between (:func:`slam.keyframe_bridge.joint_of_steps`). Needs the
+        both and the bridges between (:func:`slam.backends.keyframe_bridge.joint_of_steps`). Needs the
         finished solution (``smooth``: after :meth:`batch`)."""
-        from slam.keyframe_bridge import relative_with_covariance
+        from slam.backends.keyframe_bridge import relative_with_covariance
 
         if not self.solved:
             raise GraphError("relative poses need the finished batch solution")
@@ -820,8 +820,8 @@ class GraphEstimator:
 
     def _joint(self, s, t) -> np.ndarray:
         """(6, 6) world covariance of two bridged steps (keyframes' joint marginal and
-        bridges, :func:`slam.keyframe_bridge.joint_of_steps`)."""
-        from slam.keyframe_bridge import joint_of_steps
+        bridges, :func:`slam.backends.keyframe_bridge.joint_of_steps`)."""
+        from slam.backends.keyframe_bridge import joint_of_steps
 
         keys = [s.key_a, t.key_a] + [b for b in (s.key_b, t.key_b) if b is not None]
         return joint_of_steps(s, t, self._keys_cov(keys))
