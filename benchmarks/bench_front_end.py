@@ -30,8 +30,8 @@ from slam.evaluation.relations import (
     relative_nees,
     relative_poses,
 )
-from slam.jobs.replay import log_extraction
 from slam.frontend.scan_matching import ScanMatchConfig, ScanMatcher
+from slam.jobs.replay import log_extraction
 from slam.sources import LogSource
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"

@@ -21,7 +21,7 @@ from bench_features import RESULTS, pin_to_one_core, write_section
 from features import Pose2
 from scenarios.library import build_scenario
 from scenarios.world import WaypointPath
-from slam.backends.graph import Pose2_, scan_factor
+from slam.backends.graph_factors import Pose2_, scan_factor
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
 from slam.sources import SimulatedSource

@@ -75,6 +75,7 @@ def session(link: Path, odometry: Path, scans: int, url: str | None):
     not viewed)."""
     from sensors.pls_driver import PLSDriver
     from slam.cli import _config, _live_slam, build_parser
+    from slam.cli.commands import _viewer
     from slam.jobs.live_view import open_live_view
     from slam.jobs.online import map_live
     from slam.pipeline import Observers
@@ -88,7 +89,7 @@ def session(link: Path, odometry: Path, scans: int, url: str | None):
     follower = OdometryFollower(str(odometry))
     driver = PLSDriver(str(link), baud=500000)
     arrivals = Arrivals(driver)
-    view = open_live_view(args, "live")
+    view = open_live_view(_viewer(args), "live")
     try:
         driver.start()
         observer = Observers(arrivals, view and view.observer)

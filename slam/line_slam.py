@@ -6,20 +6,20 @@ Every command (``run``, ``replay``, ``online``, ``demo``, ``compare``) maps thro
     extract -> (match scans) -> predict -> associate -> correct (update, add landmarks)
     -> extents -> (close loops)
 
-With a keyframe rule (:attr:`SlamConfig.keyframes`) only a *keyframe* — a scan taken at least
+With a keyframe rule (the configuration's ``[keyframes]``) only a *keyframe* — a scan taken at least
 that distance or turn after the last keyframe — goes on from predict to the map update; the
 scans between are matched by the front end and predicted (each still has its pose), but their
 lines do not update the map. Consecutive scans of one wall share their systematic error, so
 updating with every scan of a slow robot counts the same error many times over as if it were
 independent; and a graph of keyframes is a fraction of the size.
 
-The estimator behind it is any :class:`~slam.core.estimator.Estimator` of :mod:`slam.backends.registry`.
+The estimator behind it is any :class:`~slam.core.estimator.Estimator` of
+:mod:`slam.backends.registry`.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -27,36 +27,23 @@ from features import (
     BIAS_PARAMETERS,
     ExtractionConfig,
     LineFeature,
-    LineslamError,
     NoisePolicy,
     Pose2,
     Scan,
     extract_lines,
-    wrap_angle,
 )
 from sensors.odometry import Odometry
-from slam.frontend.association import (
-    NEW,
-    SKIP,
-    AssociationConfig,
-    Extents,
-    associate,
-    endpoints_to_world,
-    project_on_lines,
-)
+from slam.backends.registry import EstimatorOptions, build_estimator
+from slam.config import ConfigError, ExtractionSection, FrontEndSection, SlamConfig
 from slam.core.estimator import CorrelatedBias, Estimator, Observation
-from slam.frontend.loop_closure import LoopCloser
+from slam.core.extents import Extents, endpoints_to_world, project_on_lines
 from slam.core.models import line_to_world
-from slam.backends.registry import EstimatorOptions, build_estimator, estimator_spec
-from slam.frontend.scan_matching import ScanMatchConfig, ScanMatcher
+from slam.core.motion_filter import MotionFilter
+from slam.frontend.association import NEW, SKIP, AssociationConfig, associate
+from slam.frontend.loop_closure import LoopCloser
+from slam.frontend.scan_matching import ScanMatcher
 
-#: the front ends: none (the odometry as it is) or point-to-line ICP fused with the odometry
-FRONT_ENDS = ("none", "icp")
-#: the keyframe rule of ``replay`` and ``online`` (m, rad): see :class:`LineSlam`
-REAL_KEYFRAMES = (0.5, math.radians(20.0))
-#: the back ends of ``replay`` (the whole graph re-solved at the end) and ``online`` (iSAM2:
-#: the map as it stands at each scan); both with the icp front end and loop closure
-REAL_BACKENDS = {"replay": "batch", "online": "isam2"}
+__all__ = ["LineSlam", "SlamConfig", "StepRecord", "build_line_slam"]
 
 
 @dataclass(frozen=True)
@@ -112,6 +99,7 @@ class LineSlam:
         loop_closer: LoopCloser | None = None,
         keyframes: tuple[float, float] | None = None,
         extract=None,
+        config: SlamConfig | None = None,
     ):
         self.estimator, self.extraction, self.association = estimator, extraction, association
         self.extract = extract_lines if extract is None else extract
@@ -119,21 +107,18 @@ class LineSlam:
         self.front_end = front_end
         self.loop_closer = loop_closer
         self.keyframes = keyframes
+        #: the keyframe rule on the estimated poses (None: every scan is a keyframe)
+        self._motion = None if keyframes is None else MotionFilter(*keyframes)
+        #: the resolved configuration the recipe was built from (None when built by hand)
+        self.config = config
         self.steps = 0
         self.n_keyframes = 0
-        self._key_pose: np.ndarray | None = None  # the estimated pose of the last keyframe
         self.T_robot_laser = estimator.T_robot_laser
 
     def _keyframe_due(self) -> bool:
         """Every scan is a keyframe without a rule; with one, the first scan and then each
         scan at least its distance or its turn from the last keyframe's (estimated) pose."""
-        if self.keyframes is None or self._key_pose is None:
-            return True
-        step = self.estimator.pose - self._key_pose
-        distance, angle = self.keyframes
-        return bool(
-            np.hypot(step[0], step[1]) >= distance or abs(wrap_angle(float(step[2]))) >= angle
-        )
+        return self._motion is None or self._motion.due(self.estimator.pose)
 
     def register_scan(self, odometry: Odometry | None, scan: Scan) -> StepRecord:
         """Map one scan; ``odometry`` is the motion since the previous scan (None at the
@@ -181,7 +166,8 @@ class LineSlam:
                 self.estimator.add_constraints(closures)
         self.steps += 1
         self.n_keyframes += 1
-        self._key_pose = self.estimator.pose
+        if self._motion is not None:
+            self._motion.accept(self.estimator.pose)
         return self._record(
             lines, assoc.assignment, landmarks, created, correction.nis, correction.dof
         )
@@ -214,61 +200,6 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
         line.bias_root,
         line.geometry,
     )
-
-
-@dataclass(frozen=True)
-class SlamConfig:
-    """How a run maps: the estimator (``backend``, a name of :mod:`slam.backends.registry`), the noise
-    policy, the association method, the EKF's update mode and engine, the graph's robust
-    kernel, the front end, loop closure and the keyframe rule (``keyframes``: the distance in
-    m and the turn in rad after which a scan updates the map; None: every scan does). Written
-    into every ``summary.json``."""
-
-    backend: str = "ekf"
-    noise: str = "inflated"
-    association: str = "jcbb"
-    update: str = "stacked"
-    robust: str = "none"
-    ekf_engine: str = "sparse"
-    front_end: str = "none"
-    loop_closure: bool = False
-    keyframes: tuple[float, float] | None = None
-
-    def __post_init__(self) -> None:
-        if self.keyframes is not None:
-            distance, angle = self.keyframes
-            if not (distance >= 0 and angle >= 0 and np.isfinite(distance + angle)):
-                raise LineslamError(
-                    f"a keyframe rule needs a distance and a turn >= 0, got {self.keyframes}"
-                )
-        estimator_spec(self.backend)  # a clear error for an unknown name
-        NoisePolicy.parse(self.noise)
-        if (
-            NoisePolicy.parse(self.noise) is NoisePolicy.CORRELATED_CONSIDER
-            and not estimator_spec(self.backend).consider
-        ):
-            raise LineslamError(
-                f"the {self.backend} back end cannot consider the correlated bias (a filter's "
-                "Schmidt-Kalman treatment): use ekf or ekf-fej, or --noise correlated"
-            )
-        if self.loop_closure and not estimator_spec(self.backend).pose_constraints:
-            raise LineslamError(
-                f"loop closure adds pose constraints, which the {self.backend} back end cannot "
-                "hold: use isam2 or batch"
-            )
-        if self.front_end not in FRONT_ENDS:
-            raise LineslamError(
-                f"unknown front end {self.front_end!r}; choose one of {', '.join(FRONT_ENDS)}"
-            )
-
-    def summary(self) -> dict:
-        """The keys of ``summary.json``: ``robust`` and ``ekf_engine`` are None for an
-        estimator that does not read them (``update`` is reported as given)."""
-        reads = estimator_spec(self.backend).reads
-        out = asdict(self)
-        out["robust"] = self.robust if "robust" in reads else None
-        out["ekf_engine"] = self.ekf_engine if "ekf_engine" in reads else None
-        return out
 
 
 def bias_prior(extraction: ExtractionConfig):
@@ -305,33 +236,53 @@ def build_line_slam(
     T_robot_laser: Pose2,
     extraction: ExtractionConfig | None = None,
     extract=None,
+    scanner: str = "pls",
 ) -> LineSlam:
-    """The recipe for ``config`` starting at ``pose0``: ``extraction`` defaults to the PLS
-    profile with the config's noise policy; ``extract`` see :class:`LineSlam`."""
-    extraction = default_extraction(config.noise) if extraction is None else extraction
+    """The recipe for ``config`` starting at ``pose0``. ``extraction`` is the scanner's
+    profile (default: the PLS profile with the config's noise policy; ``scanner`` names it),
+    which the config's ``[extraction]`` overrides; ``extract`` see :class:`LineSlam`. The
+    recipe's :attr:`LineSlam.config` is ``config`` resolved: the extraction and the scan
+    matcher as used, every value explicit."""
+    if extraction is None:
+        if config.extraction.scanner not in ("auto", "pls"):
+            raise ConfigError(
+                f"the {config.extraction.scanner} profile needs a log that names its range step: "
+                "a simulated or live scanner maps with the pls profile"
+            )
+        extraction = default_extraction(config.noise)
+    extraction = config.extraction.apply(extraction)
     extents = Extents()
-    options = EstimatorOptions(config.ekf_engine, config.update, config.robust)
     estimator = build_estimator(
         config.backend,
         pose0,
         T_robot_laser,
         bias_prior(extraction),
-        options,
+        EstimatorOptions(config.ekf, config.graph),
         extents,
         correlated_bias(extraction),
     )
-    front_end = None
-    if config.front_end == "icp":
-        matching = ScanMatchConfig.for_scanner(extraction.systematic.q_r)
+    front_end, front = None, config.front_end
+    if front.engine == "icp":
+        matching = front.matcher(extraction.systematic.q_r)
         front_end = ScanMatcher(T_robot_laser, matching)
-    closer = LoopCloser(T_robot_laser) if config.loop_closure else None
+        front = FrontEndSection(front.engine, _plain_dict(matching))
+    closer = LoopCloser(T_robot_laser, config.loop_closure) if config.loop_closure.enabled else None
+    resolved = replace(
+        config, extraction=ExtractionSection.of(extraction, scanner), front_end=front
+    )
     return LineSlam(
         estimator,
         extraction,
-        AssociationConfig(method=config.association),
+        config.association,
         extents,
         front_end,
         closer,
-        config.keyframes,
+        config.keyframes.rule,
         extract,
+        resolved,
     )
+
+
+def _plain_dict(section) -> dict:
+    """A frozen section's fields as a dict (tuples kept)."""
+    return {f.name: getattr(section, f.name) for f in fields(section)}

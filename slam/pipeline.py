@@ -17,11 +17,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from sensors.odometry import Odometry
-from slam.evaluation.metrics import score_association
-from slam.line_slam import LineSlam
-from slam.core.models import motion
+from slam.core.models import dead_reckoning
 from slam.core.result import RunResult
+from slam.evaluation.metrics import AssociationScore
+from slam.line_slam import LineSlam
 
 
 class NullObserver:
@@ -70,14 +69,6 @@ class ProgressObserver:
 
     def finish(self, slam) -> None:
         self.bar.close()
-
-
-def dead_reckoning(pose0: np.ndarray, odometry: list[Odometry]) -> np.ndarray:
-    """(K + 1, 3) odometry integrated from the start pose."""
-    poses = [np.asarray(pose0, dtype=float)]
-    for o in odometry:
-        poses.append(motion(poses[-1], o.delta)[0])
-    return np.array(poses)
 
 
 class _Interrupt:
@@ -130,11 +121,9 @@ def run(source, slam: LineSlam, observer=None, interruptible: bool = False) -> R
 
 def _run(source, slam: LineSlam, observer, guard: _Interrupt | None) -> RunResult:
     busy = guard.guarding if guard is not None else _nothing
-    observer = NullObserver() if observer is None else observer
-    stamps, est, cov, nis, dof, truth, bias, bias_cov, seconds = ([] for _ in range(9))
-    labels: dict[int, int] = {}
-    correct = total = possible = 0
-    n_lines = 0
+    score = AssociationScore(source.wall_line_ids, slam.association.min_match_length)
+    observer = Observers(observer, score)
+    history = _History()
     interrupted = False
     start = time.perf_counter()
     try:
@@ -142,28 +131,8 @@ def _run(source, slam: LineSlam, observer, guard: _Interrupt | None) -> RunResul
             with busy():
                 t0 = time.perf_counter()
                 record = slam.register_scan(step.odometry, step.scan)  # the recipe
-                seconds.append(time.perf_counter() - t0)
-                observer.on_step(k, step, record, slam)  # show
-                stamps.append(step.stamp)  # record
-                est.append(record.pose)
-                cov.append(record.pose_cov)
-                nis.append(record.nis)
-                dof.append(record.nis_dof)
-                bias.append(record.bias)
-                bias_cov.append(record.bias_cov)
-                n_lines += record.n_lines
-                if step.truth_pose is not None:
-                    truth.append(step.truth_pose)
-                # simulation: the true wall of every beam is known (scored where the map updated)
-                if step.wall_ids is not None and record.keyframe:
-                    c, t, p = score_association(
-                        record,
-                        step.wall_ids,
-                        source.wall_line_ids,
-                        labels,
-                        slam.association.min_match_length,
-                    )
-                    correct, total, possible = correct + c, total + t, possible + p
+                history.add(step, record, time.perf_counter() - t0)  # record
+                observer.on_step(k, step, record, slam)  # show, score
             if guard is not None and guard.requested:
                 interrupted = True
                 break
@@ -172,41 +141,67 @@ def _run(source, slam: LineSlam, observer, guard: _Interrupt | None) -> RunResul
             raise
         interrupted = True
     with busy():  # the finishing, too, completes before a Ctrl-C takes effect
-        if stamps:
+        if history.stamps:
             observer.finish(slam)
+        result = score.scored(history.result(source, slam))
+        if history.stamps:
+            result = slam.estimator.finish(result)
+        return replace(result, runtime_s=time.perf_counter() - start, interrupted=interrupted)
+
+
+class _History:
+    """What a run reports of each step, gathered as the loop goes."""
+
+    def __init__(self):
+        self.stamps, self.est, self.cov, self.truth, self.seconds = [], [], [], [], []
+        self.nis, self.dof, self.bias, self.bias_cov = [], [], [], []
+        self.n_lines = 0
+
+    def add(self, step, record, seconds: float) -> None:
+        self.stamps.append(step.stamp)
+        self.est.append(record.pose)
+        self.cov.append(record.pose_cov)
+        self.nis.append(record.nis)
+        self.dof.append(record.nis_dof)
+        self.bias.append(record.bias)
+        self.bias_cov.append(record.bias_cov)
+        self.seconds.append(seconds)
+        self.n_lines += record.n_lines
+        if step.truth_pose is not None:
+            self.truth.append(step.truth_pose)
+
+    def result(self, source, slam: LineSlam) -> RunResult:
+        """The run as the estimator stood at its last step (before its ``finish``)."""
         estimator = slam.estimator
-        L = estimator.n_landmarks
+        n = len(self.stamps)
         lo, hi = slam.extents.arrays()
-        n = len(stamps)
-        result = RunResult(
-            stamps=np.array(stamps),
-            estimate=np.array(est).reshape(n, 3),
-            estimate_cov=np.array(cov).reshape(n, 3, 3),
-            truth=np.array(truth) if truth else None,
-            odometry_poses=dead_reckoning(est[0], source.odometry[: max(0, n - 1)])
+        biased = bool(self.bias) and self.bias[0].size > 0
+        return RunResult(
+            stamps=np.array(self.stamps),
+            estimate=np.array(self.est).reshape(n, 3),
+            estimate_cov=np.array(self.cov).reshape(n, 3, 3),
+            truth=np.array(self.truth) if self.truth else None,
+            odometry_poses=dead_reckoning(self.est[0], source.odometry[: max(0, n - 1)])
             if n
             else np.zeros((0, 3)),
-            nis=np.array(nis, dtype=float),
-            nis_dof=np.array(dof, dtype=int),
+            nis=np.array(self.nis, dtype=float),
+            nis_dof=np.array(self.dof, dtype=int),
             landmarks=estimator.landmarks(),
             landmark_covs=estimator.landmark_covs(),
-            extents=np.column_stack((lo, hi)) if L else np.zeros((0, 2)),
-            landmark_labels=np.array([labels.get(j, -1) for j in range(L)], dtype=int),
-            association_correct=correct,
-            association_total=total,
-            association_possible=possible,
+            extents=np.column_stack((lo, hi)) if estimator.n_landmarks else np.zeros((0, 2)),
+            landmark_labels=np.full(estimator.n_landmarks, -1, dtype=int),
+            association_correct=0,
+            association_total=0,
+            association_possible=0,
             runtime_s=0.0,
-            lines_per_step=n_lines / max(1, n),
-            bias=np.array(bias) if bias and bias[0].size else None,
-            bias_cov=np.array(bias_cov) if bias and bias[0].size else None,
-            bias_truth=getattr(source, "bias_truth", None),
-            step_seconds=np.array(seconds),
+            lines_per_step=self.n_lines / max(1, n),
+            bias=np.array(self.bias) if biased else None,
+            bias_cov=np.array(self.bias_cov) if biased else None,
+            bias_truth=source.bias_truth,
+            step_seconds=np.array(self.seconds),
             front_end=None if slam.front_end is None else slam.front_end.report(),
             loop_closure=None if slam.loop_closer is None else slam.loop_closer.report(),
         )
-        if n:
-            result = estimator.finish(result)
-        return replace(result, runtime_s=time.perf_counter() - start, interrupted=interrupted)
 
 
 @contextmanager

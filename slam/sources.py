@@ -1,4 +1,6 @@
-"""Sources of steps: each yields :class:`StepInput` (a scan and the odometry since the last).
+"""Sources of steps: each yields :class:`StepInput` (a scan and the odometry since the last),
+and has ``pose0``, ``T_robot_laser``, ``odometry`` (the increments), ``true_lines``,
+``wall_line_ids`` and ``bias_truth`` (None where the source knows no truth).
 
 - :class:`SimulatedSource` — a scenario: true poses, noisy odometry, simulated PLS scans.
 - :class:`LogSource` — a CARMEN log, its logged poses as odometry (``log``) or as the
@@ -76,6 +78,7 @@ class SimulatedSource:
         self.stamps, self.poses = stamps, poses
         self.odometry = simulate_odometry(poses, stamps, scenario.odometry, self.rng)
         self._scans_rng = self.rng.bit_generator.state  # the scans' draws start here
+        self._kept: list[StepInput] | None = None  # the steps of the first complete pass
         self.pls = SimulatedPLS(scenario.scanner if scanner is None else scanner)
         self.T_robot_laser = scenario.T_robot_laser
         self.pose0 = poses[0].as_array()
@@ -101,7 +104,7 @@ class SimulatedSource:
         return len(self.poses)
 
     def __iter__(self) -> Iterator[StepInput]:
-        if getattr(self, "_kept", None) is not None:
+        if self._kept is not None:
             yield from self._kept
             return
         self.rng.bit_generator.state = self._scans_rng  # a pass cut short replays the same data
@@ -174,6 +177,7 @@ class LogSource:
         self.pose0 = self.reference[0]
         self.true_lines = None  # a real world has no known lines
         self.wall_line_ids = None
+        self.bias_truth = None
 
     def __len__(self) -> int:
         return len(self.readings)
@@ -219,6 +223,7 @@ class LiveSource:
         self.pose0 = np.zeros(3)
         self.true_lines = None
         self.wall_line_ids = None
+        self.bias_truth = None
         self.odometry: list[Odometry] = []
 
     def __iter__(self) -> Iterator[StepInput]:

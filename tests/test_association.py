@@ -6,9 +6,10 @@ import numpy as np
 
 from features import Pose2
 from features.extraction import LineFeature
-from slam.frontend.association import NEW, SKIP, AssociationConfig, Extents, associate, endpoints_to_world
 from slam.backends.ekf import LineEKF
 from slam.core.models import observe_line
+from slam.core.extents import Extents, endpoints_to_world
+from slam.frontend.association import NEW, SKIP, AssociationConfig, associate
 
 MOUNT = Pose2(0.0, 0.0, 0.0)
 
@@ -165,7 +166,8 @@ def test_jcbb_finds_the_exhaustive_searchs_best_set():
     of the set, in line order, passes its joint gate — the sets JCBB's tree holds)."""
     import itertools
 
-    from slam.frontend.association import _jcbb, chi2_quantile
+    from slam.core.statistics import chi2_quantile
+    from slam.frontend.association import _jcbb
 
     rng = np.random.default_rng(7)
     sizes = []

@@ -21,9 +21,9 @@ from features import (
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
 from slam.backends.ekf import LineEKF
+from slam.core.models import line_to_world, observe_line
 from slam.evaluation.metrics import summarize
 from slam.line_slam import SlamConfig, build_line_slam
-from slam.core.models import line_to_world, observe_line
 from slam.pipeline import run
 from slam.sources import SimulatedSource
 

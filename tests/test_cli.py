@@ -49,10 +49,15 @@ def test_installed_console_script_and_bad_arguments():
 def test_each_command_has_its_own_front_end_default():
     """run keeps the odometry as it is (the figures of the simulation); replay and online match
     scans. (Parent parsers share their actions, so one command's default must not leak.)"""
-    from slam.cli import build_parser
+    from slam.cli import _config, build_parser
 
     parser = build_parser()
-    assert parser.parse_args(["run"]).front_end == "none"
-    assert parser.parse_args(["replay", "x.log"]).front_end == "icp"
-    assert parser.parse_args(["online", "--port", "/dev/null"]).front_end == "icp"
-    assert parser.parse_args(["run"]).front_end == "none"  # still, after the others
+
+    def front_end(*argv):
+        return _config(parser.parse_args(list(argv))).front_end.engine
+
+    assert front_end("run") == "none"
+    assert front_end("replay", "x.log") == "icp"
+    assert front_end("online", "--port", "/dev/null") == "icp"
+    assert front_end("run") == "none"  # still, after the others
+    assert front_end("run", "--front-end", "icp") == "icp"

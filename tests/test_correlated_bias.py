@@ -16,8 +16,8 @@ from features.correlated_bias import bias_correlation, bias_roots, observation_g
 from features.errors import FeatureError, LineslamError
 from features.noise import NoisePolicy, line_covariances
 from slam.backends.ekf import EKFEstimator, FilterError, LineEKF
-from slam.core.estimator import CorrelatedBias, EstimatorError, Observation
 from slam.backends.graph import GraphEstimator
+from slam.core.estimator import CorrelatedBias, EstimatorError, Observation
 from slam.line_slam import SlamConfig, build_line_slam, correlated_bias
 
 MODEL = CorrelatedBias(band_width=1.0)

@@ -302,7 +302,7 @@ def test_the_relative_pose_over_one_prediction_has_the_odometry_covariance():
     """Known answer: with only a prediction between the two poses, the pose seen from the
     clone is the odometry increment and its covariance is the increment's (first order: the
     relative pose's Jacobian cancels the start pose's uncertainty exactly)."""
-    from slam.backends.keyframe_bridge import relative_with_covariance
+    from slam.core.se2 import relative_with_covariance
 
     ekf = filter_with_landmarks(seed=2)
     clone = ekf.clone_pose()

@@ -11,11 +11,11 @@ from features import Pose2, wrap_angle
 from scenarios.library import Scenario, build_scenario
 from scenarios.world import WaypointPath, World, polyline
 from sensors.odometry import OdometryModel
-from slam.core.estimator import EstimatorError, Observation
-from slam.line_slam import SlamConfig, build_line_slam
-from slam.jobs.online import map_live
-from slam.pipeline import run
 from slam.backends.registry import ESTIMATOR_NAMES, LIVE_ESTIMATORS, build_estimator
+from slam.core.estimator import EstimatorError, Observation
+from slam.jobs.online import map_live
+from slam.line_slam import SlamConfig, build_line_slam
+from slam.pipeline import run
 from slam.sources import SimulatedSource
 
 MOUNT = Pose2(0.2, -0.05, 0.1)

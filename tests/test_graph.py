@@ -8,9 +8,11 @@ import pytest
 from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.odometry import Odometry, OdometryModel
+from slam.backends.graph import GraphEstimator
+from slam.backends.options import GraphConfig
+from slam.backends.graph_factors import GraphError, Pose2_, scan_factor
 from slam.core.estimator import EstimatorError
 from slam.evaluation.metrics import ate_rmse
-from slam.backends.graph import GraphError, GraphEstimator, Pose2_, scan_factor
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
 from slam.sources import SimulatedSource
@@ -209,7 +211,9 @@ def contradicting(max_recoveries: int, match: str) -> None:
     each line sure to 0.1 mm: the last correction must end in a one-line GraphError."""
     from slam.core.estimator import Observation
 
-    est = GraphEstimator(np.zeros(3), Pose2(0.0, 0.0, 0.0), max_recoveries=max_recoveries)
+    est = GraphEstimator(
+        np.zeros(3), Pose2(0.0, 0.0, 0.0), options=GraphConfig(max_recoveries=max_recoveries)
+    )
     sure = np.diag([1e-8, 1e-8])
     est.correct([Observation(np.array([0.0, 3.0]), sure)])
     est.predict(Odometry(1.0, np.array([1.0, 0.0, 0.0]), np.diag([1e-12, 1e-12, 1e-12])))

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam.backends.graph import Pose2_, body_jacobian
-from slam.backends.keyframe_bridge import bridge, joint_of_steps, keyframe_step, relative_jacobians
+from slam.backends.graph_factors import Pose2_, body_jacobian
+from slam.backends.keyframe_bridge import bridge, joint_of_steps, keyframe_step
+from slam.core.se2 import relative_jacobians
 from slam.core.models import motion
 
 
@@ -147,9 +148,9 @@ def test_a_batch_run_reports_the_bridged_steps_and_their_relative_poses():
     relative poses its estimator gives are those of the reported trajectory, and their
     covariances are symmetric positive definite."""
     from scenarios.library import build_scenario
+    from slam.evaluation.relations import relative_poses
     from slam.line_slam import SlamConfig, build_line_slam
     from slam.pipeline import run
-    from slam.evaluation.relations import relative_poses
     from slam.sources import SimulatedSource
 
     source = SimulatedSource(build_scenario("corridor-loop"), seed=4, steps=120)
@@ -157,7 +158,7 @@ def test_a_batch_run_reports_the_bridged_steps_and_their_relative_poses():
     slam = build_line_slam(config, source.pose0, source.T_robot_laser)
     result = run(source, slam)
     estimator = slam.estimator
-    assert len(estimator._next) < 119  # keyframes: fewer pose variables than steps
+    assert estimator.pose_variables < 119  # keyframes: fewer pose variables than steps
     pairs = np.array([(k, k + 7) for k in range(0, 110, 5)] + [(60, 3), (5, 5 + 1)])
     rel, covs = estimator.relative_poses(pairs)
     np.testing.assert_allclose(
@@ -167,8 +168,8 @@ def test_a_batch_run_reports_the_bridged_steps_and_their_relative_poses():
     assert np.all(np.linalg.eigvalsh(covs) > 0)
     # keyframe pairs: the relative pose's covariance from gtsam's own joint marginal
     gtsam = estimator.gtsam
-    solution, marginals = estimator._solution[0], estimator._solution[1]
-    keys = sorted(estimator._next)[2:9:3]
+    solution, marginals = estimator.solution.values, estimator.solution.marginals
+    keys = sorted(estimator.solution.following)[2:9:3]
     for a, b in ((keys[0], keys[1]), (keys[2], keys[0])):
         _, (cov,) = estimator.relative_poses(np.array([(a, b)]))
         pa, pb = solution.atPose2(estimator.X(a)), solution.atPose2(estimator.X(b))

@@ -110,7 +110,8 @@ class paced:  # noqa: N801  (reads as a function)
 
 
 def observer(recording, clock, **kw):
-    from slam.evaluation.metrics import chi2_band, step_metrics
+    from slam.core.statistics import chi2_band
+    from slam.evaluation.metrics import step_metrics
 
     return LiveObserver(recording, "inflated", step_metrics, chi2_band(3), clock=clock, **kw)
 
@@ -324,14 +325,12 @@ def test_a_session_killed_with_sigkill_leaves_a_recording_that_verifies(tmp_path
 def test_a_second_session_cannot_write_the_same_file_and_a_finished_file_is_kept(tmp_path):
     """The file is locked while a session writes it; after a normal close the watcher leaves
     it as it was (the footer is there)."""
-    from types import SimpleNamespace
-
     from features import LineslamError
-    from slam.jobs.live_view import LiveView
+    from slam.jobs.live_view import LiveView, ViewerOptions
     from viz.rrd_guard import has_footer
 
     rrd = tmp_path / "one.rrd"
-    args = SimpleNamespace(rrd=str(rrd), spawn=False, connect=None, serve=None, view_rate=30.0)
+    args = ViewerOptions(rrd=str(rrd))
     first = LiveView(args, "inflated")
     with pytest.raises(LineslamError, match="being written by another session"):
         LiveView(args, "inflated")

@@ -13,8 +13,8 @@ from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.odometry import relative_pose
 from slam.evaluation.metrics import ate_rmse
-from slam.line_slam import SlamConfig, build_line_slam
 from slam.frontend.loop_closure import LoopClosureConfig, LoopClosureError, LoopConstraint
+from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
 from slam.sources import SimulatedSource
 

@@ -10,7 +10,6 @@ import pytest
 import yaml
 
 from features import Pose2
-from slam.line_slam import SlamConfig, build_line_slam
 from slam.io.map_export import (
     FREE,
     OCCUPIED,
@@ -22,6 +21,7 @@ from slam.io.map_export import (
     read_pgm,
 )
 from slam.io.outputs import write_run_outputs
+from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
 from tests.test_estimators import MOUNT, noise_free
 

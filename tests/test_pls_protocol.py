@@ -169,8 +169,8 @@ def test_reply_decoders():
 
 def test_a_session_interrupted_by_ctrl_c_keeps_what_was_mapped():
     from features import Pose2, Scan
-    from slam.line_slam import SlamConfig, build_line_slam
     from slam.jobs.online import map_live
+    from slam.line_slam import SlamConfig, build_line_slam
     from tests.helpers import segment
 
     def scans():

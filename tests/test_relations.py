@@ -11,7 +11,6 @@ import pytest
 
 from features import wrap_angle
 from slam.cli import main
-from slam.io.outputs import read_tum, write_tum
 from slam.evaluation.relations import (
     Relations,
     RelationsError,
@@ -21,6 +20,7 @@ from slam.evaluation.relations import (
     relative_poses,
     write_relations,
 )
+from slam.io.outputs import read_tum, write_tum
 
 RELATIONS = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "relations"
 needs_relations = pytest.mark.skipif(

@@ -18,9 +18,9 @@ from sensors.pls_model import ScannerErrorModel
 from slam.cli import main
 from slam.evaluation.metrics import ate_rmse
 from slam.io.outputs import read_tum
-from slam.pipeline import dead_reckoning
-from slam.jobs.replay import ReplayError, lms_extraction, log_extraction, parse_odometry_noise
 from slam.io.report import _scanner
+from slam.jobs.replay import ReplayError, lms_extraction, log_extraction, parse_odometry_noise
+from slam.pipeline import dead_reckoning
 from slam.sources import REPLAY_ODOMETRY, LogSource, SimulatedSource, SourceError
 
 CARMEN = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "carmen"
@@ -341,9 +341,9 @@ def test_replay_records_to_rerun_and_writes_evo_readable_tum(tmp_path, capsys):
 def test_relations_that_cannot_match_are_refused_before_the_log_is_mapped(tmp_path):
     """Relations stamped outside the log are refused before the first scan is mapped (a
     replay of a whole log takes minutes), with the metric's own message."""
-    from slam.line_slam import SlamConfig
     from slam.evaluation.relations import Relations, RelationsError
     from slam.jobs.replay import replay_log
+    from slam.line_slam import SlamConfig
 
     path = tmp_path / "raw.log"
     write_simulated_log(path, "odometry", steps=20)

@@ -18,9 +18,9 @@ from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.carmen import CarmenError, read_carmen
 from sensors.rosbag import BagError, is_bag, read_bag
+from slam.jobs.replay import replay_log
 from slam.line_slam import SlamConfig
 from slam.pipeline import dead_reckoning
-from slam.jobs.replay import replay_log
 from slam.sources import SimulatedSource
 
 STEPS = 60
@@ -410,8 +410,8 @@ def test_lineslam_replay_maps_a_bag_and_says_which_topic_it_needs(tmp_path, run,
     import json
 
     from slam.cli import main
-    from slam.line_slam import SlamConfig
     from slam.jobs.replay import replay_log
+    from slam.line_slam import SlamConfig
 
     scans, stamps, poses = run
     path = bag_path(tmp_path, "db3")

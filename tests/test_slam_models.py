@@ -100,9 +100,9 @@ def test_the_graphs_error_faces_its_measurement_through_d_zero():
     in the form that faces the measurement, (alpha, -2 cm); the error runs smoothly through
     d = 0 and its Jacobians are the central differences of that error. The EKF and the gate
     read the reported form: across the plane the pairing misses by pi and is refused."""
-    from slam.core.kernels import compatibility
     from slam.backends.ekf import LineEKF
-    from slam.backends.graph import line_scan_error
+    from slam.backends.graph_factors import line_scan_error
+    from slam.core.kernels import compatibility
 
     wall = np.array([np.pi / 2, 1.0])  # the plane y = 1, seen ahead (MOUNT's lever arm)
     z = np.array([[-0.1, 0.03]])  # measured: sensor heading 0.1 off the wall's normal
@@ -125,7 +125,7 @@ def test_the_graphs_error_faces_its_measurement_through_d_zero():
     def error_at_pose(p):
         return line_scan_error(p, wall[None], z, MOUNT)[0]
 
-    from slam.backends.graph import body_jacobian
+    from slam.backends.graph_factors import body_jacobian
 
     # the graph's pose Jacobian is on the body tangent: back to (x, y, theta) to compare
     J_xyt = J_pose @ np.linalg.inv(body_jacobian(beyond[2]))

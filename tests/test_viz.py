@@ -202,8 +202,8 @@ def test_lines_are_coloured_by_their_association_class(tmp_path):
     from rerun.chunk import RrdReader  # noqa: F401  (read_chunks uses it)
 
     from scenarios.library import build_scenario
-    from slam.line_slam import SlamConfig, build_line_slam
     from slam.io.outputs import run_trace
+    from slam.line_slam import SlamConfig, build_line_slam
     from slam.pipeline import run
     from slam.sources import SimulatedSource
     from viz.rerun_log import LINE_COLOURS, Recording, blueprint

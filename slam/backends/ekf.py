@@ -50,26 +50,22 @@ import numpy as np
 
 from features import Pose2, wrap_angle
 from sensors.odometry import Odometry
-from slam.core.kernels import covariance_fault, joseph_update, state_fault
+from slam.backends.filterpy_engine import FilterpyEngine
+from slam.backends.options import EKF_ENGINES, UPDATE_MODES
+from slam.backends.pose_clones import PoseClones
 from slam.core.estimator import (
     Correction,
     CorrelatedBias,
     EstimatorError,
+    FilterError,
     GaussianMap,
     Observation,
+    PoseCloning,
     check_observations,
 )
+from slam.core.kernels import covariance_fault, joseph_update, state_fault
 from slam.core.models import line_to_world, motion
 from slam.core.result import RunResult
-
-#: the update implementations (see the module docstring)
-EKF_ENGINES = ("sparse", "filterpy")
-#: one stacked update per scan, or one update per line
-UPDATE_MODES = ("stacked", "sequential")
-
-
-class FilterError(EstimatorError):
-    """The filter could not perform an operation (the state is left unchanged)."""
 
 
 class LineEKF(GaussianMap):
@@ -145,7 +141,7 @@ class LineEKF(GaussianMap):
         self._spare: np.ndarray | None = None  # the covariance the last update replaced
         self.last_nis: float = float("nan")
         self.last_dof: int = 0
-        self._kf = _FilterpyEKF(self.x.size) if engine == "filterpy" else None
+        self._kf = FilterpyEngine(self.x.size) if engine == "filterpy" else None
 
     # --- prediction ----------------------------------------------------------------------------
 
@@ -425,133 +421,7 @@ def _with_landmark(x, P, a: int, line_w, cross, P_ll, G_u):
     return x_new, P_new
 
 
-class PoseClones:
-    """Past pose estimates of a filter, frozen as the filter reported them, with the
-    cross-covariance ``C = Cov(e_clone, e_state)`` of their errors with the state's error.
-
-    A frozen clone is a state the filter never corrects (its gain rows are zero), so its own
-    covariance stays as it was and only ``C`` (3 rows per clone) moves with the filter: a
-    prediction ``e_pose <- F e_pose + w`` gives ``C[:, pose] <- C[:, pose] Fᵀ``; an update
-    ``e <- (I - K H) e - K v``, for any gain K, gives ``C <- C - (C Hᵀ) Kᵀ`` (H on the
-    observed columns); a new landmark ``e_line = G e_head + (noise)`` gets the columns ``C_head
-    Gᵀ``, a new correlated bias state zero columns (independent of the past); the correlated
-    states' transition ``u <- f u + noise`` scales their columns by f. The joint covariance of
-    a clone and the current pose, ``[[P_clone, C_pose], [C_poseᵀ, P_pose]]``, is then that of
-    the two poses as reported (the relative-pose NEES of a filter)."""
-
-    def __init__(self, n: int):
-        self.ids: list[int] = []
-        self.poses = np.zeros((0, 3))
-        self.covs = np.zeros((0, 3, 3))
-        self.cross = np.zeros((0, n))
-        self._next = 0
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def add(self, pose, cov, cross) -> int:
-        self.ids.append(self._next)
-        self.poses = np.vstack((self.poses, pose))
-        self.covs = np.concatenate((self.covs, np.asarray(cov)[None]))
-        self.cross = np.vstack((self.cross, cross))
-        self._next += 1
-        return self.ids[-1]
-
-    def _slot(self, clone: int) -> int:
-        try:
-            return self.ids.index(int(clone))
-        except ValueError:
-            raise FilterError(f"no pose clone {clone}") from None
-
-    def get(self, clone: int):
-        k = self._slot(clone)
-        return self.poses[k].copy(), self.covs[k].copy(), self.cross[3 * k : 3 * k + 3].copy()
-
-    def remove(self, clone: int) -> None:
-        k = self._slot(clone)
-        del self.ids[k]
-        self.poses = np.delete(self.poses, k, axis=0)
-        self.covs = np.delete(self.covs, k, axis=0)
-        self.cross = np.delete(self.cross, np.s_[3 * k : 3 * k + 3], axis=0)
-
-    def propagate(self, F) -> None:
-        if self.ids:
-            self.cross[:, :3] = self.cross[:, :3] @ F.T
-
-    def scaled(self, idx, f) -> np.ndarray:
-        """The cross-covariance with the states ``idx`` scaled by ``f`` (a new array)."""
-        cross = self.cross.copy()
-        if self.ids:
-            cross[:, idx] *= f
-        return cross
-
-    def updated(self, cross, cols, H, K) -> np.ndarray:
-        return cross - (cross[:, cols] @ H.T) @ K.T
-
-    def add_landmark(self, G, head: int, lines_end: int, sources: int) -> None:
-        """The columns of a new landmark (``G`` its Jacobian w.r.t. the state's first
-        ``head`` entries) inserted at ``lines_end``, and ``sources`` zero columns of its
-        correlated bias state at the end."""
-        C = self.cross
-        line = C[:, :head] @ G.T
-        tail = np.zeros((C.shape[0], sources))
-        self.cross = np.hstack((C[:, :lines_end], line, C[:, lines_end:], tail))
-
-
-class _FilterpyEKF:
-    """filterpy's ``ExtendedKalmanFilter`` over the whole state, kept across steps and resized
-    here, in one place, when the state grows (its identity ``_I``, ``F`` and ``Q`` must follow
-    ``dim_x``). The caller's ``x`` and ``P`` are copied in before each call, so a failed call
-    leaves the caller's state untouched."""
-
-    def __init__(self, n: int):
-        from filterpy.kalman import ExtendedKalmanFilter
-
-        class MotionEKF(ExtendedKalmanFilter):
-            """``predict_x`` applies the motion model's prediction of the pose."""
-
-            new_pose = None
-
-            def predict_x(self, u=0):
-                self.x = self.x.copy()
-                self.x[:3] = self.new_pose
-
-        self.kf = MotionEKF(dim_x=n, dim_z=2)
-        self.resize(n)
-
-    def resize(self, n: int) -> None:
-        kf = self.kf
-        kf.dim_x = n
-        kf._I = np.eye(n)
-        kf.F = np.eye(n)
-        kf.Q = np.zeros((n, n))
-
-    def predict(self, x, P, new_pose, F_pose, Q_pose):
-        kf = self.kf
-        kf.x, kf.P = x.copy(), P.copy()
-        kf.F[:3, :3] = F_pose
-        kf.Q[:3, :3] = Q_pose
-        kf.new_pose = new_pose
-        kf.predict()
-        return kf.x, kf.P
-
-    def update(self, x, P, z, H, z_hat, R):
-        kf = self.kf
-        kf.x, kf.P = x.copy(), P.copy()
-
-        def residual(a, b):  # the angle innovations wrapped
-            r = a - b
-            r[0::2] = wrap_angle(r[0::2])
-            return r
-
-        try:
-            kf.update(z, lambda _x: H, lambda _x: z_hat, R=R, residual=residual)
-        except np.linalg.LinAlgError:
-            raise FilterError("innovation covariance is singular") from None
-        return kf.x.copy(), 0.5 * (kf.P + kf.P.T), kf.S.copy()
-
-
-class EKFEstimator:
+class EKFEstimator(PoseCloning):
     """The EKF as an :class:`~slam.core.estimator.Estimator`: a :class:`LineEKF`, updated once per
     scan with every matched line stacked (``update_mode="stacked"``) or line by line
     (``"sequential"``); new lines are added after the update, from the updated pose."""

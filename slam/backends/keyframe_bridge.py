@@ -28,7 +28,6 @@ import numpy as np
 
 from features import wrap_angle
 from slam.core.models import motion
-from slam.evaluation.relations import relative_poses
 
 
 def lever(p_from: np.ndarray, p_to: np.ndarray) -> np.ndarray:
@@ -121,24 +120,6 @@ def conditional_cross(s: BridgedStep, t: BridgedStep) -> np.ndarray:
 def conditional_cov(s: BridgedStep) -> np.ndarray:
     """Cov(η_s) = W_as − G W_ab Gᵀ (W_as after the last keyframe)."""
     return s.W if s.key_b is None else s.W - s.G @ s.W_ab @ s.G.T
-
-
-def relative_jacobians(p_i: np.ndarray, p_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """∂(p_i⁻¹ p_j)/∂p_i and ∂/∂p_j, world (x, y, θ) perturbations, the relative pose as
-    (x, y, θ) in p_i's frame."""
-    c, s = np.cos(p_i[2]), np.sin(p_i[2])
-    dx, dy = p_j[0] - p_i[0], p_j[1] - p_i[1]
-    J_i = np.array([[-c, -s, -s * dx + c * dy], [s, -c, -c * dx - s * dy], [0.0, 0.0, -1.0]])
-    J_j = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    return J_i, J_j
-
-
-def relative_with_covariance(p_i, p_j, joint) -> tuple[np.ndarray, np.ndarray]:
-    """``p_i⁻¹ p_j`` as (x, y, θ) in p_i's frame and its (3, 3) covariance, first order, from
-    the (6, 6) joint covariance of (p_i, p_j) (world frame, in that order)."""
-    J = np.hstack(relative_jacobians(p_i, p_j))
-    rel = relative_poses(np.reshape(p_i, (1, 3)), np.reshape(p_j, (1, 3)))[0]
-    return rel, J @ joint @ J.T
 
 
 def joint_of_steps(

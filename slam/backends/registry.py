@@ -1,48 +1,66 @@
 """The estimators by name: the one list that the CLI, the sweep and the tests read.
 
-Each :class:`EstimatorSpec` names an :class:`~slam.core.estimator.Estimator`, says what it is, and
-builds it from plain arguments. Nothing outside this module dispatches on an estimator's name.
+Each :class:`EstimatorSpec` names an :class:`~slam.core.estimator.Estimator` class, says what it
+is, and builds it from plain arguments; what else it can do (hold loop constraints, clone
+poses) is read from the capability protocols its class derives from
+(:class:`~slam.core.estimator.PoseGraph`, :class:`~slam.core.estimator.PoseCloning`). Nothing
+outside this module dispatches on an estimator's name.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from features import LineslamError, Pose2
-from slam.frontend.association import Extents
 from slam.backends.ekf import EKFEstimator
-from slam.core.estimator import INITIAL_POSE_COV, CorrelatedBias, Estimator
 from slam.backends.graph import GraphEstimator
+from slam.backends.options import EKFConfig, GraphConfig
+from slam.core.estimator import (
+    INITIAL_POSE_COV,
+    CorrelatedBias,
+    Estimator,
+    PoseCloning,
+    PoseGraph,
+)
+from slam.core.extents import Extents
 
 
 @dataclass(frozen=True)
 class EstimatorOptions:
-    """The options an estimator may read: the EKF's engine and update mode, the graph's
-    robust kernel (each estimator ignores the others)."""
+    """The options an estimator may read: the EKF's section and the graph's (each estimator
+    reads its own, :attr:`EstimatorSpec.reads`)."""
 
-    ekf_engine: str = "sparse"
-    update_mode: str = "stacked"
-    robust: str = "none"
+    ekf: EKFConfig = field(default_factory=EKFConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
 
 
 @dataclass(frozen=True)
 class EstimatorSpec:
-    """A named estimator: what it is, which :class:`EstimatorOptions` it reads, whether
-    ``lineslam online`` offers it (``live``), whether it holds past poses and so takes loop
-    constraints (``pose_constraints``), whether it can *consider* the correlated bias states
-    (``consider``: a filter's Schmidt-Kalman gain; a graph estimates every variable it holds),
-    and how it is built."""
+    """A named estimator: what it is, its class, which section of :class:`EstimatorOptions`
+    it reads (``reads``), whether ``lineslam online`` offers it (``live``), whether it can
+    *consider* the correlated bias states (``consider``: a filter's Schmidt-Kalman gain; a
+    graph estimates every variable it holds), and how it is built."""
 
     name: str
     description: str
-    reads: frozenset[str]
+    cls: type
+    reads: str
     live: bool
-    pose_constraints: bool
     consider: bool
     build: Callable[..., Estimator]
+
+    @property
+    def pose_constraints(self) -> bool:
+        """Whether it holds past poses and so takes loop constraints (:class:`PoseGraph`)."""
+        return PoseGraph in self.cls.__mro__  # declared by deriving from it
+
+    @property
+    def pose_cloning(self) -> bool:
+        """Whether it can clone poses for a filter's relative poses (:class:`PoseCloning`)."""
+        return PoseCloning in self.cls.__mro__
 
 
 def _ekf(fej: bool):
@@ -55,8 +73,8 @@ def _ekf(fej: bool):
             T_robot_laser,
             bias_prior=bias_prior,
             fej=fej,
-            engine=options.ekf_engine,
-            update_mode=options.update_mode,
+            engine=options.ekf.engine,
+            update_mode=options.ekf.update,
             correlated=correlated,
         )
 
@@ -75,7 +93,7 @@ def _graph(smooth: bool):
         return GraphEstimator(
             pose0,
             T_robot_laser,
-            robust=options.robust,
+            options=options.graph,
             bias_prior=bias_prior,
             smooth=smooth,
             extents=extents,
@@ -85,30 +103,28 @@ def _graph(smooth: bool):
     return build
 
 
-_EKF_OPTIONS = frozenset({"ekf_engine", "update_mode"})
-_GRAPH_OPTIONS = frozenset({"robust"})
 ESTIMATORS: dict[str, EstimatorSpec] = {
     spec.name: spec
     for spec in (
-        EstimatorSpec("ekf", "the EKF", _EKF_OPTIONS, True, False, True, _ekf(False)),
+        EstimatorSpec("ekf", "the EKF", EKFEstimator, "ekf", True, True, _ekf(False)),
         EstimatorSpec(
             "ekf-fej",
             "the EKF with first-estimates Jacobians",
-            _EKF_OPTIONS,
+            EKFEstimator,
+            "ekf",
             True,
-            False,
             True,
             _ekf(True),
         ),
         EstimatorSpec(
-            "isam2", "gtsam iSAM2 (online)", _GRAPH_OPTIONS, True, True, False, _graph(False)
+            "isam2", "gtsam iSAM2 (online)", GraphEstimator, "graph", True, False, _graph(False)
         ),
         EstimatorSpec(
             "batch",
             "gtsam iSAM2, then the whole graph by batch Levenberg-Marquardt",
-            _GRAPH_OPTIONS,
+            GraphEstimator,
+            "graph",
             False,
-            True,
             False,
             _graph(True),
         ),

@@ -1,131 +1,32 @@
-"""The ``lineslam`` command: the argument parsers and the thin commands behind them.
-
-Each subcommand parses its arguments (shared options come from parent parsers, values are
-checked by ``type=`` validators), calls the library, writes the files, and prints a summary
-(the mapping commands' from :mod:`slam.io.report`; JSON with ``--json``). Deliberate errors
-(:class:`features.LineslamError`) become one line on stderr and exit code 1; a malformed
-argument is one line and exit code 2.
+"""The thin commands of ``lineslam``: one function per command, each parsing nothing (the
+parser is :mod:`slam.cli.parser`) — it resolves the configuration, calls the library, writes
+the files, and prints a summary (the mapping commands' from :mod:`slam.io.report`; JSON with
+``--json``). Deliberate errors (:class:`features.LineslamError`) become one line on stderr and
+exit code 1; a malformed argument is one line and exit code 2.
 """
 
 from __future__ import annotations
 
-import argparse
-import itertools
 import json
-import math
 import sys
 import time
-from importlib.metadata import PackageNotFoundError, version
+from dataclasses import replace
 from pathlib import Path
 
 from features.errors import LineslamError
-from features.noise import COMPARED_POLICIES as POLICIES
-from features.noise import NoisePolicy
-from slam.frontend.association import ASSOCIATION_METHODS
-from slam.backends.ekf import EKF_ENGINES, UPDATE_MODES
-from slam.backends.graph import ROBUST_KERNELS
-from slam.line_slam import FRONT_ENDS, REAL_BACKENDS, REAL_KEYFRAMES, SlamConfig
-from slam.backends.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
-from slam.sources import ODOMETRY_MODES
+from slam.backends.registry import LIVE_ESTIMATORS
+from slam.cli.parser import EVERY_SCAN, build_parser, package_version
+from slam.config import (
+    REAL_BACKENDS,
+    SlamConfig,
+    config_dict,
+    dump_config,
+    read_config,
+    resolve,
+)
+from slam.jobs.live_view import ViewerOptions
 
-#: the --noise choices: the noise policies of features.noise
-NOISE_CHOICES = [p.value for p in NoisePolicy]
-
-
-def package_version() -> str:
-    try:
-        return version("lineslam")
-    except PackageNotFoundError:  # running from a source tree without an install
-        return "0+unknown"
-
-
-# --- argument types ----------------------------------------------------------------------------
-
-
-def bounded_int(low: int, high: int | None = None):
-    """An argparse type: an integer of at least ``low`` (and at most ``high``)."""
-
-    def parse(text: str) -> int:
-        value = int(text)
-        if value < low or (high is not None and value > high):
-            span = f"between {low} and {high}" if high is not None else f"at least {low}"
-            raise argparse.ArgumentTypeError(f"must be {span}, got {value}")
-        return value
-
-    parse.__name__ = "integer"  # argparse names the type in its message
-    return parse
-
-
-non_negative_int = bounded_int(0)
-positive_int = bounded_int(1)
-step_count = bounded_int(2)  # a run of fewer than two steps has no motion to estimate
-scan_count = bounded_int(10, 100_000)
-port_number = bounded_int(1, 65535)
-
-
-def non_negative_float(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {value}")
-    return value
-
-
-def probability(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1), got {value}")
-    return value
-
-
-def keyframe_rule(text: str) -> tuple[float, float] | None:
-    """``every`` (every scan updates the map) or ``D,DEG``: a keyframe after D metres of travel
-    or DEG degrees of turn -> (D, radians) or None."""
-    if text.strip() == "every":
-        return None
-    try:
-        distance, degrees = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"must be 'every' or D,DEG (e.g. 0.5,20), got {text!r}"
-        ) from None
-    if not (distance >= 0 and 0 <= degrees <= 360):
-        raise argparse.ArgumentTypeError(f"needs D >= 0 m and 0 <= DEG <= 360, got {text!r}")
-    return distance, math.radians(degrees)
-
-
-def mount_pose(text: str) -> tuple[float, float, float]:
-    """``X,Y,DEG``: the laser's position (m) and heading (degrees) on the robot -> (x, y, rad)."""
-    try:
-        x, y, degrees = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"must be X,Y,DEG (metres, metres, degrees), got {text!r}"
-        ) from None
-    if not all(math.isfinite(v) for v in (x, y, degrees)):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return x, y, math.radians(degrees)
-
-
-def choice_list(choices):
-    """A comma-separated list of some of ``choices``."""
-
-    def parse(text: str) -> tuple[str, ...]:
-        items = tuple(s.strip() for s in text.split(",") if s.strip())
-        bad = sorted(set(items) - set(choices))
-        if bad or not items:
-            raise argparse.ArgumentTypeError(
-                f"unknown: {', '.join(bad) or 'nothing given'}; choose from {', '.join(choices)}"
-            )
-        return items
-
-    return parse
-
-
-class Parser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line (and exit code 2)."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+__all__ = ["build_parser", "main", "package_version"]
 
 
 # --- shared helpers ----------------------------------------------------------------------------
@@ -155,33 +56,56 @@ def writable_file(path) -> Path:
 
 def _outputs(args):
     """Prove the output places writable before any work; returns the --out folder or None."""
-    if getattr(args, "rrd", None) is not None:
+    if vars(args).get("rrd") is not None:
         writable_file(args.rrd)
     return writable_folder(args.out) if args.out else None
 
 
-def _config(args, backend=None, noise=None):
-    return SlamConfig(
-        backend=backend or args.backend,
-        noise=noise or args.noise,
-        association=getattr(args, "association", "jcbb"),
-        update=getattr(args, "update", "stacked"),
-        robust=getattr(args, "robust", "none"),
-        ekf_engine=args.ekf_engine,
-        front_end=args.front_end,
-        loop_closure=_loop_closure(args, backend or args.backend),
-        keyframes=args.keyframes,
-    )
+#: the options that configure a mapping, and where each goes in the configuration
+_FLAG_PATHS = {
+    "backend": ("backend",),
+    "noise": ("noise",),
+    "association": ("association", "method"),
+    "update": ("ekf", "update"),
+    "ekf_engine": ("ekf", "engine"),
+    "robust": ("graph", "robust"),
+    "front_end": ("front_end", "engine"),
+    "loop_closure": ("loop_closure", "enabled"),
+}
 
 
-def _loop_closure(args, backend: str) -> bool:
-    """--loop-closure as given; unset, on for the real-data commands (those whose front end
-    defaults to icp) where the back end holds pose constraints, else off."""
-    from slam.backends.registry import estimator_spec
+def _flags(args) -> dict:
+    """The configuration the command line gives: the options given (not None), in the shape
+    of :func:`slam.config.config_dict` (``--backends`` and ``--noise`` lists of compare and demo
+    choose runs, not a configuration)."""
+    out: dict = {}
+    for dest, path in _FLAG_PATHS.items():
+        value = vars(args).get(dest)
+        if value is None or isinstance(value, tuple):
+            continue
+        table = out
+        for key in path[:-1]:
+            table = table.setdefault(key, {})
+        table[path[-1]] = value
+    rule = vars(args).get("keyframes")
+    if rule == EVERY_SCAN:
+        out["keyframes"] = {"enabled": False}
+    elif rule is not None:
+        out["keyframes"] = {"enabled": True, "distance": rule[0], "turn": rule[1]}
+    return out
 
-    if args.loop_closure is not None:
-        return args.loop_closure
-    return args.real_defaults and estimator_spec(backend).pose_constraints
+
+def _config(args, backend: str | None = None) -> SlamConfig:
+    """The configuration of this command: its defaults (``backend`` the default back end
+    when given), then ``--config FILE``, then the options given."""
+    file_values = read_config(args.config) if vars(args).get("config") else None
+    return resolve(args.command, file_values, _flags(args), backend)
+
+
+def _viewer(args) -> ViewerOptions:
+    """Where the command's live view goes (``--rrd``, ``--spawn``, ``--connect``, ``--serve``,
+    ``--view-rate``)."""
+    return ViewerOptions(args.rrd, args.spawn, args.connect, args.serve, args.view_rate)
 
 
 def _write(out, write) -> None:
@@ -218,6 +142,7 @@ def _report_run(
 def _cmd_demo(args) -> int:
     from slam.jobs.demo import run_demo
 
+    config = _config(args)
     out = writable_folder(args.out)
     result = {}
     _write(
@@ -231,7 +156,8 @@ def _cmd_demo(args) -> int:
                 version=package_version(),
                 backends=args.backends,
                 policies=args.noise,
-                ekf_engine=args.ekf_engine,
+                ekf_engine=config.ekf.engine,
+                base=config,
             )
         ),
     )
@@ -299,11 +225,11 @@ def _cmd_paper(args) -> int:
 def _cmd_run(args) -> int:
     from scenarios.library import build_scenario
     from slam.evaluation.metrics import summarize
-    from slam.line_slam import build_line_slam
-    from slam.jobs.live_view import closed_if_failed, open_live_view
     from slam.io.map_export import ScanKeeper
-    from slam.pipeline import Observers, ProgressObserver, run
     from slam.io.report import describe_run
+    from slam.jobs.live_view import closed_if_failed, open_live_view
+    from slam.line_slam import build_line_slam
+    from slam.pipeline import Observers, ProgressObserver, run
     from slam.sources import SimulatedSource
 
     out = _outputs(args)
@@ -311,14 +237,15 @@ def _cmd_run(args) -> int:
     scenario = build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
     slam = build_line_slam(config, source.pose0, source.T_robot_laser)
-    view = open_live_view(args, config.noise, config.noise == "bias-state", scenario.world.walls)
+    bias = config.noise == "bias-state"
+    view = open_live_view(_viewer(args), config.noise, bias, scenario.world.walls)
     progress = ProgressObserver(len(source), scenario.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper() if out is not None else None
     with closed_if_failed(view):
         result = run(source, slam, Observers(progress, view and view.observer, keeper))
     meta = {
         "scenario": scenario.name,
-        **config.summary(),
+        **slam.config.summary(),
         "seed": args.seed,
         "version": package_version(),
     }
@@ -340,13 +267,15 @@ def _cmd_compare(args) -> int:
     from viz.compare_figures import write_compare_figures
 
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    config = _config(args)
     build_scenario(args.scenario)  # a clear error for an unknown name, before any work
     pairs = tuple((b, n) for b in args.backends for n in args.noise)
     for backend, noise in pairs:  # a clear error for a pair no run can map, before any work
-        SlamConfig(backend=backend, noise=noise)
+        replace(config, backend=backend, noise=noise)
     out = writable_folder(args.out)
+    engine = config.ekf.engine
     tasks = [
-        RunTask(args.scenario, args.seed + i, pairs, args.steps, args.ekf_engine)
+        RunTask(args.scenario, args.seed + i, pairs, args.steps, engine, config)
         for i in range(args.runs)
     ]
     bar = tqdm(  # off with --quiet or --json, and when stderr is not a terminal
@@ -370,11 +299,12 @@ def _cmd_compare(args) -> int:
         "seed": args.seed,
         "steps": args.steps,
         "engine": "dask" if (args.scheduler or args.dask_local) else f"{workers} workers",
-        "ekf_engine": args.ekf_engine,
+        "ekf_engine": engine,
         "elapsed_s": elapsed,
         "version": package_version(),
     }
     summary.update(meta)
+    summary["config"] = config_dict(config)
 
     def write():
         (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -390,36 +320,15 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_emulate(args) -> int:
-    import numpy as np
-
     from scenarios.library import build_scenario
     from sensors.emulator import Emulator, serve_until_stopped
-    from sensors.simulated_pls import SimulatedPLS
+    from slam.jobs.emulate import emulated_odometry, emulated_scans
 
     scenario = build_scenario(args.scenario)
-    stamps, poses = scenario.path.sample(0.04)  # the PLS's scan rate
-    pls_sim = SimulatedPLS(scenario.scanner)
-    rng = np.random.default_rng(args.seed)
-
-    def simulated():
-        for stamp, pose in zip(stamps, scenario.laser_poses(poses), strict=True):
-            yield pls_sim.measure(scenario.world.walls, pose, rng, float(stamp)).scan.ranges
-
-    # the first scan before the link opens: it loads the compiled ray caster, which would
-    # otherwise stall the serial loop for most of a second in the middle of the handshake
-    stream = simulated()
-    first = next(stream)
-    scans = itertools.chain([first], stream)
-
+    scans = emulated_scans(scenario, args.seed)
     odometry = odometry_out = None
     if args.odometry_out:  # the laser's noisy dead reckoning: online puts it at the robot's origin
-        from sensors.odometry import simulate_odometry
-        from slam.pipeline import dead_reckoning
-
-        laser_poses = scenario.laser_poses(poses)
-        odometry_rng = np.random.default_rng([args.seed, 2])  # the scans' draws stay the same
-        increments = simulate_odometry(laser_poses, stamps, scenario.odometry, odometry_rng)
-        odometry = iter(map(tuple, dead_reckoning(laser_poses[0].as_array(), increments)))
+        odometry = emulated_odometry(scenario, args.seed)
         try:
             odometry_out = open(args.odometry_out, "w", encoding="utf-8")  # noqa: SIM115
         except OSError as exc:
@@ -454,7 +363,7 @@ def _cmd_emulate(args) -> int:
     return 0
 
 
-def _live_slam(config, mount=(0.0, 0.0, 0.0)):
+def _live_slam(config: SlamConfig, mount=(0.0, 0.0, 0.0)):
     """The recipe of a live session: the start pose defines the world frame and the scanner
     sits at ``mount`` (x, y, theta) on the robot."""
     import numpy as np
@@ -499,8 +408,8 @@ def _finish_session(
 def _cmd_online(args) -> int:
     from sensors.pls_driver import PLSDriver
     from sensors.recording import OdometryFollower, Recorder
-    from slam.jobs.live_view import closed_if_failed, open_live_view
     from slam.io.map_export import ScanKeeper
+    from slam.jobs.live_view import closed_if_failed, open_live_view
     from slam.jobs.online import StatusObserver, map_live
     from slam.pipeline import Observers
 
@@ -525,7 +434,7 @@ def _cmd_online(args) -> int:
     if not args.quiet:
         status = StatusObserver(write, lambda: f", dropped {sum(driver.parser.dropped.values())}")
     try:
-        view = open_live_view(args, "live", config.noise == "bias-state")
+        view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
         with closed_if_failed(view):
             driver.start()
             scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
@@ -549,7 +458,7 @@ def _cmd_online(args) -> int:
         "telegrams_dropped": dict(driver.dropped),
         "port": args.port,
         "mount": list(args.mount),
-        **config.summary(),
+        **slam.config.summary(),
     }
     return _finish_session(stats, extra, args, result, view, keeper, slam)
 
@@ -565,8 +474,6 @@ def _cmd_replay(args) -> int:
     recording = not bag and path.is_file() and is_recording(path)
     if not bag and (args.scan_topic or args.odom_topic):
         raise LineslamError(f"--scan-topic and --odom-topic apply to ROS bags; {path} is not one")
-    if args.backend is None:  # a recording is mapped again as the live session mapped it
-        args.backend = REAL_BACKENDS["online" if recording else "replay"]
     if recording:
         return _replay_recording(path, args)
     return _replay_log(path, args, bag)
@@ -582,13 +489,15 @@ def _replay_recording(path: Path, args) -> int:
     from slam.sources import recording_scans
 
     for option in ("odometry", "relations", "odometry_noise", "tolerance"):
-        if getattr(args, option) is not None:
+        if vars(args)[option] is not None:
             flag = option.replace("_", "-")
             raise LineslamError(f"--{flag} applies to CARMEN logs; {path} is a lineslam recording")
-    if args.backend not in LIVE_ESTIMATORS:
+    # a recording is mapped again as the live session mapped it
+    config = _config(args, backend=REAL_BACKENDS["online"])
+    if config.backend not in LIVE_ESTIMATORS:
         raise LineslamError(
             f"a recording maps with a live back end ({', '.join(LIVE_ESTIMATORS)}), "
-            f"not {args.backend}"
+            f"not {config.backend}"
         )
     from slam.jobs.live_view import closed_if_failed, open_live_view
 
@@ -596,11 +505,10 @@ def _replay_recording(path: Path, args) -> int:
     scans, truncated = recording_scans(path)
     if args.steps is not None:
         scans = scans[: args.steps]
-    config = _config(args)
     mount = recording_mount(path) or (0.0, 0.0, 0.0)
     slam = _live_slam(config, mount)
     keeper = ScanKeeper() if args.out else None
-    view = open_live_view(args, "live", config.noise == "bias-state")
+    view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
     with closed_if_failed(view):
         result, stats = map_live(
             iter(scans), slam, observer=Observers(view and view.observer, keeper)
@@ -609,7 +517,7 @@ def _replay_recording(path: Path, args) -> int:
         "log": str(path),
         "truncated_last_record": truncated,
         "mount": list(mount),
-        **config.summary(),
+        **slam.config.summary(),
     }
     return _finish_session(stats, extra, args, result, view, keeper, slam)
 
@@ -618,12 +526,12 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     """A CARMEN log, or a ROS bag read into one (:mod:`sensors.rosbag`)."""
     from sensors.carmen import read_carmen
     from sensors.rosbag import read_bag
-    from slam.jobs.live_view import closed_if_failed, open_live_view
-    from slam.io.map_export import ScanKeeper
-    from slam.pipeline import Observers, ProgressObserver
     from slam.evaluation.relations import DEFAULT_TOLERANCE, read_relations
-    from slam.jobs.replay import parse_odometry_noise, replay_log
+    from slam.io.map_export import ScanKeeper
     from slam.io.report import describe_replay
+    from slam.jobs.live_view import closed_if_failed, open_live_view
+    from slam.jobs.replay import parse_odometry_noise, replay_log
+    from slam.pipeline import Observers, ProgressObserver
 
     out = _outputs(args)
     relations = read_relations(args.relations) if args.relations else None
@@ -631,7 +539,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     log = read_bag(path, args.scan_topic, args.odom_topic) if bag else read_carmen(path)
     mode = args.odometry or "log"
     config = _config(args)
-    view = open_live_view(args, mode, config.noise == "bias-state")
+    view = open_live_view(_viewer(args), mode, config.noise == "bias-state")
     steps = len(log.readings) if args.steps is None else min(args.steps, len(log.readings))
     progress = ProgressObserver(steps, path.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper() if out is not None else None
@@ -659,8 +567,8 @@ def _replay_log(path: Path, args, bag: bool) -> int:
 
 
 def _cmd_eval(args) -> int:
-    from slam.io.outputs import read_tum
     from slam.evaluation.relations import evaluate_relations, read_relations
+    from slam.io.outputs import read_tum
     from slam.io.report import describe_eval
 
     relations = read_relations(args.relations)
@@ -680,373 +588,24 @@ def _cmd_eval(args) -> int:
     return 0
 
 
-# --- the parser --------------------------------------------------------------------------------
+def _cmd_config(args) -> int:
+    file_values = read_config(args.config) if args.config else None
+    print(dump_config(resolve(args.for_command, file_values)), end="")
+    return 0
 
 
-def _parents() -> dict[str, argparse.ArgumentParser]:
-    """The option groups several commands share."""
-
-    def parent():
-        return argparse.ArgumentParser(add_help=False)
-
-    output = parent()
-    output.add_argument("--json", action="store_true", help="print the summary as JSON")
-    output.add_argument("--quiet", action="store_true", help="no progress bar or live status")
-
-    seeded = parent()
-    seeded.add_argument("--seed", type=non_negative_int, default=0, help="random seed (0)")
-    seeded.add_argument("--steps", type=step_count, default=None, help="only the first K steps")
-
-    viewer = parent()
-    viewer.add_argument(
-        "--rrd",
-        default=None,
-        metavar="FILE",
-        help="write the rerun recording to this .rrd file as the run goes",
-    )
-    viewer.add_argument(
-        "--spawn", action="store_true", help="open the rerun viewer and watch the map grow"
-    )
-    viewer.add_argument(
-        "--connect",
-        default=None,
-        metavar="URL",
-        help="send the recording to a running viewer (rerun+http://HOST:PORT/proxy)",
-    )
-    viewer.add_argument(
-        "--serve",
-        type=port_number,
-        nargs="?",
-        const=9877,
-        default=None,
-        metavar="PORT",
-        help="serve the recording over gRPC on PORT (9877) for viewers to connect to",
-    )
-    viewer.add_argument(
-        "--view-rate",
-        type=non_negative_float,
-        default=30.0,
-        metavar="HZ",
-        help="the most sends a second to the recording (30; 0 sends every scan)",
-    )
-
-    engine = parent()
-    engine.add_argument(
-        "--ekf-engine",
-        default="sparse",
-        choices=EKF_ENGINES,
-        help="the EKF's implementation: our block-sparse one (default), or filterpy's "
-        "ExtendedKalmanFilter end to end (dense, slower)",
-    )
-
-    noise = parent()
-    noise.add_argument(
-        "--noise", default="inflated", choices=NOISE_CHOICES, help="line noise policy (inflated)"
-    )
-
-    mapping = parent()
-    mapping.add_argument(
-        "--association",
-        default="jcbb",
-        choices=ASSOCIATION_METHODS,
-        help="data association (default jcbb)",
-    )
-    mapping.add_argument(
-        "--update",
-        default="stacked",
-        choices=UPDATE_MODES,
-        help="EKF: one stacked update per scan, or one update per line",
-    )
-    mapping.add_argument(
-        "--robust",
-        default="none",
-        choices=ROBUST_KERNELS,
-        help="robust kernel on the line factors (isam2 and batch back ends)",
-    )
-    return {
-        "output": output,
-        "seeded": seeded,
-        "viewer": viewer,
-        "engine": engine,
-        "noise": noise,
-        "mapping": mapping,
-        "front": _front_parent("none", None),
-        "front-live": _front_parent("icp", REAL_KEYFRAMES),
-    }
-
-
-def _front_parent(default: str, keyframes) -> argparse.ArgumentParser:
-    """The front-end options with the command's own defaults (a fresh parser each time: the
-    actions of a parent are shared by every child, and so would be its defaults)."""
-    front = argparse.ArgumentParser(add_help=False)
-    front.add_argument(
-        "--front-end",
-        default=default,
-        choices=FRONT_ENDS,
-        help="icp: the motion between scans from point-to-line ICP, fused with the odometry; "
-        f"none: the odometry as it is (default {default})",
-    )
-    front.add_argument(
-        "--loop-closure",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="recognise revisited places by scan matching and add them to the graph as robust "
-        "pose constraints (isam2 and batch back ends; default: "
-        + ("on where the back end holds them)" if default == "icp" else "off)"),
-    )
-    front.set_defaults(real_defaults=default == "icp")
-    shown = "every" if keyframes is None else (f"{keyframes[0]:g},{math.degrees(keyframes[1]):g}")
-    front.add_argument(
-        "--keyframes",
-        type=keyframe_rule,
-        default=keyframes,
-        metavar="D,DEG|every",
-        help="only a scan D m of travel or DEG degrees of turn after the last keyframe updates "
-        f"the map (the others are matched and predicted); every: each scan (default {shown})",
-    )
-    return front
-
-
-def _backend_option(p, choices=ESTIMATOR_NAMES, default="ekf", shown=None) -> None:
-    p.add_argument(
-        "--backend",
-        default=default,
-        choices=choices,
-        help=f"SLAM back end (default {shown or default}): "
-        + "; ".join(f"{name}: {ESTIMATORS[name].description}" for name in choices),
-    )
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(
-        prog="lineslam",
-        description="Line-feature SLAM for SICK PLS/LMS scanners with random and systematic "
-        "line uncertainty (Diosi & Kleeman, ACRA 2003).",
-    )
-    parser.add_argument("--version", action="version", version=f"lineslam {package_version()}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    P = _parents()
-
-    # the options of the commands that map: run (a scenario) and replay (a log)
-    def mapping_command(front: str):
-        return [P[k] for k in ("noise", "mapping", front, "engine", "seeded", "viewer", "output")]
-
-    demo = sub.add_parser(
-        "demo",
-        parents=[P["seeded"], P["output"], P["engine"]],
-        help="the main job: naive vs inflated vs bias-state vs correlated SLAM on the default "
-        "scenario",
-        description="Run the EKF (and the other --backends) with each noise policy on the same "
-        "simulated corridor-loop data; print a table and write demo.rrd, summary.json, "
-        "report.md and PNG figures (the recording and figures show the EKF runs).",
-    )
-    demo.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
-    demo.add_argument(
-        "--backends",
-        type=choice_list(ESTIMATOR_NAMES),
-        default=("ekf", "isam2"),
-        help="back ends to compare (default ekf,isam2; ekf-fej and batch also available)",
-    )
-    demo.add_argument(
-        "--noise",
-        type=choice_list(NOISE_CHOICES),
-        default=POLICIES,
-        help="noise policies (default " + ",".join(POLICIES) + "; also inflated-sources, "
-        "correlated-consider)",
-    )
-    demo.set_defaults(func=_cmd_demo)
-
-    run = sub.add_parser(
-        "run",
-        parents=mapping_command("front"),
-        help="run SLAM on a simulated scenario",
-        description="Simulate a scenario (seeded), run the SLAM back end on it, and report "
-        "accuracy and consistency; with --out, write summary.json, TUM trajectories and the map.",
-    )
-    run.add_argument(
-        "--scenario", default="corridor-loop", help="scenario name (lineslam scenarios)"
-    )
-    _backend_option(run)
-    run.add_argument("--out", default=None, help="output folder for summary.json and files")
-    run.set_defaults(func=_cmd_run)
-
-    cmp_ = sub.add_parser(
-        "compare",
-        parents=[P["engine"], P["output"]],
-        help="Monte Carlo comparison of back ends and noise policies",
-        description="Run N simulated runs (each with its own scanner and noise, seed S+i) "
-        "through every back end x noise policy and report consistency (ANEES against the chi2 "
-        "band) and accuracy.",
-    )
-    cmp_.add_argument("--scenario", default="corridor-loop")
-    cmp_.add_argument("--runs", type=positive_int, default=20)
-    cmp_.add_argument(
-        "--backends",
-        type=choice_list(ESTIMATOR_NAMES),
-        default=("ekf",),
-        help="comma-separated: " + ", ".join(ESTIMATOR_NAMES),
-    )
-    cmp_.add_argument(
-        "--noise",
-        type=choice_list(NOISE_CHOICES),
-        default=POLICIES,
-        help="comma-separated (default " + ",".join(POLICIES) + "): " + ", ".join(NOISE_CHOICES),
-    )
-    cmp_.add_argument("--seed", type=non_negative_int, default=0)
-    cmp_.add_argument(
-        "--steps", type=step_count, default=None, help="only the first K steps of each run"
-    )
-    cmp_.add_argument("--out", default="out/compare")
-    cmp_.add_argument(
-        "--workers",
-        type=positive_int,
-        default=None,
-        help="local processes (default: the machine's cores; 1 = in this process)",
-    )
-    cmp_.add_argument("--scheduler", default=None, help="tcp://HOST:PORT of a Dask scheduler")
-    cmp_.add_argument(
-        "--dask-local",
-        type=positive_int,
-        default=None,
-        metavar="K",
-        help="start a local Dask cluster of K workers on 127.0.0.1",
-    )
-    cmp_.set_defaults(func=_cmd_compare)
-
-    emu = sub.add_parser(
-        "emulate",
-        help="an emulated PLS/LMS on a pseudo-terminal",
-        description="Open a pty that behaves like the scanner: it answers the commands, streams "
-        "B0 telegrams of the simulator driving a scenario at the link's rate, and can inject "
-        "faults.",
-    )
-    emu.add_argument("--scenario", default="corridor-loop")
-    emu.add_argument("--baud", type=int, default=9600, choices=[9600, 19200, 38400, 500000])
-    emu.add_argument("--model", default="pls", choices=["pls", "lms"])
-    emu.add_argument(
-        "--faults", type=probability, default=0.0, help="probability of a fault per telegram"
-    )
-    emu.add_argument("--link", default=None, help="create this symlink to the pty")
-    emu.add_argument(
-        "--odometry-out",
-        default=None,
-        help="write the robot's odometry as CARMEN ODOM lines to this file/FIFO/pty",
-    )
-    emu.add_argument("--seed", type=non_negative_int, default=0)
-    emu.set_defaults(func=_cmd_emulate)
-
-    onl = sub.add_parser(
-        "online",
-        parents=[P["noise"], P["front-live"], P["engine"], P["viewer"], P["output"]],
-        help="map live from a PLS/LMS on a serial port (or an emulator's pty)",
-        description="Map live (by default iSAM2 with the ICP front end, keyframes and loop "
-        "closure); without odometry the scan matching stands in for it, and where a match "
-        "fails the motion model is a random walk. --record keeps every telegram for lineslam "
-        "replay.",
-    )
-    onl.add_argument("--port", required=True, help="serial device or pty")
-    onl.add_argument(
-        "--mount",
-        type=mount_pose,
-        default=(0.0, 0.0, 0.0),
-        metavar="X,Y,DEG",
-        help="the laser's position (m) and heading (degrees) on the robot (default 0,0,0)",
-    )
-    onl.add_argument("--model", default="pls", choices=["pls", "lms"])
-    onl.add_argument("--baud", type=int, default=9600, choices=[9600, 19200, 38400, 500000])
-    onl.add_argument(
-        "--odometry",
-        default="none",
-        help="none (random walk) or carmen:PATH (ODOM lines from a file/FIFO/pty)",
-    )
-    _backend_option(onl, LIVE_ESTIMATORS, REAL_BACKENDS["online"])
-    onl.add_argument("--record", default=None, help="append every telegram to this file")
-    onl.add_argument("--scans", type=positive_int, default=100, help="stop after N scans (100)")
-    onl.add_argument("--out", default=None, help="write summary.json here")
-    onl.set_defaults(func=_cmd_online)
-
-    rep = sub.add_parser(
-        "replay",
-        parents=mapping_command("front-live"),
-        help="map a recorded log: a CARMEN log, a ROS bag, or a recording of lineslam online",
-        description="Map a CARMEN log (FLASER/ROBOTLASER1/ODOM/PARAM; plain, .gz, .bz2 or .xz) "
-        "or a ROS bag (sensor_msgs/LaserScan with nav_msgs/Odometry or /tf) with any back end; "
-        "by default the whole graph (batch), with the ICP front end, keyframes every 0.5 m or "
-        "20 degrees and loop closure. --odometry log uses the poses logged on the laser lines "
-        "as odometry (raw logs); --odometry synthetic treats them as the reference trajectory "
-        "(the 'corrected' logs) and simulates noisy odometry from them. A recording of "
-        "lineslam online is mapped again bit for bit (with isam2, as online maps, unless "
-        "--backend says otherwise).",
-    )
-    rep.add_argument(
-        "log",
-        help="a CARMEN log, a ROS bag (ROS 1 .bag, or a ROS 2 bag folder or its .db3 / .mcap), "
-        "or a recording (lineslam online --record)",
-    )
-    rep.add_argument(
-        "--scan-topic", default=None, help="a bag's sensor_msgs/LaserScan topic (if several)"
-    )
-    rep.add_argument(
-        "--odom-topic", default=None, help="a bag's nav_msgs/Odometry topic (if several)"
-    )
-    _backend_option(
-        rep,
-        default=None,
-        shown=f"{REAL_BACKENDS['replay']} for a log, {REAL_BACKENDS['online']} for a recording",
-    )
-    rep.add_argument(
-        "--odometry",
-        default=None,
-        choices=ODOMETRY_MODES,
-        help="log (default): the logged robot poses are odometry; synthetic: they are the "
-        "reference and odometry is simulated from them",
-    )
-    rep.add_argument(
-        "--odometry-noise",
-        default=None,
-        metavar="NAME=VALUE,...",
-        help="odometry noise model (alpha1..alpha4, wheel_radius_error_left/right, "
-        "wheel_base_error, wheel_base); default the replay model (see README)",
-    )
-    rep.add_argument("--relations", default=None, help="score the trajectory on this file")
-    rep.add_argument(
-        "--tolerance", type=float, default=None, help="stamp tolerance for --relations (s)"
-    )
-    rep.add_argument("--out", default=None, help="write summary.json, TUM files and map.json")
-    rep.set_defaults(func=_cmd_replay)
-
-    ev = sub.add_parser(
-        "eval",
-        help="score a trajectory on ground-truth relations (Kuemmerle et al. 2009)",
-        description="Match each relation's two stamps to the trajectory's poses, compose the "
-        "SE(2) relative pose and report mean ± std of the absolute and squared translational "
-        "and rotational errors. Refuses when fewer than 90 %% of the relations match.",
-    )
-    ev.add_argument("--relations", required=True, help="relations file (t1 t2 dx dy dz r p yaw)")
-    ev.add_argument("--trajectory", required=True, help="TUM trajectory (t x y z qx qy qz qw)")
-    ev.add_argument(
-        "--tolerance", type=float, default=0.01, help="stamp tolerance in seconds (0.01)"
-    )
-    ev.add_argument("--out", default=None, help="write summary.json here")
-    ev.add_argument("--json", action="store_true", help="print the result as JSON")
-    ev.set_defaults(func=_cmd_eval)
-
-    scen = sub.add_parser("scenarios", help="list the named scenarios")
-    scen.add_argument("--json", action="store_true", help="print the list as JSON")
-    scen.set_defaults(func=_cmd_scenarios)
-
-    paper = sub.add_parser(
-        "paper",
-        help="reproduce the paper's experiments (Figs. 2, 5-7, 10-13)",
-        description="Simulate the paper's quantizer, bias and corner experiments and write "
-        "paper.json, paper.md and PNG figures.",
-    )
-    paper.add_argument("--out", default="out/paper", help="output folder (default out/paper)")
-    paper.add_argument("--scans", type=scan_count, default=3000, help="scans per position (3000)")
-    paper.add_argument("--seed", type=non_negative_int, default=2003, help="random seed (2003)")
-    paper.add_argument("--json", action="store_true", help="print the summary as JSON")
-    paper.set_defaults(func=_cmd_paper)
-    return parser
+_COMMANDS = {
+    "demo": _cmd_demo,
+    "run": _cmd_run,
+    "compare": _cmd_compare,
+    "emulate": _cmd_emulate,
+    "online": _cmd_online,
+    "replay": _cmd_replay,
+    "eval": _cmd_eval,
+    "scenarios": _cmd_scenarios,
+    "paper": _cmd_paper,
+    "config": _cmd_config,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1061,7 +620,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        return int(args.func(args))
+        return int(_COMMANDS[args.command](args))
     except LineslamError as exc:
         print(f"lineslam {args.command}: error: {exc}", file=sys.stderr)
         return 1

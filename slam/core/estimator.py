@@ -10,15 +10,18 @@ this order every scan::
     correct(observations)    # matched lines update, new lines become landmarks
     landmark(j)              # the landmarks' current estimates (for their extents)
 
-and once at the end ``finish(result)``. The EKF, the FEJ EKF (:mod:`slam.backends.ekf`), iSAM2 and
-batch Levenberg-Marquardt (:mod:`slam.backends.graph`) implement it; :mod:`slam.backends.registry` names them.
+and once at the end ``finish(result)``. The EKF, the FEJ EKF (:mod:`slam.backends.ekf`), iSAM2
+and batch Levenberg-Marquardt (:mod:`slam.backends.graph`) implement it;
+:mod:`slam.backends.registry` names them. Capabilities beyond it are protocols an estimator
+class derives from: :class:`PoseGraph` (past poses, loop constraints, relative poses) and
+:class:`PoseCloning` (a filter's pose clones).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -37,6 +40,10 @@ class EstimatorError(LineslamError):
     """An estimator cannot do what it was asked. Refused observations (see
     :func:`check_observations`) leave every estimator as it was, and so does an EKF update that
     fails numerically; a graph whose iSAM2 update fails cannot go on."""
+
+
+class FilterError(EstimatorError):
+    """The filter could not perform an operation (the state is left unchanged)."""
 
 
 @dataclass(frozen=True)
@@ -409,3 +416,46 @@ class Estimator(Protocol):
 
     def finish(self, result: RunResult) -> RunResult:
         """The reported result of a finished run (a smoother's own trajectory and marginals)."""
+
+
+@runtime_checkable
+class PoseGraph(Protocol):
+    """An estimator that holds past poses as variables, and so takes loop constraints and
+    gives the relative pose of two steps with its covariance (the graph back ends). An
+    estimator class declares it by deriving from it; :mod:`slam.backends.registry` reads that
+    declaration."""
+
+    def pose_at(self, k: int) -> np.ndarray:
+        """The current estimate (3,) of step k's pose."""
+
+    def relative_pose(self, k_from: int, k_to: int) -> tuple[np.ndarray, np.ndarray]:
+        """Step ``k_to``'s pose seen from step ``k_from`` (3,) and its (3, 3) covariance, as the
+        estimate stands now (both steps with a pose variable)."""
+
+    def add_constraints(self, constraints) -> None:
+        """Add loop constraints (:class:`slam.frontend.loop_closure.LoopConstraint`)."""
+
+    @property
+    def solved(self) -> bool:
+        """Whether the finished solution that :meth:`relative_poses` reads exists."""
+
+    def relative_poses(self, pairs) -> tuple[np.ndarray, np.ndarray]:
+        """For (N, 2) step pairs ``(i, j)``: the pose of j seen from i (N, 3) and its (N, 3, 3)
+        covariance, in the finished solution."""
+
+
+@runtime_checkable
+class PoseCloning(Protocol):
+    """A filter that can freeze a copy of its current pose with its cross-covariance to the
+    state, and give the joint covariance of such a clone and the current pose later (the
+    relative poses of a filter: :class:`slam.evaluation.relations.FilterRelations`). An
+    estimator class declares it by deriving from it."""
+
+    def clone_pose(self) -> int:
+        """Freeze the current pose; returns the clone's id."""
+
+    def clone_joint(self, clone: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(pose then (3,), pose now (3,), their (6, 6) joint covariance)."""
+
+    def release_clone(self, clone: int) -> None:
+        """Forget a clone."""

@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from features import FeatureError, Pose2, wrap_angle
+from sensors.odometry import Odometry
 
 
 def sensor_pose(pose, T_robot_laser: Pose2) -> tuple[np.ndarray, np.ndarray]:
@@ -112,3 +113,11 @@ def composed_with_covariance(pose, cov, delta, delta_cov) -> tuple[np.ndarray, n
     ``F_pose cov F_poseᵀ + F_delta delta_cov F_deltaᵀ``."""
     new, F_pose, F_delta = motion(pose, delta)
     return new, F_pose @ cov @ F_pose.T + F_delta @ delta_cov @ F_delta.T
+
+
+def dead_reckoning(pose0: np.ndarray, odometry: list[Odometry]) -> np.ndarray:
+    """(K + 1, 3) odometry integrated from the start pose."""
+    poses = [np.asarray(pose0, dtype=float)]
+    for o in odometry:
+        poses.append(motion(poses[-1], o.delta)[0])
+    return np.array(poses)

@@ -7,20 +7,13 @@ EKF's world-frame error, the graph's body-frame error: see :attr:`RunResult.nees
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from features import BIAS_PARAMETERS, wrap_angle
 from slam.core.result import RunResult
-
-
-def chi2_band(dof: int, runs: int = 1, probability: float = 0.95) -> tuple[float, float]:
-    """Two-sided ``probability`` interval of the mean of ``runs`` chi-square(dof) values
-    (``runs * mean ~ chi2(runs * dof)``)."""
-    from scipy.stats import chi2
-
-    tail = 0.5 * (1.0 - probability)
-    low, high = chi2.ppf([tail, 1.0 - tail], runs * dof) / runs
-    return float(low), float(high)
+from slam.core.statistics import chi2_band, nees
 
 
 def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -28,11 +21,6 @@ def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     e = np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float)
     e[:, 2] = wrap_angle(e[:, 2])
     return e
-
-
-def nees(errors: np.ndarray, covariances: np.ndarray) -> np.ndarray:
-    """(N,) normalised estimation error squared of (N, k) errors with (N, k, k) covariances."""
-    return np.einsum("ni,ni->n", errors, np.linalg.solve(covariances, errors[..., None])[..., 0])
 
 
 def pose_nees(result: RunResult) -> np.ndarray:
@@ -135,6 +123,44 @@ def score_association(
             made += 1
             correct += labels.get(int(record.assignment[i]), -2) == true_line
     return correct, made, possible
+
+
+class AssociationScore:
+    """An observer of a run (:func:`slam.pipeline.run`) that scores the association against
+    the truth of a source that knows each beam's wall (a simulation): every step that updated
+    the map, by :func:`score_association`; :meth:`scored` puts the totals and the landmarks'
+    true-line labels into the run's result. Without that truth it scores nothing."""
+
+    def __init__(self, wall_line_ids, min_length: float = 0.0):
+        self.wall_line_ids, self.min_length = wall_line_ids, min_length
+        self.labels: dict[int, int] = {}
+        self.correct = self.total = self.possible = 0
+
+    def on_step(self, k, step, record, slam) -> None:
+        if step.wall_ids is None or self.wall_line_ids is None or not record.keyframe:
+            return
+        c, t, p = score_association(
+            record, step.wall_ids, self.wall_line_ids, self.labels, self.min_length
+        )
+        self.correct, self.total, self.possible = (
+            self.correct + c,
+            self.total + t,
+            self.possible + p,
+        )
+
+    def finish(self, slam) -> None:
+        pass
+
+    def scored(self, result: RunResult) -> RunResult:
+        """``result`` with the association's counts and each landmark's label (-1: none)."""
+        L = len(result.landmarks)
+        return replace(
+            result,
+            landmark_labels=np.array([self.labels.get(j, -1) for j in range(L)], dtype=int),
+            association_correct=self.correct,
+            association_total=self.total,
+            association_possible=self.possible,
+        )
 
 
 def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = None) -> dict:

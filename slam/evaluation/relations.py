@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from features import LineslamError, wrap_angle
+from slam.core.se2 import relative_poses, relative_with_covariance
+from slam.core.statistics import chi2_band
 
 #: stamps closer than this (s) are the same instant (CARMEN prints microseconds)
 DEFAULT_TOLERANCE = 0.01
@@ -94,13 +96,6 @@ def relations_from_trajectory(stamps, poses, pairs) -> Relations:
     stamps, poses = np.asarray(stamps, float), np.asarray(poses, float)
     i, j = np.asarray(pairs, int).T
     return Relations(stamps[i], stamps[j], relative_poses(poses[i], poses[j]))
-
-
-def relative_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 3) ``a⁻¹ · b`` for (N, 3) SE(2) poses."""
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    return np.column_stack((c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[:, 2] - a[:, 2])))
 
 
 def match_stamps(stamps: np.ndarray, query: np.ndarray, tolerance: float) -> np.ndarray:
@@ -215,10 +210,7 @@ def nees_summary(values: np.ndarray, dof: int = 3, probability: float = 0.95) ->
     """Mean, median and the fractions below, inside and above the two-sided ``probability``
     interval of chi-square(dof), over the finite per-relation NEES values (``undefined``
     counts the others: a singular covariance, or both stamps on one pose)."""
-    from scipy.stats import chi2
-
-    tail = 0.5 * (1.0 - probability)
-    low, high = (float(v) for v in chi2.ppf([tail, 1.0 - tail], dof))
+    low, high = chi2_band(dof, 1, probability)
     values = np.asarray(values, dtype=float)
     finite = values[np.isfinite(values)]
     if finite.size == 0:
@@ -304,8 +296,6 @@ class FilterRelations:
         """For step pairs ``(i, j)``: the pose of j seen from i (N, 3) and its (N, 3, 3)
         covariance; nan for a pair that was not tracked (its steps were not both mapped, or
         they are one step)."""
-        from slam.backends.keyframe_bridge import relative_with_covariance
-
         pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
         rels = np.full((len(pairs), 3), np.nan)
         covs = np.full((len(pairs), 3, 3), np.nan)

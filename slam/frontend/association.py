@@ -1,4 +1,4 @@
-"""Data association of extracted lines with line landmarks, and the map's segment extents.
+"""Data association of extracted lines with line landmarks.
 
 Individual compatibility of a line i and a landmark j needs both
 
@@ -31,27 +31,19 @@ skipped, not forced.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
-from features import FeatureError, Pose2
+from features import FeatureError
+from slam.core.extents import Extents
 from slam.core.models import mount_array
+from slam.core.statistics import chi2_quantile
 
 NEW = -1  # a new landmark
 SKIP = -2  # ambiguous or too weak: not used
 #: nearest neighbour with an ambiguity test, or joint compatibility branch and bound
 ASSOCIATION_METHODS = ("nn", "jcbb")
-
-
-@lru_cache(maxsize=256)
-def chi2_quantile(p: float, dof: int) -> float:
-    """The chi-square(dof) quantile of probability p (cached: gates are asked for per scan)."""
-    from scipy.stats import chi2
-
-    return float(chi2.ppf(p, dof))
 
 
 @dataclass(frozen=True)
@@ -84,50 +76,6 @@ class AssociationConfig:
     @property
     def novelty_gate(self) -> float:
         return chi2_quantile(self.novelty_probability, 2)
-
-
-class Extents:
-    """World-frame extent of each landmark's wall: an interval of the coordinate along the
-    line's direction ``(-sin alpha, cos alpha)``, grown as more of the wall is seen."""
-
-    def __init__(self) -> None:
-        self.lo: list[float] = []
-        self.hi: list[float] = []
-
-    def __len__(self) -> int:
-        return len(self.lo)
-
-    def add(self, interval) -> None:
-        self.lo.append(float(interval[0]))
-        self.hi.append(float(interval[1]))
-
-    def extend(self, j: int, interval) -> None:
-        self.lo[j] = min(self.lo[j], float(interval[0]))
-        self.hi[j] = max(self.hi[j], float(interval[1]))
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.array(self.lo), np.array(self.hi)
-
-    def segment(self, j: int, line_world) -> np.ndarray:
-        """(2, 2) world end points of landmark j's extent on its current line estimate."""
-        alpha, d = line_world
-        n = np.array([math.cos(alpha), math.sin(alpha)])
-        u = np.array([-n[1], n[0]])
-        return np.array([d * n + self.lo[j] * u, d * n + self.hi[j] * u])
-
-
-def project_on_lines(endpoints_world: np.ndarray, lines_world: np.ndarray) -> np.ndarray:
-    """Intervals (m, L, 2) of m segments' end points (m, 2, 2) projected on L lines' directions."""
-    u = np.column_stack((-np.sin(lines_world[:, 0]), np.cos(lines_world[:, 0])))  # (L, 2)
-    t = np.einsum("mkc,lc->mlk", endpoints_world, u)  # (m, L, 2)
-    return np.sort(t, axis=2)
-
-
-def endpoints_to_world(endpoints_sensor, pose, T_robot_laser: Pose2) -> np.ndarray:
-    """(m, 2, 2) sensor-frame end points -> world frame with the estimated robot pose."""
-    T_world_laser = Pose2(*pose).compose(T_robot_laser)
-    pts = np.asarray(endpoints_sensor, dtype=float).reshape(-1, 2)
-    return T_world_laser.transform_points(pts).reshape(-1, 2, 2)
 
 
 @dataclass

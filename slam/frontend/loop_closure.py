@@ -29,6 +29,7 @@ import numpy as np
 
 from features import LineslamError, Pose2, Scan
 from sensors.odometry import relative_pose
+from slam.core.motion_filter import MotionFilter
 from slam.frontend.scan_matching import ScanMatchConfig, conjugate, laser_points
 
 
@@ -38,8 +39,12 @@ class LoopClosureError(LineslamError):
 
 @dataclass(frozen=True)
 class LoopClosureConfig:
-    """Parameters of the loop closer (SI units, radians)."""
+    """Parameters of the loop closer (SI units, radians); ``enabled`` says whether the recipe
+    has one (:func:`slam.line_slam.build_line_slam`). Its keyframes (the places a revisit is
+    matched against) follow their own rule, ``keyframe_distance`` and ``keyframe_angle``, with
+    the recipe's :class:`~slam.core.motion_filter.MotionFilter`."""
 
+    enabled: bool = False
     keyframe_distance: float = 0.5
     keyframe_angle: float = math.radians(20.0)
     every: int = 5
@@ -102,7 +107,7 @@ class LoopCloser:
         self.keyframes: list[tuple[int, float, np.ndarray]] = []  # (step, travel, points)
         self.travel = 0.0
         self._last_pose: np.ndarray | None = None
-        self._last_key_pose: np.ndarray | None = None
+        self._places = MotionFilter(self.config.keyframe_distance, self.config.keyframe_angle)
         self.attempts = 0
         self.calls = 0
         self.searches = 0
@@ -129,20 +134,10 @@ class LoopCloser:
         if self.calls % cfg.every == 0 and len(points) >= self.match.min_pairs:
             found = self._search(k, pose, estimator, points)
         self.calls += 1
-        if self._due(pose):
+        if self._places.due(pose):
             self.keyframes.append((k, self.travel, points))
-            self._last_key_pose = pose
+            self._places.accept(pose)
         return found
-
-    def _due(self, pose) -> bool:
-        if self._last_key_pose is None:
-            return True
-        step = pose - self._last_key_pose
-        turn = abs(math.remainder(step[2], 2 * math.pi))
-        return bool(
-            np.hypot(*step[:2]) >= self.config.keyframe_distance
-            or turn >= self.config.keyframe_angle
-        )
 
     def _search(self, k, pose, estimator, points) -> list[LoopConstraint]:
         cfg = self.config

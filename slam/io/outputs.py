@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from features import BIAS_PARAMETERS, LineslamError, Pose2, wrap_angle
-from slam.evaluation.metrics import per_step_metrics
 from slam.core.result import RunResult
+from slam.evaluation.metrics import per_step_metrics
 
 
 def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import traceback
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -23,8 +23,10 @@ from features import LineslamError, SystematicParams
 from features.extraction import SharedExtraction
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
-from slam.evaluation.metrics import chi2_band, divergence, per_step_metrics, summarize
-from slam.line_slam import SlamConfig, build_line_slam
+from slam.config import SlamConfig
+from slam.core.statistics import chi2_band
+from slam.evaluation.metrics import divergence, per_step_metrics, summarize
+from slam.line_slam import build_line_slam
 from slam.pipeline import run
 from slam.sources import SimulatedSource
 
@@ -40,6 +42,8 @@ class RunTask:
     pairs: tuple  # ((backend, noise), ...)
     steps: int | None = None
     ekf_engine: str = "sparse"
+    #: the configuration of every pair (its back end and noise policy replaced by the pair's)
+    base: SlamConfig = field(default_factory=SlamConfig)
 
 
 def run_task(task: RunTask) -> dict:
@@ -74,10 +78,11 @@ def _run_task(task: RunTask) -> dict:
                 source = SimulatedSource(
                     scenario, seed=task.seed, steps=task.steps, scanner=scanner
                 )
-            config = SlamConfig(backend=backend_name, noise=noise, ekf_engine=task.ekf_engine)
+            ekf = replace(task.base.ekf, engine=task.ekf_engine)
+            config = replace(task.base, backend=backend_name, noise=noise, ekf=ekf)
             slam = build_line_slam(config, source.pose0, source.T_robot_laser, extract=extract)
             result = run(source, slam)
-            summary = summarize(result, config.summary(), source.true_lines)
+            summary = summarize(result, slam.config.summary(), source.true_lines)
             why = divergence(summary)
             if why is not None:  # a failure, counted with its seed
                 out["pairs"][key] = {"ok": False, "error": why, "trace": ""}

@@ -11,17 +11,19 @@ table, and PNG figures (maps with 2σ bands and trajectories, NEES over time wit
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from features.noise import COMPARED_POLICIES
 from scenarios.library import DEFAULT_SCENARIO, build_scenario
+from slam.config import SlamConfig
 from slam.evaluation.metrics import summarize
-from slam.line_slam import SlamConfig, build_line_slam
 from slam.io.outputs import run_trace, write_json
-from slam.pipeline import Observers, ProgressObserver, run
 from slam.io.report import demo_report, demo_table
+from slam.line_slam import build_line_slam
+from slam.pipeline import Observers, ProgressObserver, run
 from slam.sources import SimulatedSource
 from viz.trace import TraceObserver
 
@@ -36,9 +38,11 @@ def run_policies(
     quiet: bool,
     version: str,
     backend_name: str = "ekf",
-    ekf_engine: str = "sparse",
+    base: SlamConfig | None = None,
 ):
-    """Run every policy on the same data with one back end; returns {policy: (summary, trace)}."""
+    """Run every policy on the same data with one back end, the other settings those of
+    ``base`` (the default configuration); returns {policy: (summary, trace)}."""
+    base = SlamConfig() if base is None else base
     scenario = build_scenario(scenario_name)
     # load the compiled kernels before anything is timed
     warm = SimulatedSource(scenario, seed=seed, steps=3)
@@ -46,12 +50,13 @@ def run_policies(
     out = {}
     for noise in policies:
         source = SimulatedSource(scenario, seed=seed, steps=steps)
-        config = SlamConfig(backend=backend_name, noise=noise, ekf_engine=ekf_engine)
+        config = replace(base, backend=backend_name, noise=noise)
         slam = build_line_slam(config, source.pose0, source.T_robot_laser)
         trace = TraceObserver()
         progress = ProgressObserver(len(source), f"{backend_name}/{noise}", quiet)
         result = run(source, slam, Observers(trace, progress))
-        meta = {"scenario": scenario.name, **config.summary(), "seed": seed, "version": version}
+        meta = {"scenario": scenario.name, **slam.config.summary(), "seed": seed}
+        meta["version"] = version
         summary = summarize(result, meta, source.true_lines)
         summary["trace_s"] = trace.seconds
         out[noise] = (summary, run_trace(trace.data, result))
@@ -80,21 +85,23 @@ def run_demo(
     backends=("ekf", "isam2"),
     policies=POLICIES,
     ekf_engine: str = "sparse",
+    base: SlamConfig | None = None,
 ) -> dict:
     """Run the demo and write every file; returns a summary for the CLI. The recording and the
     figures show the runs of the first back end (the EKF by default); the others add rows to
-    the table and summary.json."""
+    the table and summary.json. ``base`` is the configuration of every run (its back end and
+    noise policy replaced by each row's), with the EKF engine ``ekf_engine``."""
+    base = SlamConfig() if base is None else base
+    base = replace(base, ekf=replace(base.ekf, engine=ekf_engine))
     from viz.slam_figures import write_demo_figures
 
     shown, *rest = backends
     scenario, runs = run_policies(
-        DEFAULT_SCENARIO, seed, steps, policies, quiet, version, shown, ekf_engine
+        DEFAULT_SCENARIO, seed, steps, policies, quiet, version, shown, base
     )
     others = []
     for name in rest:
-        _, extra = run_policies(
-            DEFAULT_SCENARIO, seed, steps, policies, quiet, version, name, ekf_engine
-        )
+        _, extra = run_policies(DEFAULT_SCENARIO, seed, steps, policies, quiet, version, name, base)
         others += [s for s, _ in extra.values()]
     log_s = log_recording(out_dir / "demo.rrd", scenario, runs)
     run_s = sum(s["runtime_s"] - s["trace_s"] for s, _ in runs.values())

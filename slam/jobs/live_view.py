@@ -1,7 +1,7 @@
 """The live view of a command (``run``, ``replay``, ``online``): where its recording goes and
 the observer that sends it as the run maps.
 
-``--rrd FILE`` writes the file as it goes (watched by :class:`viz.rrd_guard.RrdGuard`, so a
+:class:`ViewerOptions` says where: ``--rrd FILE`` writes the file as it goes (watched by :class:`viz.rrd_guard.RrdGuard`, so a
 killed session's file still verifies), ``--spawn`` opens a viewer, ``--connect URL`` sends to a
 running one, ``--serve [PORT]`` serves the recording over gRPC for viewers to connect to; any
 of them at once. ``--view-rate`` caps the sends a second (:mod:`viz.live`).
@@ -11,18 +11,28 @@ from __future__ import annotations
 
 import sys
 from contextlib import contextmanager
+from dataclasses import dataclass
 
-from slam.evaluation.metrics import chi2_band, step_metrics
+from slam.core.statistics import chi2_band
+from slam.evaluation.metrics import step_metrics
 
 
-def watching(args) -> bool:
-    """Whether the command was asked for a recording or a viewer."""
-    return bool(
-        getattr(args, "rrd", None)
-        or getattr(args, "spawn", False)
-        or getattr(args, "connect", None)
-        or getattr(args, "serve", None) is not None
-    )
+@dataclass(frozen=True)
+class ViewerOptions:
+    """Where a command's recording goes: ``rrd`` a file written as it goes, ``spawn`` a viewer
+    opened for it, ``connect`` a running viewer's URL, ``serve`` a gRPC port for viewers (any
+    of them at once); ``view_rate`` the most sends a second (0: every scan)."""
+
+    rrd: str | None = None
+    spawn: bool = False
+    connect: str | None = None
+    serve: int | None = None
+    view_rate: float = 30.0
+
+    @property
+    def watching(self) -> bool:
+        """Whether a recording or a viewer was asked for."""
+        return bool(self.rrd or self.spawn or self.connect or self.serve is not None)
 
 
 class LiveView:
@@ -31,18 +41,20 @@ class LiveView:
     take everything is a one-line warning, not an error: the run's own outputs come first);
     ``seconds`` is what the view cost (observer and closing)."""
 
-    def __init__(self, args, prefix: str, bias: bool = False, walls=None, announce=sys.stderr):
+    def __init__(
+        self, options: ViewerOptions, prefix: str, bias=False, walls=None, announce=sys.stderr
+    ):
         from viz.live import LiveObserver
         from viz.rerun_log import Recording, blueprint
         from viz.rrd_guard import RrdGuard
 
-        self.guard = RrdGuard(args.rrd) if args.rrd else None  # before the file is opened
+        self.guard = RrdGuard(options.rrd) if options.rrd else None  # before the file is opened
         try:
             self.recording = Recording(
-                rrd_path=args.rrd,
-                spawn=args.spawn,
-                connect=args.connect,
-                serve=args.serve,
+                rrd_path=options.rrd,
+                spawn=options.spawn,
+                connect=options.connect,
+                serve=options.serve,
                 blueprint=blueprint([prefix], bias),
             )
         except BaseException:
@@ -55,7 +67,7 @@ class LiveView:
         if walls is not None:
             self.recording.log_walls(prefix, walls)
         self.observer = LiveObserver(
-            self.recording, prefix, step_metrics, chi2_band(3), rate_hz=args.view_rate
+            self.recording, prefix, step_metrics, chi2_band(3), rate_hz=options.view_rate
         )
         self.seconds = 0.0
 
@@ -91,6 +103,8 @@ def closed_if_failed(view: LiveView | None):
         raise
 
 
-def open_live_view(args, prefix: str, bias: bool = False, walls=None) -> LiveView | None:
-    """The live view the command's options ask for, or None."""
-    return LiveView(args, prefix, bias, walls) if watching(args) else None
+def open_live_view(
+    options: ViewerOptions, prefix: str, bias: bool = False, walls=None
+) -> LiveView | None:
+    """The live view ``options`` ask for, or None."""
+    return LiveView(options, prefix, bias, walls) if options.watching else None

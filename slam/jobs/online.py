@@ -14,9 +14,9 @@ import time
 import numpy as np
 
 from features import ExtractionConfig, Scan, extract_lines
+from slam.core.result import RunResult
 from slam.line_slam import LineSlam
 from slam.pipeline import Observers, run
-from slam.core.result import RunResult
 from slam.sources import LiveSource
 
 

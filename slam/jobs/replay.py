@@ -16,9 +16,10 @@ from features.extraction import PLS_SIGMA_R
 from sensors.carmen import CarmenLog
 from sensors.odometry import OdometryModel
 from sensors.quantizer import range_quantum
+from slam.config import SlamConfig
+from slam.core.estimator import PoseCloning, PoseGraph
+from slam.core.result import RunResult
 from slam.evaluation.metrics import summarize
-from slam.line_slam import LineSlam, SlamConfig, build_line_slam
-from slam.pipeline import Observers, run
 from slam.evaluation.relations import (
     DEFAULT_TOLERANCE,
     FilterRelations,
@@ -26,15 +27,15 @@ from slam.evaluation.relations import (
     evaluate_relations,
     matched_pairs,
 )
-from slam.core.result import RunResult
+from slam.line_slam import LineSlam, build_line_slam
+from slam.pipeline import Observers, run
 from slam.sources import REPLAY_ODOMETRY, LogSource
 
 #: Systematic range errors of a SICK LMS 2xx in centimetre mode (b = 0, q_r = 1 cm: it truncates
-#: to whole centimetres). r_b, k and w were set so that, mapping with the logged reference poses
-#: held fixed, the mean NIS per dof of the line updates is about 1: 1.04 on aces-corrected and
-#: 0.93 on the first 1000 scans of fr079-corrected (half these values gave 1.6 and 1.5). r_b =
-#: 3 cm is twice the data sheet's typical +-15 mm: the reference poses' own errors and the
-#: clutter of real rooms add to the scanner's.
+#: to whole centimetres). r_b, k and w were set so that, mapping the corrected logs with the
+#: logged reference poses held fixed, the mean NIS per dof of the line updates is about 1 (the
+#: figures are in docs/real-logs.md). r_b = 3 cm is twice the data sheet's typical +-15 mm: the
+#: reference poses' own errors and the clutter of real rooms add to the scanner's.
 LMS_SYSTEMATIC = SystematicParams(r_b=0.03, k=0.02, w=0.014, b=0.0, q_r=0.01)
 #: The range step (m) of an LMS 2xx in centimetre mode, and of the PLS.
 LMS_QUANTUM = 0.01
@@ -48,11 +49,16 @@ class ReplayError(LineslamError):
     """A replay that cannot run as asked (bad odometry mode or noise model)."""
 
 
-def log_extraction(log: CarmenLog, policy: str | NoisePolicy) -> tuple[ExtractionConfig, str]:
-    """The extraction profile for a log's scanner and its name: a PLS when ``PARAM
-    laser_front_laser_type`` says so, else an LMS whose range quantum is read off the log's
-    ranges (:func:`sensors.quantizer.range_quantum`; 1 cm when it cannot be read)."""
-    if log.params.get("laser_front_laser_type", "").upper() == "PLS":
+def log_extraction(
+    log: CarmenLog, policy: str | NoisePolicy, scanner: str = "auto"
+) -> tuple[ExtractionConfig, str]:
+    """The extraction profile for a log's scanner and its name. ``scanner`` ``auto``: a PLS
+    when ``PARAM laser_front_laser_type`` says so, else an LMS; ``pls`` or ``lms`` as named.
+    An LMS's range quantum is read off the log's ranges
+    (:func:`sensors.quantizer.range_quantum`; 1 cm when it cannot be read)."""
+    if scanner == "auto":
+        scanner = "pls" if log.params.get("laser_front_laser_type", "").upper() == "PLS" else "lms"
+    if scanner == "pls":
         return ExtractionConfig(policy=NoisePolicy.parse(policy)), "pls"
     quantum = range_quantum(reading.scan.ranges for reading in log.readings)
     return lms_extraction(policy, quantum=LMS_QUANTUM if quantum is None else quantum), "lms"
@@ -128,12 +134,12 @@ def replay_log(
     clones (:class:`slam.evaluation.relations.FilterRelations`, tracked during the run)."""
     model = REPLAY_ODOMETRY if model is None else model
     source = LogSource(log, odometry, model, seed=seed, steps=steps)
-    extraction, scanner = log_extraction(log, config.noise)
-    slam = build_line_slam(config, source.pose0, source.T_robot_laser, extraction)
+    extraction, scanner = log_extraction(log, config.noise, config.extraction.scanner)
+    slam = build_line_slam(config, source.pose0, source.T_robot_laser, extraction, scanner=scanner)
     tracker = None
     if relations is not None:  # refused now, not after the whole log, if they cannot match
         matched_pairs(source.stamps, relations, tolerance)
-    if relations is not None and hasattr(slam.estimator, "clone_pose"):
+    if relations is not None and isinstance(slam.estimator, PoseCloning):
         tracker = FilterRelations(source.stamps, relations, tolerance)
         observer = tracker if observer is None else Observers(observer, tracker)
     result = run(source, slam, observer)
@@ -142,9 +148,9 @@ def replay_log(
         duration = float(source.stamps.max() - source.stamps.min())  # a clock may step back
     meta = {
         "log": str(log.path),
-        **config.summary(),
+        **slam.config.summary(),
         "scanner": scanner,
-        "range_quantum_m": extraction.systematic.q_r,
+        "range_quantum_m": slam.extraction.systematic.q_r,
         "odometry": odometry,
         "odometry_noise": model.describe(),
         "reference": "the poses logged on the laser lines" if odometry == "synthetic" else None,
@@ -164,9 +170,10 @@ def replay_log(
 
 def _relations(result, slam, tracker, relations, tolerance, config) -> dict:
     """The relations metric of a replay, with the relative-pose NEES where it is defined."""
-    relative = getattr(slam.estimator, "relative_poses", None)
-    if relative is not None and not slam.estimator.solved:
-        relative = None  # iSAM2 online: its trajectory is each pose as it stood then
+    estimator = slam.estimator
+    relative = None  # iSAM2 online: its trajectory is each pose as it stood then
+    if isinstance(estimator, PoseGraph) and estimator.solved:
+        relative = estimator.relative_poses
     if tracker is not None:
         relative = tracker.relative_poses
     out = evaluate_relations(
