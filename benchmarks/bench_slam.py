@@ -27,8 +27,8 @@ from bench_features import RESULTS, pin_to_one_core, write_section
 from features import Pose2
 from scenarios.library import build_scenario
 from slam.backends.ekf import EKF_ENGINES, LineEKF
-from slam.core.models import observe_line
 from slam.core.extents import Extents
+from slam.core.models import observe_line
 from slam.frontend.association import AssociationConfig, individual_compatibility
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run

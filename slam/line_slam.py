@@ -50,11 +50,11 @@ __all__ = ["LineSlam", "SlamConfig", "StepRecord", "build_line_slam"]
 class StepRecord:
     """What one scan did. ``lines`` are the extracted lines; per line, ``assignment`` is the
     association's verdict (a landmark index, :data:`~slam.frontend.association.NEW` or
-    :data:`~slam.frontend.association.SKIP`), ``landmarks`` the landmark it updated or created (-1 for
-    none) and ``created`` whether it created it. ``pose`` (3,) and ``pose_cov`` (3, 3) after
-    the correction; ``nis`` with ``nis_dof`` degrees of freedom (``nis_dof`` 0 without an
-    update; ``nis`` nan for an estimator that has none); ``bias`` (B,) and ``bias_cov`` (B, B)
-    the bias states."""
+    :data:`~slam.frontend.association.SKIP`), ``landmarks`` the landmark it updated or created (-1
+    for none) and ``created`` whether it created it. ``pose`` (3,) and ``pose_cov`` (3, 3) after the
+    correction; ``nis`` with ``nis_dof`` degrees of freedom (``nis_dof`` 0 without an update;
+    ``nis`` nan for an estimator that has none); ``bias`` (B,) and ``bias_cov`` (B, B) the bias
+    states."""
 
     lines: list[LineFeature]
     assignment: np.ndarray

@@ -7,8 +7,8 @@ import numpy as np
 from features import Pose2
 from features.extraction import LineFeature
 from slam.backends.ekf import LineEKF
-from slam.core.models import observe_line
 from slam.core.extents import Extents, endpoints_to_world
+from slam.core.models import observe_line
 from slam.frontend.association import NEW, SKIP, AssociationConfig, associate
 
 MOUNT = Pose2(0.0, 0.0, 0.0)

@@ -9,8 +9,8 @@ from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.odometry import Odometry, OdometryModel
 from slam.backends.graph import GraphEstimator
-from slam.backends.options import GraphConfig
 from slam.backends.graph_factors import GraphError, Pose2_, scan_factor
+from slam.backends.options import GraphConfig
 from slam.core.estimator import EstimatorError
 from slam.evaluation.metrics import ate_rmse
 from slam.line_slam import SlamConfig, build_line_slam

@@ -7,8 +7,8 @@ import pytest
 
 from slam.backends.graph_factors import Pose2_, body_jacobian
 from slam.backends.keyframe_bridge import bridge, joint_of_steps, keyframe_step
-from slam.core.se2 import relative_jacobians
 from slam.core.models import motion
+from slam.core.se2 import relative_jacobians
 
 
 def compose_cov(delta_a, C_a, delta_b, C_b):

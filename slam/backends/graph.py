@@ -77,11 +77,8 @@ class _GraphView(GaussianMap):
 
 @dataclass
 class GraphEstimator(PoseGraph):
-    """iSAM2 over the poses, the line landmarks and the optional bias variable ``B(0)``.
-
-    ``extents`` is the map's :class:`~slam.frontend.association.Extents` (owned by the recipe): the
-    marginal refresh reads it to find the landmarks near the robot.
-    """
+    """iSAM2 over the poses, the line landmarks and the optional bias variable ``B(0)``;
+    ``extents`` is the map's (owned by the recipe), read to find the landmarks near the robot."""
 
     pose0: np.ndarray
     T_robot_laser: Pose2

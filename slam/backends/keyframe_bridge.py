@@ -1,13 +1,13 @@
 """The steps between two keyframes, smoothed: each step's pose given both keyframes around it,
 and the joint covariance of any two steps.
 
-With keyframes the graph holds a pose variable per keyframe; the odometry between two
-keyframes a and b is one between factor, composed from the increments (``slam.backends.graph``). A step
-s between them is connected to nothing else, so given the two keyframes its pose is the
-linear-Gaussian *bridge* of the odometry chain a → s → b (a Rauch–Tung–Striebel smoother on
-that chain). In world (x, y, θ) coordinates, with the forward composition ``f_s = K_a ⊕ δ_as``
-and its covariance ``W_as = Fu C_as Fuᵀ`` given K_a (``C_as`` the composed odometry covariance
-in K_a's frame, ``Fu`` its rotation into the world):
+With keyframes the graph holds a pose variable per keyframe; the odometry between two keyframes a
+and b is one between factor, composed from the increments (``slam.backends.graph``). A step s
+between them is connected to nothing else, so given the two keyframes its pose is the
+linear-Gaussian *bridge* of the odometry chain a → s → b (a Rauch–Tung–Striebel smoother on that
+chain). In world (x, y, θ) coordinates, with the forward composition ``f_s = K_a ⊕ δ_as`` and its
+covariance ``W_as = Fu C_as Fuᵀ`` given K_a (``C_as`` the composed odometry covariance in K_a's
+frame, ``Fu`` its rotation into the world):
 
     p_s = f_s + G_s (K_b ⊖ f_b),          G_s = W_as F_sbᵀ W_ab⁻¹,
     Cov(p_s, p_t | K_a, K_b) = W_as F_stᵀ − G_s W_ab G_tᵀ     (s ≤ t),

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from features.errors import LineslamError
 from slam.backends.registry import LIVE_ESTIMATORS
-from slam.cli.parser import EVERY_SCAN, build_parser, package_version
+from slam.cli.parser import build_parser, config_flags, package_version
 from slam.config import (
     REAL_BACKENDS,
     SlamConfig,
@@ -61,45 +61,11 @@ def _outputs(args):
     return writable_folder(args.out) if args.out else None
 
 
-#: the options that configure a mapping, and where each goes in the configuration
-_FLAG_PATHS = {
-    "backend": ("backend",),
-    "noise": ("noise",),
-    "association": ("association", "method"),
-    "update": ("ekf", "update"),
-    "ekf_engine": ("ekf", "engine"),
-    "robust": ("graph", "robust"),
-    "front_end": ("front_end", "engine"),
-    "loop_closure": ("loop_closure", "enabled"),
-}
-
-
-def _flags(args) -> dict:
-    """The configuration the command line gives: the options given (not None), in the shape
-    of :func:`slam.config.config_dict` (``--backends`` and ``--noise`` lists of compare and demo
-    choose runs, not a configuration)."""
-    out: dict = {}
-    for dest, path in _FLAG_PATHS.items():
-        value = vars(args).get(dest)
-        if value is None or isinstance(value, tuple):
-            continue
-        table = out
-        for key in path[:-1]:
-            table = table.setdefault(key, {})
-        table[path[-1]] = value
-    rule = vars(args).get("keyframes")
-    if rule == EVERY_SCAN:
-        out["keyframes"] = {"enabled": False}
-    elif rule is not None:
-        out["keyframes"] = {"enabled": True, "distance": rule[0], "turn": rule[1]}
-    return out
-
-
 def _config(args, backend: str | None = None) -> SlamConfig:
     """The configuration of this command: its defaults (``backend`` the default back end
     when given), then ``--config FILE``, then the options given."""
     file_values = read_config(args.config) if vars(args).get("config") else None
-    return resolve(args.command, file_values, _flags(args), backend)
+    return resolve(args.command, file_values, config_flags(args), backend)
 
 
 def _viewer(args) -> ViewerOptions:

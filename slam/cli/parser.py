@@ -119,6 +119,40 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+#: the options that configure a mapping, and where each goes in the configuration
+_FLAG_PATHS = {
+    "backend": ("backend",),
+    "noise": ("noise",),
+    "association": ("association", "method"),
+    "update": ("ekf", "update"),
+    "ekf_engine": ("ekf", "engine"),
+    "robust": ("graph", "robust"),
+    "front_end": ("front_end", "engine"),
+    "loop_closure": ("loop_closure", "enabled"),
+}
+
+
+def config_flags(args) -> dict:
+    """The configuration the command line gives: the options given (not None), in the shape
+    of :func:`slam.config.config_dict` (``--backends`` and ``--noise`` lists of compare and demo
+    choose runs, not a configuration)."""
+    out: dict = {}
+    for dest, path in _FLAG_PATHS.items():
+        value = vars(args).get(dest)
+        if value is None or isinstance(value, tuple):
+            continue
+        table = out
+        for key in path[:-1]:
+            table = table.setdefault(key, {})
+        table[path[-1]] = value
+    rule = vars(args).get("keyframes")
+    if rule == EVERY_SCAN:
+        out["keyframes"] = {"enabled": False}
+    elif rule is not None:
+        out["keyframes"] = {"enabled": True, "distance": rule[0], "turn": rule[1]}
+    return out
+
+
 # --- the parser ----------------------------------------------------------------------------
 
 

@@ -1,13 +1,12 @@
 """Monte Carlo comparison of back ends and noise policies (``lineslam compare``).
 
-Run i draws its own scanner (systematic parameters within the bounds the inflated policy
-assumes), odometry noise and measurement noise, all from the seed ``S + i``; the same simulated
-data goes through every back end x policy pair (the data are regenerated from the same seed, so
-they are identical). Runs execute on any ``concurrent.futures``-style executor: a local process
-pool, or a Dask cluster's executor (:func:`make_executor`). A run that raises inside a back end,
-or that diverged (:func:`slam.evaluation.metrics.divergence`), is recorded as a failure with its seed; a
-task whose *worker* died is resubmitted.
-"""
+Run i draws its own scanner (systematic parameters within the bounds the inflated policy assumes),
+odometry noise and measurement noise, all from the seed ``S + i``; the same simulated data goes
+through every back end x policy pair (the data are regenerated from the same seed, so they are
+identical). Runs execute on any ``concurrent.futures``-style executor: a local process pool, or a
+Dask cluster's executor (:func:`make_executor`). A run that raises inside a back end, or that
+diverged (:func:`slam.evaluation.metrics.divergence`), is recorded as a failure with its seed; a
+task whose *worker* died is resubmitted."""
 
 from __future__ import annotations
 

@@ -1,11 +1,11 @@
 """The live view of a command (``run``, ``replay``, ``online``): where its recording goes and
 the observer that sends it as the run maps.
 
-:class:`ViewerOptions` says where: ``--rrd FILE`` writes the file as it goes (watched by :class:`viz.rrd_guard.RrdGuard`, so a
-killed session's file still verifies), ``--spawn`` opens a viewer, ``--connect URL`` sends to a
-running one, ``--serve [PORT]`` serves the recording over gRPC for viewers to connect to; any
-of them at once. ``--view-rate`` caps the sends a second (:mod:`viz.live`).
-"""
+:class:`ViewerOptions` says where: ``--rrd FILE`` writes the file as it goes (watched by
+:class:`viz.rrd_guard.RrdGuard`, so a killed session's file still verifies), ``--spawn`` opens a
+viewer, ``--connect URL`` sends to a running one, ``--serve [PORT]`` serves the recording over gRPC
+for viewers to connect to; any of them at once. ``--view-rate`` caps the sends a second
+(:mod:`viz.live`)."""
 
 from __future__ import annotations
 
