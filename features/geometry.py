@@ -102,3 +102,15 @@ def line_through_points(p0, p1) -> tuple[float, float]:
         raise FeatureError("a line needs two distinct points")
     alpha = np.arctan2(x1 - x0, -(y1 - y0))  # a normal of the direction (dx, dy)
     return normalize_line(float(alpha), float(x0 * np.cos(alpha) + y0 * np.sin(alpha)))
+
+
+def line_segments(lines, extents) -> np.ndarray:
+    """(K, 2, 2) end points of K lines ``(alpha, d)`` over their extents ``[t0, t1]``, the
+    coordinate along each line's direction ``(-sin alpha, cos alpha)`` from the foot of its
+    normal."""
+    lines = np.asarray(lines, dtype=float).reshape(-1, 2)
+    extents = np.asarray(extents, dtype=float).reshape(-1, 2)
+    normal = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))
+    along = np.column_stack((-normal[:, 1], normal[:, 0]))
+    foot = lines[:, 1, None] * normal
+    return np.stack((foot + extents[:, :1] * along, foot + extents[:, 1:] * along), axis=1)

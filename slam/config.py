@@ -292,6 +292,35 @@ def command_defaults(command: str) -> SlamConfig:
     return SlamConfig()
 
 
+def printed_defaults(command: str) -> SlamConfig:
+    """What ``lineslam config COMMAND`` prints: the command's defaults, with the extraction
+    profile and the scan matcher written out where the scanner is known before any data (the
+    simulated and the live scanner map with the PLS profile); ``replay`` keeps ``scanner =
+    "auto"``, the log's own."""
+    config = command_defaults(command)
+    if command == "replay":
+        return config
+    extraction = config.extraction.apply(ExtractionConfig(policy=NoisePolicy.parse(config.noise)))
+    matcher = config.front_end.matcher(extraction.systematic.q_r)
+    matching = {f.name: getattr(matcher, f.name) for f in fields(matcher)}
+    return dataclasses.replace(
+        config,
+        extraction=ExtractionSection.of(extraction, "pls"),
+        front_end=FrontEndSection(config.front_end.engine, matching),
+    )
+
+
+#: what ``lineslam config replay`` says of the sections that follow the log's scanner
+REPLAY_NOTE = """\
+# [extraction] and the scan matcher ([front_end.matching]) follow the log's scanner
+# (scanner = "auto"): a PLS, or an LMS whose range step is read off the log. Set scanner =
+# "pls" or "lms", or any key that `lineslam config run` prints under [extraction],
+# [extraction.systematic] or [front_end.matching], to override them. A replay's summary.json
+# records them as used.
+
+"""
+
+
 def resolve(
     command: str,
     file_values: dict | None = None,
@@ -375,9 +404,10 @@ def config_from_dict(values: dict) -> SlamConfig:
             elif kind is FrontEndSection:
                 table = dict(table)
                 _known(table, ("engine", "matching"), "front_end")
-                sections[name] = FrontEndSection(
-                    table.get("engine", "none"), dict(table.get("matching", {}))
-                )
+                matching = table.get("matching", {})
+                _known(matching, _MATCHING_KEYS, "front_end.matching")
+                matching = {k: _as_field_type(ScanMatchConfig, k, v) for k, v in matching.items()}
+                sections[name] = FrontEndSection(table.get("engine", "none"), matching)
             else:
                 sections[name] = _dataclass_from(kind, table, name)
         return SlamConfig(

@@ -21,6 +21,7 @@ from slam.config import (
     config_dict,
     config_from_dict,
     dump_config,
+    printed_defaults,
     read_config,
     resolve,
 )
@@ -33,8 +34,23 @@ def test_each_commands_defaults_round_trip_through_toml(command, capsys):
     assert main(["config", command]) == 0
     text = capsys.readouterr().out
     parsed = tomllib.loads(text)
-    assert config_from_dict(parsed) == command_defaults(command)
-    assert text == dump_config(command_defaults(command))
+    assert config_from_dict(parsed) == printed_defaults(command)
+    assert text.endswith(dump_config(printed_defaults(command)))
+    defaults = command_defaults(command)
+    if command == "replay":  # the log's scanner decides: the defaults as they are
+        assert printed_defaults(command) == defaults
+        assert text.startswith("# [extraction]")
+    else:  # the PLS profile written out: the same configuration in effect
+        assert parsed["extraction"]["scanner"] == "pls"
+        assert parsed["extraction"]["split_threshold"] == 0.08
+        assert parsed["extraction"]["systematic"]["r_b"] == 0.05
+        assert config_from_dict(parsed).extraction.apply(profile(defaults)) == profile(defaults)
+
+
+def profile(config):
+    from features import ExtractionConfig, NoisePolicy
+
+    return ExtractionConfig(policy=NoisePolicy.parse(config.noise))
 
 
 def test_the_defaults_are_the_commands_own():
@@ -197,3 +213,12 @@ def test_config_prints_a_file_merged_into_the_defaults(tmp_path, capsys):
     expected = config_dict(command_defaults("replay"))
     expected["graph"]["robust"] = "cauchy"
     assert printed == expected
+    assert main(["config", "run"]) == 0  # and "run" written out runs as run's defaults
+    run_file = tmp_path / "run.toml"
+    run_file.write_text(capsys.readouterr().out)
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["run", "--steps", "40", "--out", str(a), "--quiet", "--json"]) == 0
+    argv = ["run", "--steps", "40", "--config", str(run_file), "--out", str(b), "--quiet"]
+    assert main([*argv, "--json"]) == 0
+    capsys.readouterr()
+    assert (a / "trajectory.tum").read_bytes() == (b / "trajectory.tum").read_bytes()

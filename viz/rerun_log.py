@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from features.geometry import line_segments
+
 MATCHED, NEW, UNUSED = 0, 1, 2
 
 
@@ -85,16 +87,6 @@ def band_polylines(lines, covs, extents, n_sigma: float = 2.0, n: int = 12) -> n
     upper = base + half[..., None] * normal[:, None, :]
     lower = base - half[..., None] * normal[:, None, :]
     return np.stack((upper, lower), axis=1).reshape(-1, n, 2)
-
-
-def segments(lines, extents) -> np.ndarray:
-    """(K, 2, 2) end points of K lines (alpha, d) over their extents [t0, t1]."""
-    lines = np.asarray(lines, dtype=float).reshape(-1, 2)
-    extents = np.asarray(extents, dtype=float).reshape(-1, 2)
-    normal = np.column_stack((np.cos(lines[:, 0]), np.sin(lines[:, 0])))
-    along = np.column_stack((-normal[:, 1], normal[:, 0]))
-    foot = lines[:, 1, None] * normal
-    return np.stack((foot + extents[:, :1] * along, foot + extents[:, 1:] * along), axis=1)
 
 
 class Recording:
@@ -297,7 +289,7 @@ class Recording:
             map_steps,
             rr.LineStrips2D,
             lens,
-            strips=segments(lines, ext),
+            strips=line_segments(lines, ext),
             colors=np.tile(colour, (len(lines), 1)),
             radii=np.full(len(lines), 0.04),
         )

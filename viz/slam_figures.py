@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from viz.rerun_log import RUN_COLOURS, band_polylines, segments
+from features.geometry import line_segments
+from viz.rerun_log import RUN_COLOURS, band_polylines
 
 
 def _rgb(name: str):
@@ -44,7 +45,7 @@ def plot_walls(ax, lines, covs, extents, colour, lw: float = 1.8) -> None:
     """Landmark segments with their ±2σ bands."""
     for band in band_polylines(lines, covs, extents):
         ax.plot(band[:, 0], band[:, 1], color=colour, lw=lw / 3, alpha=0.6, zorder=2)
-    for seg in segments(lines, extents):
+    for seg in line_segments(lines, extents):
         ax.plot(seg[:, 0], seg[:, 1], color=colour, lw=lw, zorder=3)
 
 

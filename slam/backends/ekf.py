@@ -16,15 +16,15 @@ block-sparse (only the robot rows and columns change); an update touches only th
 observed landmarks through a sparse H; landmark augmentation adds the full cross-covariances
 ``P_new = [[P, P Gx^T], [Gx P, Gx Pxx Gx^T + Gz R Gz^T]]`` in one place (:meth:`add_landmark`).
 
-Why the default update is our own and not filterpy's ``ExtendedKalmanFilter.update``: filterpy
-forms the dense n x n Joseph product ``(I - K H) P (I - K H)^T + K R K^T`` (O(n^3), ~3 ms at
-100 landmarks) and keeps a private identity ``_I`` that must be resized by hand when the state
-grows (if stale, ``update()`` raises after modifying ``x``). The sparse update here evaluates
-the same Joseph form expanded, ``P - K H P - (K H P)^T + K S K^T`` with ``S = H P H^T + R``, in
-O(n^2). ``engine="filterpy"`` runs filterpy's ``ExtendedKalmanFilter`` end to end instead: its
-dense ``predict`` (F P F^T + Q over the whole state, the motion model as ``predict_x``) and its
-``update`` on the same linearisation, the filter resized in one place when a landmark is added;
-both engines give the same trajectory to round-off (tested to 1e-9).
+Why the default update is our own and not filterpy's ``ExtendedKalmanFilter.update``: filterpy forms
+the dense n x n Joseph product ``(I - K H) P (I - K H)^T + K R K^T`` (O(n^3); the timings are in
+docs/ekf.md) and keeps a private identity ``_I`` that must be resized by hand when the state grows
+(if stale, ``update()`` raises after modifying ``x``). The sparse update here evaluates the same
+Joseph form expanded, ``P - K H P - (K H P)^T + K S K^T`` with ``S = H P H^T + R``, in O(n^2).
+``engine="filterpy"`` runs filterpy's ``ExtendedKalmanFilter`` end to end instead: its dense
+``predict`` (F P F^T + Q over the whole state, the motion model as ``predict_x``) and its ``update``
+on the same linearisation, the filter resized in one place when a landmark is added; both engines
+give the same trajectory to round-off (tested to 1e-9).
 
 Every update is computed into temporaries and validated (finite, S positive definite, the new
 covariance symmetric positive semi-definite) before it is committed, so a failed update leaves
@@ -282,9 +282,8 @@ class LineEKF(GaussianMap):
     def _covariance_buffer(self) -> np.ndarray:
         """An array shaped as P to write the updated covariance into: the one the last update
         replaced, when nothing but the filter holds it, else a new one. Once P runs to
-        megabytes, a new array's pages can cost more to touch than the update's arithmetic (at
-        n = 603, 2,000 page faults and 4.7 ms for ``P - (A + Aᵀ)`` as a new array, against
-        0.8 ms written into one already touched)."""
+        megabytes, a new array's pages can cost more to touch than the update's arithmetic
+        (docs/monte-carlo.md gives the measurement)."""
         spare, self._spare = self._spare, None
         alone = object()  # held by one local name, as `spare` is when nothing else holds it
         if (

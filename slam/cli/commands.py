@@ -18,40 +18,21 @@ from slam.backends.registry import LIVE_ESTIMATORS
 from slam.cli.parser import build_parser, config_flags, package_version
 from slam.config import (
     REAL_BACKENDS,
+    REPLAY_NOTE,
     SlamConfig,
     config_dict,
     dump_config,
+    printed_defaults,
     read_config,
     resolve,
 )
+from slam.io.outputs import writable_file, writable_folder
 from slam.jobs.live_view import ViewerOptions
 
 __all__ = ["build_parser", "main", "package_version"]
 
 
 # --- shared helpers ----------------------------------------------------------------------------
-
-
-def writable_folder(out) -> Path:
-    """Create ``out`` if needed and prove it is writable before any work is done."""
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".lineslam-write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise LineslamError(f"cannot write to output folder {out}: {exc.strerror}") from None
-    return out
-
-
-def writable_file(path) -> Path:
-    """Prove before any work that ``path`` can be written (its folder exists, it is no folder)."""
-    path = Path(path)
-    if path.is_dir():
-        raise LineslamError(f"{path} is a folder; give a file name such as {path / 'run.rrd'}")
-    writable_folder(path.parent if str(path.parent) else Path("."))
-    return path
 
 
 def _outputs(args):
@@ -555,8 +536,13 @@ def _cmd_eval(args) -> int:
 
 
 def _cmd_config(args) -> int:
-    file_values = read_config(args.config) if args.config else None
-    print(dump_config(resolve(args.for_command, file_values)), end="")
+    command = args.for_command
+    if args.config:
+        config = resolve(command, read_config(args.config))
+    else:
+        config = printed_defaults(command)
+    note = REPLAY_NOTE if command == "replay" else ""
+    print(note + dump_config(config), end="")
     return 0
 
 

@@ -77,12 +77,11 @@ class CorrelatedBias:
     ``u <- rho u + sqrt(1 - rho^2) xi`` with ``rho =``
     :func:`features.correlated_bias.bias_correlation` ``(g_a, g_b, band_width)``.
 
-    One law for every source: holding the constant and incidence coefficients fixed per
-    landmark (``rho = 1``, as if their columns of ``L`` described the error exactly) made the
-    filter far more optimistic in simulation (ANEES 20 against 8 over six corridor-loop runs),
-    since it then fits those columns' change with the geometry as if it were exact.
-    ``consider``: the states are tracked in the covariance but never estimated (Schmidt-Kalman;
-    a filter's treatment)."""
+    One law for every source: holding the constant and incidence coefficients fixed per landmark
+    (``rho = 1``, as if their columns of ``L`` described the error exactly) made the filter far more
+    optimistic in simulation (docs/correlated.md), since it then fits those columns' change with the
+    geometry as if it were exact. ``consider``: the states are tracked in the covariance but never
+    estimated (Schmidt-Kalman; a filter's treatment)."""
 
     band_width: float = 1.0
     consider: bool = False

@@ -48,6 +48,13 @@ ASSOCIATION_METHODS = ("nn", "jcbb")
 
 @dataclass(frozen=True)
 class AssociationConfig:
+    """The association's rules (module docstring; SI units): ``method``
+    (:data:`ASSOCIATION_METHODS`), the chi-square ``gate_probability`` (2 dof) and the looser
+    ``novelty_probability`` a new landmark must not pass with any, the overlap rule's ``max_gap``,
+    the offset rule's ``max_offset`` plus ``offset_sigmas`` standard deviations, ``nn``'s
+    ``ambiguity_margin``, the length and beams a line needs to become a landmark
+    (``min_new_length``, ``min_new_points``) and to be used at all (``min_match_length``)."""
+
     method: str = "jcbb"
     gate_probability: float = 0.999
     novelty_probability: float = 0.999999

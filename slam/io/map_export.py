@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit
 
 from features import LineslamError, Pose2, wrap_angle
-from viz.rerun_log import segments
+from features.geometry import line_segments
 
 #: pixel values of map_saver's trinary images
 OCCUPIED_PIXEL, FREE_PIXEL, UNKNOWN_PIXEL = 0, 254, 205
@@ -115,7 +115,7 @@ def occupancy_grid(
     ``max_range`` are left out."""
     if not resolution > 0:
         raise MapExportError(f"the grid's resolution must be positive, got {resolution}")
-    segs = segments(landmarks, extents)
+    segs = line_segments(landmarks, extents)
     points = [np.asarray(poses, dtype=float)[:, :2], segs.reshape(-1, 2)]
     rays = []
     for k, bearings, ranges in scans:
@@ -204,7 +204,7 @@ def read_pgm(path: Path) -> np.ndarray:
 
 def map_geojson(landmarks, landmark_covs, extents) -> dict:
     """The GeoJSON FeatureCollection of the module docstring."""
-    segs = segments(landmarks, extents)
+    segs = line_segments(landmarks, extents)
     features = []
     for j, seg in enumerate(segs):
         features.append(

@@ -154,3 +154,25 @@ def run_trace(trace: dict, result: RunResult) -> dict:
             for i, name in enumerate(BIAS_PARAMETERS[: result.bias.shape[1]])
         }
     return out
+
+
+def writable_folder(out) -> Path:
+    """Create ``out`` if needed and prove it is writable before any work is done."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".lineslam-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise LineslamError(f"cannot write to output folder {out}: {exc.strerror}") from None
+    return out
+
+
+def writable_file(path) -> Path:
+    """Prove before any work that ``path`` can be written (its folder exists, it is no folder)."""
+    path = Path(path)
+    if path.is_dir():
+        raise LineslamError(f"{path} is a folder; give a file name such as {path / 'run.rrd'}")
+    writable_folder(path.parent if str(path.parent) else Path("."))
+    return path
