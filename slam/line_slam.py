@@ -39,6 +39,7 @@ from slam.core.estimator import CorrelatedBias, Estimator, Observation
 from slam.core.extents import Extents, endpoints_to_world, project_on_lines
 from slam.core.models import line_to_world
 from slam.core.motion_filter import MotionFilter
+from slam.core.walls import Walls
 from slam.frontend.association import NEW, SKIP, AssociationConfig, associate
 from slam.frontend.loop_closure import LoopCloser
 from slam.frontend.scan_matching import ScanMatcher
@@ -104,6 +105,8 @@ class LineSlam:
         self.estimator, self.extraction, self.association = estimator, extraction, association
         self.extract = extract_lines if extract is None else extract
         self.extents = extents
+        #: each landmark's observed segments, for the map's walls (:class:`Walls`)
+        self.walls = Walls()
         self.front_end = front_end
         self.loop_closer = loop_closer
         self.keyframes = keyframes
@@ -145,7 +148,7 @@ class LineSlam:
         landmarks = np.full(len(lines), -1)
         created = np.zeros(len(lines), dtype=bool)
         landmarks[used], created[used] = correction.landmarks, correction.created
-        lines_world = np.array(  # each used line's landmark: as created, or as updated
+        lines_now = np.array(  # each used line's landmark: as created, or as updated
             [
                 correction.initial_lines[m]
                 if correction.created[m]
@@ -153,13 +156,16 @@ class LineSlam:
                 for m in range(used.size)
             ]
         ).reshape(-1, 2)
+        refs = self.estimator.landmark_refs()[correction.landmarks].reshape(-1, 2)
         m_used = np.arange(used.size)
-        intervals = project_on_lines(ends_world[used], lines_world)[m_used, m_used]
+        intervals = project_on_lines(ends_world[used], lines_now, refs)[m_used, m_used]
         for m in m_used:  # extents: a new wall starts, a known one grows
             if correction.created[m]:  # ids are given in line order: extents stay aligned
                 self.extents.add(intervals[m])
             else:
                 self.extents.extend(int(correction.landmarks[m]), intervals[m])
+        for m, i in enumerate(used):  # walls: what each landmark's observations covered
+            self.walls.observe(int(correction.landmarks[m]), self.steps, lines[i].endpoints)
         if self.loop_closer is not None:  # close loops: constraints to places seen before
             closures = self.loop_closer.observe(self.steps, scan, self.estimator)
             if closures:
@@ -199,6 +205,7 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
         None if j == NEW else j,
         line.bias_root,
         line.geometry,
+        np.mean(line.endpoints, axis=0),  # the middle of the segment: its reference point
     )
 
 

@@ -17,8 +17,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from slam.core.models import dead_reckoning
+from slam.core.extents import intervals_to_world
+from slam.core.models import dead_reckoning, lines_to_world
 from slam.core.result import RunResult
+from slam.core.walls import wall_segments
 from slam.evaluation.metrics import AssociationScore
 from slam.line_slam import LineSlam
 
@@ -146,7 +148,35 @@ def _run(source, slam: LineSlam, observer, guard: _Interrupt | None) -> RunResul
         result = score.scored(history.result(source, slam))
         if history.stamps:
             result = slam.estimator.finish(result)
+        result = world_map(result, slam)
         return replace(result, runtime_s=time.perf_counter() - start, interrupted=interrupted)
+
+
+def world_map(result: RunResult, slam: LineSlam) -> RunResult:
+    """``result`` with its map in the world: the landmarks' world forms and covariances, their
+    extents, and the walls their observations covered, carried with the result's poses."""
+    refs = slam.estimator.landmark_refs().reshape(-1, 2)
+    local = np.asarray(result.landmarks_local, dtype=float).reshape(-1, 2)
+    covs_local = np.asarray(result.landmark_covs_local, dtype=float).reshape(-1, 2, 2)
+    lines, covs = lines_to_world(local, refs, covs_local)
+    lo, hi = slam.extents.arrays()
+    extents = np.column_stack((lo, hi)) if len(lo) else np.zeros((0, 2))
+    n = min(len(extents), len(local))
+    extents = intervals_to_world(extents[:n], local[:n], refs[:n])
+    walls, owner, intervals = wall_segments(
+        slam.walls, local, refs, result.estimate, slam.T_robot_laser
+    )
+    intervals = intervals_to_world(intervals, local[owner], refs[owner])
+    return replace(
+        result,
+        landmarks=lines,
+        landmark_covs=covs,
+        extents=extents,
+        landmark_refs=refs,
+        walls=walls,
+        wall_owner=owner,
+        wall_intervals=intervals,
+    )
 
 
 class _History:
@@ -188,6 +218,8 @@ class _History:
             nis_dof=np.array(self.dof, dtype=int),
             landmarks=estimator.landmarks(),
             landmark_covs=estimator.landmark_covs(),
+            landmarks_local=estimator.landmarks(),
+            landmark_covs_local=estimator.landmark_covs(),
             extents=np.column_stack((lo, hi)) if estimator.n_landmarks else np.zeros((0, 2)),
             landmark_labels=np.full(estimator.n_landmarks, -1, dtype=int),
             association_correct=0,

@@ -91,6 +91,7 @@ def test_jcbb_rejects_a_set_that_is_only_individually_compatible():
     # a map known beforehand: landmarks independent of the (uncertain) pose
     ekf = LineEKF(pose, np.eye(3), MOUNT)
     ekf.x = np.concatenate((pose, *walls))
+    ekf.refs = np.zeros((2, 2))  # in their world form: about the world origin
     ekf.P = np.zeros((7, 7))
     ekf.P[:3, :3] = 0.04 * np.array([[1.0, 0.99, 0], [0.99, 1.0, 0], [0, 0, 1e-6]])
     ekf.P[3:, 3:] = 1e-6 * np.eye(4)

@@ -21,7 +21,7 @@ from features import (
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
 from slam.backends.ekf import LineEKF
-from slam.core.models import line_to_world, observe_line
+from slam.core.models import line_to_local, line_to_world, observe_line
 from slam.evaluation.metrics import summarize
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
@@ -78,15 +78,16 @@ def test_landmark_augmentation_with_bias_states_matches_numerical_derivatives():
     J_b = rng.normal(0.0, 1.0, (2, 2))
     j = ekf.add_landmark(z, R, J_b)
 
-    def g(v):  # the new landmark as a function of [pose, bias]
-        return line_to_world(v[:3], z - J_b @ v[3:], mount)[0]
+    def g(v):  # the new landmark as a function of [pose, bias], about its fixed reference point
+        return line_to_local(line_to_world(v[:3], z - J_b @ v[3:], mount)[0], ekf.refs[j])
 
     v0, G = np.concatenate((pose, bias)), np.zeros((2, 5))
     for i in range(5):
         h = np.zeros(5)
         h[i] = 1e-6
         G[:, i] = (g(v0 + h) - g(v0 - h)) / 2e-6
-    _, _, G_z = line_to_world(pose, z - J_b @ bias, mount)
+    world, G_pose, G_z = line_to_world(pose, z - J_b @ bias, mount)
+    _, _, G_z = line_to_local(world, ekf.refs[j], G_pose, G_z)
     P_prior = np.zeros((5, 5))
     P_prior[:3, :3], P_prior[3:, 3:] = P0, B0
     assert np.allclose(ekf.landmark(j), g(v0), atol=1e-12)
@@ -189,7 +190,8 @@ def test_fej_linearises_each_landmark_at_its_first_estimate():
     assert not np.allclose(ekf.landmark(0), first)  # the estimate moved...
     pairs = [(0, np.array([0.12, 1.95]), np.diag([1e-4, 1e-4]))]
     nu, cols, H, _, z_hat = ekf.linearise(pairs)
-    z_first, H_pose, H_line = observe_line(ekf.pose, first, mount)
+    ref = ekf.refs[0]
+    z_first, H_pose, H_line = observe_line(ekf.pose, first, mount, ref)
     assert np.allclose(H[:, :3], H_pose) and np.allclose(H[:, 3:], H_line)  # ...H did not
-    z_now = observe_line(ekf.pose, ekf.landmark(0), mount)[0]
+    z_now = observe_line(ekf.pose, ekf.landmark(0), mount, ref)[0]
     assert np.allclose(z_hat, z_now) and not np.allclose(z_hat, z_first)  # innovations: latest

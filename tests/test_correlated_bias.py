@@ -128,7 +128,8 @@ def gls(zs, C):
 
 def filtered(zs, roots, R, geometry, model=MODEL):
     ekf = LineEKF(np.zeros(3), TINY, Pose2(0, 0, 0), correlated=model)
-    ekf.add_landmark(zs[0], R[0], None, roots[0], geometry[0])
+    # held about the world origin (its world form), the line is observed directly: h = line
+    ekf.add_landmark(zs[0], R[0], None, roots[0], geometry[0], ref=np.zeros(2))
     for t in range(1, len(zs)):
         ekf.update([(0, zs[t], R[t])], None, roots[t][None], geometry[t][None])
     return ekf
@@ -183,7 +184,8 @@ def test_graph_with_bias_variables_is_generalised_least_squares():
     mean, cov = gls(zs, C)
     graph = GraphEstimator(np.zeros(3), Pose2(0, 0, 0), P0=TINY, correlated=MODEL)
     for t, z in enumerate(zs):
-        graph.correct([Observation(z, R[t], None, None if t == 0 else 0, roots[t], geometry[t])])
+        j = None if t == 0 else 0  # held about the world origin: observed directly
+        graph.correct([Observation(z, R[t], None, j, roots[t], geometry[t], ref=np.zeros(2))])
     np.testing.assert_allclose(graph.landmark(0), mean, rtol=1e-7)
     np.testing.assert_allclose(graph.landmark_covs()[0], cov, rtol=1e-5)
 

@@ -8,7 +8,7 @@ from scipy import stats
 
 from features import Pose2, wrap_angle
 from slam.backends.ekf import FilterError, LineEKF
-from slam.core.models import line_to_world, motion, observe_line
+from slam.core.models import line_to_local, line_to_world, motion, observe_line, reference_point
 
 MOUNT = Pose2(0.2, 0.0, 0.0)
 LANDMARKS = np.array([[0.0, 4.0], [np.pi / 2, 2.0], [-np.pi / 2, 1.5], [2.5, 3.0]])
@@ -51,7 +51,7 @@ def test_stacked_and_sequential_updates_gain_the_same_information():
     stacked, sequential = filter_with_landmarks(), filter_with_landmarks()
     pairs = []
     for j in (0, 1, 3):
-        z, _, _ = observe_line(stacked.x[:3], stacked.landmark(j), MOUNT)
+        z, _, _ = observe_line(stacked.x[:3], stacked.landmark(j), MOUNT, stacked.refs[j])
         pairs.append((j, z, np.diag([4e-4, 9e-4])))
     stacked.update(pairs)
     for p in pairs:
@@ -110,7 +110,7 @@ def test_augmentation_has_the_full_cross_covariances():
     z, R = np.array([0.7, 3.0]), np.array([[3e-4, 5e-5], [5e-5, 2e-3]])
     j = ekf.add_landmark(z, R)
     assert j == 4 and ekf.x.size == x0.size + 2
-    line, G_pose, G_z = line_to_world(x0[:3], z, MOUNT)
+    line, G_pose, G_z = local_line(x0[:3], z)
     n = x0.size
     J = np.zeros((n + 2, n + 2))
     J[:n, :n] = np.eye(n)
@@ -120,6 +120,18 @@ def test_augmentation_has_the_full_cross_covariances():
     big[:n, :n], big[n:, n:] = P0, R
     np.testing.assert_allclose(ekf.P, J @ big @ J.T, atol=1e-14)
     np.testing.assert_allclose(ekf.landmark(j), line)
+    np.testing.assert_allclose(ekf.refs[j], reference_point(x0[:3], z, MOUNT))
+    # the local form is the same line: the world form back from it
+    world, _, _ = line_to_world(x0[:3], z, MOUNT)
+    n_ = np.array([np.cos(line[0]), np.sin(line[0])])
+    assert line[1] + n_ @ ekf.refs[j] == pytest.approx(world[1], abs=1e-12)
+
+
+def local_line(pose, z):
+    """A new landmark as the filter holds it: its local form about the point of the line
+    nearest the sensor, with the Jacobians of that form w.r.t. the pose and the measurement."""
+    world, G_pose, G_z = line_to_world(pose, z, MOUNT)
+    return line_to_local(world, reference_point(pose, z, MOUNT, None, world), G_pose, G_z)
 
 
 @pytest.mark.parametrize("engine", ["sparse", "filterpy"])
@@ -241,7 +253,7 @@ class AugmentedReference:
         self.P = A @ self.P @ A.T + K @ R @ K.T
 
     def add_landmark(self, ekf, z, R):
-        _, G_pose, G_z = line_to_world(ekf.x[:3], z, MOUNT)
+        _, G_pose, G_z = local_line(ekf.x[:3], z)
         m = self.P.shape[0]
         J = np.zeros((m + 2, m))
         J[:m] = np.eye(m)
@@ -252,7 +264,7 @@ class AugmentedReference:
     def add_correlated_landmark(self, ekf, z, R, root):
         """The new line enters after the lines, its bias state ``u ~ N(0, I)`` at the end:
         ``line = g(head, z)`` with the error ``G e_head + G_z e_z - G_z L u``."""
-        _, G_pose, G_z = line_to_world(ekf.x[:3], z, MOUNT)
+        _, G_pose, G_z = local_line(ekf.x[:3], z)
         m, S = self.P.shape[0], root.shape[1]
         a = 3 + ekf.lines_end  # where the new line goes in the augmented state
         Sigma = np.zeros((m + 2 + S, m + 2 + S))  # [old, e_z, u_new]

@@ -13,6 +13,7 @@ from scenarios.world import WaypointPath, World, polyline
 from sensors.odometry import OdometryModel
 from slam.backends.registry import ESTIMATOR_NAMES, LIVE_ESTIMATORS, build_estimator
 from slam.core.estimator import EstimatorError, Observation
+from slam.core.models import lines_to_world
 from slam.jobs.online import map_live
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
@@ -110,7 +111,11 @@ def test_a_live_session_reports_the_finished_estimator(name):
         fresh = np.array([slam.estimator.isam.marginalCovariance(L(j)) for j in range(len(covs))])
     else:
         fresh = slam.estimator.landmark_covs()
-    np.testing.assert_allclose(covs, fresh, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(result.landmark_covs_local, fresh, rtol=1e-12, atol=0)
+    # the session reports them in the world form, about the world origin
+    refs = slam.estimator.landmark_refs()
+    _, world = lines_to_world(slam.estimator.landmarks(), refs, fresh)
+    np.testing.assert_allclose(covs, world, rtol=1e-12, atol=0)
     np.testing.assert_allclose(stats["pose"], result.estimate[-1], rtol=0, atol=0)
 
 

@@ -12,6 +12,7 @@ from slam.backends.graph import GraphEstimator
 from slam.backends.graph_factors import GraphError, Pose2_, scan_factor
 from slam.backends.options import GraphConfig
 from slam.core.estimator import EstimatorError
+from slam.core.models import lines_to_world
 from slam.evaluation.metrics import ate_rmse
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
@@ -201,8 +202,9 @@ def test_two_landmarks_of_one_wall_merge_and_a_parallel_wall_does_not():
         est.extents.add([-1.0, 1.0])
     assert est.merge_same_walls() == [(0, 2)]
     assert est.merged == {2: 0}
-    np.testing.assert_allclose(est.landmark(2), est.landmark(0), atol=1e-3)
-    assert abs(est.landmark(1)[1] - est.landmark(0)[1]) > 0.25  # the parallel wall stays
+    world = lines_to_world(est.landmarks(), est.landmark_refs())  # each about its own point
+    np.testing.assert_allclose(world[2], world[0], atol=1e-3)
+    assert abs(world[1, 1] - world[0, 1]) > 0.25  # the parallel wall stays
     assert est.merge_same_walls() == []  # each pair once
 
 

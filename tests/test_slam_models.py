@@ -155,6 +155,7 @@ def test_the_graphs_error_faces_its_measurement_through_d_zero():
         1e9,
         3.0,
         ekf.offset,
+        ekf.refs,
     )
     assert raw[0, 0] == pytest.approx(nu @ np.linalg.solve(S, nu), rel=1e-9)
     assert raw[0, 0] > 1e4  # far beyond any gate

@@ -64,7 +64,7 @@ from slam.core.estimator import (
     check_observations,
 )
 from slam.core.kernels import covariance_fault, joseph_update, state_fault
-from slam.core.models import line_to_world, motion
+from slam.core.models import motion, new_landmark
 from slam.core.result import RunResult
 
 
@@ -337,10 +337,14 @@ class LineEKF(GaussianMap):
 
     # --- augmentation --------------------------------------------------------------------------
 
-    def add_landmark(self, z, R, sensitivity=None, root=None, geometry=None) -> int:
+    def add_landmark(
+        self, z, R, sensitivity=None, root=None, geometry=None, point=None, ref=None
+    ) -> int:
         """Add the landmark seen as sensor line ``z`` with covariance ``R`` (and, with bias
         states, the line's sensitivity (2, B); with correlated bias states, its root ``L``
-        (2, S) and geometry (3,)); returns its index.
+        (2, S) and geometry (3,)); returns its index. It is held in its local form about its
+        reference point, the sensor-frame ``point`` of the observed segment carried onto the
+        line (:func:`slam.core.models.reference_point`), or ``ref`` (world) when given.
 
         The new line is ``g(pose, z - J_b b)``, so ``P_new = [[P, P Gx^T], [Gx P, Gx P_xx Gx^T +
         Gz R Gz^T]]`` where Gx = [G_pose, -G_z J_b] touches only the robot pose and the bias
@@ -370,7 +374,7 @@ class LineEKF(GaussianMap):
                 raise FilterError(f"add_landmark needs a (2, {S}) bias root and a (3,) geometry")
             if not (np.all(np.isfinite(root)) and np.all(np.isfinite(geometry))):
                 raise FilterError("add_landmark: the bias root or geometry is not finite")
-        line_w, G_pose, G_z = line_to_world(self.x[:3], z, self.T_robot_laser)
+        line_w, ref, G_pose, G_z = new_landmark(self.x[:3], z, self.T_robot_laser, point, ref)
         G = np.hstack((G_pose, -G_z @ J_b))  # w.r.t. [pose, bias]
         n = self.x.size
         cross = G @ self.P[:o, :]  # Gx P, (2, n)
@@ -389,6 +393,7 @@ class LineEKF(GaussianMap):
             self.x, P_new = _with_landmark(self.x, self.P, self.lines_end, line_w, cross, P_ll, G_u)
             self.last_geometry = np.vstack((self.last_geometry, geometry))
         self.P = P_new
+        self.refs = np.vstack((self.refs, ref))
         self.clones.add_landmark(G, o, lines_end, sources)
         if self.first_landmarks is not None:
             self.first_landmarks = np.vstack((self.first_landmarks, line_w))
@@ -522,7 +527,9 @@ class EKFEstimator(PoseCloning):
             landmarks[i] = observations[i].landmark
         for i, o in enumerate(observations):
             if o.landmark is None:
-                landmarks[i] = ekf.add_landmark(o.z, o.R, o.sensitivity, o.root, o.geometry)
+                landmarks[i] = ekf.add_landmark(
+                    o.z, o.R, o.sensitivity, o.root, o.geometry, o.point, o.ref
+                )
                 created[i] = True
                 initial[i] = ekf.landmark(landmarks[i])
         return Correction(landmarks, created, initial, nis, dof)
@@ -532,6 +539,9 @@ class EKFEstimator(PoseCloning):
 
     def landmarks(self) -> np.ndarray:
         return self.filter.landmarks()
+
+    def landmark_refs(self) -> np.ndarray:
+        return self.filter.landmark_refs()
 
     def landmark_covs(self) -> np.ndarray:
         return self.filter.landmark_covs()

@@ -1,8 +1,9 @@
 """The gtsam factor-graph back end: iSAM2 online, and batch Levenberg-Marquardt.
 
 Variables: ``X(k)`` a Pose2 per step that updates the map (every step, or the recipe's
-keyframes), ``L(j)`` a line landmark (alpha, d) in the world frame, stored in a 2-vector (gtsam
-has no 2-D line type; retraction is additive, so alpha is wrapped in the error and when read).
+keyframes), ``L(j)`` a line landmark (alpha, d) in its local form about its reference point
+(:mod:`slam.core.models`), stored in a 2-vector (gtsam has no 2-D line type; retraction is
+additive, so alpha is wrapped in the error and when read).
 Factors (:mod:`slam.backends.graph_factors`): a prior on ``X(0)``, a ``BetweenFactorPose2``
 from each such pose to the next with the odometry between them composed (mean and first-order
 covariance), and one stacked line factor per scan over its pose and every landmark it observes
@@ -32,6 +33,7 @@ from sensors.odometry import Odometry
 from slam.backends.graph_factors import (
     GraphError,
     Pose2_,
+    bias_prior_factor,
     body_jacobian,
     body_nees,
     chi2_per_dim,
@@ -39,6 +41,7 @@ from slam.backends.graph_factors import (
     loop_factor,
     markov_factor,
     one_line,
+    relative_from_joint,
     same_line_factor,
     scan_factor,
     world_cov,
@@ -55,24 +58,8 @@ from slam.core.estimator import (
     check_observations,
 )
 from slam.core.extents import Extents
-from slam.core.models import composed_with_covariance, line_to_world, motion
+from slam.core.models import composed_with_covariance, motion, new_landmark
 from slam.core.result import RunResult
-
-
-class _GraphView(GaussianMap):
-    """The graph's marginals, whose :meth:`joint` asks iSAM2 for the joint marginal."""
-
-    def __init__(self, x, P, offset, T_robot_laser, joint_block):
-        super().__init__(x, P, offset, T_robot_laser)
-        self.joint_block = joint_block  # writes the joint marginal of given landmarks into P
-
-    def joint(self, landmarks) -> GaussianMap:
-        landmarks = np.asarray(landmarks, dtype=int)
-        if landmarks.size == 0:
-            return self
-        P = self.P.copy()
-        self.joint_block(P, self.offset, landmarks)
-        return GaussianMap(self.x, P, self.offset, self.T_robot_laser)
 
 
 @dataclass
@@ -99,15 +86,15 @@ class GraphEstimator(PoseGraph):
         from gtsam.symbol_shorthand import L, X
 
         self.gtsam, self.X, self.L = gtsam, X, L
-        params = isam2_params(self.correlated, self.bias_prior)
-        self._params = params
-        self.isam = gtsam.ISAM2(params)
+        self._params = isam2_params(self.correlated, self.bias_prior)
+        self.isam = gtsam.ISAM2(self._params)
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the batch solve
         self.initial = gtsam.Values()
         self.k = 0
         self._pose = np.asarray(self.pose0, dtype=float).copy()
         self._pose_cov = np.asarray(self.P0, dtype=float).copy()  # world frame
-        self.lines: list[np.ndarray] = []
+        self.lines: list[np.ndarray] = []  # local forms
+        self.refs: list[np.ndarray] = []  # their reference points (world)
         self.line_covs: list[np.ndarray] = []
         self._refreshed: list[int] = []  # the step of each landmark's last marginal
         prior = gtsam.PriorFactorPose2(
@@ -126,11 +113,7 @@ class GraphEstimator(PoseGraph):
             self.B = B(0)
             mean, cov = (np.asarray(v, dtype=float) for v in self.bias_prior)
             self._bias, self._bias_cov = mean.copy(), cov.copy()
-            # a zero bound is a known parameter: a variance floor keeps the prior regular
-            cov = cov + 1e-14 * np.eye(mean.size)
-            self._new_graph.add(
-                gtsam.PriorFactorVector(self.B, mean, gtsam.noiseModel.Gaussian.Covariance(cov))
-            )
+            self._new_graph.add(bias_prior_factor(self.B, mean, cov))
             self._new_values.insert(self.B, mean)
         if self.correlated is not None and self.correlated.consider:
             raise GraphError("a factor graph estimates every variable: it cannot consider one")
@@ -172,6 +155,9 @@ class GraphEstimator(PoseGraph):
     def landmarks(self) -> np.ndarray:
         return np.array(self.lines).reshape(-1, 2)
 
+    def landmark_refs(self) -> np.ndarray:
+        return np.array(self.refs).reshape(-1, 2)
+
     def landmark_covs(self) -> np.ndarray:
         return np.array(self.line_covs).reshape(-1, 2, 2)
 
@@ -197,12 +183,7 @@ class GraphEstimator(PoseGraph):
         except (RuntimeError, IndexError) as exc:
             raise GraphError(f"iSAM2 joint marginal failed: {one_line(exc)}") from None
         a, b = self._estimate.atPose2(X(k_from)), self._estimate.atPose2(X(k_to))
-        # body-frame tangents: between(a, b) moves by -Ad(b^-1 a) for a, by identity for b
-        J = np.hstack((-b.between(a).AdjointMap(), np.eye(3)))
-        rel = a.between(b)
-        body = J @ joint @ J.T  # the relative pose's covariance in its own body frame
-        G = body_jacobian(rel.theta())  # ... as (x, y, theta) of the relative pose
-        return np.array([rel.x(), rel.y(), rel.theta()]), G @ body @ G.T
+        return relative_from_joint(a, b, joint)
 
     def add_constraints(self, constraints) -> None:
         """Add loop constraints (:class:`~slam.frontend.loop_closure.LoopConstraint`: the pose
@@ -245,10 +226,10 @@ class GraphEstimator(PoseGraph):
                 raise GraphError(f"iSAM2 joint marginal failed: {one_line(exc)}") from None
 
         pairs = same_walls(
-            self.lines, self.line_covs, self.extents, self.merged, self.options, joint
+            self.lines, self.line_covs, self.refs, self.extents, self.merged, self.options, joint
         )
         for i, j in pairs:
-            self._new_graph.add(same_line_factor(self.L(i), self.L(j)))
+            self._new_graph.add(same_line_factor(self.L(i), self.L(j), self.refs[i], self.refs[j]))
             self.merged[j] = i
         if pairs:
             self._update(observed=[k for pair in pairs for k in pair], relinearize=True)
@@ -275,7 +256,11 @@ class GraphEstimator(PoseGraph):
         if self.smooth:
             poses, world, _, lines, covs = self.batch()
             result = replace(
-                result, estimate=poses, estimate_cov=world, landmarks=lines, landmark_covs=covs
+                result,
+                estimate=poses,
+                estimate_cov=world,
+                landmarks_local=lines,
+                landmark_covs_local=covs,
             )
             if result.bias is not None:  # the last row becomes the smoothed estimate
                 bias, bias_cov = result.bias.copy(), result.bias_cov.copy()
@@ -286,7 +271,7 @@ class GraphEstimator(PoseGraph):
             self._pose, self._pose_cov = poses[-1].copy(), world[-1].copy()
         else:
             self.refresh_marginals()
-            result = replace(result, landmark_covs=self.landmark_covs())
+            result = replace(result, landmark_covs_local=self.landmark_covs())
         if result.truth is not None:
             nees_pose = body_nees(result.estimate, result.estimate_cov, result.truth)
             result = replace(result, nees_pose=nees_pose)
@@ -306,9 +291,8 @@ class GraphEstimator(PoseGraph):
         P[3:o, 3:o] = self._bias_cov
         for j, c in enumerate(self.line_covs):
             P[o + 2 * j : o + 2 + 2 * j, o + 2 * j : o + 2 + 2 * j] = c
-        if not self.options.joint_gate:
-            return GaussianMap(x, P, o, self.T_robot_laser)
-        return _GraphView(x, P, o, self.T_robot_laser, self._joint_block)
+        joint = self._joint_block if self.options.joint_gate else None
+        return GaussianMap(x, P, o, self.T_robot_laser, refs=self.landmark_refs(), joint=joint)
 
     def _joint_block(self, P: np.ndarray, o: int, nearby: np.ndarray) -> None:
         """Write into ``P`` the joint covariance of the (predicted) pose, the bias and the
@@ -392,11 +376,12 @@ class GraphEstimator(PoseGraph):
                 z = np.asarray(o.z, dtype=float)
                 if o.sensitivity is not None:
                     z = z - o.sensitivity @ self._bias
-                world, _, _ = line_to_world(self._pose, z, self.T_robot_laser)
-                self.lines.append(world)
+                local, ref, _, _ = new_landmark(self._pose, z, self.T_robot_laser, o.point, o.ref)
+                self.lines.append(local)
+                self.refs.append(ref)
                 self.line_covs.append(np.diag([1.0, 1.0]))  # replaced after the update
-                self._new_values.insert(L(j), world)
-                created[i], initial[i] = True, world
+                self._new_values.insert(L(j), local)
+                created[i], initial[i] = True, local
             landmarks[i] = j
             if L(int(j)) not in keys:
                 keys.append(L(int(j)))
@@ -421,6 +406,7 @@ class GraphEstimator(PoseGraph):
                     sens if sens else None,
                     u_keys if sources else None,
                     [o.root for o in observations] if sources else None,
+                    [self.refs[int(j)] for j in landmarks],
                 )
             )
         self._update(observed=[int(j) for j in landmarks])
@@ -487,7 +473,8 @@ class GraphEstimator(PoseGraph):
         # ``marginal_every`` steps (they change slowly; this is most of an iSAM2 step's cost)
         self._refreshed.extend([-(10**9)] * (self.n_landmarks - len(self._refreshed)))
         due = set(int(j) for j in observed)
-        for j in self.extents.near(self.lines, self._pose[:2], self.options.marginal_radius):
+        radius = self.options.marginal_radius
+        for j in self.extents.near(self.lines, self.refs, self._pose[:2], radius):
             if self.k - self._refreshed[j] >= self.options.marginal_every:
                 due.add(int(j))
         for j in due:

@@ -12,7 +12,7 @@ import numpy as np
 from features import Pose2, wrap_angle
 from slam.backends.options import ROBUST_KERNELS
 from slam.core.estimator import EstimatorError
-from slam.core.models import observe_facing
+from slam.core.models import line_as_seen_by, observe_facing
 from slam.core.statistics import nees
 
 
@@ -26,14 +26,14 @@ def body_jacobian(theta: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2):
+def line_scan_error(pose_xyt, lines_world, z, T_robot_laser: Pose2, refs=None):
     """Stacked error ``h(pose, line_j) - z_j`` (alpha wrapped) of k observations, with the
     Jacobians (2k, 3) w.r.t. the pose's body tangent and (k, 2, 2) w.r.t. each line; each
     prediction in the normal form that faces its measurement
     (:func:`slam.core.kernels.other_form_faces`), so that an iterate whose sensor crosses a wall's
     plane does not meet an error of pi."""
     z = np.ascontiguousarray(z, dtype=float).reshape(-1, 2)
-    z_hat, H_pose, H_line = observe_facing(pose_xyt, lines_world, T_robot_laser, z)
+    z_hat, H_pose, H_line = observe_facing(pose_xyt, lines_world, T_robot_laser, z, refs)
     err = z_hat - z
     err[:, 0] = wrap_angle(err[:, 0])
     J_body = H_pose @ body_jacobian(pose_xyt[2])  # (k, 2, 3)
@@ -52,6 +52,7 @@ def scan_factor(
     sensitivities=None,
     correlated_keys=None,
     roots=None,
+    refs=None,
 ):
     """One CustomFactor over ``[pose_key, *landmark_keys(, bias_key)(, *correlated_keys)]``:
     observation i sees landmark ``landmark_keys[slots[i]]`` as ``z[i]`` with covariance
@@ -59,7 +60,8 @@ def scan_factor(
     kernel on the whitened error. With ``bias_key`` the scanner-parameter variable adds
     ``sensitivities[i] @ b`` to observation i's prediction (the bias-state policy); with
     ``correlated_keys`` observation i's bias variable adds ``roots[i] @ u_i`` (the correlated
-    policy)."""
+    policy). ``refs`` (k, 2): the reference point of each observation's landmark (its line's
+    local form, :mod:`slam.core.models`)."""
     import gtsam
 
     k = len(z)
@@ -79,6 +81,7 @@ def scan_factor(
     elif robust != "none":
         raise GraphError(f"unknown robust kernel {robust!r}; choose one of {ROBUST_KERNELS}")
     slots = np.asarray(slots)
+    refs = None if refs is None else np.ascontiguousarray(refs, dtype=float).reshape(k, 2)
     J_bias = None if bias_key is None else np.asarray(sensitivities, dtype=float).reshape(2 * k, -1)
     roots = None if correlated_keys is None else np.asarray(roots, dtype=float).reshape(k, 2, -1)
 
@@ -86,7 +89,7 @@ def scan_factor(
         pose = values.atPose2(pose_key)
         xyt = np.array([pose.x(), pose.y(), pose.theta()])
         lines = np.array([values.atVector(landmark_keys[s]) for s in slots])
-        err, J_pose, J_line = line_scan_error(xyt, lines, z, T_robot_laser)
+        err, J_pose, J_line = line_scan_error(xyt, lines, z, T_robot_laser, refs)
         if J_bias is not None:
             err = err + J_bias @ values.atVector(bias_key)
         if roots is not None:
@@ -135,18 +138,21 @@ def markov_factor(key_new, key_old, rho):
     return gtsam.CustomFactor(noise, [key_new, key_old], error)
 
 
-def same_line_factor(key_a, key_b, sigma: float = 1e-3):
-    """A CustomFactor that holds two line landmarks equal: error (alpha_a - alpha_b wrapped,
-    d_a - d_b) with ``sigma`` (rad, m)."""
+def same_line_factor(key_a, key_b, ref_a=(0.0, 0.0), ref_b=(0.0, 0.0), sigma: float = 1e-3):
+    """A CustomFactor that holds two line landmarks equal: the error of line a against line b
+    as a sees it (:func:`slam.core.models.line_as_seen_by`: about a's reference point, in a's
+    normal form), alpha wrapped, with ``sigma`` (rad, m)."""
     import gtsam
 
     noise = gtsam.noiseModel.Isotropic.Sigma(2, sigma)
+    ref_a, ref_b = np.asarray(ref_a, dtype=float), np.asarray(ref_b, dtype=float)
 
     def error(this, values, jacobians):
         a, b = values.atVector(key_a), values.atVector(key_b)
+        seen, J_b = line_as_seen_by(a, ref_a, b, ref_b)
         if jacobians is not None:
-            jacobians[0], jacobians[1] = np.eye(2), -np.eye(2)
-        return np.array([wrap_angle(a[0] - b[0]), a[1] - b[1]])
+            jacobians[0], jacobians[1] = np.eye(2), -J_b
+        return np.array([wrap_angle(a[0] - seen[0]), a[1] - seen[1]])
 
     return gtsam.CustomFactor(noise, [key_a, key_b], error)
 
@@ -239,3 +245,23 @@ def chi2_per_dim(factors, values) -> float:
     ``values``: near 1 for factors that agree with their measurements (0 for no factor)."""
     dims = sum(factors.at(i).dim() for i in range(factors.size()))
     return 2.0 * factors.error(values) / dims if dims > 0 else 0.0
+
+
+def bias_prior_factor(key, mean, cov):
+    """The prior of the scanner-parameter variable: ``N(mean, cov)``, a variance floor of
+    1e-14 keeping it regular where a bound is zero (a known parameter)."""
+    import gtsam
+
+    cov = np.asarray(cov, dtype=float) + 1e-14 * np.eye(np.size(mean))
+    return gtsam.PriorFactorVector(key, mean, gtsam.noiseModel.Gaussian.Covariance(cov))
+
+
+def relative_from_joint(a, b, joint) -> tuple[np.ndarray, np.ndarray]:
+    """The pose b (a gtsam.Pose2) seen from a and its (x, y, theta) covariance, from the (6, 6)
+    joint marginal of a and b in their body tangents (gtsam's)."""
+    # body-frame tangents: between(a, b) moves by -Ad(b^-1 a) for a, by identity for b
+    J = np.hstack((-b.between(a).AdjointMap(), np.eye(3)))
+    rel = a.between(b)
+    body = J @ joint @ J.T  # the relative pose's covariance in its own body frame
+    G = body_jacobian(rel.theta())  # ... as (x, y, theta) of the relative pose
+    return np.array([rel.x(), rel.y(), rel.theta()]), G @ body @ G.T

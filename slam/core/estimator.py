@@ -53,6 +53,10 @@ class Observation:
     ``z`` (2,) is the sensor-frame line ``(alpha, d)``, ``R`` (2, 2) its covariance under the
     noise policy, ``sensitivity`` (2, B) its Jacobian w.r.t. the bias states (None without
     any), and ``landmark`` the index of the landmark it observes, or None for a new one.
+    ``point`` (2,) is a sensor-frame point of the observed segment (its middle): a new
+    landmark's reference point is where it lies on the line (None: the line's point nearest
+    the sensor); ``ref`` (2,), when given, is the new landmark's reference point itself
+    (world; the origin holds the line in its world form).
     Under the ``correlated`` policies ``root`` (2, S) is ``L``, the signed error of each
     systematic source at its bound (the root of the stationary covariance of the line's
     systematic error), and ``geometry`` (3,) the
@@ -65,6 +69,8 @@ class Observation:
     landmark: int | None = None
     root: np.ndarray | None = None
     geometry: np.ndarray | None = None
+    point: np.ndarray | None = None
+    ref: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -215,6 +221,13 @@ class GaussianMap:
         The landmarks' correlated bias model when the state carries ``u_1..u_L``.
     last_geometry : (L, 3) array, optional
         With ``correlated``: the geometry of each landmark's last observation.
+    refs : (L, 2) array, optional
+        Each landmark's reference point (world): its ``(alpha, d)`` are its local form about
+        it (:mod:`slam.core.models`). None: the world origin for every landmark.
+    joint : callable, optional
+        ``joint(P, offset, landmarks)`` writes into ``P`` the joint covariance of the pose, the
+        bias and those landmarks where ``P`` holds less (the graph's marginals): :meth:`joint`
+        asks it. None: ``P`` already holds it all.
     """
 
     def __init__(
@@ -225,6 +238,8 @@ class GaussianMap:
         T_robot_laser: Pose2,
         correlated: CorrelatedBias | None = None,
         last_geometry=None,
+        refs=None,
+        joint=None,
     ):
         self.x, self.P, self.offset, self.T_robot_laser = x, P, int(offset), T_robot_laser
         #: each landmark's first estimate; the measurement Jacobians are taken there when set
@@ -234,6 +249,10 @@ class GaussianMap:
         self.last_geometry = (
             np.zeros((0, 3)) if last_geometry is None else np.asarray(last_geometry, dtype=float)
         )
+        if refs is None:
+            refs = np.zeros((self.n_landmarks, 2))
+        self.refs = np.ascontiguousarray(refs, dtype=float).reshape(-1, 2)
+        self._joint = joint
 
     @property
     def n_bias(self) -> int:
@@ -276,7 +295,12 @@ class GaussianMap:
         return self.x[k : k + 2].copy()
 
     def landmarks(self) -> np.ndarray:
+        """(L, 2) every landmark's line in its local form (about :attr:`refs`)."""
         return self.x[self.offset : self.lines_end].reshape(-1, 2).copy()
+
+    def landmark_refs(self) -> np.ndarray:
+        """(L, 2) every landmark's reference point (world)."""
+        return self.refs.copy()
 
     def landmark_cov(self, j: int) -> np.ndarray:
         k = self.offset + 2 * j
@@ -290,8 +314,13 @@ class GaussianMap:
 
     def joint(self, landmarks) -> GaussianMap:
         """The view with the joint covariance of the pose, the bias and ``landmarks`` where
-        it holds less (the graph's marginals); this one already holds it all."""
-        return self
+        it holds less (the graph's marginals; see ``joint`` of the constructor)."""
+        landmarks = np.asarray(landmarks, dtype=int)
+        if self._joint is None or landmarks.size == 0:
+            return self
+        P = self.P.copy()
+        self._joint(P, self.offset, landmarks)
+        return GaussianMap(self.x, P, self.offset, self.T_robot_laser, refs=self.refs)
 
     def linearise(self, pairs, sensitivities=None, roots=None, geometries=None):
         """The stacked observation of ``pairs = [(landmark j, z (2,), R (2, 2)), ...]``:
@@ -311,6 +340,11 @@ class GaussianMap:
         ids = np.array([int(j) for j, _, _ in pairs], dtype=np.int64)
         if np.any(ids < 0) or np.any(ids >= self.n_landmarks):
             raise EstimatorError("an observation refers to a landmark that does not exist")
+        if self.refs.shape != (self.n_landmarks, 2):
+            raise EstimatorError(
+                f"{self.n_landmarks} landmarks need as many reference points, "
+                f"not {self.refs.shape[0]}"
+            )
         landmarks = np.array(sorted(set(ids.tolist())), dtype=np.int64)  # each once, ascending
         slot = np.searchsorted(landmarks, ids)
         cols = np.concatenate((np.arange(o), (o + 2 * landmarks[:, None] + np.arange(2)).ravel()))
@@ -360,6 +394,7 @@ class GaussianMap:
             z_extra,
             mount_array(self.T_robot_laser),
             np.ascontiguousarray(first, dtype=float),
+            self.refs,
         )
         if nb:
             H[:, 3:o] = J_b.reshape(2 * k, nb)
@@ -405,13 +440,16 @@ class Estimator(Protocol):
         :class:`EstimatorError` if that is not possible (see there for what is left)."""
 
     def landmark(self, j: int) -> np.ndarray:
-        """Landmark j's current estimate (2,)."""
+        """Landmark j's current estimate (2,), in its local form about its reference point."""
 
     def landmarks(self) -> np.ndarray:
-        """(L, 2) every landmark's current estimate."""
+        """(L, 2) every landmark's current estimate (local forms)."""
+
+    def landmark_refs(self) -> np.ndarray:
+        """(L, 2) every landmark's reference point (world), fixed when it was created."""
 
     def landmark_covs(self) -> np.ndarray:
-        """(L, 2, 2) every landmark's current marginal covariance."""
+        """(L, 2, 2) every landmark's current marginal covariance (local forms)."""
 
     def finish(self, result: RunResult) -> RunResult:
         """The reported result of a finished run (a smoother's own trajectory and marginals)."""

@@ -1,5 +1,11 @@
 """Compiled inner loops of the SLAM back end (numba, cached on disk).
 
+A landmark is held in its own local form: the line ``(alpha, d)`` about its reference point
+``p`` (``n . (x - p) = d``, ``n = (cos alpha, sin alpha)``), which is the world form of the line
+in the world moved by ``-p``. So every kernel that reads landmarks takes their reference points
+``refs`` (L, 2) and moves the robot (and the observed end points) by ``-p`` for each: the
+arithmetic sees only positions relative to the wall, whatever the world origin.
+
 The measurement model lives here once (:func:`observe`): :func:`slam.core.models.observe_line` and
 ``observe_lines`` call it, and so do the association's gating loop, which evaluates every
 (line, landmark) pair of a scan — a few hundred small 2x2 problems that cost far more in numpy
@@ -56,16 +62,17 @@ def observe(x, y, th, lx, ly, lth, alpha_w, d_w, H_pose, H_line):
 
 
 @njit(cache=True)
-def observe_many(pose, lines, mount):
-    """:func:`observe` for (L, 2) landmarks: z (L, 2), H_pose (L, 2, 3), H_line (L, 2, 2)."""
+def observe_many(pose, lines, mount, refs):
+    """:func:`observe` for (L, 2) landmarks about their reference points ``refs`` (L, 2): z
+    (L, 2), H_pose (L, 2, 3), H_line (L, 2, 2)."""
     m = lines.shape[0]
     z = np.empty((m, 2))
     H_pose = np.empty((m, 2, 3))
     H_line = np.empty((m, 2, 2))
     for j in range(m):
         a, d = observe(
-            pose[0],
-            pose[1],
+            pose[0] - refs[j, 0],
+            pose[1] - refs[j, 1],
             pose[2],
             mount[0],
             mount[1],
@@ -95,11 +102,11 @@ def other_form_faces(alpha_meas, alpha_hat):
 
 
 @njit(cache=True)
-def observe_facing(pose, lines, mount, z):
+def observe_facing(pose, lines, mount, z, refs):
     """:func:`observe_many` for (k, 2) landmarks, each prediction in the normal form that faces
     its measured line ``z`` (k, 2) (:func:`other_form_faces`: a flipped form has its angle plus pi,
     wrapped, its d and the d-rows of its Jacobians negated)."""
-    z_hat, H_pose, H_line = observe_many(pose, lines, mount)
+    z_hat, H_pose, H_line = observe_many(pose, lines, mount, refs)
     for j in range(z_hat.shape[0]):
         if other_form_faces(z[j, 0], z_hat[j, 0]):
             z_hat[j, 0] = _wrap(z_hat[j, 0] + math.pi)
@@ -112,14 +119,15 @@ def observe_facing(pose, lines, mount, z):
 
 
 @njit(cache=True)
-def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, mount, jac_lines):
+def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, mount, jac_lines, refs):
     """The stacked observation of k lines ``z`` (k, 2) of landmarks ``ids`` (k,) in the state
     ``x`` (pose first, landmark j at ``offset + 2 j``): the prediction ``z_hat`` (k, 2) plus
     ``z_extra`` (k, 2) (what the caller's other states add), the innovation ``nu`` (2k,) with
     the angles wrapped, ``H`` (2k, n_cols) with the pose in columns 0-2 and landmark ``ids[i]``
     in columns ``offset + 2 slot[i]`` (other columns zero, for the caller's states), and the
     block-diagonal ``R`` (2k, 2k). With ``jac_lines`` (k, 2) non-empty the Jacobians are taken
-    at those lines (first estimates) instead of the current ones."""
+    at those lines (first estimates) instead of the current ones. ``refs`` (L, 2): every
+    landmark's reference point."""
     k = ids.size
     z_hat = np.empty((k, 2))
     nu = np.empty(2 * k)
@@ -130,13 +138,13 @@ def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, moun
     fej = jac_lines.shape[0] > 0
     for i in range(k):
         j = offset + 2 * ids[i]
-        a, d = observe(
-            x[0], x[1], x[2], mount[0], mount[1], mount[2], x[j], x[j + 1], H_pose, H_line
-        )
+        xr = x[0] - refs[ids[i], 0]
+        yr = x[1] - refs[ids[i], 1]
+        a, d = observe(xr, yr, x[2], mount[0], mount[1], mount[2], x[j], x[j + 1], H_pose, H_line)
         if fej:
             observe(
-                x[0],
-                x[1],
+                xr,
+                yr,
                 x[2],
                 mount[0],
                 mount[1],
@@ -162,9 +170,12 @@ def stacked_observation(x, offset, ids, slot, n_cols, z, R_blocks, z_extra, moun
 
 
 @njit(cache=True)
-def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset, sigmas, offset):
+def compatibility(
+    pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset, sigmas, offset, refs
+):
     """Individual compatibility of m observed lines with L landmarks (landmark j's state starts
-    at ``offset + 2 j``).
+    at ``offset + 2 j``; its line, its extent ``[lo, hi]`` and the end points ``ends`` (m, 2, 2,
+    world) are taken about its reference point ``refs[j]``).
 
     Returns (gated (m, L), raw (m, L)): the Mahalanobis distance of the (alpha, d) innovation
     with ``S = J Sigma J^T + R`` (J = [H_pose | H_line], Sigma the pose-and-landmark block of P),
@@ -174,7 +185,7 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
     L = lines.shape[0]
     gated = np.full((m, L), np.inf)
     raw = np.full((m, L), np.inf)
-    z_hat, H_pose, H_line = observe_many(pose, lines, mount)
+    z_hat, H_pose, H_line = observe_many(pose, lines, mount, refs)
     J = np.zeros((2, 5))
     idx = np.empty(5, dtype=np.int64)
     idx[0] = 0
@@ -217,8 +228,12 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
             d2 = (s11 * na * na - 2.0 * s01 * na * nd + s00 * nd * nd) / det
             raw[i, j] = d2
             # overlap rule: the segment's interval along the landmark's direction (-sin, cos)
-            t0 = -sa * ends[i, 0, 0] + ca * ends[i, 0, 1]
-            t1 = -sa * ends[i, 1, 0] + ca * ends[i, 1, 1]
+            ex0 = ends[i, 0, 0] - refs[j, 0]
+            ey0 = ends[i, 0, 1] - refs[j, 1]
+            ex1 = ends[i, 1, 0] - refs[j, 0]
+            ey1 = ends[i, 1, 1] - refs[j, 1]
+            t0 = -sa * ex0 + ca * ey0
+            t1 = -sa * ex1 + ca * ey1
             if t0 > t1:
                 t0, t1 = t1, t0
             if max(lo[j] - t1, t0 - hi[j]) > max_gap:
@@ -228,7 +243,9 @@ def compatibility(pose, P, z, R, ends, lines, lo, hi, mount, max_gap, max_offset
             # alpha at the point's distance t along the line)
             ok = True
             for k in range(2):
-                off = abs(ends[i, k, 0] * ca + ends[i, k, 1] * sa - lines[j, 1])
+                ex = ex0 if k == 0 else ex1
+                ey = ey0 if k == 0 else ey1
+                off = abs(ex * ca + ey * sa - lines[j, 1])
                 reach2 = (ends[i, k, 0] - pose[0]) ** 2 + (ends[i, k, 1] - pose[1]) ** 2
                 t = t0 if k == 0 else t1
                 var = var_line + reach2 * P[2, 2] + t * t * P[idx[3], idx[3]]

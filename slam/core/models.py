@@ -1,8 +1,14 @@
 """Motion and measurement models of line-landmark SLAM, with their Jacobians.
 
-State: the robot pose ``(x, y, theta)`` in the world and one ``(alpha, d)`` per line landmark in
-the world frame (eq. 1 form, d >= 0). The laser sits at ``T_robot_laser`` on the robot, so the
-sensor pose is ``T_world_laser = T_world_robot * T_robot_laser``.
+State: the robot pose ``(x, y, theta)`` in the world and one ``(alpha, d)`` per line landmark,
+each in its *local form* about a fixed reference point ``p`` (a point of the wall where it was
+first seen): the line ``n . (x - p) = d`` with ``n = (cos alpha, sin alpha)``, any sign of d.
+The local form is the world form (eq. 1) in the world moved by ``-p``, so its Jacobians hold
+only positions relative to the wall: a line is as well conditioned 4 km from the world origin
+as at it, and its alpha and d are nearly uncorrelated (the reference point lies on the wall).
+:func:`line_to_local` and :func:`lines_to_world` convert; the world form has d >= 0. The
+laser sits at ``T_robot_laser`` on the robot, so the sensor pose is ``T_world_laser =
+T_world_robot * T_robot_laser``.
 
 Measurement model (world line -> sensor line)::
 
@@ -38,22 +44,32 @@ def mount_array(T_robot_laser: Pose2) -> np.ndarray:
     return np.array([T_robot_laser.x, T_robot_laser.y, T_robot_laser.theta])
 
 
-def observe_lines(pose, lines_world, T_robot_laser: Pose2):
-    """Predicted sensor-frame lines of (m, 2) world landmarks: z (m, 2) with alpha wrapped to
-    (-pi, pi] and d_s >= 0, H_pose (m, 2, 3), H_line (m, 2, 2) (compiled:
-    :func:`slam.core.kernels.observe`)."""
+def _refs(refs, n: int) -> np.ndarray:
+    if refs is None:
+        return np.zeros((n, 2))
+    refs = np.ascontiguousarray(refs, dtype=float).reshape(-1, 2)
+    if refs.shape[0] != n:
+        raise FeatureError(f"{n} landmarks need as many reference points, not {refs.shape[0]}")
+    return refs
+
+
+def observe_lines(pose, lines_world, T_robot_laser: Pose2, refs=None):
+    """Predicted sensor-frame lines of (m, 2) landmarks in their local form about ``refs`` (m,
+    2; None: the world origin, the world form): z (m, 2) with alpha wrapped to (-pi, pi] and
+    d_s >= 0, H_pose (m, 2, 3), H_line (m, 2, 2) (compiled: :func:`slam.core.kernels.observe`)."""
     from slam.core import kernels as _kernels
 
     lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
     pose = np.ascontiguousarray(pose, dtype=float)
-    return _kernels.observe_many(pose, lines_world, mount_array(T_robot_laser))
+    refs = _refs(refs, lines_world.shape[0])
+    return _kernels.observe_many(pose, lines_world, mount_array(T_robot_laser), refs)
 
 
-def observe_facing(pose, lines_world, T_robot_laser: Pose2, z):
+def observe_facing(pose, lines_world, T_robot_laser: Pose2, z, refs=None):
     """:func:`observe_lines`, each prediction in the normal form that faces its measured line
     ``z`` (m, 2) (:func:`slam.core.kernels.other_form_faces`): where the other form's angle is
     nearer the measurement's, the angle plus pi (wrapped) and d and its Jacobians' d-rows
-    negated."""
+    negated; ``refs`` as there."""
     from slam.core import kernels as _kernels
 
     lines_world = np.ascontiguousarray(lines_world, dtype=float).reshape(-1, 2)
@@ -62,12 +78,14 @@ def observe_facing(pose, lines_world, T_robot_laser: Pose2, z):
     if z.shape != lines_world.shape:
         n, k = len(lines_world), len(z)
         raise FeatureError(f"{n} landmarks need as many measured lines, not {k}")
-    return _kernels.observe_facing(pose, lines_world, mount_array(T_robot_laser), z)
+    refs = _refs(refs, lines_world.shape[0])
+    return _kernels.observe_facing(pose, lines_world, mount_array(T_robot_laser), z, refs)
 
 
-def observe_line(pose, line_world, T_robot_laser: Pose2):
-    """Predicted sensor-frame line of one world landmark: ``(z, H_pose (2, 3), H_line (2, 2))``."""
-    z, H_pose, H_line = observe_lines(pose, line_world, T_robot_laser)
+def observe_line(pose, line_world, T_robot_laser: Pose2, ref=None):
+    """Predicted sensor-frame line of one landmark (its world form, or its local form about
+    ``ref``): ``(z, H_pose (2, 3), H_line (2, 2))``."""
+    z, H_pose, H_line = observe_lines(pose, line_world, T_robot_laser, ref)
     return z[0], H_pose[0], H_line[0]
 
 
@@ -88,6 +106,85 @@ def line_to_world(pose, z, T_robot_laser: Pose2):
         G_pose[1] *= -1.0
         G_z[1] *= -1.0
     return np.array([wrap_angle(alpha_w), d_w]), G_pose, G_z
+
+
+def line_to_local(line_world, ref, G_pose=None, G_z=None):
+    """A world line ``(alpha, d_w)`` in its local form about ``ref`` (2,): ``(alpha, d_w - n .
+    ref)``; with the Jacobians of the world line w.r.t. the pose and the measurement (of
+    :func:`line_to_world`), also theirs for the local line (``d_l`` moves with alpha by ``-n'
+    . ref``, ``n' = (-sin alpha, cos alpha)``)."""
+    alpha, d_w = float(line_world[0]), float(line_world[1])
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    px, py = float(ref[0]), float(ref[1])
+    local = np.array([alpha, d_w - (ca * px + sa * py)])
+    if G_pose is None:
+        return local
+    T = np.array([[1.0, 0.0], [-(-sa * px + ca * py), 1.0]])
+    return local, T @ G_pose, T @ G_z
+
+
+def reference_point(pose, z, T_robot_laser: Pose2, point=None, line_world=None) -> np.ndarray:
+    """A new landmark's reference point (world, on its line): the sensor-frame ``point`` (2,)
+    of the segment seen from ``pose`` as sensor line ``z``, carried into the world and onto
+    the world line ``line_world`` (:func:`line_to_world` of ``z`` when None); without a point,
+    the line's point nearest the sensor."""
+    if line_world is None:
+        line_world = line_to_world(pose, z, T_robot_laser)[0]
+    T_world_laser = Pose2(*pose).compose(T_robot_laser)
+    if point is None:
+        alpha_s, d_s = float(z[0]), float(z[1])
+        point = (d_s * math.cos(alpha_s), d_s * math.sin(alpha_s))
+    p = T_world_laser.transform_points(np.asarray(point, dtype=float).reshape(1, 2))[0]
+    n = np.array([math.cos(line_world[0]), math.sin(line_world[0])])
+    return p - (n @ p - float(line_world[1])) * n
+
+
+def line_as_seen_by(line_a, ref_a, line_b, ref_b) -> tuple[np.ndarray, np.ndarray]:
+    """Line b (local form about ``ref_b``) in the local form about ``ref_a`` and in the normal
+    form of line a (the one whose angle is the nearer to a's), and the Jacobian (2, 2) of that
+    w.r.t. line b: so that two landmarks of one wall compare as ``line_a - result``."""
+    alpha, d = float(line_b[0]), float(line_b[1])
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    dx, dy = float(ref_b[0]) - float(ref_a[0]), float(ref_b[1]) - float(ref_a[1])
+    carried = np.array([alpha, d + ca * dx + sa * dy])
+    J = np.array([[1.0, 0.0], [-sa * dx + ca * dy, 1.0]])
+    if abs(wrap_angle(float(line_a[0]) - alpha)) > 0.5 * math.pi:  # the other normal form
+        carried = np.array([wrap_angle(alpha + math.pi), -carried[1]])
+        J[1] = -J[1]
+    return carried, J
+
+
+def new_landmark(pose, z, T_robot_laser: Pose2, point=None, ref=None):
+    """A landmark seen as sensor line ``z`` from ``pose``, in its local form: ``(line (2,), ref
+    (2,), G_pose (2, 3), G_z (2, 2))``, its reference point ``ref`` when given, else
+    :func:`reference_point` of ``point``; the Jacobians those of :func:`line_to_local`."""
+    world, G_pose, G_z = line_to_world(pose, z, T_robot_laser)
+    if ref is None:
+        ref = reference_point(pose, z, T_robot_laser, point, world)
+    ref = np.asarray(ref, dtype=float).reshape(2)
+    line, G_pose, G_z = line_to_local(world, ref, G_pose, G_z)
+    return line, ref, G_pose, G_z
+
+
+def lines_to_world(lines_local, refs, covs=None):
+    """(L, 2) world lines (d >= 0, alpha wrapped) of lines in their local form about ``refs``
+    (L, 2); with ``covs`` (L, 2, 2) local covariances, also their (L, 2, 2) world ones (first
+    order: ``d_w = d_l + n . ref``)."""
+    lines_local = np.asarray(lines_local, dtype=float).reshape(-1, 2)
+    refs = np.asarray(refs, dtype=float).reshape(-1, 2)
+    alpha = lines_local[:, 0]
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    d_w = lines_local[:, 1] + ca * refs[:, 0] + sa * refs[:, 1]
+    sign = np.where(d_w < 0.0, -1.0, 1.0)
+    world = np.column_stack((wrap_angle(alpha + np.where(sign < 0, np.pi, 0.0)), sign * d_w))
+    if covs is None:
+        return world
+    T = np.zeros((len(alpha), 2, 2))
+    T[:, 0, 0] = 1.0
+    T[:, 1, 0] = sign * (-sa * refs[:, 0] + ca * refs[:, 1])
+    T[:, 1, 1] = sign
+    covs = np.asarray(covs, dtype=float).reshape(-1, 2, 2)
+    return world, T @ covs @ np.swapaxes(T, 1, 2)
 
 
 def line_residual(z, z_hat) -> np.ndarray:

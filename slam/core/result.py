@@ -14,11 +14,19 @@ class RunResult:
     ``estimate`` (K, 3) and ``estimate_cov`` (K, 3, 3) are each step's pose and covariance
     (a smoother's after :meth:`~slam.core.estimator.Estimator.finish`); ``truth`` (K, 3) exists in
     simulation and for logs with a reference; ``odometry_poses`` (K, 3) is dead reckoning from
-    the first estimate; ``nis``/``nis_dof`` (K,) per step; ``landmarks`` (L, 2), their
-    ``landmark_covs`` (L, 2, 2), ``extents`` (L, 2) along each line and ``landmark_labels``
-    (L,) the true line each was created from (-1 unknown); association counts are scored
-    against the truth where the source knows each beam's wall; ``step_seconds`` (K,) each
-    step's processing time.
+    the first estimate; ``nis``/``nis_dof`` (K,) per step; ``landmarks`` (L, 2) in the world
+    form (d >= 0), their ``landmark_covs`` (L, 2, 2), ``extents`` (L, 2) the span each was seen
+    over, along its line from the foot of the world origin, and ``landmark_labels`` (L,) the true
+    line each was created from (-1 unknown); association counts are scored against the truth
+    where the source knows each beam's wall; ``step_seconds`` (K,) each step's processing time.
+
+    The estimator holds each landmark in its local form about a reference point
+    (:mod:`slam.core.models`): ``landmarks_local``, ``landmark_covs_local`` and
+    ``landmark_refs`` are those, the well-conditioned ones wherever the world origin lies. The
+    map's walls are ``walls`` (S, 2, 2): the segments the landmarks' observations covered
+    (:func:`slam.core.walls.wall_segments`, with the poses of ``estimate``), ``wall_owner`` (S,)
+    the landmark of each and ``wall_intervals`` (S, 2) each one's span in the coordinate of
+    ``extents``.
     """
 
     stamps: np.ndarray
@@ -54,3 +62,9 @@ class RunResult:
     graph: dict | None = None
     #: the run was ended by Ctrl-C (a live session) and holds what was mapped until then
     interrupted: bool = False
+    landmarks_local: np.ndarray | None = None
+    landmark_covs_local: np.ndarray | None = None
+    landmark_refs: np.ndarray | None = None
+    walls: np.ndarray | None = None
+    wall_owner: np.ndarray | None = None
+    wall_intervals: np.ndarray | None = None

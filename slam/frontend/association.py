@@ -118,6 +118,7 @@ def individual_compatibility(view, z, R, endpoints_world, extents: Extents, conf
         float(config.max_offset),
         float(config.offset_sigmas),
         int(view.offset),
+        view.refs,
     )
 
 
