@@ -340,3 +340,46 @@ def is_carmen(path: str | Path) -> bool:
 KNOWN_MESSAGES = frozenset(
     {"PARAM", "SYNC", "ODOM", "FLASER", "RLASER", "ROBOTLASER1", "TRUEPOS", "NEFF", "RAWLASER1"}
 )
+
+
+def move_log(src: str | Path, dst: str | Path, T_new_old: Pose2) -> int:
+    """Write the CARMEN log ``src`` (plain or compressed) to ``dst`` (plain text) with every
+    pose moved into another world frame: ``p -> T_new_old * p`` for the laser and robot poses
+    of ``FLASER`` and ``ROBOTLASER1`` lines and the poses of ``ODOM`` lines; every other
+    field and line as it was. Returns the number of poses moved. (A log whose frame starts far
+    from the origin, as a robot that ran all day or a site in UTM has it.)"""
+    T = T_new_old
+
+    def moved(fields: list[str], i: int) -> int:
+        x, y, th = (float(v) for v in fields[i : i + 3])
+        p = T.compose(Pose2(x, y, th))
+        fields[i : i + 3] = [repr(p.x), repr(p.y), repr(p.theta)]
+        return 1
+
+    count = 0
+    try:
+        with open_text(src) as fh, open(dst, "w", encoding="utf-8") as out:
+            for line in fh:
+                fields = line.split()
+                kind = fields[0] if fields else ""
+                try:
+                    if kind == "FLASER":
+                        n = int(fields[1])
+                        count += moved(fields, 2 + n) + moved(fields, 5 + n)
+                    elif kind == "ROBOTLASER1":
+                        n = int(fields[8])
+                        i = 10 + n + int(fields[9 + n])
+                        count += moved(fields, i) + moved(fields, i + 3)
+                    elif kind == "ODOM":
+                        count += moved(fields, 1)
+                    else:
+                        out.write(line)
+                        continue
+                except (ValueError, IndexError):  # a malformed line stays as it was
+                    out.write(line)
+                    continue
+                out.write(" ".join(fields) + "\n")
+    except READ_ERRORS as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise CarmenError(f"cannot move CARMEN log {src}: {reason}") from None
+    return count
