@@ -353,7 +353,7 @@ def move_log(src: str | Path, dst: str | Path, T_new_old: Pose2) -> int:
     def moved(fields: list[str], i: int) -> int:
         x, y, th = (float(v) for v in fields[i : i + 3])
         p = T.compose(Pose2(x, y, th))
-        fields[i : i + 3] = [repr(p.x), repr(p.y), repr(p.theta)]
+        fields[i : i + 3] = [repr(float(v)) for v in (p.x, p.y, p.theta)]
         return 1
 
     count = 0

@@ -1,6 +1,6 @@
 """Sources of steps: each yields :class:`StepInput` (a scan and the odometry since the last),
 and has ``pose0``, ``T_robot_laser``, ``odometry`` (the increments), ``true_lines``,
-``wall_line_ids`` and ``bias_truth`` (None where the source knows no truth).
+``wall_line_ids``, ``true_walls`` and ``bias_truth`` (None where the source knows no truth).
 
 - :class:`SimulatedSource` — a scenario: true poses, noisy odometry, simulated PLS scans.
 - :class:`LogSource` — a CARMEN log, its logged poses as odometry (``log``) or as the
@@ -91,6 +91,8 @@ class SimulatedSource:
             "w": errors.w,
         }
         lines = scenario.world.lines_world()
+        #: (W, 2, 2) the world's walls
+        self.true_walls = np.asarray(scenario.world.walls, dtype=float)
         self.wall_line_ids = true_line_ids(lines)
         #: (K, 2) the true (alpha, d) of each true-line id (landmark labels are these ids)
         self.true_lines = np.array(
@@ -177,6 +179,7 @@ class LogSource:
         self.pose0 = self.reference[0]
         self.true_lines = None  # a real world has no known lines
         self.wall_line_ids = None
+        self.true_walls = None
         self.bias_truth = None
 
     def __len__(self) -> int:
@@ -223,6 +226,7 @@ class LiveSource:
         self.pose0 = np.zeros(3)
         self.true_lines = None
         self.wall_line_ids = None
+        self.true_walls = None
         self.bias_truth = None
         self.odometry: list[Odometry] = []
 

@@ -34,7 +34,9 @@ def room_run(tmp_path_factory):
     keeper = ScanKeeper()
     result = run(source, slam, keeper)
     out = tmp_path_factory.mktemp("room")
-    files = write_run_outputs(result, {}, out, keeper.scans, source.T_robot_laser)
+    files = write_run_outputs(
+        result, {}, out, keeper.scans, source.T_robot_laser, every_scan=keeper.every
+    )
     return result, keeper, source, out, files
 
 
@@ -89,12 +91,18 @@ def test_the_geojson_is_valid_and_round_trips(room_run):
     result, _, _, out, _ = room_run
     doc = geojson.loads((out / "map.geojson").read_text())
     assert doc.is_valid, doc.errors()
-    assert len(doc["features"]) == len(result.landmarks) == 4
+    assert len(doc["features"]) == len(result.landmarks) == 4  # each wall seen whole
     assert all(f["geometry"]["type"] == "LineString" for f in doc["features"])
     lines, covs, extents = read_geojson(out / "map.geojson")
-    np.testing.assert_allclose(lines, result.landmarks, atol=1e-12)
-    np.testing.assert_allclose(covs, result.landmark_covs, atol=1e-15)
-    np.testing.assert_allclose(extents, result.extents, atol=1e-12)
+    owner = result.wall_owner
+    np.testing.assert_allclose(lines, result.landmarks[owner], atol=1e-12)
+    np.testing.assert_allclose(covs, result.landmark_covs[owner], atol=1e-15)
+    np.testing.assert_allclose(extents, result.wall_intervals, atol=1e-12)
+    # the walls are the room's: each drawn wall within 1 cm of the true one it follows
+    sides = {(0.0, 10.0), (0.0, -2.0), (np.pi / 2, 5.0), (np.pi / 2, -1.0)}
+    for f in doc["features"]:
+        (x0, y0), (x1, y1) = f["geometry"]["coordinates"]
+        assert min(abs(x0 - 10), abs(x0 + 2), abs(y0 - 5), abs(y0 + 1)) < 0.01, sides
     # each LineString's end points lie on its line: x cos(alpha) + y sin(alpha) = d
     for f in doc["features"]:
         a, d = f["properties"]["alpha"], f["properties"]["d"]
@@ -108,8 +116,7 @@ def test_returns_off_the_line_map_are_occupied_and_the_mount_is_used():
     bearings = np.array([-0.01, 0.0, 0.01])
     ranges = np.full(3, 2.0)
     grid = occupancy_grid(
-        np.zeros((0, 2)),
-        np.zeros((0, 2)),
+        np.zeros((0, 2, 2)),
         np.zeros((1, 3)),
         [(0, bearings, ranges)],
         Pose2(0.2, 0.0, 0.0),
@@ -121,7 +128,7 @@ def test_returns_off_the_line_map_are_occupied_and_the_mount_is_used():
 
 def test_impossible_grids_and_broken_files_are_refused(tmp_path):
     with pytest.raises(MapExportError):
-        occupancy_grid(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((1, 3)), [], MOUNT, 0.0)
+        occupancy_grid(np.zeros((0, 2, 2)), np.zeros((1, 3)), [], MOUNT, 0.0)
     bad = tmp_path / "map.geojson"
     bad.write_text(json.dumps({"type": "FeatureCollection"}))
     with pytest.raises(MapExportError):
@@ -130,3 +137,37 @@ def test_impossible_grids_and_broken_files_are_refused(tmp_path):
     cut.write_bytes(b"P5\n10 10\n255\n" + bytes(20))
     with pytest.raises(MapExportError, match="truncated"):
         read_pgm(cut)
+
+
+def test_a_wall_no_return_backs_is_not_painted_across_space():
+    """Two walls given to the grid: one where the scan's returns end (x = 3, y in [-1, 1]), and
+    one drawn across the free space the beams crossed (y = 0, x in [0.5, 2.5]). The first is
+    occupied, the second stays free: the grid paints only walls that returns back."""
+    bearings = np.linspace(-0.3, 0.3, 61)
+    ranges = 3.0 / np.cos(bearings)
+    walls = np.array([[[3.0, -0.9], [3.0, 0.9]], [[0.5, 0.0], [2.5, 0.0]]])
+    grid = occupancy_grid(walls, np.zeros((1, 3)), [(0, bearings, ranges)], Pose2(0.0, 0.0, 0.0))
+    for y in np.linspace(-0.8, 0.8, 9):
+        assert grid.cells[grid.cell_of(3.0 + 0.01, y)] == OCCUPIED or (
+            grid.cells[grid.cell_of(3.0 - 0.01, y)] == OCCUPIED
+        )
+    for x in np.linspace(0.6, 2.4, 10):
+        assert grid.cells[grid.cell_of(x, 0.0)] == FREE, x
+
+
+def test_map_json_holds_each_landmarks_walls_and_local_form(room_run):
+    result, _, _, out, _ = room_run
+    doc = json.loads((out / "map.json").read_text())
+    assert len(doc["landmarks"]) == 4
+    for lm in doc["landmarks"]:
+        a, d = lm["alpha"], lm["d"]
+        n = np.array([np.cos(a), np.sin(a)])
+        # the local form about the reference point is the same line
+        la, ld = lm["local"]
+        ref = np.array(lm["ref"])
+        assert ld + np.array([np.cos(la), np.sin(la)]) @ ref == pytest.approx(
+            d if abs(la - a) < 1 else -d, abs=1e-9
+        )
+        assert len(lm["segments"]) == 1
+        for x, y in lm["segments"][0]:
+            assert np.array([x, y]) @ n == pytest.approx(d, abs=1e-9)

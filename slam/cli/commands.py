@@ -73,10 +73,12 @@ def _report_run(
 
     if out is not None:
         scans = keeper.scans if keeper is not None else ()
+        every = keeper.every if keeper is not None else None
         _write(
             out,
             lambda: summary.__setitem__(
-                "files", write_run_outputs(result, summary, out, scans, mount, per_relation)
+                "files",
+                write_run_outputs(result, summary, out, scans, mount, per_relation, every),
             ),
         )
     print(json.dumps(summary, indent=2) if args.json else describe(summary, out))
@@ -171,6 +173,7 @@ def _cmd_paper(args) -> int:
 
 def _cmd_run(args) -> int:
     from scenarios.library import build_scenario
+    from slam.evaluation.map_quality import scan_returns
     from slam.evaluation.metrics import summarize
     from slam.io.map_export import ScanKeeper
     from slam.io.report import describe_run
@@ -187,7 +190,7 @@ def _cmd_run(args) -> int:
     bias = config.noise == "bias-state"
     view = open_live_view(_viewer(args), config.noise, bias, scenario.world.walls)
     progress = ProgressObserver(len(source), scenario.name, quiet=args.quiet or args.json)
-    keeper = ScanKeeper() if out is not None else None
+    keeper = ScanKeeper()  # the returns that back the map's walls
     with closed_if_failed(view):
         result = run(source, slam, Observers(progress, view and view.observer, keeper))
     meta = {
@@ -196,7 +199,8 @@ def _cmd_run(args) -> int:
         "seed": args.seed,
         "version": package_version(),
     }
-    summary = summarize(result, meta, source.true_lines)
+    returns = scan_returns(keeper.every, result.estimate, source.T_robot_laser)
+    summary = summarize(result, meta, source.true_lines, source.true_walls, returns)
     if view is not None:
         view.close(result)
         summary["viz_overhead_fraction"] = view.seconds / (result.runtime_s - view.observer.seconds)
@@ -345,7 +349,8 @@ def _finish_session(
                 write_json(out / "summary.json", stats, indent=1)
                 return
             scans = keeper.scans if keeper is not None else ()
-            stats["files"] = write_run_outputs(result, stats, out, scans, mount)
+            every = keeper.every if keeper is not None else None
+            stats["files"] = write_run_outputs(result, stats, out, scans, mount, None, every)
 
         _write(out, write)
     print(json.dumps(stats, indent=1) if args.json else describe_session(stats))
@@ -489,7 +494,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     view = open_live_view(_viewer(args), mode, config.noise == "bias-state")
     steps = len(log.readings) if args.steps is None else min(args.steps, len(log.readings))
     progress = ProgressObserver(steps, path.name, quiet=args.quiet or args.json)
-    keeper = ScanKeeper() if out is not None else None
+    keeper = ScanKeeper()  # the returns that back the map's walls (and the grid's free space)
     with closed_if_failed(view):
         result, summary, source, slam = replay_log(
             log,
@@ -502,6 +507,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
             provenance={"version": package_version()},
             relations=relations,
             tolerance=DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance,
+            keeper=keeper,
         )
     per_relation = None
     if relations is not None:

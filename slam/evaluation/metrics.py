@@ -163,9 +163,17 @@ class AssociationScore:
         )
 
 
-def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = None) -> dict:
+def summarize(
+    result: RunResult,
+    meta: dict,
+    true_lines: np.ndarray | None = None,
+    true_walls: np.ndarray | None = None,
+    returns: np.ndarray | None = None,
+) -> dict:
     """The numbers of ``summary.json`` from a finished run, after the provenance ``meta``;
-    ``true_lines`` (K, 2) are the true lines that landmark labels index."""
+    ``true_lines`` (K, 2) are the true lines that landmark labels index. ``map`` says how good
+    the drawn walls are (:mod:`slam.evaluation.map_quality`): against the laser ``returns`` (N,
+    2) of the run, and against the world's ``true_walls`` (W, 2, 2) in simulation."""
     out = dict(meta)
     steps = len(result.stamps)
     out.update(
@@ -183,6 +191,16 @@ def summarize(result: RunResult, meta: dict, true_lines: np.ndarray | None = Non
         out["loop_closure"] = result.loop_closure
     if result.graph is not None:
         out["graph"] = result.graph
+    if result.walls is not None and (returns is not None or true_walls is not None):
+        from slam.evaluation.map_quality import wall_support, walls_against_truth
+
+        quality = {}
+        if returns is not None:
+            quality.update(wall_support(result.walls, returns))
+        if true_walls is not None:
+            truth = walls_against_truth(result.walls, true_walls)
+            quality.update({f"truth_{k}": v for k, v in truth.items()})
+        out["map"] = quality
     used = result.nis_dof > 0
     out["nis_per_dof_mean"] = (
         float(np.mean(result.nis[used] / result.nis_dof[used])) if used.any() else None

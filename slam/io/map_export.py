@@ -2,22 +2,23 @@
 (``map.pgm`` + ``map.yaml``) and GeoJSON wall segments (``map.geojson``).
 
 **Occupancy grid.** Cells of ``resolution`` metres over the map's walls, the trajectory and the
-kept scans. *Free*: a cell a beam of a kept scan passed through on its way to its return, seen
-from the pose reported for the scan — the trajectory of ``trajectory.tum``: for iSAM2 each
-pose as it stood at its own step, for batch the smoothed one (beams without a return say
-nothing). *Occupied*: a cell on
-a landmark's mapped segment — the walls of the line map — or a cell where returns ended more
-often than beams passed through it (what the line map does not hold: clutter, furniture,
-short walls). *Unknown*: the rest. The PGM follows ``map_saver``'s trinary convention (occupied
+kept scans. *Free*: a cell a beam of a keyframe's scan passed through on its way to its
+return, seen from the pose reported for the scan — the trajectory of ``trajectory.tum``: for
+iSAM2 each pose as it stood at its own step, for batch the smoothed one (beams without a return
+say nothing). *Occupied*: a cell where returns ended more often than beams passed through it,
+or a cell on a wall of the line map where returns back it (:mod:`slam.evaluation.map_quality`:
+a return of any scan within 10 cm) — never a wall drawn across space that beams passed
+through. *Unknown*: the rest. The PGM follows ``map_saver``'s trinary convention (occupied
 0, free 254, unknown 205; first row at the top, i.e. the largest y) and the YAML gives
 ``resolution``, ``origin`` (the lower-left corner of the lower-left cell, yaw 0),
 ``negate: 0``, ``occupied_thresh: 0.65`` and ``free_thresh: 0.196`` (``map_server``'s
 defaults), under which those pixel values read back as occupied, free and unknown.
 
-**GeoJSON.** A FeatureCollection with one LineString per landmark: its segment's two end points
-in the map's world frame, in metres (not longitude and latitude: the map has no geodetic
-anchor), with ``id``, ``alpha`` (rad), ``d`` (m), ``cov`` (2 x 2, rad and m) and ``extent``
-(the interval along the line, m) as properties.
+**GeoJSON.** A FeatureCollection with one LineString per wall (a landmark has as many walls
+as stretches of it were seen): its two end points in the map's world frame, in metres (not
+longitude and latitude: the map has no geodetic anchor), with ``id``, ``landmark``, the
+landmark's ``alpha`` (rad), ``d`` (m) and ``cov`` (2 x 2, rad and m), and ``extent`` (the
+wall's interval along the line, m) as properties.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ import numpy as np
 from numba import njit
 
 from features import LineslamError, Pose2, wrap_angle
-from features.geometry import line_segments
 
 #: pixel values of map_saver's trinary images
 OCCUPIED_PIXEL, FREE_PIXEL, UNKNOWN_PIXEL = 0, 254, 205
@@ -61,15 +61,22 @@ class OccupancyGrid:
 
 
 class ScanKeeper:
-    """An observer of a run that keeps each keyframe's scan (its step, bearings and ranges),
-    for the occupancy grid's free space."""
+    """An observer of a run that keeps every scan (its step, bearings and ranges): ``every``
+    for the returns that back the map's walls, ``scans`` the keyframes' for the occupancy
+    grid's free space."""
 
     def __init__(self):
-        self.scans: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.every: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._keyframes: list[int] = []
+
+    @property
+    def scans(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        return [self.every[i] for i in self._keyframes]
 
     def on_step(self, k, step, record, slam) -> None:
         if record.keyframe:
-            self.scans.append((k, step.scan.angles.copy(), step.scan.ranges.copy()))
+            self._keyframes.append(len(self.every))
+        self.every.append((k, step.scan.angles.copy(), step.scan.ranges.copy()))
 
     def finish(self, slam) -> None:
         pass
@@ -101,21 +108,26 @@ def _trace(passes, hits, x0, y0, resolution, ox, oy, ends):
 
 
 def occupancy_grid(
-    landmarks: np.ndarray,
-    extents: np.ndarray,
+    walls: np.ndarray,
     poses: np.ndarray,
     scans: list[tuple[int, np.ndarray, np.ndarray]],
     T_robot_laser: Pose2,
     resolution: float = 0.05,
     max_range: float = 30.0,
     margin: float = 1.0,
+    returns: np.ndarray | None = None,
 ) -> OccupancyGrid:
-    """The grid of the module docstring from the map (``landmarks``, ``extents``), the robot
-    ``poses`` (N, 3) and the kept ``scans`` (step, bearings, ranges); returns beyond
-    ``max_range`` are left out."""
+    """The grid of the module docstring from the map's ``walls`` (S, 2, 2), the robot ``poses``
+    (N, 3) and the kept ``scans`` (step, bearings, ranges; returns beyond ``max_range`` are
+    left out); a wall's cells are occupied where ``returns`` (M, 2; default those of
+    ``scans``) back it."""
+    from slam.evaluation.map_quality import backed_mask, scan_returns
+
     if not resolution > 0:
         raise MapExportError(f"the grid's resolution must be positive, got {resolution}")
-    segs = line_segments(landmarks, extents)
+    segs = np.asarray(walls, dtype=float).reshape(-1, 2, 2)
+    if returns is None:
+        returns = scan_returns(scans, poses, T_robot_laser)
     points = [np.asarray(poses, dtype=float)[:, :2], segs.reshape(-1, 2)]
     rays = []
     for k, bearings, ranges in scans:
@@ -146,13 +158,12 @@ def occupancy_grid(
     cells = np.full((rows, cols), UNKNOWN, dtype=np.int8)
     cells[passes > 0] = FREE
     cells[(hits > 0) & (hits >= passes)] = OCCUPIED
-    for (ax, ay), (bx, by) in segs:  # the walls: sampled at a quarter of a cell
-        n = max(2, int(math.hypot(bx - ax, by - ay) / (0.25 * resolution)) + 1)
-        t = np.linspace(0.0, 1.0, n)
-        j = np.floor((ax + t * (bx - ax) - lo[0]) / resolution).astype(int)
-        i = np.floor((ay + t * (by - ay) - lo[1]) / resolution).astype(int)
-        inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
-        cells[i[inside], j[inside]] = OCCUPIED
+    # the walls where returns back them: sampled at a quarter of a cell
+    middles, backed = backed_mask(segs, returns, step=0.25 * resolution)
+    j = np.floor((middles[backed, 0] - lo[0]) / resolution).astype(int)
+    i = np.floor((middles[backed, 1] - lo[1]) / resolution).astype(int)
+    inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
+    cells[i[inside], j[inside]] = OCCUPIED
     return OccupancyGrid(cells, float(resolution), (float(lo[0]), float(lo[1])))
 
 
@@ -202,22 +213,25 @@ def read_pgm(path: Path) -> np.ndarray:
     return pixels.reshape(rows, cols)
 
 
-def map_geojson(landmarks, landmark_covs, extents) -> dict:
-    """The GeoJSON FeatureCollection of the module docstring."""
-    segs = line_segments(landmarks, extents)
+def map_geojson(landmarks, landmark_covs, walls, owner, intervals) -> dict:
+    """The GeoJSON FeatureCollection of the module docstring: ``walls`` (S, 2, 2) of the
+    landmarks ``owner`` (S,), ``intervals`` (S, 2) their spans along the landmarks' world
+    lines ``landmarks`` (L, 2) with covariances ``landmark_covs`` (L, 2, 2)."""
     features = []
-    for j, seg in enumerate(segs):
+    for s, seg in enumerate(np.asarray(walls, dtype=float).reshape(-1, 2, 2)):
+        j = int(owner[s])
         features.append(
             {
                 "type": "Feature",
-                "id": j,
+                "id": s,
                 "geometry": {"type": "LineString", "coordinates": seg.tolist()},
                 "properties": {
-                    "id": j,
+                    "id": s,
+                    "landmark": j,
                     "alpha": float(landmarks[j][0]),
                     "d": float(landmarks[j][1]),
                     "cov": np.asarray(landmark_covs[j]).tolist(),
-                    "extent": np.asarray(extents[j]).tolist(),
+                    "extent": np.asarray(intervals[s]).tolist(),
                 },
             }
         )
@@ -225,7 +239,8 @@ def map_geojson(landmarks, landmark_covs, extents) -> dict:
 
 
 def read_geojson(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(landmarks (K, 2), covariances (K, 2, 2), extents (K, 2)) of a ``map.geojson``."""
+    """(lines (S, 2), covariances (S, 2, 2), extents (S, 2)) of the walls of a ``map.geojson``
+    (each wall's landmark's line and covariance, and the wall's interval along it)."""
     try:
         doc = json.loads(Path(path).read_text())
         props = [f["properties"] for f in doc["features"]]

@@ -56,32 +56,45 @@ def write_run_outputs(
     scans=(),
     T_robot_laser: Pose2 | None = None,
     per_relation: dict | None = None,
+    every_scan=None,
 ) -> list[str]:
     """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum, map.json and
     the map for robots and GIS tools (:mod:`slam.io.map_export`: map.pgm + map.yaml, whose free
-    space comes from the kept ``scans`` of a :class:`~slam.io.map_export.ScanKeeper`, taken with
-    the laser at ``T_robot_laser``; map.geojson) and map.png (the walls with their ±2σ bands
-    and the trajectory) under ``out``; with ``per_relation`` (the relations metric's
-    per-relation arrays) relations.csv and, with their NEES, relations_nees.png. Returns the
-    file names."""
+    space comes from the kept ``scans`` of a :class:`~slam.io.map_export.ScanKeeper`, taken with the
+    laser at ``T_robot_laser``, whose walls are occupied where the returns of ``every_scan``
+    (default the kept ``scans``) back them; map.geojson) and map.png (the walls with their ±2σ bands
+    and the trajectory) under ``out``; with ``per_relation`` (the relations metric's per-relation
+    arrays) relations.csv and, with their NEES, relations_nees.png. Returns the file names."""
     from slam.io.map_export import MapExportError, map_geojson, occupancy_grid, write_occupancy
     from viz.slam_figures import write_map_figure
 
     out = Path(out)
     mount = Pose2(0.0, 0.0, 0.0) if T_robot_laser is None else T_robot_laser
     files = ["summary.json", "trajectory.tum", "odometry.tum", "map.json"]
+    returns = None
+    if every_scan is not None:
+        from slam.evaluation.map_quality import scan_returns
+
+        returns = scan_returns(every_scan, result.estimate, mount)
     try:
-        grid = occupancy_grid(result.landmarks, result.extents, result.estimate, list(scans), mount)
+        grid = occupancy_grid(result.walls, result.estimate, list(scans), mount, returns=returns)
         files += write_occupancy(out, grid)
     except MapExportError as exc:  # the other files are still written; the summary says why
         summary["occupancy_grid_error"] = str(exc)
+    owner = result.wall_owner
     write_json(
         out / "map.geojson",
-        map_geojson(result.landmarks, result.landmark_covs, result.extents),
+        map_geojson(
+            result.landmarks, result.landmark_covs, result.walls, owner, result.wall_intervals
+        ),
         indent=1,
     )
     write_map_figure(
-        out / "map.png", result.landmarks, result.landmark_covs, result.extents, result.estimate
+        out / "map.png",
+        result.landmarks[owner],
+        result.landmark_covs[owner],
+        result.wall_intervals,
+        result.estimate,
     )
     files += ["map.geojson", "map.png"]
     write_tum(out / "trajectory.tum", result.stamps, result.estimate)
@@ -96,6 +109,10 @@ def write_run_outputs(
             "d": float(result.landmarks[j, 1]),
             "cov": result.landmark_covs[j].tolist(),
             "extent": result.extents[j].tolist(),
+            "ref": result.landmark_refs[j].tolist(),
+            "local": result.landmarks_local[j].tolist(),
+            "local_cov": result.landmark_covs_local[j].tolist(),
+            "segments": result.walls[result.wall_owner == j].tolist(),
         }
         for j in range(result.landmarks.shape[0])
     ]

@@ -81,7 +81,8 @@ def _run_task(task: RunTask) -> dict:
             config = replace(task.base, backend=backend_name, noise=noise, ekf=ekf)
             slam = build_line_slam(config, source.pose0, source.T_robot_laser, extract=extract)
             result = run(source, slam)
-            summary = summarize(result, slam.config.summary(), source.true_lines)
+            meta = slam.config.summary()
+            summary = summarize(result, meta, source.true_lines, source.true_walls)
             why = divergence(summary)
             if why is not None:  # a failure, counted with its seed
                 out["pairs"][key] = {"ok": False, "error": why, "trace": ""}

@@ -57,7 +57,7 @@ def run_policies(
         result = run(source, slam, Observers(trace, progress))
         meta = {"scenario": scenario.name, **slam.config.summary(), "seed": seed}
         meta["version"] = version
-        summary = summarize(result, meta, source.true_lines)
+        summary = summarize(result, meta, source.true_lines, source.true_walls)
         summary["trace_s"] = trace.seconds
         out[noise] = (summary, run_trace(trace.data, result))
     return scenario, out

@@ -19,6 +19,7 @@ from sensors.quantizer import range_quantum
 from slam.config import SlamConfig
 from slam.core.estimator import PoseCloning, PoseGraph
 from slam.core.result import RunResult
+from slam.evaluation.map_quality import scan_returns
 from slam.evaluation.metrics import summarize
 from slam.evaluation.relations import (
     DEFAULT_TOLERANCE,
@@ -27,6 +28,7 @@ from slam.evaluation.relations import (
     evaluate_relations,
     matched_pairs,
 )
+from slam.io.map_export import ScanKeeper
 from slam.line_slam import LineSlam, build_line_slam
 from slam.pipeline import Observers, run
 from slam.sources import REPLAY_ODOMETRY, LogSource
@@ -123,6 +125,7 @@ def replay_log(
     provenance: dict | None = None,
     relations: Relations | None = None,
     tolerance: float = DEFAULT_TOLERANCE,
+    keeper: ScanKeeper | None = None,
 ) -> tuple[RunResult, dict, LogSource, LineSlam]:
     """Map ``log`` (its first ``steps`` scans) with ``config``; returns the result, its
     summary (provenance, the reader's report, the log's duration and the real-time factor), the
@@ -131,7 +134,10 @@ def replay_log(
     With ``relations`` the summary also has ``relations`` (:func:`evaluate_relations`, its
     ``per_relation`` arrays included), with the relative-pose NEES where the estimator gives
     the joint covariance of two poses: a smoother's finished solution, or a filter's pose
-    clones (:class:`slam.evaluation.relations.FilterRelations`, tracked during the run)."""
+    clones (:class:`slam.evaluation.relations.FilterRelations`, tracked during the run). The
+    summary's ``map`` is the support of the drawn walls by the log's returns
+    (:func:`slam.evaluation.map_quality.wall_support`), from the scans ``keeper`` keeps (one is
+    made when none is given)."""
     model = REPLAY_ODOMETRY if model is None else model
     source = LogSource(log, odometry, model, seed=seed, steps=steps)
     extraction, scanner = log_extraction(log, config.noise, config.extraction.scanner)
@@ -142,6 +148,9 @@ def replay_log(
     if relations is not None and isinstance(slam.estimator, PoseCloning):
         tracker = FilterRelations(source.stamps, relations, tolerance)
         observer = tracker if observer is None else Observers(observer, tracker)
+    if keeper is None:
+        keeper = ScanKeeper()
+    observer = keeper if observer is None else Observers(observer, keeper)
     result = run(source, slam, observer)
     duration = log.duration_s
     if duration is not None and steps is not None:
@@ -158,7 +167,8 @@ def replay_log(
         **(provenance or {}),
         "read": log.report(),
     }
-    summary = summarize(result, meta)
+    returns = scan_returns(keeper.every, result.estimate, source.T_robot_laser)
+    summary = summarize(result, meta, returns=returns)
     if relations is not None:
         summary["relations"] = _relations(result, slam, tracker, relations, tolerance, config)
     summary["log_duration_s"] = duration
