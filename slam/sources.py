@@ -245,3 +245,45 @@ class LiveSource:
             if odometry is not None:
                 self.odometry.append(odometry)
             yield StepInput(float(scan.stamp), odometry, scan)
+
+
+class MovedSource:
+    """A source seen from another world frame: the same scans and odometry increments (what
+    the robot measures does not depend on where the world's origin is), its start pose, its
+    truth and its true walls carried by ``T_new_old``. SLAM of it is SLAM of ``source`` from
+    that frame, with exactly the same measurements."""
+
+    def __init__(self, source, T_new_old: Pose2):
+        self.source, self.T = source, T_new_old
+        self.T_robot_laser = source.T_robot_laser
+        self.pose0 = T_new_old.compose(Pose2(*source.pose0)).as_array()
+        self.odometry = source.odometry
+        self.wall_line_ids = source.wall_line_ids
+        self.bias_truth = source.bias_truth
+        walls = source.true_walls
+        self.true_walls = (
+            None
+            if walls is None
+            else T_new_old.transform_points(np.asarray(walls).reshape(-1, 2)).reshape(-1, 2, 2)
+        )
+        lines = source.true_lines
+        self.true_lines = None if lines is None else _moved_lines(lines, T_new_old)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __iter__(self) -> Iterator[StepInput]:
+        for step in self.source:
+            truth = step.truth_pose
+            if truth is not None:
+                truth = self.T.compose(Pose2(*truth)).as_array()
+            yield StepInput(step.stamp, step.odometry, step.scan, truth, step.wall_ids)
+
+
+def _moved_lines(lines, T: Pose2) -> np.ndarray:
+    """World lines (alpha, d) in the frame ``T`` carries the world to (d >= 0)."""
+    lines = np.asarray(lines, dtype=float).reshape(-1, 2)
+    alpha = lines[:, 0] + T.theta
+    d = lines[:, 1] + T.x * np.cos(alpha) + T.y * np.sin(alpha)
+    flip = d < 0.0
+    return np.column_stack((wrap_angle(np.where(flip, alpha + np.pi, alpha)), np.abs(d)))

@@ -21,7 +21,7 @@ from features import (
 from scenarios.library import build_scenario
 from sensors.pls_model import ScannerErrorModel
 from slam.backends.ekf import LineEKF
-from slam.core.models import line_to_local, line_to_world, observe_line
+from slam.core.models import new_landmark, observe_line
 from slam.evaluation.metrics import summarize
 from slam.line_slam import SlamConfig, build_line_slam
 from slam.pipeline import run
@@ -79,15 +79,14 @@ def test_landmark_augmentation_with_bias_states_matches_numerical_derivatives():
     j = ekf.add_landmark(z, R, J_b)
 
     def g(v):  # the new landmark as a function of [pose, bias], about its fixed reference point
-        return line_to_local(line_to_world(v[:3], z - J_b @ v[3:], mount)[0], ekf.refs[j])
+        return new_landmark(v[:3], z - J_b @ v[3:], mount, ref=ekf.refs[j])[0]
 
     v0, G = np.concatenate((pose, bias)), np.zeros((2, 5))
     for i in range(5):
         h = np.zeros(5)
         h[i] = 1e-6
         G[:, i] = (g(v0 + h) - g(v0 - h)) / 2e-6
-    world, G_pose, G_z = line_to_world(pose, z - J_b @ bias, mount)
-    _, _, G_z = line_to_local(world, ekf.refs[j], G_pose, G_z)
+    _, _, _, G_z = new_landmark(pose, z - J_b @ bias, mount, ref=ekf.refs[j])
     P_prior = np.zeros((5, 5))
     P_prior[:3, :3], P_prior[3:, 3:] = P0, B0
     assert np.allclose(ekf.landmark(j), g(v0), atol=1e-12)

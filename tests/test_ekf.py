@@ -8,7 +8,7 @@ from scipy import stats
 
 from features import Pose2, wrap_angle
 from slam.backends.ekf import FilterError, LineEKF
-from slam.core.models import line_to_local, line_to_world, motion, observe_line, reference_point
+from slam.core.models import line_to_world, motion, new_landmark, observe_line
 
 MOUNT = Pose2(0.2, 0.0, 0.0)
 LANDMARKS = np.array([[0.0, 4.0], [np.pi / 2, 2.0], [-np.pi / 2, 1.5], [2.5, 3.0]])
@@ -120,7 +120,7 @@ def test_augmentation_has_the_full_cross_covariances():
     big[:n, :n], big[n:, n:] = P0, R
     np.testing.assert_allclose(ekf.P, J @ big @ J.T, atol=1e-14)
     np.testing.assert_allclose(ekf.landmark(j), line)
-    np.testing.assert_allclose(ekf.refs[j], reference_point(x0[:3], z, MOUNT))
+    np.testing.assert_allclose(ekf.refs[j], new_landmark(x0[:3], z, MOUNT)[1])
     # the local form is the same line: the world form back from it
     world, _, _ = line_to_world(x0[:3], z, MOUNT)
     n_ = np.array([np.cos(line[0]), np.sin(line[0])])
@@ -130,8 +130,36 @@ def test_augmentation_has_the_full_cross_covariances():
 def local_line(pose, z):
     """A new landmark as the filter holds it: its local form about the point of the line
     nearest the sensor, with the Jacobians of that form w.r.t. the pose and the measurement."""
-    world, G_pose, G_z = line_to_world(pose, z, MOUNT)
-    return line_to_local(world, reference_point(pose, z, MOUNT, None, world), G_pose, G_z)
+    line, _, G_pose, G_z = new_landmark(pose, z, MOUNT)
+    return line, G_pose, G_z
+
+
+def test_a_new_landmarks_jacobians_match_numerical_derivatives():
+    """new_landmark's local line about its (fixed) reference point, differentiated centrally
+    w.r.t. the pose and the measurement (1e-6 steps), 5 km from the origin
+    as at it; its normal points from the sensor to the wall."""
+    z = np.array([0.4, 2.5])
+    for pose in (np.array([0.3, -0.2, 0.7]), np.array([5000.3, -3000.2, 0.7])):
+        line, ref, G_pose, G_z = new_landmark(pose, z, MOUNT, point=np.array([2.0, 1.5]))
+
+        def f(p, zz, ref=ref):
+            return new_landmark(p, zz, MOUNT, ref=ref)[0]
+
+        for G, vary, n in ((G_pose, "pose", 3), (G_z, "z", 2)):
+            num = np.zeros((2, n))
+            for i in range(n):
+                h = np.zeros(n)
+                h[i] = 1e-6
+                if vary == "pose":
+                    num[:, i] = (f(pose + h, z) - f(pose - h, z)) / 2e-6
+                else:
+                    num[:, i] = (f(pose, z + h) - f(pose, z - h)) / 2e-6
+            # central differences of 5 km coordinates in steps of 1e-6 m carry 5e-7 of rounding
+            np.testing.assert_allclose(G, num, atol=2e-6)
+        assert abs(line[1]) < 1e-9  # the reference point lies on the line
+        sensor = Pose2(*pose).compose(MOUNT)
+        n_ = np.array([np.cos(line[0]), np.sin(line[0])])
+        assert n_ @ (ref - [sensor.x, sensor.y]) == pytest.approx(z[1], abs=1e-9)
 
 
 @pytest.mark.parametrize("engine", ["sparse", "filterpy"])

@@ -344,7 +344,7 @@ class LineEKF(GaussianMap):
         states, the line's sensitivity (2, B); with correlated bias states, its root ``L``
         (2, S) and geometry (3,)); returns its index. It is held in its local form about its
         reference point, the sensor-frame ``point`` of the observed segment carried onto the
-        line (:func:`slam.core.models.reference_point`), or ``ref`` (world) when given.
+        line, or ``ref`` (world) when given (:func:`slam.core.models.new_landmark`).
 
         The new line is ``g(pose, z - J_b b)``, so ``P_new = [[P, P Gx^T], [Gx P, Gx P_xx Gx^T +
         Gz R Gz^T]]`` where Gx = [G_pose, -G_z J_b] touches only the robot pose and the bias

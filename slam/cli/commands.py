@@ -26,7 +26,7 @@ from slam.config import (
     read_config,
     resolve,
 )
-from slam.io.outputs import writable_file, writable_folder
+from slam.io.outputs import writable_file, writable_folder, write_json
 from slam.jobs.live_view import ViewerOptions
 
 __all__ = ["build_parser", "main", "package_version"]
@@ -126,18 +126,10 @@ def _cmd_demo(args) -> int:
 
 def _cmd_scenarios(args) -> int:
     from scenarios.library import list_scenarios
+    from slam.io.report import describe_scenarios
 
     rows = list_scenarios()
-    if args.json:
-        print(json.dumps(rows, indent=2))
-        return 0
-    width = max(len(r["name"]) for r in rows)
-    for r in rows:
-        mark = " (default)" if r["default"] else ""
-        print(
-            f"{r['name']:<{width}}  {r['description']}{mark}\n{'':<{width}}  "
-            f"path {r['length_m']:.1f} m, {r['duration_s']:.0f} s, {r['walls']} walls"
-        )
+    print(json.dumps(rows, indent=2) if args.json else describe_scenarios(rows))
     return 0
 
 
@@ -522,8 +514,21 @@ def _replay_log(path: Path, args, bag: bool) -> int:
 def _cmd_eval(args) -> int:
     from slam.evaluation.relations import evaluate_relations, read_relations
     from slam.io.outputs import read_tum
-    from slam.io.report import describe_eval
+    from slam.io.report import describe_eval, describe_map_check
 
+    if args.map is not None or args.log is not None:
+        if args.map is None or args.log is None or args.relations is not None:
+            raise LineslamError("--map DIR goes with --log LOG (and without --relations)")
+        from slam.jobs.map_check import check_map
+
+        result = check_map(args.map, args.log, args.trajectory, args.tolerance)
+        if args.out:
+            out = writable_folder(args.out)
+            _write(out, lambda: write_json(out / "summary.json", {"map": result}, indent=2))
+        print(json.dumps({"map": result}, indent=2) if args.json else describe_map_check(result))
+        return 0
+    if args.relations is None or args.trajectory is None:
+        raise LineslamError("eval needs --relations and --trajectory, or --map and --log")
     relations = read_relations(args.relations)
     stamps, poses = read_tum(args.trajectory)
     result = evaluate_relations(stamps, poses, relations, args.tolerance)

@@ -494,13 +494,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser(
         "eval",
-        help="score a trajectory on ground-truth relations (Kuemmerle et al. 2009)",
-        description="Match each relation's two stamps to the trajectory's poses, compose the "
-        "SE(2) relative pose and report mean ± std of the absolute and squared translational "
-        "and rotational errors. Refuses when fewer than 90 %% of the relations match.",
+        help="score a trajectory on ground-truth relations (Kuemmerle et al. 2009), or a run's "
+        "map against its log's returns",
+        description="With --relations and --trajectory: match each relation's two stamps to "
+        "the trajectory's poses, compose the SE(2) relative pose and report mean ± std of the "
+        "absolute and squared translational and rotational errors (refused when fewer than 90 "
+        "%% of the relations match). With --map DIR and --log LOG: the fraction of the run's "
+        "drawn wall length within 10 cm of a return of the log, each scan seen from the run's "
+        "trajectory, and the unsupported metres.",
     )
-    ev.add_argument("--relations", required=True, help="relations file (t1 t2 dx dy dz r p yaw)")
-    ev.add_argument("--trajectory", required=True, help="TUM trajectory (t x y z qx qy qz qw)")
+    ev.add_argument("--relations", default=None, help="relations file (t1 t2 dx dy dz r p yaw)")
+    ev.add_argument(
+        "--trajectory",
+        default=None,
+        help="TUM trajectory (t x y z qx qy qz qw; with --map, default DIR/trajectory.tum)",
+    )
+    ev.add_argument("--map", default=None, metavar="DIR", help="a run's folder (map.json)")
+    ev.add_argument("--log", default=None, help="with --map: the log the run mapped")
     ev.add_argument(
         "--tolerance", type=float, default=0.01, help="stamp tolerance in seconds (0.01)"
     )

@@ -123,22 +123,6 @@ def line_to_local(line_world, ref, G_pose=None, G_z=None):
     return local, T @ G_pose, T @ G_z
 
 
-def reference_point(pose, z, T_robot_laser: Pose2, point=None, line_world=None) -> np.ndarray:
-    """A new landmark's reference point (world, on its line): the sensor-frame ``point`` (2,)
-    of the segment seen from ``pose`` as sensor line ``z``, carried into the world and onto
-    the world line ``line_world`` (:func:`line_to_world` of ``z`` when None); without a point,
-    the line's point nearest the sensor."""
-    if line_world is None:
-        line_world = line_to_world(pose, z, T_robot_laser)[0]
-    T_world_laser = Pose2(*pose).compose(T_robot_laser)
-    if point is None:
-        alpha_s, d_s = float(z[0]), float(z[1])
-        point = (d_s * math.cos(alpha_s), d_s * math.sin(alpha_s))
-    p = T_world_laser.transform_points(np.asarray(point, dtype=float).reshape(1, 2))[0]
-    n = np.array([math.cos(line_world[0]), math.sin(line_world[0])])
-    return p - (n @ p - float(line_world[1])) * n
-
-
 def line_as_seen_by(line_a, ref_a, line_b, ref_b) -> tuple[np.ndarray, np.ndarray]:
     """Line b (local form about ``ref_b``) in the local form about ``ref_a`` and in the normal
     form of line a (the one whose angle is the nearer to a's), and the Jacobian (2, 2) of that
@@ -155,15 +139,32 @@ def line_as_seen_by(line_a, ref_a, line_b, ref_b) -> tuple[np.ndarray, np.ndarra
 
 
 def new_landmark(pose, z, T_robot_laser: Pose2, point=None, ref=None):
-    """A landmark seen as sensor line ``z`` from ``pose``, in its local form: ``(line (2,), ref
-    (2,), G_pose (2, 3), G_z (2, 2))``, its reference point ``ref`` when given, else
-    :func:`reference_point` of ``point``; the Jacobians those of :func:`line_to_local`."""
-    world, G_pose, G_z = line_to_world(pose, z, T_robot_laser)
+    """A landmark seen as sensor line ``z = (alpha_s, d_s)`` from ``pose``, in its local form:
+    ``(line (2,), ref (2,), G_pose (2, 3), G_z (2, 2))``. Its normal is the sensor's (pointing
+    from the sensor to the wall, whatever the world origin); its reference point ``ref`` when
+    given, else the sensor-frame ``point`` of the segment (its middle; default the line's point
+    nearest the sensor) carried into the world and onto the line, where ``d`` starts at 0. The
+    Jacobians are those of the local line w.r.t. the robot pose and ``z``; every position in
+    them is relative to the reference point."""
+    alpha_s, d_s = float(z[0]), float(z[1])
+    (xs, ys, ths), dxy = sensor_pose(pose, T_robot_laser)
+    alpha = alpha_s + ths
+    ca, sa = math.cos(alpha), math.sin(alpha)
     if ref is None:
-        ref = reference_point(pose, z, T_robot_laser, point, world)
+        if point is None:
+            point = (d_s * math.cos(alpha_s), d_s * math.sin(alpha_s))
+        c, s_ = math.cos(ths), math.sin(ths)
+        px, py = float(point[0]), float(point[1])
+        ox, oy = c * px - s_ * py, s_ * px + c * py  # the point relative to the sensor
+        off = ox * ca + oy * sa - d_s  # its distance from the line
+        ref = np.array([xs + ox - off * ca, ys + oy - off * sa])
     ref = np.asarray(ref, dtype=float).reshape(2)
-    line, G_pose, G_z = line_to_local(world, ref, G_pose, G_z)
-    return line, ref, G_pose, G_z
+    rx, ry = xs - ref[0], ys - ref[1]  # the sensor relative to the reference point
+    d = d_s + rx * ca + ry * sa
+    lever = -rx * sa + ry * ca  # d(n . (s - ref))/d alpha
+    G_pose = np.array([[0.0, 0.0, 1.0], [ca, sa, dxy[0] * ca + dxy[1] * sa + lever]])
+    G_z = np.array([[1.0, 0.0], [lever, 1.0]])
+    return np.array([wrap_angle(alpha), d]), ref, G_pose, G_z
 
 
 def lines_to_world(lines_local, refs, covs=None):

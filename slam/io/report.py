@@ -33,9 +33,29 @@ def describe_run(summary: dict, out) -> str:
     )
     if s.get("bias"):
         text += "\n" + describe_bias(s["bias"])
+    if s.get("map"):
+        text += "\n" + describe_map(s["map"])
     if out is not None:
         text += f"\n  wrote {', '.join(s['files'])} to {out}/"
     return text
+
+
+def describe_map(m: dict) -> str:
+    """One line: the drawn walls' support by the returns, and against the truth in simulation."""
+    parts = []
+    if m.get("drawn_m") is not None:
+        parts.append(f"{m['walls'] if 'walls' in m else '?'} walls, {m['drawn_m']:.1f} m drawn")
+    if m.get("backed_fraction") is not None:
+        parts.append(
+            f"{100 * m['backed_fraction']:.1f} % within 10 cm of a return "
+            f"({m['unsupported_m']:.1f} m unsupported)"
+        )
+    if m.get("truth_true_m") is not None:
+        parts.append(
+            f"against the true walls: {m['truth_missing_m']:.1f} of {m['truth_true_m']:.1f} m "
+            f"missing, {m['truth_phantom_m']:.1f} m phantom"
+        )
+    return "  map: " + ", ".join(parts)
 
 
 def describe_bias(bias: dict) -> str:
@@ -81,6 +101,8 @@ def describe_replay(summary: dict, out) -> str:
         )
     if s.get("bias"):
         lines.append(describe_bias(s["bias"]))
+    if s.get("map"):
+        lines.append(describe_map(s["map"]))
     if "relations" in s:
         r = s["relations"]
         lines.append(
@@ -313,3 +335,25 @@ def compare_markdown(summary: dict, meta: dict) -> str:
             f"{p['in_band_fraction']:.0%} of the steps inside)."
         )
     return "\n".join(lines) + "\n"
+
+
+def describe_map_check(result: dict) -> str:
+    """``lineslam eval --map``: the support of a run's walls by its log's returns."""
+    frac = result["backed_fraction"]
+    shown = "n/a" if frac is None else f"{100 * frac:.1f} %"
+    return (
+        f"map of {result['run']} against {result['log']} ({result['scans_used']} scans)\n"
+        f"  {result['walls']} walls, {result['drawn_m']:.1f} m drawn: {shown} within "
+        f"{100 * result['backing_distance_m']:.0f} cm of a return, "
+        f"{result['unsupported_m']:.1f} m unsupported"
+    )
+
+
+def describe_scenarios(rows: list[dict]) -> str:
+    """``lineslam scenarios``: each scenario's name, description, path and walls."""
+    width = max(len(r["name"]) for r in rows)
+    return "\n".join(
+        f"{r['name']:<{width}}  {r['description']}{' (default)' if r['default'] else ''}\n"
+        f"{'':<{width}}  path {r['length_m']:.1f} m, {r['duration_s']:.0f} s, {r['walls']} walls"
+        for r in rows
+    )
