@@ -35,11 +35,11 @@ from features import (
 from sensors.odometry import Odometry
 from slam.backends.registry import EstimatorOptions, build_estimator
 from slam.config import ConfigError, ExtractionSection, FrontEndSection, SlamConfig
-from slam.core.estimator import CorrelatedBias, Estimator, Observation
-from slam.core.extents import Extents, endpoints_to_world, project_on_lines
-from slam.core.models import line_to_world
+from slam.core.estimator import CorrelatedBias, Estimator, Observation, PoseGraph
+from slam.core.extents import Extents, endpoints_to_world, intervals_to_world, project_on_lines
+from slam.core.models import line_to_world, lines_to_world
 from slam.core.motion_filter import MotionFilter
-from slam.core.walls import Walls
+from slam.core.walls import Walls, wall_segments
 from slam.frontend.association import NEW, SKIP, AssociationConfig, associate
 from slam.frontend.loop_closure import LoopCloser
 from slam.frontend.scan_matching import ScanMatcher
@@ -107,6 +107,8 @@ class LineSlam:
         self.extents = extents
         #: each landmark's observed segments, for the map's walls (:class:`Walls`)
         self.walls = Walls()
+        #: each step's pose as it was reported
+        self.poses: list[np.ndarray] = []
         self.front_end = front_end
         self.loop_closer = loop_closer
         self.keyframes = keyframes
@@ -178,9 +180,43 @@ class LineSlam:
             lines, assoc.assignment, landmarks, created, correction.nis, correction.dof
         )
 
+    def map_snapshot(self, poses=None) -> dict:
+        """The map as it stands, in the world, for a view (``viz`` draws it as it is): each
+        wall (:func:`slam.core.walls.wall_segments`, carried with ``poses`` (K, 3), default
+        the poses as they stand: a pose graph's current estimate of each step that saw a
+        wall, a filter's pose of that step as it was reported), its landmark's world line and
+        covariance, its interval along that line, and the loop closures found so far as (C,
+        2, 2) segments between the positions they join. Keys: ``map_lines``, ``map_covs``,
+        ``map_extents`` (one row per wall) and ``map_closures``."""
+        e = self.estimator
+        local, refs = e.landmarks(), e.landmark_refs()
+        lines, covs = lines_to_world(local, refs, e.landmark_covs())
+        graph = isinstance(e, PoseGraph)
+        if poses is None:
+            poses = np.array(self.poses).reshape(-1, 3)
+            if graph:
+                for k in set(self.walls.step):
+                    poses[k] = e.pose_at(k)
+        walls, owner, intervals = wall_segments(self.walls, local, refs, poses, self.T_robot_laser)
+        closures = np.zeros((0, 2, 2))
+        if graph and self.loop_closer is not None and self.loop_closer.constraints:
+            closures = np.array(
+                [
+                    [e.pose_at(c.k_from)[:2], e.pose_at(c.k_to)[:2]]
+                    for c in self.loop_closer.constraints
+                ]
+            )
+        return {
+            "map_lines": lines[owner],
+            "map_covs": covs[owner],
+            "map_extents": intervals_to_world(intervals, local[owner], refs[owner]),
+            "map_closures": closures,
+        }
+
     def _record(self, lines, assignment, landmarks, created, nis, dof, keyframe=True):
         e = self.estimator
         pose, cov = e.pose, e.pose_cov
+        self.poses.append(pose)
         return StepRecord(
             lines, assignment, landmarks, created, pose, cov, nis, dof, e.bias, e.bias_cov, keyframe
         )

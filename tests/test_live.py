@@ -197,7 +197,8 @@ def test_the_trajectory_is_thinned_to_its_cap_with_both_ends_kept():
 
 def test_an_in_memory_recording_holds_the_first_map_before_the_run_ends(tmp_path):
     """Read back mid-run (after step 20 of 40), the recording already holds the map as it
-    stood at a sent step: as many segments as the estimator had landmarks then."""
+    stood at a sent step: as many segments as the map had walls then (at least one per
+    landmark)."""
     from slam.pipeline import Observers, run
     from viz.rerun_log import Recording
 
@@ -209,7 +210,8 @@ def test_an_in_memory_recording_holds_the_first_map_before_the_run_ends(tmp_path
 
     class Count:
         def on_step(self, k, step, record, slam):
-            landmarks[k] = slam.estimator.n_landmarks
+            landmarks[k] = len(slam.map_snapshot()["map_lines"])
+            assert landmarks[k] >= slam.estimator.n_landmarks
             if k == 20:  # mid-run: what has the sink received?
                 recording.stream.flush()
                 path = tmp_path / "mid.rrd"

@@ -177,15 +177,18 @@ class LiveObserver:
 
     def log_result(self, result) -> None:
         """The finished run: its whole trajectories (estimate as finally solved, odometry,
-        truth), the final map at its last step (the back end's final landmarks with the
-        extents mapped) and the true scanner parameters of a simulation with bias states."""
+        truth), the final map at its last step (the back end's final walls: its landmarks over
+        the segments their observations covered) and the true scanner parameters of a
+        simulation with bias states."""
         if not len(result.stamps) or self._slam is None:
             return
         start = self.clock()
         k = len(result.stamps) - 1
         snapshot = map_values(self._slam)
-        snapshot["map_lines"] = np.asarray(result.landmarks)
-        snapshot["map_covs"] = np.asarray(result.landmark_covs).reshape(-1, 2, 2)
+        owner = np.asarray(result.wall_owner, dtype=int)
+        snapshot["map_lines"] = np.asarray(result.landmarks)[owner]
+        snapshot["map_covs"] = np.asarray(result.landmark_covs).reshape(-1, 2, 2)[owner]
+        snapshot["map_extents"] = np.asarray(result.wall_intervals).reshape(-1, 2)
         self.recording.log_maps(
             self.prefix, {"map_step": [k], **{key: [snapshot[key]] for key in MAP_KEYS}}
         )

@@ -41,26 +41,10 @@ def step_values(step, record, slam) -> dict:
 
 
 def map_values(slam) -> dict:
-    """The map as it stands: landmarks, their marginal covariances and extents, and the loop
-    closures found so far as (C, 2, 2) segments between the estimated positions they join
-    (the keys :data:`MAP_KEYS`)."""
-    estimator = slam.estimator
-    lo, hi = slam.extents.arrays()
-    closer = getattr(slam, "loop_closer", None)
-    closures = np.zeros((0, 2, 2))
-    if closer is not None and closer.constraints and hasattr(estimator, "pose_at"):
-        closures = np.array(
-            [
-                [estimator.pose_at(c.k_from)[:2], estimator.pose_at(c.k_to)[:2]]
-                for c in closer.constraints
-            ]
-        )
-    return {
-        "map_lines": estimator.landmarks(),
-        "map_covs": np.asarray(estimator.landmark_covs()).reshape(-1, 2, 2),
-        "map_extents": np.column_stack((lo, hi)) if len(lo) else np.zeros((0, 2)),
-        "map_closures": closures,
-    }
+    """The map as it stands (the keys :data:`MAP_KEYS`), as the recipe gives it in the world
+    (``slam.map_snapshot()``: one row per wall — its landmark's line and covariance and its
+    extent — and the loop closures found so far as (C, 2, 2) segments)."""
+    return slam.map_snapshot()
 
 
 class TraceObserver:
