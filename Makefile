@@ -38,6 +38,7 @@ bench: venv
 	$(BIN)/python benchmarks/bench_replay.py
 	$(BIN)/python benchmarks/bench_raw_logs.py
 	$(BIN)/python benchmarks/bench_front_end.py
+	$(BIN)/python benchmarks/bench_map.py
 	$(BIN)/python benchmarks/bench_compare.py
 
 lint: venv
