@@ -10,7 +10,10 @@ Line formats (whitespace separated, ``#`` starts a comment):
 - ``ROBOTLASER1 type start_angle fov resolution max_range accuracy remission_mode n r.. nrem
   rem.. laser_x laser_y laser_theta robot_x robot_y robot_theta tv rv forward_safety
   side_safety turn_axis ipc_timestamp host logger_timestamp``: beam ``i`` at
-  ``start_angle + i·resolution``; the mount is the laser pose seen from the robot pose.
+  ``start_angle + i·resolution``, whatever n (CARMEN writes 180 beams of 1° over a 180° fov as
+  well as 181, and the resolution rounded to 6 decimals: the fov is not checked against them;
+  a line is refused only when its beams cannot be placed); the mount is the laser pose seen
+  from the robot pose.
 - ``ODOM x y theta tv rv accel ipc_timestamp host logger_timestamp``.
 - ``PARAM name value ..``.
 
@@ -20,7 +23,10 @@ kept as ``(line number, reason)`` in :attr:`CarmenLog.malformed` and never stop 
 with no usable scan raises :class:`CarmenError`.
 
 A compressed log is recognised by its magic bytes (not its name) and decompressed as it is
-read, line by line; a truncated or corrupt file is a :class:`CarmenError`.
+read, line by line. A log that ends early (a compressed file cut short, a read error, a torn
+last line) keeps every whole line read before: :attr:`CarmenLog.ended_early` says where and
+why; only a log with no usable scan is a :class:`CarmenError`. :meth:`CarmenLog.report` counts
+the refused lines by reason.
 
 Order and timestamps (:func:`choose_clock`): the scans are mapped in the order of their lines —
 the order the logger wrote them as they arrived, so the order they were taken — and keep their
@@ -42,6 +48,7 @@ import bz2
 import gzip
 import lzma
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -87,6 +94,8 @@ class CarmenLog:
     clock_steps_back: int = 0
     lines: int = 0
     ignored: dict[str, int] = field(default_factory=dict)
+    #: where and why the log ended before its end (a file cut short), else None
+    ended_early: str | None = None
 
     def __len__(self) -> int:
         return len(self.readings)
@@ -125,6 +134,8 @@ class CarmenLog:
             "params": len(self.params),
             "malformed_lines": len(self.malformed),
             "malformed_examples": [f"line {n}: {why}" for n, why in self.malformed[:5]],
+            "refused_by_reason": refusals(self.malformed),
+            "ended_early": self.ended_early,
             "clock": self.clock,
             "clock_steps_back": self.clock_steps_back,
             "duration_s": self.duration_s,
@@ -178,7 +189,7 @@ def _parse_flaser(fields: list[str]):
 
 def _parse_robotlaser(fields: list[str]):
     head = _floats(fields, 2, 5, "ROBOTLASER1 header")
-    start_angle, fov, resolution, max_range = head[0], head[1], head[2], head[3]
+    start_angle, resolution, max_range = head[0], head[2], head[3]  # the fov is not checked
     n = _count(fields, 8, "ROBOTLASER1 beam count")
     ranges = np.array(_floats(fields, 9, n, "ROBOTLASER1 ranges"))
     n_rem = _count(fields, 9 + n, "ROBOTLASER1 remission count")
@@ -187,8 +198,8 @@ def _parse_robotlaser(fields: list[str]):
     logger = _floats(fields, i + 13, 1, "ROBOTLASER1 logger timestamp")[0]
     if not (math.isfinite(resolution) and resolution > 0.0 and math.isfinite(start_angle)):
         raise _Malformed(f"ROBOTLASER1 angular resolution {resolution} is not positive")
-    if n > 1 and abs((n - 1) * resolution - fov) > resolution + 1e-6:
-        raise _Malformed(f"ROBOTLASER1: {n} beams of {resolution} rad do not span fov {fov}")
+    if (n - 1) * resolution >= 2.0 * math.pi:
+        raise _Malformed(f"ROBOTLASER1: {n} beams of {resolution} rad span a full turn or more")
     laser = _check_pose(tail[0:3], "ROBOTLASER1 laser pose")
     robot = _check_pose(tail[3:6], "ROBOTLASER1 robot pose")
     mount = Pose2(*robot).inverse().compose(Pose2(*laser)).as_array()
@@ -238,6 +249,7 @@ def read_carmen(path: str | Path) -> CarmenLog:
     raw, odom, malformed = [], [], []
     ignored: dict[str, int] = {}
     n_lines = 0
+    ended = None
     try:
         with open_text(path) as fh:
             for line_no, line in enumerate(fh, start=1):
@@ -245,9 +257,23 @@ def read_carmen(path: str | Path) -> CarmenLog:
                 _read_line(line_no, line, params, raw, odom, malformed, ignored)
     except READ_ERRORS as exc:
         reason = getattr(exc, "strerror", None) or str(exc)
-        where = f" after line {n_lines}" if n_lines else ""
-        raise CarmenError(f"cannot read CARMEN log {path}{where}: {reason}") from None
-    return _assemble(path, params, raw, odom, malformed, ignored, n_lines)
+        if not n_lines:
+            raise CarmenError(f"cannot read CARMEN log {path}: {reason}") from None
+        # a file cut short (a logger killed, a download stopped): keep every whole line read;
+        # the last line read may be torn, and is then refused as malformed
+        ended = f"after line {n_lines}: {reason}"
+    log = _assemble(path, params, raw, odom, malformed, ignored, n_lines)
+    log.ended_early = ended
+    return log
+
+
+def refusals(malformed: list[tuple[int, str]]) -> dict[str, int]:
+    """How many lines were refused for each reason (the reason with its numbers as N)."""
+    counts: dict[str, int] = {}
+    for _, why in malformed:
+        key = re.sub(r"-?\d+(\.\d+)?(e-?\d+)?", "N", why)
+        counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items(), key=lambda item: -item[1]))
 
 
 def _read_line(line_no, line, params, raw, odom, malformed, ignored) -> None:

@@ -123,9 +123,9 @@ def test_a_log_without_usable_scans_is_a_clear_error(tmp_path):
         read_carmen(binary)
     with pytest.raises(CarmenError, match="cannot read"):
         read_carmen(tmp_path / "missing.log")
-    bad_gzip = tmp_path / "cut.log.gz"
-    bad_gzip.write_bytes(gzip.compress(b"FLASER 2 1 1 0 0 0 0 0 0 1 h 1\n" * 50)[:40])
-    with pytest.raises(CarmenError):
+    bad_gzip = tmp_path / "cut.log.gz"  # cut inside its header: not one line can be read
+    bad_gzip.write_bytes(gzip.compress(b"FLASER 2 1 1 0 0 0 0 0 0 1 h 1\n" * 50)[:12])
+    with pytest.raises(CarmenError, match="cannot read CARMEN log"):
         read_carmen(bad_gzip)
 
 
@@ -168,11 +168,15 @@ def test_compressed_logs_are_read_by_their_magic_bytes(tmp_path, compress):
     for ra, rb in zip(a.readings, b.readings, strict=True):
         np.testing.assert_array_equal(ra.scan.ranges, rb.scan.ranges)
         assert ra.scan.stamp == rb.scan.stamp
-    truncated = tmp_path / "cut.dat"
+    truncated = tmp_path / "cut.dat"  # cut short: what was read before is kept, and why it ended
     truncated.write_bytes(packed.read_bytes()[: len(packed.read_bytes()) // 2])
-    with pytest.raises(CarmenError, match="cannot read CARMEN log") as info:
-        read_carmen(truncated)
-    assert "\n" not in str(info.value)
+    try:
+        cut = read_carmen(truncated)
+    except CarmenError as exc:  # a compressed block that holds every line: nothing to keep
+        assert compress == "bz2" and "\n" not in str(exc)
+    else:
+        assert cut.ended_early.startswith("after line") and "\n" not in cut.ended_early
+        assert len(cut) < 40
 
 
 @needs_datasets
@@ -255,3 +259,58 @@ def test_the_raw_logs_as_distributed_match_every_relation(name, scans, clock, re
     wanted = np.unique(np.r_[rel.t1, rel.t2])
     assert len(rel) == relations
     assert np.all(np.isin(wanted, stamps))
+
+
+def test_robotlaser1_lines_of_180_and_181_beams_are_both_placed(tmp_path):
+    """CARMEN writes 180 beams of 1° over a 180° fov (the last beam dropped) as well as 181, its
+    resolution rounded to 6 decimals; a log that mixes them is read whole, each line's beams at
+    start + i · resolution."""
+    lines = []
+    for k, n in enumerate((180, 181, 180, 181)):
+        text = robotlaser([2.0] * n, -np.pi / 2, np.radians(1.0), 81.9, (0, 0, 0), (0, 0, 0), k)
+        fields = text.split()
+        fields[3], fields[4] = "3.141593", "0.017453"  # fov pi, resolution as CARMEN prints it
+        lines.append(" ".join(fields) + "\n")
+    path = tmp_path / "mixed.log"
+    path.write_text("".join(lines))
+    log = read_carmen(path)
+    assert len(log) == 4 and log.malformed == []
+    assert [r.scan.angles.size for r in log.readings] == [180, 181, 180, 181]
+    np.testing.assert_allclose(log.readings[1].scan.angles[-1], -np.pi / 2 + 180 * 0.017453)
+
+
+@pytest.mark.parametrize("compress", ["bz2", "gzip", "xz", "plain"])
+def test_a_log_cut_short_keeps_every_whole_line(tmp_path, compress):
+    """A log cut short (a logger killed, a download stopped) is read up to where it ends: every
+    whole line mapped, the torn last one refused, and where and why it ended said."""
+    import bz2
+    import lzma
+
+    ranges = np.random.default_rng(0).uniform(1.0, 9.0, (400, 181)).round(3)  # incompressible
+    text = "".join(flaser(ranges[k], (k, 0, 0), (k, 0, 0), float(k)) for k in range(400))
+    data = text.encode()
+    packed = {  # bzip2 in 100 kB blocks: the lines of the whole blocks before the cut are read
+        "bz2": lambda b: bz2.compress(b, 1),
+        "gzip": gzip.compress,
+        "xz": lzma.compress,
+    }.get(compress)
+    blob = packed(data) if packed else data
+    cut = blob[: int(0.6 * len(blob))]
+    path = tmp_path / "cut.log"
+    path.write_bytes(cut)
+    log = read_carmen(path)
+    assert 50 < len(log) < 400
+    whole = [r.scan.stamp for r in log.readings]
+    assert whole == [float(k) for k in range(len(log))]  # every scan before the cut, in order
+    report = log.report()
+    if compress == "plain":  # a torn last line: refused, no error
+        assert report["ended_early"] is None and report["malformed_lines"] == 1
+    else:
+        assert report["ended_early"].startswith("after line")
+
+
+def test_refusals_are_counted_by_reason(tmp_path):
+    path = tmp_path / "bad.log"
+    path.write_text(flaser([1.0] * 5) + "FLASER 1 1.0 0 0 0 0 0 0 0 h 0\n" * 3 + "FLASER x\n")
+    counts = read_carmen(path).report()["refused_by_reason"]
+    assert sum(counts.values()) == 4 and max(counts.values()) == 3

@@ -472,7 +472,7 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     from sensors.rosbag import read_bag
     from slam.evaluation.relations import DEFAULT_TOLERANCE, read_relations
     from slam.io.map_export import ScanKeeper
-    from slam.io.report import describe_replay
+    from slam.io.report import describe_replay, read_notes
     from slam.jobs.live_view import closed_if_failed, open_live_view
     from slam.jobs.replay import parse_odometry_noise, replay_log
     from slam.pipeline import Observers, ProgressObserver
@@ -481,6 +481,8 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     relations = read_relations(args.relations) if args.relations else None
     model = parse_odometry_noise(args.odometry_noise)
     log = read_bag(path, args.scan_topic, args.odom_topic) if bag else read_carmen(path)
+    for note in read_notes(log):
+        print(f"lineslam replay: note: {note}", file=sys.stderr)
     mode = args.odometry or "log"
     config = _config(args)
     view = open_live_view(_viewer(args), mode, config.noise == "bias-state")

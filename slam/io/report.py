@@ -357,3 +357,24 @@ def describe_scenarios(rows: list[dict]) -> str:
         f"{'':<{width}}  path {r['length_m']:.1f} m, {r['duration_s']:.0f} s, {r['walls']} walls"
         for r in rows
     )
+
+
+def read_notes(log) -> list[str]:
+    """One line each for what a reader could not read of a log: that it ended early (where
+    and why), and that more than 1 % of its laser lines were refused (the commonest reason)."""
+    report = log.report()
+    notes = []
+    if report.get("ended_early"):
+        notes.append(
+            f"{report['path']} ended early, {report['ended_early']}; mapping the "
+            f"{report['scans']} scans read before"
+        )
+    refused = report.get("malformed_lines", 0)
+    if refused > 0.01 * (refused + report["scans"]):
+        reasons = report.get("refused_by_reason") or {}
+        first = next(iter(reasons), "")
+        notes.append(
+            f"{refused} of {refused + report['scans']} lines refused"
+            + (f" (most: {first})" if first else "")
+        )
+    return notes
