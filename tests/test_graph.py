@@ -234,3 +234,25 @@ def test_factors_that_contradict_each_other_end_in_a_one_line_error():
 def test_a_graph_that_keeps_diverging_ends_in_a_one_line_error():
     """With no re-solve left, the first divergence ends the run and says how often."""
     contradicting(0, "diverged at step 1, after 0 re-solved")
+
+
+def test_a_batch_solve_that_fails_keeps_the_run_with_its_incremental_estimate(tmp_path):
+    """A graph built so that its final batch solve fails — a factor on a landmark the solver
+    has no value for, added to the batch graph — is finished with iSAM2's incremental estimate:
+    the run keeps its trajectory and map, says why, and its files are written."""
+    import gtsam
+    from gtsam.symbol_shorthand import L
+
+    from slam.io.outputs import write_run_outputs
+
+    source = SimulatedSource(build_scenario("corridor"), seed=1, steps=40)
+    slam = line_slam("batch", source)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    slam.estimator.graph.add(gtsam.PriorFactorVector(L(999), np.array([0.3, 2.0]), noise))
+    result = run(source, slam)
+    assert "fallback" in result.graph and "batch solve failed" in result.graph["fallback"]
+    assert not slam.estimator.solved
+    assert ate_rmse(result.estimate, result.truth) < 0.5  # the incremental estimate, reported
+    assert len(result.landmarks) > 3 and len(result.walls) >= len(result.landmarks)
+    files = write_run_outputs(result, {"graph": result.graph}, tmp_path)
+    assert {"trajectory.tum", "map.json", "summary.json"} <= set(files)

@@ -243,7 +243,8 @@ class GraphEstimator(PoseGraph):
         Levenberg-Marquardt — the smoothed trajectory and map with their marginals. Either way the
         pose NEES is the body-frame error against the body-frame marginal, and ``graph`` says how
         many pose variables it held, which landmarks it merged (joined -> kept) and how many
-        diverged updates it re-solved.
+        diverged updates it re-solved. A batch solve (or marginal) that fails does not lose the
+        run: the incremental estimate is reported, and ``graph["fallback"]`` says why.
         """
         result = replace(
             result,
@@ -253,8 +254,13 @@ class GraphEstimator(PoseGraph):
                 "recovered_divergences": self.recoveries,
             },
         )
+        failed = None
         if self.smooth:
-            poses, world, _, lines, covs = self.batch()
+            try:
+                poses, world, _, lines, covs = self.batch()
+            except GraphError as exc:  # keep the run: its incremental estimate is reported
+                failed = str(exc)
+        if self.smooth and failed is None:
             result = replace(
                 result,
                 estimate=poses,
@@ -270,8 +276,13 @@ class GraphEstimator(PoseGraph):
             self.lines, self.line_covs = list(lines), list(covs)
             self._pose, self._pose_cov = poses[-1].copy(), world[-1].copy()
         else:
-            self.refresh_marginals()
+            try:
+                self.refresh_marginals()
+            except GraphError as exc:  # the landmarks keep their last marginals
+                failed = failed or str(exc)
             result = replace(result, landmark_covs_local=self.landmark_covs())
+        if failed is not None:
+            result.graph["fallback"] = f"{failed}; reporting the incremental (iSAM2) estimate"
         if result.truth is not None:
             nees_pose = body_nees(result.estimate, result.estimate_cov, result.truth)
             result = replace(result, nees_pose=nees_pose)

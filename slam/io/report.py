@@ -35,6 +35,8 @@ def describe_run(summary: dict, out) -> str:
         text += "\n" + describe_bias(s["bias"])
     if s.get("map"):
         text += "\n" + describe_map(s["map"])
+    if (s.get("graph") or {}).get("fallback"):
+        text += f"\n  note: the final solve failed: {s['graph']['fallback']}"
     if out is not None:
         text += f"\n  wrote {', '.join(s['files'])} to {out}/"
     return text
@@ -103,6 +105,8 @@ def describe_replay(summary: dict, out) -> str:
         lines.append(describe_bias(s["bias"]))
     if s.get("map"):
         lines.append(describe_map(s["map"]))
+    if (s.get("graph") or {}).get("fallback"):
+        lines.append(f"  note: the final solve failed: {s['graph']['fallback']}")
     if "relations" in s:
         r = s["relations"]
         lines.append(
