@@ -131,6 +131,12 @@ def read_bag(
     if kind is None:
         if not Path(path).exists():
             raise BagError(f"cannot read ROS bag {path}: no such file or folder")
+        head = _ros1_header(Path(path))
+        if head.get("version") not in (None, "2.0"):
+            raise BagError(
+                f"{path} is a ROS 1 bag of format {head['version']}, which rosbags cannot read: "
+                "migrate it to format 2.0 with ROS's `rosbag fix`"
+            )
         raise BagError(
             f"{path} is not a ROS bag (a .bag file starting with {ROS1_MAGIC.decode()}, or a "
             "ROS 2 folder with metadata.yaml)"
@@ -155,10 +161,66 @@ def _read(location: Path, scan_topic: str | None, odom_topic: str | None) -> _Ra
     except BagError:
         raise
     except Exception as exc:  # rosbags' errors share no base class
-        reason = " ".join(str(exc).split()) or "no detail"
-        if not type(exc).__module__.startswith("rosbags"):
-            reason = f"{type(exc).__name__}: {reason}"  # e.g. a message that is not its type
-        raise BagError(f"cannot read ROS bag {location}: {reason}") from None
+        reason = " ".join(str(exc).split())
+        if not type(exc).__module__.startswith("rosbags") or not reason:
+            reason = f"{type(exc).__name__}: {reason}" if reason else type(exc).__name__
+            where = _where(exc)  # e.g. an assertion inside rosbags' index reader
+            reason += f" in {where}" if where else ""
+        raise BagError(f"cannot read ROS bag {location}{_described(location)}: {reason}") from None
+
+
+def _where(exc: BaseException) -> str:
+    """The innermost frame of ``exc`` as ``module.py:line (function)``."""
+    import traceback
+
+    frames = traceback.extract_tb(exc.__traceback__)
+    if not frames:
+        return ""
+    f = frames[-1]
+    return f"{Path(f.filename).parent.name}/{Path(f.filename).name}:{f.lineno} ({f.name})"
+
+
+def _ros1_header(path: Path) -> dict:
+    """What a ROS 1 bag's first bytes say: its format ``version``, and for format 2.0 the bag
+    header's ``index_pos``, ``conn_count`` and ``chunk_count`` (what could be read)."""
+    import struct
+
+    out: dict = {}
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.readline(64)
+            if not magic.startswith(b"#ROSBAG V"):
+                return out
+            out["version"] = magic[len(b"#ROSBAG V") :].strip().decode("ascii", "replace")
+            if out["version"] != "2.0":
+                return out
+            (size,) = struct.unpack("<I", fh.read(4))
+            header = fh.read(min(size, 4096))
+        pos = 0
+        while pos + 4 <= len(header):
+            (n,) = struct.unpack("<I", header[pos : pos + 4])
+            name, _, value = header[pos + 4 : pos + 4 + n].partition(b"=")
+            fmt = {b"index_pos": "<Q", b"conn_count": "<I", b"chunk_count": "<I"}.get(name)
+            if fmt is not None and len(value) == struct.calcsize(fmt):
+                out[name.decode()] = struct.unpack(fmt, value)[0]
+            pos += 4 + n
+    except (OSError, struct.error, UnicodeError):
+        pass
+    return out
+
+
+def _described(location: Path) -> str:
+    """`` (ROS 1 bag format 2.0, 3 connections, 12 chunks)`` and a hint where the header shows
+    the bag was never indexed (a recording that was not closed)."""
+    head = _ros1_header(location) if location.is_file() else {}
+    if "version" not in head:
+        return ""
+    parts = [f"ROS 1 bag format {head['version']}"]
+    if "conn_count" in head:
+        parts.append(f"{head['conn_count']} connections, {head.get('chunk_count', '?')} chunks")
+    if head.get("index_pos") == 0:
+        parts.append("no index: a recording that was not closed; run `rosbag reindex` on it")
+    return " (" + "; ".join(parts) + ")"
 
 
 def _topics(reader, msgtype: str) -> dict[str, list]:

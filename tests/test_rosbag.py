@@ -434,3 +434,31 @@ def test_lineslam_replay_maps_a_bag_and_says_which_topic_it_needs(tmp_path, run,
     log.write_text("FLASER 3 1 1 1 0 0 0 0 0 0 1 h 1\n" * 3)
     assert main(["replay", str(log), "--scan-topic", "/scan", "--quiet"]) == 1
     assert "apply to ROS bags" in capsys.readouterr().err
+
+
+def test_a_bag_rosbags_cannot_read_gets_a_one_line_error_that_says_what_it_is(tmp_path):
+    """A ROS 1 bag that was never indexed (its header's index_pos 0, as a recording killed
+    before it closed leaves it) and a bag of the old format 1.2: one line each, naming the
+    format and what to try, never rosbags' bare assertion."""
+    import struct
+
+    from sensors.rosbag import BagError, read_bag
+
+    def field(name: bytes, value: bytes) -> bytes:
+        body = name + b"=" + value
+        return struct.pack("<I", len(body)) + body
+
+    header = field(b"op", b"\x03") + field(b"index_pos", struct.pack("<Q", 0))
+    header += field(b"conn_count", struct.pack("<I", 2)) + field(
+        b"chunk_count", struct.pack("<I", 5)
+    )
+    unindexed = tmp_path / "killed.bag"
+    unindexed.write_bytes(b"#ROSBAG V2.0\n" + struct.pack("<I", len(header)) + header + bytes(64))
+    with pytest.raises(BagError) as info:
+        read_bag(unindexed)
+    text = str(info.value)
+    assert "\n" not in text and "format 2.0" in text and "reindex" in text
+    old = tmp_path / "old.bag"
+    old.write_bytes(b"#ROSBAG V1.2\n" + bytes(64))
+    with pytest.raises(BagError, match="format 1.2.*rosbag fix"):
+        read_bag(old)
