@@ -432,3 +432,43 @@ def test_time_the_caller_takes_between_scans_is_not_silence():
         driver.close()
         emulator.close()
     assert len(got) == 12
+
+
+@pytest.mark.slow
+def test_an_unplugged_scanner_ends_the_session_with_its_results(tmp_path, capsys):
+    """The emulator's pty closed mid-stream (a USB cable pulled): online ends in one line
+    naming the link's failure and the scans mapped, exit 1, and still finishes the estimator
+    and writes summary.json, the map and the recording."""
+    import json
+    import threading
+    import time
+
+    from scenarios.library import build_scenario
+    from slam.cli import main
+    from slam.jobs.emulate import emulated_scans
+
+    emulator = Emulator(
+        emulated_scans(build_scenario("corridor"), 0), baud=500000, scan_period=0.01
+    )
+    threading.Thread(target=emulator.serve, daemon=True).start()
+
+    def unplug():
+        while len(emulator.sent) < 40:
+            time.sleep(0.01)
+        emulator.close()
+
+    threading.Thread(target=unplug, daemon=True).start()
+    out, record = tmp_path / "out", tmp_path / "session.rec"
+    argv = ["online", "--port", emulator.path, "--baud", "500000", "--scans", "1000"]
+    argv += ["--backend", "ekf", "--out", str(out), "--record", str(record), "--quiet", "--json"]
+    assert main(argv) == 1
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("lineslam online: error: the scanner's link failed")
+    assert "Traceback" not in captured.err
+    summary = json.loads((out / "summary.json").read_text())
+    assert 20 <= summary["scans_received"] <= 60 and "link failed" in summary["link_error"]
+    assert all((out / name).is_file() for name in ("trajectory.tum", "map.json", "map.pgm"))
+    assert main(["replay", str(record), "--backend", "ekf", "--json", "--quiet"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert replayed["scans_received"] == summary["scans_received"]

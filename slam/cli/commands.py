@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from contextlib import suppress
 from dataclasses import replace
 from pathlib import Path
 
@@ -354,7 +355,7 @@ def _cmd_online(args) -> int:
     from sensors.recording import OdometryFollower, Recorder
     from slam.io.map_export import ScanKeeper
     from slam.jobs.live_view import closed_if_failed, open_live_view
-    from slam.jobs.online import StatusObserver, map_live
+    from slam.jobs.online import StatusObserver, map_live, session_scans
     from slam.pipeline import Observers
 
     follower = None
@@ -380,20 +381,20 @@ def _cmd_online(args) -> int:
     try:
         view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
         with closed_if_failed(view):
-            driver.start()
-            scans = driver.scans(args.scans, on_telegram=recorder.telegram if recorder else None)
-            # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped
+            # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped;
+            # a failing link ends it too (map_live's LinkGuard)
             result, stats = map_live(
-                scans,
+                session_scans(driver, args.scans, recorder.telegram if recorder else None),
                 slam,
                 follower=follower,
                 observer=Observers(view and view.observer, status, keeper),
                 arrival=lambda: driver.last_arrival,
             )
-            if not stats["interrupted"]:
+            if not stats["interrupted"] and stats["link_error"] is None:
                 driver.stop()
     finally:
-        driver.close()
+        with suppress(OSError):  # a device that is gone cannot be closed cleanly: nothing is lost
+            driver.close()
         if recorder is not None:
             recorder.close()
     extra = {
@@ -404,7 +405,11 @@ def _cmd_online(args) -> int:
         "mount": list(args.mount),
         **slam.config.summary(),
     }
-    return _finish_session(stats, extra, args, result, view, keeper, slam)
+    code = _finish_session(stats, extra, args, result, view, keeper, slam)
+    if stats["link_error"] is not None:  # after the results are written: one line, exit 1
+        print(f"lineslam online: error: {stats['link_error']}", file=sys.stderr)
+        return 1
+    return code
 
 
 def _cmd_replay(args) -> int:

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from features import ExtractionConfig, Scan, extract_lines
+from features import ExtractionConfig, LineslamError, Scan, extract_lines
 from slam.core.result import RunResult
 from slam.line_slam import LineSlam
 from slam.pipeline import Observers, run
@@ -70,9 +70,46 @@ def map_live(
     time. Returns the finished result and the session's statistics."""
     warm_up(slam.extraction)
     latency = LatencyObserver(arrival) if arrival is not None else None
-    source = LiveSource(scans, follower, odometry_model)
+    link = LinkGuard(scans)
+    source = LiveSource(link, follower, odometry_model)
     result = run(source, slam, Observers(latency, observer), interruptible=True)
-    return result, session_statistics(result, latency)
+    stats = session_statistics(result, latency)
+    stats["link_error"] = link.error
+    return result, stats
+
+
+def session_scans(driver, count: int, on_telegram=None):
+    """A live session's scans from a scanner's ``driver``: its handshake, then up to ``count``
+    scans (``on_telegram`` sees each telegram). A handshake that fails fails as the link would,
+    inside the stream, so that the session of no scan is still reported."""
+    driver.start()
+    yield from driver.scans(count, on_telegram=on_telegram)
+
+
+class LinkGuard:
+    """The scans of a link, until it fails: a read error or a lost device (``OSError``, which
+    pyserial's errors are, or a driver's :class:`~features.LineslamError`) ends the stream as
+    its end would, and :attr:`error` says what happened after how many scans (None while it
+    has not failed). A session so ended is finished and reported like any other."""
+
+    def __init__(self, scans):
+        self.scans = scans
+        self.count = 0
+        self.error: str | None = None
+
+    def __iter__(self):
+        stream = iter(self.scans)
+        while True:
+            try:
+                scan = next(stream)
+            except StopIteration:
+                return
+            except (OSError, LineslamError) as exc:
+                reason = " ".join(str(exc).split()) or type(exc).__name__
+                self.error = f"the scanner's link failed after {self.count} scans: {reason}"
+                return
+            self.count += 1
+            yield scan
 
 
 def session_statistics(result: RunResult, latency: LatencyObserver | None = None) -> dict:
