@@ -22,14 +22,19 @@ from sensors.carmen import CarmenLog
 from sensors.odometry import Odometry, OdometryModel, relative_pose, simulate_odometry
 from sensors.simulated_pls import SimulatedPLS
 
-#: the odometry of a log: the logged poses as odometry, or simulated from them as the reference
-ODOMETRY_MODES = ("log", "synthetic")
+#: the odometry of a log: the logged poses as odometry, simulated from them as the reference,
+#: or none (laser-only mapping: the scan matcher alone carries the motion)
+ODOMETRY_MODES = ("log", "synthetic", "none")
 #: The odometry noise model of replays (sub-sampled logs move about 1 m and turn up to 80° per
 #: scan): rotation sigma 2.2 % of the rotation and 0.26°/m, translation sigma 1.4 % of the
 #: distance.
 REPLAY_ODOMETRY = OdometryModel(alpha1=0.0005, alpha2=2e-5, alpha3=0.0002, alpha4=2e-5)
 #: Random-walk process noise per scan (x, y in m^2, theta in rad^2): 10 cm and 3° per scan.
 RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
+#: The "no motion" increment of laser-only mapping: 1 m and 30° per scan, so wide that the
+#: scan matcher's estimate is what the fusion keeps (a narrower one would pull every match
+#: towards standing still, and the map would shrink)
+LASER_ONLY = np.diag([1.0, 1.0, np.radians(30.0) ** 2])
 
 
 class SourceError(LineslamError):
@@ -144,7 +149,10 @@ class LogSource:
     covariance of ``model`` (default :data:`REPLAY_ODOMETRY`); there is no reference.
     ``"synthetic"`` — the logged poses are a SLAM result (the "corrected" logs): they become
     the reference (``truth_pose``), and the odometry is simulated from them with ``model`` and
-    ``seed``.
+    ``seed``. ``"none"`` — laser-only mapping: the logged poses are ignored but the first,
+    which places the world frame, and every increment is "no motion" with the wide covariance
+    :data:`LASER_ONLY`, so that the scan-matching front end alone carries the motion (its
+    matches are seeded with the last increment as well: a constant-velocity guess).
     """
 
     def __init__(
@@ -168,6 +176,10 @@ class LogSource:
         if odometry == "synthetic":
             rng = np.random.default_rng(seed)
             self.odometry = simulate_odometry(poses, self.stamps, self.model, rng)
+        elif odometry == "none":
+            self.odometry = [
+                Odometry(float(t), np.zeros(3), LASER_ONLY.copy()) for t in self.stamps[1:]
+            ]
         else:
             self.odometry = []
             for k in range(1, len(poses)):

@@ -364,3 +364,58 @@ def test_relations_that_cannot_match_are_refused_before_the_log_is_mapped(tmp_pa
                 read_carmen(path), SlamConfig(backend=backend), observer=Watch(), relations=far
             )
     assert Watch.steps == 0
+
+
+def test_laser_only_mapping_of_a_scanner_standing_still_stays_put(tmp_path, capsys):
+    """A PLS standing still in the corridor for two minutes (300 scans, 0.4 s apart), its log's
+    poses ignored (--odometry none): the scan matcher alone keeps the trajectory within 10 cm
+    and 1° of where it started (each scan is matched to the one before, and a corridor
+    constrains a match least along its axis: the drift there is about 6 cm in these two
+    minutes; 5 cm would need matching against the map)."""
+    from sensors.simulated_pls import SimulatedPLS
+
+    scenario = build_scenario("corridor")
+    pls = SimulatedPLS(scenario.scanner)
+    rng = np.random.default_rng(4)
+    pose = Pose2(3.0, 0.1, 0.05)
+    lines = ["PARAM laser_front_laser_type PLS host 0\n"]
+    for k in range(300):
+        scan = pls.measure(scenario.world.walls, pose, rng, 0.4 * k).scan
+        ranges = np.where(np.isfinite(scan.ranges), scan.ranges, 81.91)
+        p = " ".join(f"{v:.6f}" for v in (*pose.as_array(), *pose.as_array()))
+        t = 1000.0 + 0.4 * k
+        lines.append(f"FLASER 361 {' '.join(f'{r:.3f}' for r in ranges)} {p} {t:.6f} sim {t:.6f}\n")
+    log = tmp_path / "still.log"
+    log.write_text("".join(lines))
+    out = tmp_path / "out"
+    assert main(["replay", str(log), "--odometry", "none", "--out", str(out), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["odometry"] == "none" and s["steps"] == 300
+    _, poses = read_tum(out / "trajectory.tum")
+    drift = poses - pose.as_array()
+    assert np.max(np.hypot(drift[:, 0], drift[:, 1])) < 0.10
+    assert np.max(np.abs(np.degrees(wrap_angle(drift[:, 2])))) < 1.0
+
+
+def test_laser_only_mapping_follows_a_moving_robot(tmp_path, capsys):
+    """The simulator's corridor-loop log with its odometry ignored: laser-only mapping scores
+    its relations within 20 cm (0.14 m measured: the corridors' long walls leave the matches
+    least sure along them)."""
+    from slam.evaluation.relations import relations_from_trajectory, write_relations
+
+    path = tmp_path / "raw.log"
+    source, truth = write_simulated_log(path, "odometry")
+    stamps = 1000.0 + np.asarray(source.stamps)
+    rel = tmp_path / "sim.relations"
+    write_relations(
+        rel,
+        relations_from_trajectory(stamps, truth, [(k, k + 40) for k in range(0, STEPS - 40, 3)]),
+    )
+    argv = ["replay", str(path), "--relations", str(rel), "--odometry", "none", "--json", "--quiet"]
+    assert main(argv) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["relations"]["trans_abs_mean_m"] < 0.20
+    # without the front end nothing carries the motion: refused in one line
+    argv = ["replay", str(path), "--odometry", "none", "--front-end", "none", "--quiet"]
+    assert main(argv) == 1
+    assert "needs the icp front end" in capsys.readouterr().err

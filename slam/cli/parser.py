@@ -477,7 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         choices=ODOMETRY_MODES,
         help="log (default): the logged robot poses are odometry; synthetic: they are the "
-        "reference and odometry is simulated from them",
+        "reference and odometry is simulated from them; none: laser-only mapping, the scan "
+        "matcher alone carries the motion",
     )
     rep.add_argument(
         "--odometry-noise",

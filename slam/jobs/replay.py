@@ -139,6 +139,8 @@ def replay_log(
     (:func:`slam.evaluation.map_quality.wall_support`), from the scans ``keeper`` keeps (one is
     made when none is given)."""
     model = REPLAY_ODOMETRY if model is None else model
+    if odometry == "none" and config.front_end.engine != "icp":
+        raise ReplayError("laser-only mapping (--odometry none) needs the icp front end")
     source = LogSource(log, odometry, model, seed=seed, steps=steps)
     extraction, scanner = log_extraction(log, config.noise, config.extraction.scanner)
     slam = build_line_slam(config, source.pose0, source.T_robot_laser, extraction, scanner=scanner)
