@@ -74,9 +74,9 @@ class ProgressObserver:
 
 
 class _Interrupt:
-    """Ctrl-C between steps stops the loop at once (a blocking read of the next scan ends);
-    Ctrl-C while a step or the finishing runs is remembered and takes effect after it, so an
-    estimator is never left half updated."""
+    """Ctrl-C (or SIGTERM) between steps stops the loop at once (a blocking read of the next
+    scan ends); one while a step or the finishing runs is remembered and takes effect after
+    it, so an estimator is never left half updated."""
 
     def __init__(self):
         self.requested = False
@@ -98,16 +98,18 @@ class _Interrupt:
 
 @contextmanager
 def _sigint(guard: _Interrupt | None):
-    """Install the guard's SIGINT handler for the loop (main thread only: elsewhere Ctrl-C
-    cannot arrive)."""
+    """Install the guard's handler of SIGINT (Ctrl-C) and SIGTERM (a service manager's stop, a
+    plain ``kill``) for the loop, so that both end a session the same way (main thread only:
+    elsewhere the signals cannot arrive)."""
     if guard is None or threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, guard.handler)
+    previous = {sig: signal.signal(sig, guard.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def run(source, slam: LineSlam, observer=None, interruptible: bool = False) -> RunResult:

@@ -163,3 +163,28 @@ def test_ctrl_c_inside_a_step_ends_the_session_after_that_step(name):
         signal.signal(signal.SIGINT, before)
     assert stats["interrupted"] and stats["scans_received"] == 13
     assert np.all(np.isfinite(np.array(stats["map_covs"]))) and stats["landmarks"] >= 1
+
+
+@pytest.mark.parametrize("name", LIVE_ESTIMATORS)
+def test_sigterm_ends_a_session_as_ctrl_c_does(name):
+    """SIGTERM (a service manager stopping the session) inside a step: held until the step is
+    done, then the session ends finished, with every scan it mapped, and the handler before it
+    is back."""
+    import os
+    import signal
+
+    class Term:
+        def on_step(self, k, step, record, slam):
+            if k == 9:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+        def finish(self, slam):
+            pass
+
+    source = SimulatedSource(build_scenario("corridor"), seed=3, steps=30)
+    slam = build_line_slam(SlamConfig(backend=name), np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    before = signal.getsignal(signal.SIGTERM)
+    result, stats = map_live(iter([s.scan for s in source]), slam, observer=Term())
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert stats["interrupted"] and stats["scans_received"] == 10
+    assert np.all(np.isfinite(np.array(stats["map_covs"]))) and stats["landmarks"] >= 1
