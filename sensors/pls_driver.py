@@ -39,7 +39,7 @@ class PLSDriver:
     model: str = "pls"
     baud: int | None = 9600  # None: probe 9600, 38400, 19200, 500000
     timeout: float = 0.5
-    retries: int = 3
+    retries: int = 6
     dropped: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -134,20 +134,30 @@ class PLSDriver:
                 return item[0]
 
     def command(self, telegram: bytes, reply_code: int) -> pls.Telegram:
-        """Send a command; wait for its ACK and reply (code ``reply_code``), retrying."""
-        for _ in range(self.retries):
-            naks = self.parser.naks
+        """Send a command; wait for its ACK and reply (code ``reply_code``), retrying with
+        backoff: each try waits half as long again as the one before for its reply, and
+        pauses a little longer before it is sent (a link under noise loses a command, its
+        ACK or its reply now and then; a scanner busy streaming answers late)."""
+        for attempt in range(self.retries):
+            if attempt:
+                time.sleep(min(0.05 * 2**attempt, 1.0))
             self.serial.write(telegram)
-            reply = self._read_until(lambda t: t.command == reply_code, self.timeout)
+            wait = self.timeout * 1.5**attempt
+            reply = self._read_until(lambda t: t.command == reply_code, wait)
             if reply is not None:
                 return reply
-            if self.parser.naks > naks:
-                continue  # rejected: send again
         raise DriverError(f"no {reply_code:#04x} reply after {self.retries} tries")
 
     def start(self) -> None:
-        """Continuous output of all values (``20 24``)."""
-        reply = self.command(pls.continuous_output(), 0xA0)
+        """Continuous output of all values (``20 24``). A scanner that does not answer may have
+        reset itself in the handshake (back to 9600 baud): found there, it is set up again
+        and asked once more."""
+        try:
+            reply = self.command(pls.continuous_output(), 0xA0)
+        except DriverError:
+            if not self._fell_back():
+                raise
+            reply = self.command(pls.continuous_output(), 0xA0)
         if reply.data[:1] != b"\x00":
             raise DriverError("the scanner refused continuous output")
 
@@ -166,7 +176,14 @@ class PLSDriver:
         ``20 4x``, then the host side."""
         if self.model == "pls":
             self.command(pls.setup_mode(), 0xA0)
-        reply = self.command(pls.change_baud(baud), 0xA0)
+        try:
+            reply = self.command(pls.change_baud(baud), 0xA0)
+        except DriverError:
+            # the scanner may have switched and only its reply was lost: ask at the new rate
+            if not self._answers_at(baud):
+                raise
+            self.baud = baud
+            return
         if reply.data[:1] != b"\x00":
             raise DriverError(f"the scanner refused {baud} baud")
         time.sleep(0.05)
@@ -186,18 +203,33 @@ class PLSDriver:
         """The stream stopped: a scanner that reset itself has fallen back to 9600 baud and
         values-on-request (its power-on telegram was sent at 9600, unreadable at our rate).
         Ask at 9600; if it answers, set the session up again. Returns whether it did."""
+        if not self._fell_back():
+            return False
+        self.start()
+        return True
+
+    def _answers_at(self, baud: int, tries: int = 3) -> bool:
+        """Whether the scanner answers (a stop of its output, acknowledged) with the host at
+        ``baud``; the host stays there if it does, else goes back to the session's rate."""
+        self._host_baud(baud)
+        for _ in range(tries):
+            self.queue.clear()
+            self.serial.write(pls.stop_output())
+            if self._read_until(lambda t: t.command == 0xA0, 0.3) is not None:
+                return True
+        self._host_baud(self.baud)
+        return False
+
+    def _fell_back(self) -> bool:
+        """Whether the scanner answers at 9600 baud (it reset itself); if so, the link is set
+        back to the session's rate, the scanner still to be started."""
         target = self.baud
-        self._host_baud(9600)
-        self.queue.clear()
-        self.serial.write(pls.stop_output())
-        if self._read_until(lambda t: t.command == 0xA0, 0.3) is None:
-            self._host_baud(target)
+        if not self._answers_at(9600):
             return False
         self.dropped["scanner_resets"] = self.dropped.get("scanner_resets", 0) + 1
         self.baud = 9600
         if target != 9600:
             self.set_baud(target)
-        self.start()
         return True
 
     def scans(

@@ -472,3 +472,28 @@ def test_an_unplugged_scanner_ends_the_session_with_its_results(tmp_path, capsys
     assert main(["replay", str(record), "--backend", "ekf", "--json", "--quiet"]) == 0
     replayed = json.loads(capsys.readouterr().out)
     assert replayed["scans_received"] == summary["scans_received"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_under_heavy_noise_every_session_finishes_its_scans(seed):
+    """A link corrupting a fifth of its telegrams, with the injected resets that come with it:
+    the handshake retries with backoff, finds a scanner that reset back at 9600 baud, and
+    survives a baud switch whose reply was lost; 100 scans arrive on every seed (seed 5's
+    reset during the stream used to end it with 'no 0xa0 reply after 3 tries')."""
+    import threading
+
+    from scenarios.library import build_scenario
+    from slam.jobs.emulate import emulated_scans
+
+    scans = emulated_scans(build_scenario("corridor"), seed)
+    emulator = Emulator(scans, baud=500000, faults=0.2, seed=seed, scan_period=0.01)
+    threading.Thread(target=emulator.serve, daemon=True).start()
+    driver = PLSDriver(emulator.path, baud=500000)
+    try:
+        driver.start()
+        got = list(driver.scans(100, timeout=5.0))
+    finally:
+        driver.close()
+        emulator.close()
+    assert len(got) == 100
