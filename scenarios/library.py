@@ -281,22 +281,6 @@ def anchored(scenario: Scenario) -> Scenario:
     return replace(scenario, world=world, path=path)
 
 
-def moved(scenario: Scenario, T_new_old: Pose2) -> Scenario:
-    """The scenario in another world frame: its walls and its path's waypoints carried by
-    ``T_new_old`` (the robot faces along the path, so its headings turn with it). A run of it
-    is the same run seen from that frame, as a log of a robot far from its map's origin is."""
-    if not isinstance(scenario.path, WaypointPath):
-        raise ScenarioError(f"{scenario.name}: only a waypoint path can be moved")
-    walls = np.asarray(scenario.world.walls, dtype=float).reshape(-1, 2)
-    world = World(T_new_old.transform_points(walls).reshape(-1, 2, 2), scenario.world.reflectivity)
-    path = WaypointPath(
-        T_new_old.transform_points(scenario.path.waypoints),
-        scenario.path.speed,
-        scenario.path.turn_radius,
-    )
-    return replace(scenario, world=world, path=path)
-
-
 def build_scenario(name: str) -> Scenario:
     """The named scenario (its path starts at the origin); a :class:`ScenarioError` lists the
     names otherwise."""

@@ -36,10 +36,10 @@ from sensors.odometry import Odometry
 from slam.backends.registry import EstimatorOptions, build_estimator
 from slam.config import ConfigError, ExtractionSection, FrontEndSection, SlamConfig
 from slam.core.estimator import CorrelatedBias, Estimator, Observation, PoseGraph
-from slam.core.extents import Extents, endpoints_to_world, intervals_to_world, project_on_lines
-from slam.core.models import line_to_world, lines_to_world
+from slam.core.extents import Extents, endpoints_to_world, project_on_lines
+from slam.core.models import line_to_world
 from slam.core.motion_filter import MotionFilter
-from slam.core.walls import Walls, wall_segments
+from slam.core.walls import Walls, world_walls
 from slam.frontend.association import NEW, SKIP, AssociationConfig, associate
 from slam.frontend.loop_closure import LoopCloser
 from slam.frontend.scan_matching import ScanMatcher
@@ -189,27 +189,28 @@ class LineSlam:
         2, 2) segments between the positions they join. Keys: ``map_lines``, ``map_covs``,
         ``map_extents`` (one row per wall) and ``map_closures``."""
         e = self.estimator
-        local, refs = e.landmarks(), e.landmark_refs()
-        lines, covs = lines_to_world(local, refs, e.landmark_covs())
         graph = isinstance(e, PoseGraph)
         if poses is None:
             poses = np.array(self.poses).reshape(-1, 3)
             if graph:
                 for k in set(self.walls.step):
                     poses[k] = e.pose_at(k)
-        walls, owner, intervals = wall_segments(self.walls, local, refs, poses, self.T_robot_laser)
+        m = world_walls(
+            self.walls,
+            e.landmarks(),
+            e.landmark_refs(),
+            e.landmark_covs(),
+            poses,
+            self.T_robot_laser,
+        )
         closures = np.zeros((0, 2, 2))
-        if graph and self.loop_closer is not None and self.loop_closer.constraints:
-            closures = np.array(
-                [
-                    [e.pose_at(c.k_from)[:2], e.pose_at(c.k_to)[:2]]
-                    for c in self.loop_closer.constraints
-                ]
-            )
+        found = self.loop_closer.constraints if self.loop_closer is not None else []
+        if graph and found:
+            closures = np.array([[e.pose_at(c.k_from)[:2], e.pose_at(c.k_to)[:2]] for c in found])
         return {
-            "map_lines": lines[owner],
-            "map_covs": covs[owner],
-            "map_extents": intervals_to_world(intervals, local[owner], refs[owner]),
+            "map_lines": m["lines"][m["owner"]],
+            "map_covs": m["covs"][m["owner"]],
+            "map_extents": m["intervals"],
             "map_closures": closures,
         }
 

@@ -18,9 +18,9 @@ from dataclasses import replace
 import numpy as np
 
 from slam.core.extents import intervals_to_world
-from slam.core.models import dead_reckoning, lines_to_world
+from slam.core.models import dead_reckoning
 from slam.core.result import RunResult
-from slam.core.walls import wall_segments
+from slam.core.walls import world_walls
 from slam.evaluation.metrics import AssociationScore
 from slam.line_slam import LineSlam
 
@@ -160,24 +160,19 @@ def world_map(result: RunResult, slam: LineSlam) -> RunResult:
     refs = slam.estimator.landmark_refs().reshape(-1, 2)
     local = np.asarray(result.landmarks_local, dtype=float).reshape(-1, 2)
     covs_local = np.asarray(result.landmark_covs_local, dtype=float).reshape(-1, 2, 2)
-    lines, covs = lines_to_world(local, refs, covs_local)
+    m = world_walls(slam.walls, local, refs, covs_local, result.estimate, slam.T_robot_laser)
     lo, hi = slam.extents.arrays()
     extents = np.column_stack((lo, hi)) if len(lo) else np.zeros((0, 2))
     n = min(len(extents), len(local))
-    extents = intervals_to_world(extents[:n], local[:n], refs[:n])
-    walls, owner, intervals = wall_segments(
-        slam.walls, local, refs, result.estimate, slam.T_robot_laser
-    )
-    intervals = intervals_to_world(intervals, local[owner], refs[owner])
     return replace(
         result,
-        landmarks=lines,
-        landmark_covs=covs,
-        extents=extents,
+        landmarks=m["lines"],
+        landmark_covs=m["covs"],
+        extents=intervals_to_world(extents[:n], local[:n], refs[:n]),
         landmark_refs=refs,
-        walls=walls,
-        wall_owner=owner,
-        wall_intervals=intervals,
+        walls=m["segments"],
+        wall_owner=m["owner"],
+        wall_intervals=m["intervals"],
     )
 
 

@@ -137,17 +137,21 @@ def test_the_filterpy_engine_gives_the_same_run():
     np.testing.assert_array_equal(b.nis_dof, a.nis_dof)
 
 
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 @pytest.mark.parametrize("name", LIVE_ESTIMATORS)
-def test_ctrl_c_inside_a_step_ends_the_session_after_that_step(name):
-    """SIGINT while a scan is being mapped (here: from the observer, inside the step) is held
-    until the step is done; the session then ends, finished, with every scan it mapped."""
+def test_a_stop_inside_a_step_ends_the_session_after_that_step(name, sig):
+    """SIGINT (Ctrl-C) or SIGTERM (a service manager stopping the session) while a scan is being
+    mapped (here: from the observer, inside the step) is held until the step is done; the
+    session then ends, finished, with every scan it mapped, and the handler before it is back."""
     import os
     import signal
 
-    class CtrlC:
+    signum = getattr(signal, sig)
+
+    class Stop:
         def on_step(self, k, step, record, slam):
             if k == 12:
-                os.kill(os.getpid(), signal.SIGINT)
+                os.kill(os.getpid(), signum)
 
         def finish(self, slam):
             pass
@@ -155,36 +159,12 @@ def test_ctrl_c_inside_a_step_ends_the_session_after_that_step(name):
     source = SimulatedSource(build_scenario("corridor"), seed=3, steps=40)
     slam = build_line_slam(SlamConfig(backend=name), np.zeros(3), Pose2(0.0, 0.0, 0.0))
     # as in a terminal (a test run started in the background, e.g. by nohup, ignores SIGINT)
-    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    handler = signal.default_int_handler if sig == "SIGINT" else signal.getsignal(signum)
+    before = signal.signal(signum, handler)
     try:
-        result, stats = map_live(iter([s.scan for s in source]), slam, observer=CtrlC())
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+        result, stats = map_live(iter([s.scan for s in source]), slam, observer=Stop())
+        assert signal.getsignal(signum) is handler  # restored
     finally:
-        signal.signal(signal.SIGINT, before)
+        signal.signal(signum, before)
     assert stats["interrupted"] and stats["scans_received"] == 13
-    assert np.all(np.isfinite(np.array(stats["map_covs"]))) and stats["landmarks"] >= 1
-
-
-@pytest.mark.parametrize("name", LIVE_ESTIMATORS)
-def test_sigterm_ends_a_session_as_ctrl_c_does(name):
-    """SIGTERM (a service manager stopping the session) inside a step: held until the step is
-    done, then the session ends finished, with every scan it mapped, and the handler before it
-    is back."""
-    import os
-    import signal
-
-    class Term:
-        def on_step(self, k, step, record, slam):
-            if k == 9:
-                os.kill(os.getpid(), signal.SIGTERM)
-
-        def finish(self, slam):
-            pass
-
-    source = SimulatedSource(build_scenario("corridor"), seed=3, steps=30)
-    slam = build_line_slam(SlamConfig(backend=name), np.zeros(3), Pose2(0.0, 0.0, 0.0))
-    before = signal.getsignal(signal.SIGTERM)
-    result, stats = map_live(iter([s.scan for s in source]), slam, observer=Term())
-    assert signal.getsignal(signal.SIGTERM) is before
-    assert stats["interrupted"] and stats["scans_received"] == 10
     assert np.all(np.isfinite(np.array(stats["map_covs"]))) and stats["landmarks"] >= 1

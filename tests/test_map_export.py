@@ -35,7 +35,12 @@ def room_run(tmp_path_factory):
     result = run(source, slam, keeper)
     out = tmp_path_factory.mktemp("room")
     files = write_run_outputs(
-        result, {}, out, keeper.scans, source.T_robot_laser, every_scan=keeper.every
+        result,
+        {},
+        out,
+        keeper.scans,
+        source.T_robot_laser,
+        returns=keeper.returns(result.estimate, source.T_robot_laser),
     )
     return result, keeper, source, out, files
 

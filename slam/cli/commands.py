@@ -74,12 +74,13 @@ def _report_run(
 
     if out is not None:
         scans = keeper.scans if keeper is not None else ()
-        every = keeper.every if keeper is not None else None
+        keep = keeper is not None and mount is not None
+        returns = keeper.returns(result.estimate, mount) if keep else None
         _write(
             out,
             lambda: summary.__setitem__(
                 "files",
-                write_run_outputs(result, summary, out, scans, mount, per_relation, every),
+                write_run_outputs(result, summary, out, scans, mount, per_relation, returns),
             ),
         )
     print(json.dumps(summary, indent=2) if args.json else describe(summary, out))
@@ -166,7 +167,6 @@ def _cmd_paper(args) -> int:
 
 def _cmd_run(args) -> int:
     from scenarios.library import build_scenario
-    from slam.evaluation.map_quality import scan_returns
     from slam.evaluation.metrics import summarize
     from slam.io.map_export import ScanKeeper
     from slam.io.report import describe_run
@@ -192,7 +192,7 @@ def _cmd_run(args) -> int:
         "seed": args.seed,
         "version": package_version(),
     }
-    returns = scan_returns(keeper.every, result.estimate, source.T_robot_laser)
+    returns = keeper.returns(result.estimate, source.T_robot_laser)
     summary = summarize(result, meta, source.true_lines, source.true_walls, returns)
     if view is not None:
         view.close(result)
@@ -342,8 +342,8 @@ def _finish_session(
                 write_json(out / "summary.json", stats, indent=1)
                 return
             scans = keeper.scans if keeper is not None else ()
-            every = keeper.every if keeper is not None else None
-            stats["files"] = write_run_outputs(result, stats, out, scans, mount, None, every)
+            returns = None if keeper is None else keeper.returns(result.estimate, mount)
+            stats["files"] = write_run_outputs(result, stats, out, scans, mount, None, returns)
 
         _write(out, write)
     print(json.dumps(stats, indent=1) if args.json else describe_session(stats))

@@ -1,14 +1,14 @@
 """Motion and measurement models of line-landmark SLAM, with their Jacobians.
 
-State: the robot pose ``(x, y, theta)`` in the world and one ``(alpha, d)`` per line landmark,
-each in its *local form* about a fixed reference point ``p`` (a point of the wall where it was
-first seen): the line ``n . (x - p) = d`` with ``n = (cos alpha, sin alpha)``, any sign of d.
-The local form is the world form (eq. 1) in the world moved by ``-p``, so its Jacobians hold
-only positions relative to the wall: a line is as well conditioned 4 km from the world origin
-as at it, and its alpha and d are nearly uncorrelated (the reference point lies on the wall).
-:func:`line_to_local` and :func:`lines_to_world` convert; the world form has d >= 0. The
-laser sits at ``T_robot_laser`` on the robot, so the sensor pose is ``T_world_laser =
-T_world_robot * T_robot_laser``.
+State: the robot pose ``(x, y, theta)`` in the world and one ``(alpha, d)`` per line landmark, each
+in its *local form* about a fixed reference point ``p`` (a point of the wall where it was first
+seen): the line ``n . (x - p) = d`` with ``n = (cos alpha, sin alpha)``, any sign of d. The local
+form is the world form (eq. 1) in the world moved by ``-p``, so its Jacobians hold only positions
+relative to the wall: a line is as well conditioned 4 km from the world origin as at it, and its
+alpha and d are nearly uncorrelated (the reference point lies on the wall). :func:`new_landmark`
+makes one, :func:`lines_to_world` gives the world forms; the world form has d >= 0. The laser sits
+at ``T_robot_laser`` on the robot, so the sensor pose is ``T_world_laser = T_world_robot *
+T_robot_laser``.
 
 Measurement model (world line -> sensor line)::
 
@@ -106,21 +106,6 @@ def line_to_world(pose, z, T_robot_laser: Pose2):
         G_pose[1] *= -1.0
         G_z[1] *= -1.0
     return np.array([wrap_angle(alpha_w), d_w]), G_pose, G_z
-
-
-def line_to_local(line_world, ref, G_pose=None, G_z=None):
-    """A world line ``(alpha, d_w)`` in its local form about ``ref`` (2,): ``(alpha, d_w - n .
-    ref)``; with the Jacobians of the world line w.r.t. the pose and the measurement (of
-    :func:`line_to_world`), also theirs for the local line (``d_l`` moves with alpha by ``-n'
-    . ref``, ``n' = (-sin alpha, cos alpha)``)."""
-    alpha, d_w = float(line_world[0]), float(line_world[1])
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    px, py = float(ref[0]), float(ref[1])
-    local = np.array([alpha, d_w - (ca * px + sa * py)])
-    if G_pose is None:
-        return local
-    T = np.array([[1.0, 0.0], [-(-sa * px + ca * py), 1.0]])
-    return local, T @ G_pose, T @ G_z
 
 
 def line_as_seen_by(line_a, ref_a, line_b, ref_b) -> tuple[np.ndarray, np.ndarray]:

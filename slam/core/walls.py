@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from slam.core.extents import intervals_to_world
+from slam.core.models import lines_to_world
+
 #: intervals of one wall closer than this (m) are drawn as one segment
 WALL_JOIN = 0.25
 
@@ -94,3 +97,22 @@ def wall_segments(
     foot = refs[owners] + lines[owners, 1:2] * normal
     segments = np.stack((foot + intervals[:, :1] * along, foot + intervals[:, 1:] * along), axis=1)
     return segments, owners, intervals
+
+
+def world_walls(walls: Walls, lines, refs, covs, poses, T_robot_laser) -> dict:
+    """The map in the world, from landmarks in their local forms (``lines`` (L, 2) about
+    ``refs`` (L, 2), ``covs`` (L, 2, 2)) and each step's robot pose ``poses`` (K, 3): the
+    landmarks' world forms ``lines`` and ``covs``, and the walls (:func:`wall_segments`) with
+    their landmark ``owner`` and their ``intervals`` along the world lines (measured from the
+    foot of the world origin)."""
+    lines = np.asarray(lines, dtype=float).reshape(-1, 2)
+    refs = np.asarray(refs, dtype=float).reshape(-1, 2)
+    world, world_covs = lines_to_world(lines, refs, covs)
+    segments, owner, intervals = wall_segments(walls, lines, refs, poses, T_robot_laser)
+    return {
+        "lines": world,
+        "covs": world_covs,
+        "segments": segments,
+        "owner": owner,
+        "intervals": intervals_to_world(intervals, lines[owner], refs[owner]),
+    }

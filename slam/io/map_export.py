@@ -68,6 +68,19 @@ class ScanKeeper:
     def __init__(self):
         self.every: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._keyframes: list[int] = []
+        self._returns: tuple[bytes, tuple, np.ndarray] | None = None
+
+    def returns(self, poses, T_robot_laser: Pose2) -> np.ndarray:
+        """(N, 2) the world points of every kept scan's returns, seen from ``poses`` (K, 3)
+        through the mount (:func:`slam.evaluation.map_quality.scan_returns`); computed once for
+        the same poses and mount (the map's figure and its grid both read them)."""
+        from slam.evaluation.map_quality import scan_returns
+
+        poses = np.ascontiguousarray(poses, dtype=float)
+        key = (poses.tobytes(), tuple(T_robot_laser.as_array().tolist()))
+        if self._returns is None or self._returns[:2] != key:
+            self._returns = (*key, scan_returns(self.every, poses, T_robot_laser))
+        return self._returns[2]
 
     @property
     def scans(self) -> list[tuple[int, np.ndarray, np.ndarray]]:

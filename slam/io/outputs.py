@@ -56,13 +56,13 @@ def write_run_outputs(
     scans=(),
     T_robot_laser: Pose2 | None = None,
     per_relation: dict | None = None,
-    every_scan=None,
+    returns: np.ndarray | None = None,
 ) -> list[str]:
     """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum, map.json and
     the map for robots and GIS tools (:mod:`slam.io.map_export`: map.pgm + map.yaml, whose free
     space comes from the kept ``scans`` of a :class:`~slam.io.map_export.ScanKeeper`, taken with the
-    laser at ``T_robot_laser``, whose walls are occupied where the returns of ``every_scan``
-    (default the kept ``scans``) back them; map.geojson) and map.png (the walls with their ±2σ bands
+    laser at ``T_robot_laser``, whose walls are occupied where ``returns`` (N, 2, world; default
+    those of the kept ``scans``) back them; map.geojson) and map.png (the walls with their ±2σ bands
     and the trajectory) under ``out``; with ``per_relation`` (the relations metric's per-relation
     arrays) relations.csv and, with their NEES, relations_nees.png. Returns the file names."""
     from slam.io.map_export import MapExportError, map_geojson, occupancy_grid, write_occupancy
@@ -71,11 +71,6 @@ def write_run_outputs(
     out = Path(out)
     mount = Pose2(0.0, 0.0, 0.0) if T_robot_laser is None else T_robot_laser
     files = ["summary.json", "trajectory.tum", "odometry.tum", "map.json"]
-    returns = None
-    if every_scan is not None:
-        from slam.evaluation.map_quality import scan_returns
-
-        returns = scan_returns(every_scan, result.estimate, mount)
     try:
         grid = occupancy_grid(result.walls, result.estimate, list(scans), mount, returns=returns)
         files += write_occupancy(out, grid)

@@ -19,7 +19,6 @@ from sensors.quantizer import range_quantum
 from slam.config import SlamConfig
 from slam.core.estimator import PoseCloning, PoseGraph
 from slam.core.result import RunResult
-from slam.evaluation.map_quality import scan_returns
 from slam.evaluation.metrics import summarize
 from slam.evaluation.relations import (
     DEFAULT_TOLERANCE,
@@ -169,7 +168,7 @@ def replay_log(
         **(provenance or {}),
         "read": log.report(),
     }
-    returns = scan_returns(keeper.every, result.estimate, source.T_robot_laser)
+    returns = keeper.returns(result.estimate, source.T_robot_laser)
     summary = summarize(result, meta, returns=returns)
     if relations is not None:
         summary["relations"] = _relations(result, slam, tracker, relations, tolerance, config)
