@@ -96,6 +96,11 @@ class CarmenLog:
     ignored: dict[str, int] = field(default_factory=dict)
     #: where and why the log ended before its end (a file cut short), else None
     ended_early: str | None = None
+    #: whether the laser lines carry the robot's odometry poses (a ROS bag may have none: its
+    #: poses are then the origin, and only laser-only mapping can place the scans)
+    has_odometry: bool = True
+    #: the file's format: ``"carmen"``, or ``"ros-bag"`` for a bag read into a log
+    format: str = "carmen"
 
     def __len__(self) -> int:
         return len(self.readings)
@@ -130,7 +135,9 @@ class CarmenLog:
         return {
             "path": self.path,
             "scans": len(self.readings),
+            "format": self.format,
             "odom_lines": int(self.odometry.shape[0]),
+            "has_odometry": self.has_odometry,
             "params": len(self.params),
             "malformed_lines": len(self.malformed),
             "malformed_examples": [f"line {n}: {why}" for n, why in self.malformed[:5]],

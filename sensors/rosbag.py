@@ -8,8 +8,10 @@ What is read:
 
 - Scans: ``sensor_msgs/msg/LaserScan`` (ROS 1 ``sensor_msgs/LaserScan``). Beam ``i`` is at
   ``angle_min + i·angle_increment``; a range that is not finite, not positive, or outside
-  ``[range_min, range_max)`` is "no return" and becomes ``nan``. A bag with more than one
-  LaserScan topic needs ``scan_topic`` (``--scan-topic``).
+  ``[range_min, range_max)`` is "no return" and becomes ``nan``. The beams are put in
+  ascending bearing order within ``[-pi, pi)`` (a 360° scanner that reports ``0 .. 2 pi``, or
+  one that turns clockwise with a negative increment, gives the same scan as any other). A
+  bag with more than one LaserScan topic needs ``scan_topic`` (``--scan-topic``).
 - Stamps: a message's ``header.stamp`` (``sec + nanosec·1e-9``); a zero header stamp (drivers
   that leave it unset) is replaced by the time the bag recorded the message. The readings are
   in stamp order; the log's clock is ``"bag"``.
@@ -24,7 +26,9 @@ What is read:
   the two odometry poses around the scan's stamp (the heading on the shortest arc); a scan
   before the first or after the last odometry pose is dropped and counted in
   :attr:`CarmenLog.ignored` under ``"scan before the first odometry"`` / ``"scan after the
-  last odometry"``.
+  last odometry"``. A bag with neither Odometry messages nor odometry transforms is read all
+  the same, every scan kept: :attr:`CarmenLog.has_odometry` is False and each ``T_world_robot``
+  is the origin (laser-only mapping, ``--odometry none``, places the scans).
 - The laser's mount (``T_robot_laser``): the static transforms (``/tf_static``) from the robot's
   base frame (the odometry's ``child_frame_id``; when that is empty, ``base_footprint`` or
   else ``base_link``) down to the scan's ``header.frame_id``, composed (the first transform
@@ -43,9 +47,10 @@ the versions apart by the name); a ROS 2 bag is its folder (with ``metadata.yaml
 ``.db3`` / ``.mcap`` file in it. ROS 2 bags recorded without message definitions are read with
 the Humble message types.
 
-A bag that cannot be used raises :class:`BagError` with one line: no LaserScan, no odometry, a
-topic that is not there, several candidate topics without a choice, or an unreadable bag —
-whatever rosbags raises for a corrupt or truncated file becomes a :class:`BagError` naming it.
+A bag that cannot be used raises :class:`BagError` with one line: no LaserScan, a topic that is
+not there, an Odometry topic without messages, several candidate topics without a choice, or an
+unreadable bag — whatever rosbags raises for a corrupt or truncated file becomes a
+:class:`BagError` naming it.
 """
 
 from __future__ import annotations
@@ -272,15 +277,9 @@ def _read_open(reader, scan_topic: str | None, odom_topic: str | None) -> _Raw:
     tf_topics = _topics(reader, TF_MESSAGE)
     static_conns = [c for name, cs in tf_topics.items() if _is_static(name) for c in cs]
     dynamic_conns = [c for name, cs in tf_topics.items() if not _is_static(name) for c in cs]
+    odom_conns = []
     if odom_topics or odom_topic is not None:
         odom_conns = _choose(odom_topics, odom_topic, "Odometry", "--odom-topic")
-    elif dynamic_conns:
-        odom_conns = []
-    else:
-        raise BagError(
-            f"the bag holds no odometry: no {ODOMETRY} messages and no /tf transforms "
-            f"(of a base frame, {' or '.join(BASE_FRAMES)})"
-        )
     scan_name, odom_name = scan_conns[0].topic, odom_conns[0].topic if odom_conns else None
     static_names = {c.topic for c in static_conns}
     wanted = [*scan_conns, *odom_conns, *static_conns, *([] if odom_conns else dynamic_conns)]
@@ -311,12 +310,7 @@ def _read_open(reader, scan_topic: str | None, odom_topic: str | None) -> _Raw:
                 if pair == (tf.parent, tf.child):
                     tf_odometry.append((tf.stamp, tf.child, tf.pose))
     if not odom_conns:
-        if not tf_odometry:
-            raise BagError(
-                "the bag holds no odometry: no Odometry messages and no /tf transform of a "
-                f"base frame ({' or '.join(BASE_FRAMES)}) from an odometry frame"
-            )
-        odometry = tf_odometry
+        odometry = tf_odometry  # none at all: a laser-only bag
     elif not odometry:
         raise BagError("the bag's Odometry topic holds no messages")
     return _Raw(scans, odometry, static, reader.message_count)
@@ -327,7 +321,8 @@ def _is_static(topic: str) -> bool:
 
 
 def _scan(msg, stamp: float) -> Scan:
-    """A LaserScan as a :class:`Scan` (bearings and no-return rule of the module doc)."""
+    """A LaserScan as a :class:`Scan` (bearings, their order and the no-return rule of the
+    module doc)."""
     ranges = np.asarray(msg.ranges, dtype=float)
     bearings = msg.angle_min + np.arange(ranges.size) * msg.angle_increment
     with np.errstate(invalid="ignore"):
@@ -337,7 +332,15 @@ def _scan(msg, stamp: float) -> Scan:
             & (ranges >= msg.range_min)
             & (ranges < msg.range_max)
         )
-    return Scan(bearings, np.where(valid, ranges, np.nan), stamp)
+    return ascending_scan(bearings, np.where(valid, ranges, np.nan), stamp)
+
+
+def ascending_scan(bearings: np.ndarray, ranges: np.ndarray, stamp: float) -> Scan:
+    """The scan with its bearings wrapped to ``[-pi, pi)`` and its beams in ascending bearing
+    order (a stable sort: beams at one bearing keep their order)."""
+    wrapped = np.mod(np.asarray(bearings, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
+    order = np.argsort(wrapped, kind="stable")
+    return Scan(wrapped[order], np.asarray(ranges, dtype=float)[order], stamp)
 
 
 def _mount(static: list[_Transform], base: str, frame: str) -> np.ndarray | None:
@@ -384,19 +387,23 @@ def interpolate_poses(
 def _assemble(path: str, raw: _Raw) -> CarmenLog:
     if not raw.scans:
         raise BagError(f"{path}: the LaserScan topic holds no messages")
-    odom = sorted(raw.odometry, key=lambda o: o[0])
-    odom_stamps = np.array([o[0] for o in odom])
-    odom_poses = np.array([o[2].as_array() for o in odom])
-    child = odom[0][1].lstrip("/")
-    bases = (child,) if child else BASE_FRAMES
     scans = sorted(raw.scans, key=lambda s: s[2].stamp)
     stamps = np.array([s[2].stamp for s in scans])
-    robot, inside = interpolate_poses(odom_stamps, odom_poses, stamps)
     ignored: dict[str, int] = {}
-    if n := int(np.sum(stamps < odom_stamps[0])):
-        ignored["scan before the first odometry"] = n
-    if n := int(np.sum(stamps > odom_stamps[-1])):
-        ignored["scan after the last odometry"] = n
+    if raw.odometry:
+        odom = sorted(raw.odometry, key=lambda o: o[0])
+        odom_stamps = np.array([o[0] for o in odom])
+        odom_poses = np.array([o[2].as_array() for o in odom])
+        child = odom[0][1].lstrip("/")
+        bases = (child,) if child else BASE_FRAMES
+        robot, inside = interpolate_poses(odom_stamps, odom_poses, stamps)
+        if n := int(np.sum(stamps < odom_stamps[0])):
+            ignored["scan before the first odometry"] = n
+        if n := int(np.sum(stamps > odom_stamps[-1])):
+            ignored["scan after the last odometry"] = n
+    else:  # laser only: every scan, at the origin until SLAM places it
+        odom_stamps, odom_poses = np.empty(0), np.empty((0, 3))
+        bases, robot, inside = BASE_FRAMES, np.zeros((stamps.size, 3)), np.ones(stamps.size, bool)
     mounts: dict[str, np.ndarray] = {}
     readings = []
     for k in np.flatnonzero(inside):
@@ -434,4 +441,6 @@ def _assemble(path: str, raw: _Raw) -> CarmenLog:
         clock="bag",
         lines=raw.messages,
         ignored=ignored,
+        has_odometry=bool(raw.odometry),
+        format="ros-bag",
     )

@@ -46,15 +46,26 @@ from slam.frontend.scan_matching import ScanMatchConfig
 #: the front ends: none (the odometry as it is) or point-to-line ICP fused with the odometry
 FRONT_ENDS = ("none", "icp")
 #: the extraction profiles: ``auto`` (a simulation's or live scanner's PLS; a log's scanner as
-#: the log says, :func:`slam.jobs.replay.log_extraction`), ``pls``, ``lms``
-SCANNERS = ("auto", "pls", "lms")
+#: the log says, :func:`slam.jobs.replay.log_scanner`), ``pls``, ``lms``, ``generic`` (a
+#: scanner nobody named, :func:`slam.jobs.replay.generic_extraction`)
+SCANNERS = ("auto", "pls", "lms", "generic")
+#: the reference scan of laser-only mapping (m, rad): kept while the scanner is within 5 cm
+#: and 1° of it, about the least motion a scan-to-scan match resolves, so that a scanner
+#: standing still keeps its place (matched scan to scan, it drifted 6 cm in two minutes
+#: along a corridor) and a moving one is matched scan to scan as with odometry, where a
+#: longer-kept reference made Intel's replay worse (0.167 m against 0.021 m)
+LASER_ONLY_REFERENCE = (0.05, math.radians(1.0))
+#: the seeds' turns of laser-only mapping (rad): the last increment turned by 10°, 20° and
+#: 30° either way, for a scanner that starts or stops turning between two scans
+LASER_ONLY_SEED_TURNS = tuple(math.radians(t) for t in (-30.0, -20.0, -10.0, 10.0, 20.0, 30.0))
 #: the commands with a configuration
 COMMANDS = ("run", "replay", "online", "compare", "demo")
 #: the keyframe rule of the real-data commands (m, rad)
 REAL_KEYFRAMES = (0.5, math.radians(20.0))
-#: the back ends of ``replay`` (the whole graph re-solved at the end) and ``online`` (iSAM2:
-#: the map as it stands at each scan); both with the icp front end and loop closure
-REAL_BACKENDS = {"replay": "batch", "online": "isam2"}
+#: the back ends of ``replay`` and ``online``: iSAM2 as the scans come, then the whole graph
+#: re-solved at the end (batch), so that a live session ends with the smoothed trajectory and
+#: map, the same as its recording replayed; both with the icp front end and loop closure
+REAL_BACKENDS = {"replay": "batch", "online": "batch"}
 #: the value of ``sigma_r`` in a file that means "estimate it per segment" (None in code)
 ESTIMATE = "estimate"
 _EXTRACTION_KEYS = tuple(
@@ -121,6 +132,21 @@ class FrontEndSection:
                 f"unknown front end {self.engine!r}; choose one of {', '.join(FRONT_ENDS)}"
             )
         _known(self.matching, _MATCHING_KEYS, "front_end.matching")
+
+    def laser_only(self) -> FrontEndSection:
+        """The section for mapping without odometry: the reference scan kept while the
+        scanner stays within :data:`LASER_ONLY_REFERENCE` of it (a scanner standing still
+        does not drift), the seeds turned by :data:`LASER_ONLY_SEED_TURNS`, and the last
+        increment as the motion model (``constant_velocity``), where ``matching`` does not
+        set these itself."""
+        distance, turn = LASER_ONLY_REFERENCE
+        defaults = {
+            "reference_distance": distance,
+            "reference_turn": turn,
+            "seed_turns": LASER_ONLY_SEED_TURNS,
+            "constant_velocity": True,
+        }
+        return FrontEndSection(self.engine, {**defaults, **self.matching})
 
     def matcher(self, quantum: float) -> ScanMatchConfig:
         """The scan matcher's configuration for ranges in steps of ``quantum`` (m)."""
@@ -313,8 +339,9 @@ def printed_defaults(command: str) -> SlamConfig:
 #: what ``lineslam config replay`` says of the sections that follow the log's scanner
 REPLAY_NOTE = """\
 # [extraction] and the scan matcher ([front_end.matching]) follow the log's scanner
-# (scanner = "auto"): a PLS, or an LMS whose range step is read off the log. Set scanner =
-# "pls" or "lms", or any key that `lineslam config run` prints under [extraction],
+# (scanner = "auto"): a PLS, an LMS whose range step is read off the log, or the generic
+# profile for a scanner the log does not name (a ROS bag). Set scanner = "pls", "lms" or
+# "generic", or any key that `lineslam config run` prints under [extraction],
 # [extraction.systematic] or [front_end.matching], to override them. A replay's summary.json
 # records them as used.
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from features import LineslamError, Pose2, Scan, wrap_angle
 from scenarios.library import Scenario
+from scenarios.world import true_line_ids
 from sensors.carmen import CarmenLog
 from sensors.odometry import Odometry, OdometryModel, relative_pose, simulate_odometry
 from sensors.simulated_pls import SimulatedPLS
@@ -31,9 +32,9 @@ ODOMETRY_MODES = ("log", "synthetic", "none")
 REPLAY_ODOMETRY = OdometryModel(alpha1=0.0005, alpha2=2e-5, alpha3=0.0002, alpha4=2e-5)
 #: Random-walk process noise per scan (x, y in m^2, theta in rad^2): 10 cm and 3° per scan.
 RANDOM_WALK = np.diag([0.1**2, 0.1**2, np.radians(3.0) ** 2])
-#: The "no motion" increment of laser-only mapping: 1 m and 30° per scan, so wide that the
-#: scan matcher's estimate is what the fusion keeps (a narrower one would pull every match
-#: towards standing still, and the map would shrink)
+#: The covariance of laser-only mapping's increments (the front end takes the last increment
+#: as their mean, ``constant_velocity``): 1 m and 30° per scan, so wide that the scan
+#: matcher's estimate is what the fusion keeps wherever the scan constrains it
 LASER_ONLY = np.diag([1.0, 1.0, np.radians(30.0) ** 2])
 
 
@@ -52,21 +53,6 @@ class StepInput:
     scan: Scan
     truth_pose: np.ndarray | None = None
     wall_ids: np.ndarray | None = None
-
-
-def true_line_ids(lines_world: np.ndarray, tol: float = 1e-6) -> np.ndarray:
-    """Label walls that lie on the same infinite line with the same id."""
-    ids = np.full(lines_world.shape[0], -1)
-    reps: list[np.ndarray] = []
-    for w, line in enumerate(lines_world):
-        for k, rep in enumerate(reps):
-            if abs(wrap_angle(line[0] - rep[0])) < tol and abs(line[1] - rep[1]) < tol:
-                ids[w] = k
-                break
-        else:
-            ids[w] = len(reps)
-            reps.append(line)
-    return ids
 
 
 class SimulatedSource:
@@ -150,9 +136,10 @@ class LogSource:
     ``"synthetic"`` — the logged poses are a SLAM result (the "corrected" logs): they become
     the reference (``truth_pose``), and the odometry is simulated from them with ``model`` and
     ``seed``. ``"none"`` — laser-only mapping: the logged poses are ignored but the first,
-    which places the world frame, and every increment is "no motion" with the wide covariance
-    :data:`LASER_ONLY`, so that the scan-matching front end alone carries the motion (its
-    matches are seeded with the last increment as well: a constant-velocity guess).
+    which places the world frame (the origin for a log without odometry, the only mode such a
+    log allows), and every increment is "no motion" with the wide covariance
+    :data:`LASER_ONLY`, so that the scan-matching front end alone carries the motion (with
+    the last increment as its motion model: :meth:`slam.config.FrontEndSection.laser_only`).
     """
 
     def __init__(
@@ -165,6 +152,10 @@ class LogSource:
     ):
         if odometry not in ODOMETRY_MODES:
             raise SourceError(f"odometry must be one of {', '.join(ODOMETRY_MODES)}: {odometry!r}")
+        if odometry != "none" and not log.has_odometry:
+            raise SourceError(
+                f"{log.path} holds no odometry: map it laser-only with --odometry none"
+            )
         self.log, self.mode = log, odometry
         self.model = REPLAY_ODOMETRY if model is None else model
         self.readings = log.readings[:steps] if steps is not None else log.readings

@@ -67,7 +67,7 @@ def test_the_defaults_are_the_commands_own():
         True,
     )
     assert replay.keyframes.rule == pytest.approx((0.5, math.radians(20.0)))
-    assert online.backend == "isam2" and online.loop_closure.enabled
+    assert online.backend == "batch" and online.loop_closure.enabled
 
 
 def test_flags_override_the_file_and_the_file_the_defaults():

@@ -176,6 +176,45 @@ def test_online_mapping_with_a_recording_that_replays_bit_for_bit(tmp_path, caps
     assert replay["mount"] == online["mount"]
 
 
+@pytest.mark.slow
+def test_a_live_session_ends_with_the_smoothed_result_its_recording_replays_to(tmp_path, capsys):
+    """An emulated office session of 600 scans (12 m of its path) with online's defaults
+    (iSAM2 as the scans come, the whole graph re-solved when the session ends): its
+    trajectory.tum is the smoothed one, trajectory_as_it_was.tum each pose as it stood at its
+    step, and the recording replayed with --backend batch gives the same final trajectory to
+    1 mm (bit for bit, measured)."""
+    import json
+    import threading
+
+    from scenarios.library import build_scenario
+    from slam.cli import main
+    from slam.io.outputs import read_tum
+    from slam.jobs.emulate import emulated_scans
+
+    emulator = Emulator(emulated_scans(build_scenario("office"), 2), baud=500000, scan_period=0.01)
+    threading.Thread(target=emulator.serve, daemon=True).start()
+    record, live, again = tmp_path / "office.rec", tmp_path / "live", tmp_path / "again"
+    argv = ["online", "--port", emulator.path, "--baud", "500000", "--scans", "600"]
+    argv += ["--record", str(record), "--out", str(live), "--quiet", "--json"]
+    try:
+        assert main(argv) == 0
+    finally:
+        emulator.close()
+    online = json.loads(capsys.readouterr().out)
+    assert online["backend"] == "batch" and online["scans_received"] == 600
+    argv = ["replay", str(record), "--backend", "batch", "--out", str(again), "--json"]
+    assert main(argv) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert replayed["backend"] == "batch"
+    _, smoothed = read_tum(live / "trajectory.tum")
+    _, as_it_was = read_tum(live / "trajectory_as_it_was.tum")
+    _, from_recording = read_tum(again / "trajectory.tum")
+    np.testing.assert_allclose(smoothed, from_recording, rtol=0, atol=1e-3)
+    assert replayed["map"] == online["map"]
+    # the per-step estimates are another trajectory: each pose before the later scans
+    assert np.max(np.abs(smoothed[:, :2] - as_it_was[:, :2])) > 1e-4
+
+
 def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
     import subprocess
     import sys
@@ -472,6 +511,96 @@ def test_an_unplugged_scanner_ends_the_session_with_its_results(tmp_path, capsys
     assert main(["replay", str(record), "--backend", "ekf", "--json", "--quiet"]) == 0
     replayed = json.loads(capsys.readouterr().out)
     assert replayed["scans_received"] == summary["scans_received"]
+
+
+@pytest.mark.slow
+def test_with_reconnect_a_session_goes_on_after_the_adapter_comes_back(tmp_path, capsys):
+    """The port is a link (as udev's /dev/serial/by-id names a USB adapter) to the emulator's
+    pty. Mid-stream the pty goes away and the link with it; 1.5 s later a scanner answers
+    under the same name, streaming on where the first stopped. With ``--reconnect 10`` the
+    session reopens the port, does the handshake again and maps all its scans: exit 0, one
+    reconnection in summary.json, no link error. Without it the same unplugging ends the
+    session (the test above)."""
+    import json
+    import os
+    import threading
+    import time
+
+    from scenarios.library import build_scenario
+    from slam.cli import main
+    from slam.jobs.emulate import emulated_scans
+
+    scans = emulated_scans(build_scenario("corridor"), 0)  # one stream, served by both
+    port = tmp_path / "ttyUSB-scanner"
+    first = Emulator(scans, baud=500000, scan_period=0.01)
+    os.symlink(first.path, port)
+    threading.Thread(target=first.serve, daemon=True).start()
+    second = []
+
+    def unplug_and_plug_back():
+        while len(first.sent) < 40:
+            time.sleep(0.01)
+        first.close()
+        port.unlink()
+        time.sleep(1.5)
+        emulator = Emulator(scans, baud=500000, scan_period=0.01)
+        second.append(emulator)
+        threading.Thread(target=emulator.serve, daemon=True).start()
+        os.symlink(emulator.path, port)
+
+    threading.Thread(target=unplug_and_plug_back, daemon=True).start()
+    out = tmp_path / "out"
+    argv = ["online", "--port", str(port), "--baud", "500000", "--scans", "120"]
+    argv += ["--reconnect", "10", "--backend", "ekf", "--out", str(out), "--quiet", "--json"]
+    try:
+        assert main(argv) == 0
+    finally:
+        for emulator in second:
+            emulator.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scans_received"] == 120 and summary["reconnects"] == 1
+    assert summary["link_error"] is None
+    assert "error" not in capsys.readouterr().err
+
+
+def test_reconnect_gives_up_after_its_time_with_the_links_failure():
+    """A link that fails and never comes back: after ``reconnect_s`` the first failure stands,
+    with the time waited; a port that cannot be opened at the start is an error at once."""
+    import time
+
+    from features import LineslamError
+    from slam.jobs.online import LinkLost, ScannerLink
+
+    class Driver:
+        opened = 0
+
+        def __init__(self):
+            Driver.opened += 1
+            if Driver.opened > 1:
+                raise DriverError("cannot open /dev/ttyUSB0: no such device")
+            self.parser = type("Parser", (), {"dropped": {}})()
+            self.dropped, self.telegrams_lost = {"undecodable": 2}, 3
+
+        def start(self):
+            pass
+
+        def scans(self, count, on_telegram=None):
+            yield "scan"
+            raise OSError("device reports readiness to read but returned no data")
+
+        def close(self):
+            pass
+
+    link = ScannerLink(Driver, reconnect_s=0.3, retry_s=0.05)
+    got, start = [], time.monotonic()
+    with pytest.raises(LinkLost, match="returned no data; no scanner answered within 0.3 s"):
+        for scan in link.scans(10):
+            got.append(scan)
+    assert got == ["scan"] and time.monotonic() - start >= 0.3 and link.reconnects == 0
+    assert Driver.opened > 2  # tried again and again
+    assert link.report()["telegrams_lost"] == 3 and link.dropped == {"undecodable": 2}
+    with pytest.raises(LineslamError, match="no such device"):
+        ScannerLink(Driver)
 
 
 @pytest.mark.slow

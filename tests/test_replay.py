@@ -110,8 +110,10 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
     s = json.loads(capsys.readouterr().out)
     assert s["scanner"] == "pls" and s["odometry"] == "synthetic" and s["steps"] == STEPS
     assert s["read"]["malformed_lines"] == 0 and s["read"]["clock"] == "ipc"
-    # the EKF on the simulated corridor: ~3 cm; the synthetic odometry alone drifts ~1 m
-    assert s["ate_rmse_m"] < 0.15 and s["ate_rmse_m"] < 0.3 * s["odometry_ate_rmse_m"]
+    # replay's default (batch) on the simulated corridor-loop, seed 1: 0.107 m against the
+    # synthetic odometry's 0.334 m (0.086 m with the lines' end beams not tested for
+    # ownership, ExtractionConfig.own_beams); a third of the odometry's error or less
+    assert s["ate_rmse_m"] < 0.15 and s["ate_rmse_m"] < s["odometry_ate_rmse_m"] / 3
     # the log's duration over the run time (its speed is measured in make bench, not here)
     assert s["real_time_factor"] == pytest.approx(s["log_duration_s"] / s["runtime_s"])
     assert set(s["files"]) == {
@@ -124,6 +126,7 @@ def test_replay_of_a_corrected_style_log_with_synthetic_odometry(tmp_path, capsy
         "map.yaml",
         "map.geojson",
         "map.png",
+        "trajectory_as_it_was.tum",  # batch: each pose as it stood at its step
     }
     assert all((out / name).is_file() for name in s["files"])
     stamps, poses = read_tum(out / "trajectory.tum")
@@ -359,7 +362,7 @@ def test_relations_that_cannot_match_are_refused_before_the_log_is_mapped(tmp_pa
             pass
 
     for backend in ("ekf", "batch"):
-        with pytest.raises(RelationsError, match="only 0 of 1 relations"):
+        with pytest.raises(RelationsError, match="none of the 1 relations lies within"):
             replay_log(
                 read_carmen(path), SlamConfig(backend=backend), observer=Watch(), relations=far
             )
@@ -367,11 +370,11 @@ def test_relations_that_cannot_match_are_refused_before_the_log_is_mapped(tmp_pa
 
 
 def test_laser_only_mapping_of_a_scanner_standing_still_stays_put(tmp_path, capsys):
-    """A PLS standing still in the corridor for two minutes (300 scans, 0.4 s apart), its log's
-    poses ignored (--odometry none): the scan matcher alone keeps the trajectory within 10 cm
-    and 1° of where it started (each scan is matched to the one before, and a corridor
-    constrains a match least along its axis: the drift there is about 6 cm in these two
-    minutes; 5 cm would need matching against the map)."""
+    """A PLS standing still in the corridor for five minutes (750 scans, 0.4 s apart), its
+    log's poses ignored (--odometry none): the trajectory stays within 5 cm and 1° of where it
+    started (2.8 mm and 0.06° measured). Laser-only mapping keeps its reference scan while the
+    scanner stays within 5 cm and 1° of it, so the matches' errors do not add up; matched scan
+    to scan, the same data drifted about 6 cm in two minutes along the corridor's axis."""
     from sensors.simulated_pls import SimulatedPLS
 
     scenario = build_scenario("corridor")
@@ -379,7 +382,7 @@ def test_laser_only_mapping_of_a_scanner_standing_still_stays_put(tmp_path, caps
     rng = np.random.default_rng(4)
     pose = Pose2(3.0, 0.1, 0.05)
     lines = ["PARAM laser_front_laser_type PLS host 0\n"]
-    for k in range(300):
+    for k in range(750):
         scan = pls.measure(scenario.world.walls, pose, rng, 0.4 * k).scan
         ranges = np.where(np.isfinite(scan.ranges), scan.ranges, 81.91)
         p = " ".join(f"{v:.6f}" for v in (*pose.as_array(), *pose.as_array()))
@@ -390,16 +393,20 @@ def test_laser_only_mapping_of_a_scanner_standing_still_stays_put(tmp_path, caps
     out = tmp_path / "out"
     assert main(["replay", str(log), "--odometry", "none", "--out", str(out), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["odometry"] == "none" and s["steps"] == 300
+    assert s["odometry"] == "none" and s["steps"] == 750
+    matching = s["config"]["front_end"]["matching"]
+    assert matching["reference_distance"] == 0.05
+    assert matching["reference_turn"] == pytest.approx(np.radians(1.0))
+    assert s["front_end"]["reference_scans"] < 10  # one, and a new one only when it moved
     _, poses = read_tum(out / "trajectory.tum")
     drift = poses - pose.as_array()
-    assert np.max(np.hypot(drift[:, 0], drift[:, 1])) < 0.10
+    assert np.max(np.hypot(drift[:, 0], drift[:, 1])) < 0.05
     assert np.max(np.abs(np.degrees(wrap_angle(drift[:, 2])))) < 1.0
 
 
 def test_laser_only_mapping_follows_a_moving_robot(tmp_path, capsys):
     """The simulator's corridor-loop log with its odometry ignored: laser-only mapping scores
-    its relations within 20 cm (0.14 m measured: the corridors' long walls leave the matches
+    its relations within 15 cm (0.084 m measured: the corridors' long walls leave the matches
     least sure along them)."""
     from slam.evaluation.relations import relations_from_trajectory, write_relations
 
@@ -414,7 +421,7 @@ def test_laser_only_mapping_follows_a_moving_robot(tmp_path, capsys):
     argv = ["replay", str(path), "--relations", str(rel), "--odometry", "none", "--json", "--quiet"]
     assert main(argv) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["relations"]["trans_abs_mean_m"] < 0.20
+    assert s["relations"]["trans_abs_mean_m"] < 0.15
     # without the front end nothing carries the motion: refused in one line
     argv = ["replay", str(path), "--odometry", "none", "--front-end", "none", "--quiet"]
     assert main(argv) == 1

@@ -18,6 +18,7 @@ from features import Pose2, wrap_angle
 from scenarios.library import build_scenario
 from sensors.carmen import CarmenError, read_carmen
 from sensors.rosbag import BagError, is_bag, read_bag
+from slam.config import ExtractionSection
 from slam.jobs.replay import replay_log
 from slam.line_slam import SlamConfig
 from slam.pipeline import dead_reckoning
@@ -246,9 +247,13 @@ def test_a_bag_maps_like_the_same_data_as_a_carmen_log(tmp_path, run):
         replace(a, scan=replace(a.scan, angles=b.scan.angles))
         for a, b in zip(bag.readings, carmen.readings, strict=True)
     ]
-    config = SlamConfig(backend="ekf")
+    # a bag does not name its scanner (the generic profile), a CARMEN log without a laser type
+    # is an LMS: with the same profile named, the two map alike
+    assert replay_log(bag, SlamConfig(backend="ekf"), steps=2)[1]["scanner"] == "generic"
+    config = SlamConfig(backend="ekf", extraction=ExtractionSection("lms"))
     from_bag, bag_summary, _, _ = replay_log(bag, config)
     from_carmen, carmen_summary, _, _ = replay_log(carmen, config)
+    assert bag_summary["scanner"] == carmen_summary["scanner"] == "lms"
     assert bag_summary["landmarks"] == carmen_summary["landmarks"] >= 4
     assert bag_summary["range_quantum_m"] == carmen_summary["range_quantum_m"] == 0.05
     np.testing.assert_array_equal(from_bag.stamps, from_carmen.stamps)
@@ -362,22 +367,96 @@ def test_two_odometry_topics_need_a_choice(tmp_path):
     assert len(log) == 3
 
 
-def test_bags_without_odometry_or_scans_are_one_line_errors(tmp_path):
+def test_a_bag_without_odometry_keeps_every_scan_and_one_without_scans_is_an_error(tmp_path):
+    """A bag of LaserScans alone (no Odometry, no /tf of a base frame) is read whole, every
+    scan at the origin and ``has_odometry`` False; only laser-only mapping may replay it. A bag
+    without scans is still a one-line error."""
     no_odometry = bag_path(tmp_path, "db3", "no-odometry")
     with BagWriter(no_odometry, "db3") as bag:
-        bag.scan("/scan", 1.0, [1.0] * 5, -0.5, 0.25)
         bag.transform("/tf_static", 1.0, "base_link", "laser", (0.2, 0.0, 0.0))
-    assert_one_line_error(no_odometry, "no odometry")
+        for k in range(3):
+            bag.scan("/scan", 1.0 + k, [1.0] * 5, -0.5, 0.25)
+    no_base = bag_path(tmp_path, "ros1", "no-base")  # a /tf without a base frame's transform
+    with BagWriter(no_base, "ros1") as bag:
+        bag.scan("/scan", 1.0, [1.0] * 5, -0.5, 0.25)
+        bag.transform("/tf", 1.0, "map", "odom", (0.0, 0.0, 0.0))
+    for path, n in ((no_odometry, 3), (no_base, 1)):
+        log = read_bag(path)
+        assert not log.has_odometry and len(log) == n and log.ignored == {}
+        assert log.report()["has_odometry"] is False and log.odometry.shape == (0, 4)
+        np.testing.assert_array_equal(log.reference_poses(), np.zeros((n, 3)))
+    assert read_bag(no_odometry).T_robot_laser == Pose2(0.2, 0.0, 0.0)
+    from slam.sources import LogSource, SourceError
+
+    with pytest.raises(SourceError, match="holds no odometry: map it laser-only"):
+        LogSource(read_bag(no_odometry), "log")
     no_scans = bag_path(tmp_path, "ros1", "no-scans")
     with BagWriter(no_scans, "ros1") as bag:
         bag.odometry("/odom", 1.0, (0.0, 0.0, 0.0))
     assert_one_line_error(no_scans, "no sensor_msgs/msg/LaserScan")
-    # a /tf without a base frame's transform is no odometry either
-    no_base = bag_path(tmp_path, "ros1", "no-base")
-    with BagWriter(no_base, "ros1") as bag:
-        bag.scan("/scan", 1.0, [1.0] * 5, -0.5, 0.25)
-        bag.transform("/tf", 1.0, "map", "odom", (0.0, 0.0, 0.0))
-    assert_one_line_error(no_base, "no odometry")
+
+
+def test_bearings_of_any_convention_come_in_ascending_order(tmp_path):
+    """A 360° scanner reporting 0 .. 2 pi, and one turning clockwise (a negative increment),
+    give the scan of the same beams in ascending bearing order within [-pi, pi)."""
+    path = bag_path(tmp_path, "ros1", "conventions")
+    ranges = np.arange(1.0, 9.0)  # eight beams 45° apart, each with its own range
+    with BagWriter(path, "ros1") as bag:
+        bag.scan("/scan", 1.0, ranges, np.pi / 8, np.pi / 4)
+        bag.scan("/scan", 2.0, ranges[::-1], 15 * np.pi / 8, -np.pi / 4)
+    first, second = (r.scan for r in read_bag(path).readings)
+    expected = np.radians([-157.5, -112.5, -67.5, -22.5, 22.5, 67.5, 112.5, 157.5])
+    for scan in (first, second):
+        np.testing.assert_allclose(scan.angles, expected, atol=1e-6)  # float32 angles
+        # the beam at each bearing keeps its range: 22.5° -> 1 m, ..., 337.5° -> 8 m
+        np.testing.assert_array_equal(scan.ranges, [5.0, 6.0, 7.0, 8.0, 1.0, 2.0, 3.0, 4.0])
+
+
+def test_a_360_degree_scanner_without_odometry_is_mapped_laser_only(tmp_path, capsys):
+    """A low-cost 360° scanner (1° beams reported 0 .. 2 pi, 2 cm range noise, 12 m reach) on
+    corridor-loop's first 150 steps, in a bag of LaserScans alone: ``replay`` notes the missing
+    odometry in one line, maps it laser-only with the generic scanner profile, and its
+    relations over 20 steps (about 2.5 m) are within 10 cm on average (2.2 cm measured: the
+    scan matcher alone carries the motion) and 1°."""
+    import json
+
+    from scenarios.library import build_scenario
+    from sensors.raycast import cast_rays
+    from slam.cli import main
+    from slam.evaluation.relations import relations_from_trajectory, write_relations
+
+    scenario = build_scenario("corridor-loop")
+    stamps, poses = scenario.timeline()
+    steps = 150
+    bearings = np.radians(np.arange(360.0))
+    rng = np.random.default_rng(7)
+    path = bag_path(tmp_path, "ros1", "lidar360")
+    with BagWriter(path, "ros1") as bag:
+        for t, pose in zip(stamps[:steps], poses[:steps], strict=True):
+            ranges, _ = cast_rays(pose, bearings, scenario.world.walls, max_range=12.0)
+            ranges = ranges + rng.normal(0.0, 0.02, ranges.size)
+            bag.scan("/scan", T0 + t, np.where(np.isnan(ranges), np.inf, ranges), 0.0, bearings[1])
+    truth = np.array([p.as_array() for p in poses[:steps]])
+    relations = tmp_path / "truth.relations"
+    pairs = [(k, k + 20) for k in range(0, steps - 20, 2)]
+    write_relations(relations, relations_from_trajectory(T0 + stamps[:steps], truth, pairs))
+    argv = ["replay", str(path), "--relations", str(relations), "--json", "--quiet"]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    notes = [line for line in captured.err.splitlines() if "holds no odometry" in line]
+    assert notes == [
+        "lineslam replay: note: lidar360.bag holds no odometry: mapping it "
+        "laser-only (--odometry none)"
+    ]
+    s = json.loads(captured.out)
+    assert s["odometry"] == "none" and s["scanner"] == "generic" and s["steps"] == steps
+    assert s["config"]["extraction"]["sigma_r"] == 0.03
+    assert s["relations"]["matched"] == len(pairs)
+    assert s["relations"]["trans_abs_mean_m"] < 0.10
+    assert s["relations"]["rot_abs_mean_deg"] < 1.0
+    # asked for the odometry the bag does not have: one line, exit 1
+    assert main(["replay", str(path), "--odometry", "log", "--quiet"]) == 1
+    assert "holds no odometry: map it laser-only" in capsys.readouterr().err
 
 
 def test_truncated_and_foreign_files_are_one_line_errors(tmp_path, run):

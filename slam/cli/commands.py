@@ -93,9 +93,7 @@ def _report_run(
 def _cmd_demo(args) -> int:
     from slam.jobs.demo import run_demo
 
-    config = _config(args)
-    out = writable_folder(args.out)
-    result = {}
+    config, out, result = _config(args), writable_folder(args.out), {}
     _write(
         out,
         lambda: result.update(
@@ -109,6 +107,7 @@ def _cmd_demo(args) -> int:
                 policies=args.noise,
                 ekf_engine=config.ekf.engine,
                 base=config,
+                workers=args.workers,
             )
         ),
     )
@@ -355,7 +354,7 @@ def _cmd_online(args) -> int:
     from sensors.recording import OdometryFollower, Recorder
     from slam.io.map_export import ScanKeeper
     from slam.jobs.live_view import closed_if_failed, open_live_view
-    from slam.jobs.online import StatusObserver, map_live, session_scans
+    from slam.jobs.online import ScannerLink, StatusObserver, map_live
     from slam.pipeline import Observers
 
     follower = None
@@ -368,7 +367,9 @@ def _cmd_online(args) -> int:
     recorder = Recorder(args.record) if args.record else None
     if recorder is not None:
         recorder.mount(args.mount, time.time())
-    driver = PLSDriver(args.port, model=args.model, baud=args.baud)
+    link = ScannerLink(
+        lambda: PLSDriver(args.port, model=args.model, baud=args.baud), args.reconnect
+    )
     slam = _live_slam(config, args.mount)
     keeper = ScanKeeper() if args.out else None
 
@@ -377,30 +378,28 @@ def _cmd_online(args) -> int:
 
     status = None
     if not args.quiet:
-        status = StatusObserver(write, lambda: f", dropped {sum(driver.parser.dropped.values())}")
+        status = StatusObserver(write, lambda: f", dropped {sum(link.dropped.values())}")
     try:
         view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
         with closed_if_failed(view):
             # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped;
             # a failing link ends it too (map_live's LinkGuard)
             result, stats = map_live(
-                session_scans(driver, args.scans, recorder.telegram if recorder else None),
+                link.scans(args.scans, recorder.telegram if recorder else None),
                 slam,
                 follower=follower,
                 observer=Observers(view and view.observer, status, keeper),
-                arrival=lambda: driver.last_arrival,
+                arrival=lambda: link.last_arrival,
             )
             if not stats["interrupted"] and stats["link_error"] is None:
-                driver.stop()
+                link.driver.stop()
     finally:
         with suppress(OSError):  # a device that is gone cannot be closed cleanly: nothing is lost
-            driver.close()
+            link.driver.close()
         if recorder is not None:
             recorder.close()
     extra = {
-        "telegrams_lost": driver.telegrams_lost,
-        "garbage_bytes": driver.dropped.get("garbage_bytes", 0),
-        "telegrams_dropped": dict(driver.dropped),
+        **link.report(),
         "port": args.port,
         "mount": list(args.mount),
         **slam.config.summary(),
@@ -479,16 +478,16 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     from slam.io.map_export import ScanKeeper
     from slam.io.report import describe_replay, read_notes
     from slam.jobs.live_view import closed_if_failed, open_live_view
-    from slam.jobs.replay import parse_odometry_noise, replay_log
+    from slam.jobs.replay import odometry_mode, parse_odometry_noise, replay_log
     from slam.pipeline import Observers, ProgressObserver
 
     out = _outputs(args)
     relations = read_relations(args.relations) if args.relations else None
     model = parse_odometry_noise(args.odometry_noise)
     log = read_bag(path, args.scan_topic, args.odom_topic) if bag else read_carmen(path)
-    for note in read_notes(log):
+    mode, mode_note = odometry_mode(log, args.odometry)
+    for note in read_notes(log) + ([mode_note] if mode_note else []):
         print(f"lineslam replay: note: {note}", file=sys.stderr)
-    mode = args.odometry or "log"
     config = _config(args)
     view = open_live_view(_viewer(args), mode, config.noise == "bias-state")
     steps = len(log.readings) if args.steps is None else min(args.steps, len(log.readings))

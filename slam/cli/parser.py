@@ -337,6 +337,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="noise policies (default " + ",".join(POLICIES) + "; also inflated-sources, "
         "correlated-consider)",
     )
+    demo.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="rows run at once in local processes (default: the machine's cores; 1 = one "
+        "after another in this process)",
+    )
 
     run = sub.add_parser(
         "run",
@@ -439,6 +446,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="none (random walk) or carmen:PATH (ODOM lines from a file/FIFO/pty)",
     )
     _backend_option(onl, LIVE_ESTIMATORS, REAL_BACKENDS["online"])
+    onl.add_argument(
+        "--reconnect",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="when the link fails, open the port again for up to S seconds and go on (a USB "
+        "adapter that re-enumerates); default 0: the session ends, its results written",
+    )
     onl.add_argument("--record", default=None, help="append every telegram to this file")
     onl.add_argument("--scans", type=positive_int, default=100, help="stop after N scans (100)")
     onl.add_argument("--out", default=None, help="write summary.json here")
@@ -453,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
         "20 degrees and loop closure. --odometry log uses the poses logged on the laser lines "
         "as odometry (raw logs); --odometry synthetic treats them as the reference trajectory "
         "(the 'corrected' logs) and simulates noisy odometry from them. A recording of "
-        "lineslam online is mapped again bit for bit (with isam2, as online maps, unless "
+        "lineslam online is mapped again bit for bit (with batch, as online maps, unless "
         "--backend says otherwise).",
     )
     rep.add_argument(

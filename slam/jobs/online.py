@@ -10,6 +10,7 @@ replayed through it gives the online map bit for bit.
 from __future__ import annotations
 
 import time
+from contextlib import suppress
 
 import numpy as np
 
@@ -78,12 +79,100 @@ def map_live(
     return result, stats
 
 
-def session_scans(driver, count: int, on_telegram=None):
-    """A live session's scans from a scanner's ``driver``: its handshake, then up to ``count``
-    scans (``on_telegram`` sees each telegram). A handshake that fails fails as the link would,
-    inside the stream, so that the session of no scan is still reported."""
-    driver.start()
-    yield from driver.scans(count, on_telegram=on_telegram)
+class ScannerLink:
+    """A live session's scanner: the driver ``open_driver()`` gives (opened now: a port that
+    cannot be opened is an error before the session), its handshake and its scans. When the
+    link fails (a read error, a lost device: ``OSError`` or a driver's
+    :class:`~features.LineslamError`) and ``reconnect_s`` > 0, the port is opened again every
+    ``retry_s`` seconds for up to ``reconnect_s`` seconds (a USB adapter that re-enumerates
+    comes back under the same name, a ``/dev/serial/by-id`` link), the handshake is done again,
+    and the scans go on; otherwise, or when no scanner answers in that time, the failure
+    stands. :attr:`reconnects` counts the links reopened; :attr:`dropped` and
+    :attr:`telegrams_lost` add up every driver's counters."""
+
+    def __init__(self, open_driver, reconnect_s: float = 0.0, retry_s: float = 0.5):
+        if not (reconnect_s >= 0.0 and retry_s > 0.0):
+            raise LineslamError(f"--reconnect takes seconds >= 0, got {reconnect_s}")
+        self.open_driver, self.reconnect_s, self.retry_s = open_driver, reconnect_s, retry_s
+        self.driver = open_driver()
+        self.reconnects = 0
+        self._closed: list = []  # the drivers of links that failed
+
+    def scans(self, count: int, on_telegram=None):
+        """Up to ``count`` scans: the handshake, then the stream, across reconnections. A
+        handshake that fails fails as the link would, inside the stream, so that a session of
+        no scan is still reported."""
+        produced = 0
+        self.driver.start()
+        while True:
+            try:
+                for scan in self.driver.scans(count - produced, on_telegram=on_telegram):
+                    produced += 1
+                    yield scan
+                return
+            except (OSError, LineslamError) as exc:
+                if self.reconnect_s <= 0.0:
+                    raise
+                self._reopen(exc)
+
+    def _reopen(self, failure: Exception) -> None:
+        with suppress(OSError):
+            self.driver.close()
+        deadline = time.monotonic() + self.reconnect_s
+        while True:
+            time.sleep(self.retry_s)
+            try:
+                driver = self.open_driver()
+            except (OSError, LineslamError):
+                driver = None
+            if driver is not None:
+                try:
+                    driver.start()
+                except (OSError, LineslamError):
+                    with suppress(OSError):
+                        driver.close()
+                else:
+                    self._closed.append(self.driver)
+                    self.driver = driver
+                    self.reconnects += 1
+                    return
+            if time.monotonic() >= deadline:
+                reason = " ".join(str(failure).split()) or type(failure).__name__
+                raise LinkLost(f"{reason}; no scanner answered within {self.reconnect_s:g} s")
+
+    @property
+    def drivers(self) -> list:
+        return [*self._closed, self.driver]
+
+    @property
+    def dropped(self) -> dict:
+        total: dict = {}
+        for driver in self.drivers:
+            for cause, n in {**driver.parser.dropped, **driver.dropped}.items():
+                total[cause] = total.get(cause, 0) + n
+        return total
+
+    @property
+    def telegrams_lost(self) -> int:
+        return sum(driver.telegrams_lost for driver in self.drivers)
+
+    @property
+    def last_arrival(self) -> float:
+        return self.driver.last_arrival
+
+    def report(self) -> dict:
+        """The link's numbers for a session's ``summary.json``."""
+        dropped = self.dropped
+        return {
+            "telegrams_lost": self.telegrams_lost,
+            "garbage_bytes": dropped.get("garbage_bytes", 0),
+            "telegrams_dropped": dropped,
+            "reconnects": self.reconnects,
+        }
+
+
+class LinkLost(LineslamError):
+    """A scanner's link that failed and did not come back."""
 
 
 class LinkGuard:

@@ -2,14 +2,18 @@
 :func:`replay_log`, the whole-log replay of ``lineslam replay``.
 
 The scanners of the shipped logs are SICK LMS 2xx; :func:`lms_extraction` is their extraction
-profile, for the range quantum read off each log (1 cm on Intel and FR079, 5 cm on ACES). The
-odometry modes are those of :class:`slam.sources.LogSource`.
+profile, for the range quantum read off each log (1 cm on Intel and FR079, 5 cm on ACES). A
+scanner a log does not name as a SICK one (a ROS bag's LaserScan, a CARMEN log of another laser
+type) maps with :func:`generic_extraction`. The odometry modes are those of
+:class:`slam.sources.LogSource`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import fields, replace
+from pathlib import Path
 
 from features import ExtractionConfig, LineslamError, NoisePolicy, SystematicParams
 from features.extraction import PLS_SIGMA_R
@@ -44,6 +48,19 @@ PLS_QUANTUM = SystematicParams().q_r
 #: Range noise (m) of an LMS 2xx in centimetre mode: 5 mm (1 sigma, data sheet) and the 1 cm
 #: quantum's 2.9 mm, with margin for the clutter of real rooms.
 LMS_SIGMA_R = 0.01
+#: Range noise (m) of a scanner nobody named: 3 cm (1 sigma), the accuracy low-cost 360°
+#: scanners and small time-of-flight ones state (1-3 cm, or about 1 % of the range, at the
+#: ranges of rooms).
+GENERIC_SIGMA_R = 0.03
+#: Systematic range errors of a scanner nobody named: a 3 cm offset, 1 % of the range, the
+#: paper's 2 cm incidence term, no quantization bias and one signal band; ``q_r`` is set from
+#: the ranges' step (1 mm when they come unquantized).
+GENERIC_SYSTEMATIC = SystematicParams(
+    r_b=0.03, k=0.01, w=0.02, b=0.0, q_r=0.001, band_width=math.inf
+)
+#: the CARMEN laser types (``PARAM laser_front_laser_type``) that are SICK LMS scanners; a log
+#: that names none maps as an LMS, CARMEN's usual laser
+LMS_TYPES = ("LMS", "LMS1XX", "LMS5XX", "SICK")
 
 
 class ReplayError(LineslamError):
@@ -53,16 +70,50 @@ class ReplayError(LineslamError):
 def log_extraction(
     log: CarmenLog, policy: str | NoisePolicy, scanner: str = "auto"
 ) -> tuple[ExtractionConfig, str]:
-    """The extraction profile for a log's scanner and its name. ``scanner`` ``auto``: a PLS
-    when ``PARAM laser_front_laser_type`` says so, else an LMS; ``pls`` or ``lms`` as named.
-    An LMS's range quantum is read off the log's ranges
-    (:func:`sensors.quantizer.range_quantum`; 1 cm when it cannot be read)."""
+    """The extraction profile for a log's scanner and its name. ``scanner`` ``auto``: what the
+    log says (:func:`log_scanner`); ``pls``, ``lms`` or ``generic`` as named. The range
+    quantum of an LMS or a generic scanner is read off the log's ranges
+    (:func:`sensors.quantizer.range_quantum`)."""
     if scanner == "auto":
-        scanner = "pls" if log.params.get("laser_front_laser_type", "").upper() == "PLS" else "lms"
+        scanner = log_scanner(log)
     if scanner == "pls":
         return ExtractionConfig(policy=NoisePolicy.parse(policy)), "pls"
     quantum = range_quantum(reading.scan.ranges for reading in log.readings)
+    if scanner == "generic":
+        return generic_extraction(policy, quantum=quantum), "generic"
     return lms_extraction(policy, quantum=LMS_QUANTUM if quantum is None else quantum), "lms"
+
+
+def log_scanner(log: CarmenLog) -> str:
+    """The scanner profile a log names: ``pls`` when ``PARAM laser_front_laser_type`` says
+    PLS, ``lms`` when it names a SICK LMS or nothing (a CARMEN log's usual laser), ``generic``
+    for any other laser type and for a ROS bag (a LaserScan says nothing of its scanner)."""
+    if log.format != "carmen":
+        return "generic"
+    kind = log.params.get("laser_front_laser_type", "").upper()
+    if kind == "PLS":
+        return "pls"
+    return "lms" if kind in ("", *LMS_TYPES) else "generic"
+
+
+def generic_extraction(
+    policy: str | NoisePolicy, quantum: float | None = None, max_range: float = 100.0
+) -> ExtractionConfig:
+    """The extraction profile of a scanner nobody named: range noise :data:`GENERIC_SIGMA_R`,
+    systematic errors :data:`GENERIC_SYSTEMATIC` with ``q_r = quantum`` (1 mm for unquantized
+    ranges, ``None``), and a split threshold of 10 cm, about three times that noise. The
+    scanner's own maximum range has already made the returns beyond it "no return" (a
+    LaserScan's ``range_max``), so ``max_range`` is only an outer bound."""
+    q_r = GENERIC_SYSTEMATIC.q_r if quantum is None else float(quantum)
+    if not (math.isfinite(q_r) and q_r > 0.0):
+        raise ReplayError(f"a range quantum must be a positive number of metres, got {quantum}")
+    return ExtractionConfig(
+        max_range=max_range,
+        sigma_r=GENERIC_SIGMA_R,
+        split_threshold=0.10,
+        systematic=replace(GENERIC_SYSTEMATIC, q_r=q_r),
+        policy=NoisePolicy.parse(policy),
+    )
 
 
 def lms_extraction(
@@ -85,6 +136,20 @@ def lms_extraction(
         split_threshold=0.05,
         systematic=replace(LMS_SYSTEMATIC, q_r=quantum),
         policy=NoisePolicy.parse(policy),
+    )
+
+
+def odometry_mode(log: CarmenLog, asked: str | None) -> tuple[str, str | None]:
+    """The odometry mode of a replay (:data:`slam.sources.ODOMETRY_MODES`) and a note for the
+    user, or None: the mode ``asked``; unasked, ``log``, or ``none`` (laser-only) for a log
+    without odometry, which the note says."""
+    if asked is not None:
+        return asked, None
+    if log.has_odometry:
+        return "log", None
+    return (
+        "none",
+        f"{Path(log.path).name} holds no odometry: mapping it laser-only (--odometry none)",
     )
 
 
@@ -140,6 +205,8 @@ def replay_log(
     model = REPLAY_ODOMETRY if model is None else model
     if odometry == "none" and config.front_end.engine != "icp":
         raise ReplayError("laser-only mapping (--odometry none) needs the icp front end")
+    if odometry == "none":
+        config = dataclasses.replace(config, front_end=config.front_end.laser_only())
     source = LogSource(log, odometry, model, seed=seed, steps=steps)
     extraction, scanner = log_extraction(log, config.noise, config.extraction.scanner)
     slam = build_line_slam(config, source.pose0, source.T_robot_laser, extraction, scanner=scanner)
