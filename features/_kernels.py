@@ -583,6 +583,152 @@ def refine_boundaries(
 
 
 @njit(cache=True)
+def _source_sums(phi, s, e, alpha, d, r_b, k):
+    """For :func:`_unabsorbed`: the closest fitted range ``r_min`` of the segment ``[s, e)``
+    and ``H^T dr`` (2 numbers each) of its constant (``dr = r_b``) and range-proportional
+    (``dr = k (r - r_min)``, on the fitted line's ranges, as sec. 2.2 evaluates them)
+    systematic range errors, in one pass (``sum h2 r = n d`` / ``sum h2^2`` and so on)."""
+    cmax = 0.0
+    s1 = 0.0  # sum h1
+    s2 = 0.0  # sum h2
+    s11 = 0.0  # sum h1 h2  (h1 * r = h1 * d * h2)
+    s22 = 0.0  # sum h2^2
+    for j in range(s, e):
+        c = math.cos(alpha - phi[j])
+        if c > cmax:
+            cmax = c
+        h2 = 1.0 / c
+        h1 = d * math.sin(alpha - phi[j]) * h2 * h2
+        s1 += h1
+        s2 += h2
+        s11 += h1 * h2
+        s22 += h2 * h2
+    r_min = d / cmax
+    # dr_k = k (d h2 - r_min): H^T dr_k = k (d sum(h h2) - r_min sum(h))
+    return r_min, r_b * s1, r_b * s2, k * (d * s11 - r_min * s1), k * (d * s22 - r_min * s2)
+
+
+@njit(cache=True)
+def _unabsorbed(phi, i, alpha, d, caa, cad, cdd, var, r_b, k, sums):
+    """The part of beam ``i``'s constant and range-proportional systematic range errors that
+    the fitted line does not carry to it: for each source, its error at the beam less the
+    change ``H_i (H^T H)^-1 H^T dr`` the fit makes of the source's errors at every beam
+    (``sums`` from :func:`_source_sums`; a constant range offset is not a line in polar form,
+    most of all at grazing incidence); the sum of the two absolute values."""
+    r_min, t1c, t2c, t1k, t2k = sums
+    c = math.cos(alpha - phi[i])
+    h2 = 1.0 / c
+    h1 = d * math.sin(alpha - phi[i]) * h2 * h2
+    g1 = (h1 * caa + h2 * cad) / var  # H_i (H^T H)^-1, with (H^T H)^-1 = cov / var
+    g2 = (h1 * cad + h2 * cdd) / var
+    u_c = r_b - (g1 * t1c + g2 * t2c)
+    u_k = k * (d * h2 - r_min) - (g1 * t1k + g2 * t2k)
+    return abs(u_c) + abs(u_k)
+
+
+@njit(cache=True)
+def _end_excess(phi, r, i, alpha, d, caa, cad, cdd, sigma, chi2, r_b, k, sums, w, b, tan_max):
+    """How far (m) the range of beam ``i`` (an end of a segment, whose :func:`_source_sums`
+    are ``sums``) misses the line ``(alpha, d)`` fitted with it beyond what the beam is
+    allowed: its deleted residual
+    ``res / (1 - h)`` (``h`` the beam's leverage in the fit's eq. 11 covariance: the miss
+    from the line of the other beams, which an end beam of high leverage drags onto itself)
+    against ``sqrt(chi2)`` times that residual's random sd ``sigma / sqrt(1 - h)``, plus the
+    beam's own systematic range error that the line of the others does not carry: the
+    constant and range sources' unabsorbed parts (:func:`_unabsorbed`, over ``1 - h`` as the
+    residual is), ``w |tan beta|`` (eqs. 23-24, ``|tan beta|`` at most ``tan_max``, the
+    incidence the model was calibrated to) and the quantization amplitude ``b`` (eq. 29).
+    Positive: the beam is not the line's. A beam that does not meet the line misses it by
+    infinity."""
+    c = math.cos(alpha - phi[i])
+    if c <= MIN_COS_INCIDENCE:
+        return math.inf
+    h1 = d * math.sin(alpha - phi[i]) / (c * c)
+    h2 = 1.0 / c
+    var = sigma * sigma
+    if not var > 0.0:
+        return -math.inf
+    lev = (h1 * h1 * caa + 2.0 * h1 * h2 * cad + h2 * h2 * cdd) / var
+    if not lev < 1.0 - 1e-9:
+        return -math.inf  # the line is this beam's alone: nothing to test it against
+    res = (r[i] - d * h2) / (1.0 - lev)
+    tan_beta = min(abs(math.tan(alpha - phi[i])), tan_max)
+    carried = _unabsorbed(phi, i, alpha, d, caa, cad, cdd, var, r_b, k, sums) / (1.0 - lev)
+    allowed = math.sqrt(chi2 * var / (1.0 - lev)) + carried + w * tan_beta + b
+    return abs(res) - allowed
+
+
+@njit(cache=True)
+def trim_ends(
+    phi,
+    r,
+    starts,
+    ends,
+    alpha,
+    d,
+    cov,
+    sig,
+    status,
+    sigma_r,
+    chi2,
+    r_b,
+    k,
+    w,
+    b,
+    tan_max,
+    limit,
+    tol,
+    max_iter,
+):
+    """Cut a fitted segment's end beams while they are not its own (:func:`_end_excess`
+    positive), the worse end first, at most ``limit`` beams an end, refitting after each cut;
+    a cut whose refit fails is undone and ends the cutting. Returns the beams cut (a segment
+    left with too few beams is dropped by the caller).
+
+    The end-point split cannot do this, since its chord passes through the end points: at
+    grazing incidence a run often ends on a beam of the next wall (a corner seen end-on, too
+    few beams to be a segment of its own) or on a mixed pixel at a depth jump, a beam of high
+    leverage that the polar fit of the grazing beams passes through. A segment whose end beams
+    are its own is left exactly as fitted."""
+    cut = 0
+    for j in range(starts.size):
+        cut_s = 0
+        cut_e = 0
+        while ends[j] - starts[j] > 3 and status[j] == FIT_OK:
+            s, e = starts[j], ends[j]
+            a, dd, sg = alpha[j], d[j], sig[j]
+            caa, cad, cdd = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 1]
+            ex_s = -math.inf
+            ex_e = -math.inf
+            sums = _source_sums(phi, s, e, a, dd, r_b, k)
+            if cut_s < limit:
+                ex_s = _end_excess(
+                    phi, r, s, a, dd, caa, cad, cdd, sg, chi2, r_b, k, sums, w, b, tan_max
+                )
+            if cut_e < limit:
+                ex_e = _end_excess(
+                    phi, r, e - 1, a, dd, caa, cad, cdd, sg, chi2, r_b, k, sums, w, b, tan_max
+                )
+            if ex_s <= 0.0 and ex_e <= 0.0:
+                break
+            if ex_s >= ex_e:
+                starts[j] += 1
+            else:
+                ends[j] -= 1
+            fit = _fit_one(phi, r, starts[j], ends[j], sigma_r, tol, max_iter)
+            if fit[6] != FIT_OK:  # keep the fit that was good: undo the cut, stop cutting
+                starts[j], ends[j] = s, e
+                break
+            _store_fit(j, fit, alpha, d, cov, sig, status)
+            if starts[j] != s:
+                cut_s += 1
+            else:
+                cut_e += 1
+            cut += 1
+    return cut
+
+
+@njit(cache=True)
 def find_runs(phi, r, lambda_rad, sigma):
     """Adaptive breakpoint detection (Borges & Aldon 2004) over the valid points, in order.
 
@@ -633,12 +779,20 @@ def segment_scan(
     window,
     tol,
     max_iter,
+    own_chi2,
+    own_r_b,
+    own_k,
+    own_w,
+    own_b,
+    own_tan_max,
 ):
     """The whole segmentation and fit of one scan's valid points, in one compiled call.
 
     runs -> split -> merge -> boundary refinement (-> merge again) -> final Gauss-Newton fits of
-    the segments with at least ``min_points`` points -> end points and length -> filters.
-    Returns (starts, ends, alpha, d, cov, sigma, endpoints (m, 2, 2), length).
+    the segments with at least ``min_points`` points -> end beams that are not the segment's
+    cut (:func:`trim_ends`, at most ``window`` an end; ``own_chi2 <= 0``: none) -> end points
+    and length -> filters. Returns (starts, ends, alpha, d, cov, sigma, endpoints (m, 2, 2),
+    length).
     """
     x = np.empty(phi.size)
     y = np.empty(phi.size)
@@ -677,6 +831,28 @@ def segment_scan(
     seg_e = seg_e[big]
     alpha, d, cov, sig, status, iters = fit_segments(phi, r, seg_s, seg_e, sigma_r, tol, max_iter)
     m = seg_s.size
+    if own_chi2 > 0.0:
+        trim_ends(
+            phi,
+            r,
+            seg_s,
+            seg_e,
+            alpha,
+            d,
+            cov,
+            sig,
+            status,
+            sigma_r,
+            own_chi2,
+            own_r_b,
+            own_k,
+            own_w,
+            own_b,
+            own_tan_max,
+            window,
+            tol,
+            max_iter,
+        )
     endpoints = np.empty((m, 2, 2))
     length = np.empty(m)
     for j in range(m):
@@ -690,7 +866,9 @@ def segment_scan(
         length[j] = math.hypot(
             endpoints[j, 1, 0] - endpoints[j, 0, 0], endpoints[j, 1, 1] - endpoints[j, 0, 1]
         )
-    keep = np.flatnonzero((status == FIT_OK) & (length >= min_length))
+    keep = np.flatnonzero(
+        (status == FIT_OK) & (length >= min_length) & (seg_e - seg_s >= min_points)
+    )
     return (
         seg_s[keep],
         seg_e[keep],

@@ -3,8 +3,8 @@
 The recipe, one step a call:
 valid beams -> runs (adaptive breakpoints) -> pieces (iterative end-point split) -> merged
 collinear neighbours, each fitted in polar coordinates (eqs. 7-11) -> filtered by size ->
-boundary points moved to the closer neighbour -> systematic bounds (sec. 2.2) -> covariance
-chosen by the noise policy.
+boundary points moved to the closer neighbour -> end beams that are not the line's cut ->
+systematic bounds (sec. 2.2) -> covariance chosen by the noise policy.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from statistics import NormalDist
 
 import numpy as np
 
@@ -60,7 +61,13 @@ class ExtractionConfig:
         Minimum length (m) between the projected end points.
     boundary_window : int
         How many points on each side of a boundary between touching segments may move to the
-        other segment during boundary refinement.
+        other segment during boundary refinement, and how many end beams a segment may lose to
+        ``own_beams``.
+    own_beams : bool
+        Cut a segment's end beams that are not its own: whose range misses the line of the
+        other beams by more than their range noise (chi-square(1) at ``merge_probability``)
+        plus their own systematic range error that the line does not carry allows (see
+        :mod:`features.segmentation`). False: the segments as split, merged and refined.
     systematic : SystematicParams
         Parameters of the systematic error model (the paper's by default).
     policy : NoisePolicy
@@ -76,6 +83,7 @@ class ExtractionConfig:
     min_points: int = 8
     min_length: float = 0.3
     boundary_window: int = 4
+    own_beams: bool = True
     systematic: SystematicParams = field(default_factory=SystematicParams)
     policy: NoisePolicy = NoisePolicy.INFLATED
 
@@ -126,6 +134,14 @@ class ExtractionConfig:
     def merge_chi2(self) -> float:
         """The chi-square(2) quantile: -2 ln(1 - p)."""
         return -2.0 * math.log1p(-self.merge_probability)
+
+    @property
+    def own_chi2(self) -> float:
+        """The chi-square(1) quantile at ``merge_probability`` that an end beam's deleted
+        residual is held to (10.83 at 0.999); 0 without ``own_beams``."""
+        if not self.own_beams:
+            return 0.0
+        return NormalDist().inv_cdf(0.5 * (1.0 + self.merge_probability)) ** 2
 
 
 @dataclass(frozen=True, slots=True)

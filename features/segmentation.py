@@ -18,6 +18,16 @@ The stages, each a compiled kernel working on the scan's valid points in scan or
 4. :func:`refine_boundaries` — the boundary between two touching segments is re-placed where
    the points around it fit the two lines' cores best (the split can leave corner points on the
    wrong side, where they tilt the fit and block a merge); merging then runs once more.
+5. End beams that are not the segment's own are cut (``ExtractionConfig.own_beams``): after
+   the final fit, the worse end beam is cut and the segment refitted while an end beam's
+   deleted residual (its range against the line of the other beams) exceeds what its range
+   noise (χ²(1) at ``merge_probability``) and its own systematic error that the line does
+   not carry (the constant and range sources' parts the fit does not absorb, the incidence
+   and quantization bounds, eqs. 20, 23-24 and 29; the incidence held at the ±70° the paper
+   calibrated) allow, at most ``boundary_window`` beams an end; a cut whose refit fails is
+   undone. A beam of the next wall at a corner seen
+   end-on, a mixed pixel at a depth jump and a grazing beam beyond the model go; a segment
+   whose end beams are its own keeps exactly its fit (docs/architecture.md, step 6).
 
 A full-circle scan is first rotated to start at a breakpoint (:func:`seam_start`), so that a
 wall seen across the seam between the last and the first beam stays one run.
@@ -29,10 +39,13 @@ into the arrays of valid points; the segments of one scan are disjoint and in sc
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from features.geometry import wrap_angle
 from features.polar_fit import FIT_MAX_ITER, FIT_TOL, kernels
+from features.systematic import CALIBRATED_INCIDENCE
 
 
 def find_runs(
@@ -141,4 +154,10 @@ def segment_scan(phi: np.ndarray, r: np.ndarray, config, sigma_r: float, sigma_b
         int(config.boundary_window),
         FIT_TOL,
         FIT_MAX_ITER,
+        float(config.own_chi2),
+        float(abs(config.systematic.r_b)),
+        float(config.systematic.k),
+        float(config.systematic.w),
+        float(config.systematic.b),
+        math.tan(CALIBRATED_INCIDENCE),
     )

@@ -33,6 +33,9 @@ from features.geometry import wrap_angle
 from features.polar_fit import as_real, check_polar_arrays, kernels
 
 SOURCES = ("constant", "range", "incidence", "quantization", "tilt")
+#: The incidence range over which the paper calibrated its incidence term (sec. 4.1: the
+#: target plane turned from -70° to +70°); beyond it ``w |tan beta|`` is extrapolated.
+CALIBRATED_INCIDENCE = math.radians(70.0)
 #: The scanner parameters the ``bias-state`` policy estimates, in state order: the range slope
 #: ``k`` of ``dr = k r`` and the incidence coefficient ``w`` of ``dr = w |tan beta|``.
 BIAS_PARAMETERS = ("k", "w")

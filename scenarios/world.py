@@ -73,6 +73,21 @@ class World:
         )
 
 
+def true_line_ids(lines_world: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Label walls that lie on the same infinite line with the same id."""
+    ids = np.full(lines_world.shape[0], -1)
+    reps: list[np.ndarray] = []
+    for w, line in enumerate(lines_world):
+        for k, rep in enumerate(reps):
+            if abs(wrap_angle(line[0] - rep[0])) < tol and abs(line[1] - rep[1]) < tol:
+                ids[w] = k
+                break
+        else:
+            ids[w] = len(reps)
+            reps.append(line)
+    return ids
+
+
 def polyline(points, closed: bool = False) -> np.ndarray:
     """Points -> (W, 2, 2) segments between consecutive points (and back to the first)."""
     v = np.asarray(points, dtype=float)

@@ -1,0 +1,72 @@
+"""Benchmark of line honesty: how many extracted lines lie outside their own 3σ ellipse.
+
+Every 2nd pose of each scenario's path (seed 1) is simulated with the scenario's own scanner
+model and with that scanner's systematic errors removed (``ScannerErrorModel.ideal``: noise and
+5 cm quanta stay), and the lines extracted at the defaults, with and without the end-beam rule
+(``ExtractionConfig.own_beams``), are scored against the true lines of the walls their beams
+hit (:mod:`slam.evaluation.line_honesty`): the fraction outside the χ²(2) 99.73 % quantile
+(11.83) under the naive and the inflated policy. An honest covariance has 0.27 % outside.
+
+Writes the ``features.line_honesty`` section of ``benchmarks/results.json``. Usage:
+``python benchmarks/bench_line_honesty.py [--every N] [--seed S] [--out PATH]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from datetime import UTC, datetime
+
+from bench_features import RESULTS, machine, write_section
+
+from features import ExtractionConfig
+from scenarios.library import build_scenario, list_scenarios
+from slam.evaluation.line_honesty import THREE_SIGMA_CHI2, score_lines
+
+POLICIES = ("naive", "inflated")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--every", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--out", default=RESULTS)
+    args = parser.parse_args()
+    start = datetime.now(UTC)
+    rows = []
+    for name in (s["name"] for s in list_scenarios()):
+        base = build_scenario(name)
+        for scanner in ("scenario", "ideal"):
+            scenario = base
+            if scanner == "ideal":
+                scenario = dataclasses.replace(base, scanner=base.scanner.ideal())
+            for own in (True, False):
+                s = score_lines(
+                    scenario, ExtractionConfig(own_beams=own), POLICIES, args.every, args.seed
+                )
+                row = {"scenario": name, "scanner": scanner, "own_beams": own, **s.summary()}
+                rows.append(row)
+                outside = ", ".join(
+                    f"{p} {100 * v:.2f} %" for p, v in row["outside_3sigma"].items()
+                )
+                print(
+                    f"{name:14s} {scanner:8s} own_beams={own!s:5s} {row['lines']:5d} lines, "
+                    f"outside 3 sigma: {outside}"
+                )
+    write_section(
+        args.out,
+        "features.line_honesty",
+        {
+            "measured_with": f"python benchmarks/bench_line_honesty.py --every {args.every} "
+            f"--seed {args.seed}",
+            "threshold_chi2": THREE_SIGMA_CHI2,
+            "runs": rows,
+            "machine": machine(),
+            "utc_start": start.strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "utc_end": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
