@@ -15,6 +15,8 @@ $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@# compile the numba kernels once (cached beside the sources): ~30 s here, not in every first run
+	$(BIN)/lineslam demo --steps 3 --workers 1 --quiet --out $(VENV)/warm-up > /dev/null
 	@touch $(STAMP)
 
 test: venv
@@ -29,6 +31,8 @@ demo: venv
 
 bench: venv
 	$(BIN)/python benchmarks/bench_features.py
+	$(BIN)/python benchmarks/bench_line_honesty.py
+	$(BIN)/python benchmarks/bench_cpp_extractor.py $(if $(LLE_SOURCE),--source $(LLE_SOURCE))
 	$(BIN)/python benchmarks/bench_sensors.py
 	$(BIN)/python benchmarks/bench_protocol.py
 	$(BIN)/python benchmarks/bench_online.py

@@ -91,16 +91,22 @@ def machine(affinity=None) -> dict:
     }
 
 
-def bench_extract_lines(repeats: int) -> dict:
-    scans = corridor_scans()
-    config = ExtractionConfig()  # inflated policy: every uncertainty term is computed
-    lines_per_scan = [len(extract_lines(s, config)) for s in scans]  # also compiles the kernels
+def extraction_rates(scans, config, repeats: int) -> list[float]:
+    """Scans per second of ``extract_lines`` over every scan once, ``repeats`` times."""
     rates = []
     for _ in range(repeats):
         start = time.perf_counter()
         for scan in scans:
             extract_lines(scan, config)
         rates.append(len(scans) / (time.perf_counter() - start))
+    return rates
+
+
+def bench_extract_lines(repeats: int) -> dict:
+    scans = corridor_scans()
+    config = ExtractionConfig()  # inflated policy: every uncertainty term is computed
+    lines_per_scan = [len(extract_lines(s, config)) for s in scans]  # also compiles the kernels
+    rates = extraction_rates(scans, config, repeats)
     return {
         "workload": "361-beam 5 cm-quantized PLS scans of a 40 m corridor with recesses",
         "n_scans": len(scans),
