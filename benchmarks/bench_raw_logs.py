@@ -5,7 +5,8 @@ rotational error, relations matched), with the landmarks, the run time and the r
 factor. The matrix is every back end x noise policy with replay's defaults otherwise (the ICP
 front end, keyframes, loop closure where the back end holds it), and the EKF on the odometry
 alone (no front end, every scan) for reference; ``--backends``, ``--noise`` and ``--logs``
-narrow it (``--no-reference`` drops the odometry rows), ``--workers`` replays that many at once
+narrow it (``--no-reference`` drops the odometry rows; ``--laser-only`` maps with the laser
+alone, ``--odometry none``), ``--workers`` replays that many at once
 (the times are then pessimistic). Batch and EKF rows also carry the relative-pose NEES of the
 relations against χ²(3) (batch: from the joint marginals; EKF: from its pose clones), its mean,
 median and the fraction inside the 95 % interval, and EKF rows the most clones held at once.
@@ -30,11 +31,16 @@ NOISE = ("naive", "inflated", "bias-state")
 
 
 def replay(
-    name: str, backend: str, noise: str, reference: bool = False, limit: float = TIME_LIMIT
+    name: str,
+    backend: str,
+    noise: str,
+    reference: bool = False,
+    limit: float = TIME_LIMIT,
+    odometry: str = "log",
 ) -> dict:
     """One replay of a raw log in its own process (stopped after TIME_LIMIT seconds): with
     replay's defaults, or with ``reference`` on the odometry alone (no front end, no
-    keyframes)."""
+    keyframes); ``odometry`` ``none`` maps with the laser alone."""
     argv = [
         sys.executable,
         "-m",
@@ -45,8 +51,14 @@ def replay(
     argv += ["--relations", str(DATASETS / "relations" / f"{name}.relations")]
     argv += ["--backend", backend, "--noise", noise]
     argv += ["--front-end", "none", "--keyframes", "every"] if reference else []
-    argv += ["--json", "--quiet"]
-    row = {"log": name, "backend": backend, "noise": noise, "reference": reference}
+    argv += ["--odometry", odometry, "--json", "--quiet"]
+    row = {
+        "log": name,
+        "backend": backend,
+        "noise": noise,
+        "reference": reference,
+        "odometry": odometry,
+    }
     s = run_cli(argv, limit)
     if "error" in s or "timed_out_after_s" in s:
         return {**row, **s}
@@ -76,8 +88,10 @@ def replay(
 
 
 def describe(r: dict) -> str:
-    head = f"{r['log']:6s} {r['backend']:6s} {r['noise']:10s}" + (
-        " odometry alone" if r["reference"] else ""
+    head = (
+        f"{r['log']:6s} {r['backend']:6s} {r['noise']:10s}"
+        + (" odometry alone" if r["reference"] else "")
+        + (" laser only" if r.get("odometry") == "none" else "")
     )
     if "timed_out_after_s" in r:
         return f"{head} stopped after {r['timed_out_after_s']:.0f} s"
@@ -111,17 +125,23 @@ def main() -> None:
     parser.add_argument(
         "--no-reference", action="store_true", help="without the odometry-alone EKF rows"
     )
+    parser.add_argument(
+        "--laser-only",
+        action="store_true",
+        help="map with the laser alone (--odometry none; no odometry-alone rows)",
+    )
     args = parser.parse_args()
+    odometry = "none" if args.laser_only else "log"
     if not (DATASETS / "carmen-raw").is_dir():
         print(f"bench_raw_logs: skipped, {DATASETS / 'carmen-raw'} is absent", file=sys.stderr)
         return
     jobs = []
     for name in args.logs.split(","):
-        if not args.no_reference:
+        if not (args.no_reference or args.laser_only):
             jobs.append((name, "ekf", "inflated", True, args.time_limit))
         for noise in args.noise.split(","):
             jobs += [
-                (name, backend, noise, False, args.time_limit)
+                (name, backend, noise, False, args.time_limit, odometry)
                 for backend in args.backends.split(",")
             ]
     with ThreadPoolExecutor(args.workers) as pool:  # each replay is its own process
@@ -136,7 +156,8 @@ def main() -> None:
             "logs": "../shared/datasets/carmen-raw (raw wheel odometry), scored by "
             "../shared/datasets/relations",
             "measured_with": "lineslam replay LOG.clf.bz2 --relations R --backend B --noise N "
-            f"--json (replay's defaults otherwise); {args.workers} replays at once",
+            f"--odometry {odometry} --json (replay's defaults otherwise); {args.workers} "
+            "replays at once",
             "runs": rows,
         },
     )

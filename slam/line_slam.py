@@ -180,6 +180,14 @@ class LineSlam:
             lines, assoc.assignment, landmarks, created, correction.nis, correction.dof
         )
 
+    def poses_now(self, steps) -> np.ndarray:
+        """(N, 3) the poses of ``steps`` as they stand: a pose graph's current estimate of
+        each (after a loop closure, the corrected path), a filter's pose as it was reported."""
+        steps = np.asarray(steps, dtype=int)
+        if isinstance(self.estimator, PoseGraph):
+            return np.array([self.estimator.pose_at(int(k)) for k in steps]).reshape(-1, 3)
+        return np.array(self.poses).reshape(-1, 3)[steps]
+
     def map_snapshot(self, poses=None) -> dict:
         """The map as it stands, in the world, for a view (``viz`` draws it as it is): each
         wall (:func:`slam.core.walls.wall_segments`, carried with ``poses`` (K, 3), default

@@ -358,3 +358,25 @@ def test_a_viewer_that_never_answers_is_a_warning_and_the_outputs_are_written(tm
     from viz.rrd_guard import has_footer
 
     assert has_footer(rrd) and len(entity_rows(read_chunks(rrd), "/inflated/world/scan")) == 20
+
+
+@pytest.mark.parametrize("backend", ["isam2", "ekf"])
+def test_the_trajectory_sent_is_the_path_as_it_stands_now(backend):
+    """A smoother's past poses move as it maps (a closed loop bends them most): the path the
+    live view draws is its current estimate of every step, not each pose as it was reported;
+    a filter's path is what it reported."""
+    from slam.pipeline import run
+
+    source, slam = corridor(steps=40, backend=backend)
+    rec = FakeRecording()
+    run(source, slam, observer(rec, time.perf_counter, rate_hz=0))
+    sent = rec.sent("trajectories")[-1]["trajectory_estimate"]
+    reported = np.concatenate([t["pose"] for t in rec.sent("scans")])  # as at each step
+    assert sent.shape == reported.shape == (40, 3)
+    if backend == "ekf":
+        np.testing.assert_array_equal(sent, reported)
+        return
+    now = np.array([slam.estimator.pose_at(k) for k in range(40)])
+    np.testing.assert_array_equal(sent, now)
+    # iSAM2 re-smooths its past poses: some have moved by more than 1 mm since reported
+    assert np.max(np.hypot(*(sent[:-1, :2] - reported[:-1, :2]).T)) > 1e-3

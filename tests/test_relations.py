@@ -83,12 +83,16 @@ def test_stamps_match_within_the_tolerance_and_too_few_matches_are_refused():
     rel = relations_from_trajectory(stamps, poses, [(k, k + 1) for k in range(99)])
     jittered = stamps + np.random.default_rng(5).uniform(-0.004, 0.004, stamps.size)
     assert evaluate_relations(jittered, poses, rel, tolerance=0.005)["matched"] == 99
-    with pytest.raises(RelationsError, match=r"only \d+ of 99 relations"):
+    with pytest.raises(RelationsError, match=r"only \d+ of the \d+ relations within"):
         evaluate_relations(jittered, poses, rel, tolerance=0.0001)
-    # a trajectory that covers only the first 80 % of the relations' time is refused
+    # a trajectory that covers only the first 80 % of the relations' time (a log cut short)
+    # is scored on the 79 relations within it, the 20 beyond counted, not scored
+    r = evaluate_relations(stamps[:80], poses[:80], rel)
+    assert (r["matched"], r["outside_span"], r["total"]) == (79, 20, 99)
+    # within the span every relation must still match: a trajectory with a gap is refused
+    gap = np.r_[0:30, 60:100]
     with pytest.raises(RelationsError, match="at least 90%"):
-        evaluate_relations(stamps[:80], poses[:80], rel)
-    assert evaluate_relations(stamps[:95], poses[:95], rel)["matched"] == 94
+        evaluate_relations(stamps[gap], poses[gap], rel)
 
 
 def test_malformed_relations_files_name_the_line(tmp_path):
@@ -176,7 +180,14 @@ def test_lineslam_eval(tmp_path, capsys):
         assert key in r
     # position noise of 1 cm per axis on both ends: |error| of the difference is ~2.5 cm
     assert 0.005 < r["trans_abs_mean_m"] < 0.05
+    # a trajectory cut short is scored on the relations within its time span, and says how
+    # many lie beyond it: relations (k, k + 2) for k < 38 of 40 poses, 20 beyond
     write_tum(traj, stamps[:40], noisy[:40])
+    assert main(["eval", "--relations", str(rel_file), "--trajectory", str(traj), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)["relations"]
+    assert (r["matched"], r["outside_span"], r["total"]) == (38, 20, 58)
+    # one whose stamps match no pose is refused in one line
+    write_tum(traj, stamps + 0.5 * np.diff(stamps).min(), noisy)
     assert main(["eval", "--relations", str(rel_file), "--trajectory", str(traj)]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("lineslam eval: error: only") and "\n" not in err

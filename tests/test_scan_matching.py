@@ -162,3 +162,62 @@ def test_the_scanners_quantum_sets_the_floor_and_how_sure_a_replacing_match_must
         delta, _ = front._fuse(z.copy(), C, slipped)
         assert front.counts[used] == 1
         np.testing.assert_array_equal(delta, z if used == "match" else slipped.delta)
+
+
+def test_a_kept_reference_scan_makes_the_increments_telescope():
+    """A scanner standing still in the room, 40 noisy scans, with a wide "no motion" odometry
+    (laser-only): matched scan to scan the increments' errors add up as a random walk; with
+    the reference kept (5 cm, 1°) the increments sum to the last scan's match against the
+    first, so the composed pose stays within one match's error (3 mm and 0.1° asked, 2.5 mm
+    and 0.07° measured; scan to scan 2.5 cm and 0.4°), and every increment after the
+    reference's first carries twice a match's covariance."""
+    rng = np.random.default_rng(11)
+    T = Pose2(2.0, 1.0, 0.3)
+    pls = SimulatedPLS(ScannerErrorModel())
+    scans = [pls.measure(ROOM, T.compose(MOUNT), rng).scan for _ in range(40)]
+    wide = np.diag([1.0, 1.0, np.radians(30.0) ** 2])
+    ends = {}
+    for distance, turn in ((0.0, 0.0), (0.05, np.radians(1.0))):
+        front = ScanMatcher(
+            MOUNT, ScanMatchConfig(reference_distance=distance, reference_turn=turn)
+        )
+        pose, covs = Pose2(0.0, 0.0, 0.0), []
+        front.increment(None, scans[0])
+        for scan in scans[1:]:
+            out = front.increment(Odometry(0.0, np.zeros(3), wide), scan)
+            pose = pose.compose(Pose2(*out.delta))
+            covs.append(out.cov)
+        ends[distance] = (pose, front.references, covs)
+    still, references, covs = ends[0.05]
+    assert references == 1  # the first scan stayed the reference throughout
+    assert math.hypot(still.x, still.y) < 0.003 and abs(math.degrees(still.theta)) < 0.1
+    # the first increment is one match; later ones, differences of two (twice the variance)
+    assert np.trace(covs[1]) == pytest.approx(2.0 * np.trace(covs[0]), rel=0.5)
+    assert ends[0.0][1] == 40  # scan to scan: every scan was the next one's reference
+    walked = ends[0.0][0]  # 2.5 cm and 0.4° after 40 scans, measured
+    assert math.hypot(walked.x, walked.y) > 4 * math.hypot(still.x, still.y)
+
+
+def test_turned_seeds_find_a_turn_that_neither_seed_is_near():
+    """Laser-only, a scanner that starts to turn: 35° between two scans while both seeds
+    (no motion, and the last increment, also none) say 0°. Without turned seeds no match is
+    found (from 20° on, for this room and seed); with the laser-only seeds (10°, 20°, 30°
+    either way) the turn is found within 0.2° (0.1° measured, the match's accuracy here)."""
+    from slam.config import LASER_ONLY_SEED_TURNS
+
+    rng = np.random.default_rng(3)
+    T_a = Pose2(1.0, 2.0, 0.2)
+    step = np.array([0.05, 0.02, math.radians(35.0)])
+    scan_a, scan_b = scans_of_a_room(
+        ScannerErrorModel(), T_a.compose(MOUNT), T_a.compose(Pose2(*step)).compose(MOUNT), rng
+    )
+    wide = Odometry(1.0, np.zeros(3), np.diag([1.0, 1.0, np.radians(30.0) ** 2]))
+    found = {}
+    for turns in ((), LASER_ONLY_SEED_TURNS):
+        front = ScanMatcher(MOUNT, ScanMatchConfig(seed_turns=turns))
+        front.increment(None, scan_a)
+        found[turns] = front.increment(wide, scan_b).delta, front.counts
+    (lost, counts), (delta, _) = found[()], found[LASER_ONLY_SEED_TURNS]
+    assert counts["odometry"] == 1 and np.array_equal(lost, np.zeros(3))
+    assert abs(math.degrees(delta[2]) - 35.0) < 0.2
+    np.testing.assert_allclose(delta[:2], step[:2], atol=0.02)  # twice the 1 cm floor

@@ -17,10 +17,11 @@ instead of queued:
   the landmarks in line space and the loop closures found so far, as they stand at the send.
   At most every ``detail_s`` (1 s) a send also carries the metrics (pose NEES, NIS per dof
   with its band, position error), the bias states and the observations in line space of every
-  step since the last such send, and the trajectory as reported so far (at most
-  :data:`TRAJECTORY_POINTS` points; :meth:`LiveObserver.log_result` sends the whole final
-  one). An entity costs about half a millisecond to send whatever its rows, so the layers
-  keep a typical send to four entities.
+  step since the last such send, and the trajectory so far as it stands (the recipe's
+  ``poses_now``: a pose graph's current estimate, so that a closed loop bends the path drawn
+  behind the robot; a filter's poses as reported), at most :data:`TRAJECTORY_POINTS` points
+  (:meth:`LiveObserver.log_result` sends the whole final one). An entity costs about half a
+  millisecond to send whatever its rows, so the layers keep a typical send to four entities.
 
 At the end (:meth:`LiveObserver.finish`) the last step and the final map are sent whatever the
 rate. ``seconds`` is the time the observer took, ``sends`` how many times it sent.
@@ -42,9 +43,14 @@ TRAJECTORY_POINTS = 2000
 def thin(path: np.ndarray, most: int = TRAJECTORY_POINTS) -> np.ndarray:
     """At most ``most`` rows of ``path``, evenly spaced, the first and last kept."""
     path = np.asarray(path)
-    if len(path) <= most:
-        return path
-    return path[np.unique(np.linspace(0, len(path) - 1, most).round().astype(int))]
+    return path[thinned_rows(len(path), most)]
+
+
+def thinned_rows(n: int, most: int = TRAJECTORY_POINTS) -> np.ndarray:
+    """The rows :func:`thin` keeps of ``n``: at most ``most``, evenly spaced, both ends."""
+    if n <= most:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, most).round().astype(int))
 
 
 class LiveObserver:
@@ -160,10 +166,13 @@ class LiveObserver:
         self._detail = {key: [] for key in self._detail}
         self._series = {key: [] for key in self._series}
         self._bias = []
+        rows = thinned_rows(len(self._poses))
+        poses_now = getattr(self._slam, "poses_now", None)  # a graph's corrected path
+        estimate = poses_now(rows) if poses_now else np.array(self._poses).reshape(-1, 3)[rows]
         rec.log_trajectories(
             self.prefix,
             {
-                "trajectory_estimate": thin(np.array(self._poses)),
+                "trajectory_estimate": estimate,
                 "trajectory_truth": thin(np.array(self._truth)) if self._truth else None,
             },
         )

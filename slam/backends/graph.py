@@ -267,6 +267,7 @@ class GraphEstimator(PoseGraph):
                 estimate_cov=world,
                 landmarks_local=lines,
                 landmark_covs_local=covs,
+                estimate_as_it_was=result.estimate,
             )
             if result.bias is not None:  # the last row becomes the smoothed estimate
                 bias, bias_cov = result.bias.copy(), result.bias_cov.copy()

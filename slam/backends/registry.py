@@ -124,7 +124,7 @@ ESTIMATORS: dict[str, EstimatorSpec] = {
             "gtsam iSAM2, then the whole graph by batch Levenberg-Marquardt",
             GraphEstimator,
             "graph",
-            False,
+            True,
             False,
             _graph(True),
         ),

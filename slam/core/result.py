@@ -62,6 +62,9 @@ class RunResult:
     graph: dict | None = None
     #: the run was ended by Ctrl-C (a live session) and holds what was mapped until then
     interrupted: bool = False
+    #: (K, 3) each step's pose as the estimator had it at that step, where ``estimate`` is a
+    #: smoother's re-solved trajectory (None where the two are the same)
+    estimate_as_it_was: np.ndarray | None = None
     landmarks_local: np.ndarray | None = None
     landmark_covs_local: np.ndarray | None = None
     landmark_refs: np.ndarray | None = None

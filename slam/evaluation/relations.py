@@ -118,24 +118,48 @@ def matched_pairs(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The steps ``(i, j)`` whose stamps match each relation's ``(t1, t2)`` (-1 where none)
     and which relations matched both; raises :class:`RelationsError` for a negative tolerance
-    or when fewer than ``min_fraction`` of the relations match (so a replay can refuse them
-    before it runs)."""
+    or when fewer than ``min_fraction`` of the relations within the trajectory's time span
+    match (so a replay can refuse them before it runs), or none lies within it. A relation
+    with a stamp outside the span (a log cut short, or mapped for its first steps only) is
+    not scored (:func:`outside_span` counts them)."""
     stamps = np.asarray(stamps, dtype=float)
     if not tolerance >= 0.0:
         raise RelationsError(f"the stamp tolerance must be non-negative, got {tolerance}")
     i = match_stamps(stamps, relations.t1, tolerance)
     j = match_stamps(stamps, relations.t2, tolerance)
     ok = (i >= 0) & (j >= 0)
-    total, matched = len(relations), int(ok.sum())
-    if matched < min_fraction * total:
+    inside = len(relations) - outside_span(stamps, relations, tolerance)
+    matched = int(ok.sum())
+    span = (
+        f"(trajectory {stamps.min():.3f} to {stamps.max():.3f} s, relations "
+        f"{relations.t1.min():.3f} to {relations.t2.max():.3f} s)"
+        if stamps.size and len(relations)
+        else ""
+    )
+    if inside == 0:
         raise RelationsError(
-            f"only {matched} of {total} relations ({matched / total:.0%}) have both stamps "
-            f"within {tolerance:g} s of an estimated pose (trajectory {stamps.min():.3f} to "
-            f"{stamps.max():.3f} s, relations {relations.t1.min():.3f} to "
-            f"{relations.t2.max():.3f} s); at least {min_fraction:.0%} are needed — is the "
-            "trajectory from the log these relations belong to, stamped with its ipc timestamps?"
+            f"none of the {len(relations)} relations lies within the trajectory's time span "
+            f"{span}: are they from this log, stamped with its ipc timestamps?"
+        )
+    if matched < min_fraction * inside:
+        raise RelationsError(
+            f"only {matched} of the {inside} relations within the trajectory's time span "
+            f"({matched / inside:.0%}) have both stamps within {tolerance:g} s of an estimated "
+            f"pose {span}; at least {min_fraction:.0%} are needed — is the trajectory from the "
+            "log these relations belong to, stamped with its ipc timestamps?"
         )
     return i, j, ok
+
+
+def outside_span(stamps, relations: Relations, tolerance: float) -> int:
+    """How many relations have a stamp outside ``[min(stamps), max(stamps)]`` (± the
+    tolerance): relations the trajectory cannot be scored on."""
+    stamps = np.asarray(stamps, dtype=float)
+    if stamps.size == 0:
+        return len(relations)
+    lo, hi = stamps.min() - tolerance, stamps.max() + tolerance
+    t = np.concatenate((relations.t1, relations.t2)).reshape(2, -1)
+    return int(np.sum(np.any((t < lo) | (t > hi), axis=0)))
 
 
 def evaluate_relations(
@@ -165,6 +189,7 @@ def evaluate_relations(
     out = {
         "total": total,
         "matched": matched,
+        "outside_span": outside_span(stamps, relations, tolerance),
         "tolerance_s": tolerance,
         "trans_abs_mean_m": float(trans.mean()),
         "trans_abs_std_m": float(trans.std()),

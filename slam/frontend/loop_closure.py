@@ -2,21 +2,21 @@
 
 The closer sees the scans that update the map (every scan, or the recipe's keyframes) and keeps its
 own *keyframes* among them — the laser points of a scan every ``keyframe_distance`` of travel (or
-``keyframe_angle`` of turn), with the step they were taken at. At every ``every``-th scan it sees it
-looks for keyframes that are old (at least ``min_travel`` of travel ago, so not the scans the front
-end just matched) and near: within ``search_radius`` plus three standard deviations of the current
-position. It matches the current scan against the nearest few by point-to-line ICP
-(:func:`slam.frontend.scan_matching.pl_icp`) from the estimated relative pose and from that pose
-turned by ±``seed_turn`` (drift is mostly heading), and accepts a match only if it is good (enough
-pairs, a low score) and well constrained in every direction (the matched covariance's largest
-standard deviation at most ``max_sd``: a corridor's walls alone do not say where along it the robot
-is), and only if it agrees with the estimated relative pose of the two steps within a chi-square
-gate that includes the estimate's own joint uncertainty and an allowance for drift that grows with
-the travel between the two scans (a corridor's next door looks like this one). An accepted match is
-a constraint between the keyframe's pose and the current one, with the match's covariance; the
-estimator adds it under a robust kernel, so that one false closure cannot wreck the map. A match
-that only the drift allowance explains waits for a match of a later scan that implies the same
-correction of the map (:meth:`LoopCloser._confirmed`)."""
+``keyframe_angle`` of turn), with the step they were taken at and each point's normal. At every
+``every``-th scan it sees it looks for keyframes that are old (at least ``min_travel`` of travel
+ago, so not the scans the front end just matched) and near: within ``search_radius`` plus three
+standard deviations of the current position. It matches the current scan against the nearest few by
+point-to-line ICP (:func:`slam.frontend.scan_matching.pl_icp`) from the estimated relative pose and
+from that pose turned by ±``seed_turn`` (drift is mostly heading), and accepts a match only if it
+is good (enough pairs, a low score) and well constrained in every direction (the matched
+covariance's largest standard deviation at most ``max_sd``: a corridor's walls alone do not say
+where along it the robot is), and only if it agrees with the estimated relative pose of the two
+steps within a chi-square gate that includes the estimate's own joint uncertainty and an allowance
+for drift that grows with the travel between the two scans (a corridor's next door looks like this
+one). An accepted match is a constraint between the keyframe's pose and the current one, with the
+match's covariance; the estimator adds it under a robust kernel, so that one false closure cannot
+wreck the map. A match that only the drift allowance explains waits for a match of a later scan
+that implies the same correction of the map (:meth:`LoopCloser._confirmed`)."""
 
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ from features import LineslamError, Pose2, Scan
 from sensors.odometry import relative_pose
 from slam.core.motion_filter import MotionFilter
 from slam.frontend.scan_matching import ScanMatchConfig, conjugate, laser_points
+from slam.frontend.submaps import Cloud, fuse, match_cloud, point_normals
 
 
 class LoopClosureError(LineslamError):
@@ -50,6 +51,12 @@ class LoopClosureConfig:
     search_radius: float = 3.0
     candidates: int = 3
     seed_turn: float = math.radians(8.0)
+    #: the submap a revisit is matched against: the candidate keyframe and this many of its
+    #: neighbours on each side (those old enough to be candidates themselves), fused in the
+    #: candidate's frame (:mod:`slam.frontend.submaps`); 0: the candidate keyframe alone. Two
+    #: (five keyframes, about 2.5 m of travel) improved all three raw logs; four did less well
+    #: on Intel
+    submap_neighbours: int = 2
     #: the gate's allowance for drift the estimate's covariance does not hold, per metre of
     #: travel between the two scans (position sd as a fraction of it, heading sd in rad/m):
     #: line updates of a building's walls share their systematic error, so the estimate's
@@ -102,7 +109,8 @@ class LoopCloser:
         self.match = self.config.match
         self.T_robot_laser = T_robot_laser
         self.T_laser_robot = T_robot_laser.inverse()
-        self.keyframes: list[tuple[int, float, np.ndarray]] = []  # (step, travel, points)
+        # (step, travel, points, normals), the points in the keyframe's laser frame
+        self.keyframes: list[tuple[int, float, np.ndarray, np.ndarray]] = []
         self.travel = 0.0
         self._last_pose: np.ndarray | None = None
         self._places = MotionFilter(self.config.keyframe_distance, self.config.keyframe_angle)
@@ -133,7 +141,8 @@ class LoopCloser:
             found = self._search(k, pose, estimator, points)
         self.calls += 1
         if self._places.due(pose):
-            self.keyframes.append((k, self.travel, points))
+            normals = point_normals(points, self.match.max_gap)
+            self.keyframes.append((k, self.travel, points, normals))
             self._places.accept(pose)
         return found
 
@@ -142,17 +151,21 @@ class LoopCloser:
         sd = math.sqrt(max(float(np.max(np.linalg.eigvalsh(estimator.pose_cov[:2, :2]))), 0.0))
         radius = cfg.search_radius + 3.0 * sd
         near = []
-        for step, travel, key_points in self.keyframes:
+        old = 0  # keyframes are in order of travel: from here on they are recent
+        for index, (step, travel, _, _) in enumerate(self.keyframes):
             if self.travel - travel < cfg.min_travel:
-                break  # keyframes are in order of travel: the rest are recent
+                break
+            old = index + 1
             key_pose = estimator.pose_at(step)
             distance = float(np.hypot(*(key_pose[:2] - pose[:2])))
             if distance <= radius:
-                near.append((distance, step, key_pose, key_points, self.travel - travel))
+                near.append((distance, index, key_pose, self.travel - travel))
         near.sort(key=lambda item: item[0])
         found = []
-        for _, step, key_pose, key_points, travel in near[: cfg.candidates]:
-            c = self._verify(step, k, key_pose, pose, key_points, points)
+        for _, index, key_pose, travel in near[: cfg.candidates]:
+            step = self.keyframes[index][0]
+            ref = self._reference(index, old, key_pose, estimator)
+            c = self._verify(step, k, key_pose, pose, ref, points)
             if c is None:
                 continue
             if self._distance(c, estimator, 0.0) <= self._gate:
@@ -207,9 +220,25 @@ class LoopCloser:
         except np.linalg.LinAlgError:
             return math.inf
 
+    def _reference(self, index: int, old: int, key_pose, estimator):
+        """What the keyframe ``index`` is matched as: its points alone, or with
+        ``submap_neighbours`` the :class:`~slam.frontend.submaps.Cloud` of it and its
+        neighbours among the first ``old`` keyframes, in its laser frame."""
+        n = self.config.submap_neighbours
+        if n == 0:
+            return self.keyframes[index][2]
+        parts = [
+            (estimator.pose_at(step), points, normals)
+            for step, _, points, normals in self.keyframes[
+                max(0, index - n) : min(old, index + n + 1)
+            ]
+        ]
+        return Cloud(*fuse(parts, self.T_laser_robot, key_pose))
+
     def _verify(self, k_from, k_to, pose_from, pose_to, ref, src) -> LoopConstraint | None:
-        """Match the current scan ``src`` against the keyframe ``ref``; the constraint, or
-        None if no seed gives a good, well-constrained match."""
+        """Match the current scan ``src`` against the keyframe's points or submap ``ref``
+        (a :class:`~slam.frontend.submaps.Cloud`); the constraint, or None if no seed gives a
+        good, well-constrained match."""
         cfg, m = self.config, self.match
         guess_robot = relative_pose(Pose2(*pose_from), Pose2(*pose_to))
         guess, _ = conjugate(self.T_laser_robot, guess_robot)
@@ -217,7 +246,12 @@ class LoopCloser:
         for turn in (0.0, cfg.seed_turn, -cfg.seed_turn):
             self.attempts += 1
             seed = Pose2(0.0, 0.0, turn).compose(Pose2(*guess)).as_array()
-            x, H, sigma2, pairs, score = m.match(src, ref, seed)
+            if isinstance(ref, Cloud):
+                x, H, sigma2, pairs, score = match_cloud(
+                    src, ref, seed, m.max_distance, m.trim, m.max_iterations, m.score_clip
+                )
+            else:
+                x, H, sigma2, pairs, score = m.match(src, ref, seed)
             if pairs >= m.min_pairs and score <= m.max_score and (best is None or score < best[4]):
                 best = (x, H, sigma2, pairs, score)
         if best is None:

@@ -13,13 +13,20 @@ the scanner's systematic error shared by both scans): without the floor, the NEE
 increments over short relations of the raw logs was 27-300; with a floor of 1 cm and 0.25°
 per match it was 0.3-3.1.
 
-:class:`ScanMatcher` seeds the match twice — with the odometry increment and with the last
-increment (constant velocity: raw odometry stalls and then jumps) — and keeps the better by
-the matcher's own score. A good match is fused with the odometry (information-weighted) when
-the two agree within a chi-square gate; when they disagree the match alone is used (the wheels
-slipped, stalled or jumped) if it is constrained in every direction, else the odometry (a
-corridor's walls alone do not say how far the robot went along it); without a good match the
-odometry is used as it is.
+:class:`ScanMatcher` matches each scan against a *reference scan*: by default the scan just
+before it; with ``reference_distance`` and ``reference_turn`` set (laser-only mapping sets them,
+:meth:`slam.config.FrontEndSection.laser_only`), the reference is kept while the scanner stays
+closer than that to it (and its matches succeed). The increment handed on is then the
+difference of two poses in the reference's frame, so that the match errors do not add up while
+the scanner stays near its reference (a scanner standing still stays where its first match put
+it, instead of drifting as a random walk of scan-to-scan errors); its covariance is twice a
+match's, the variance of a difference of two matches' errors. It seeds the match twice — with
+the odometry increment and with the last increment (constant velocity: raw odometry stalls and
+then jumps) — and keeps the better by the matcher's own score. A good match is fused with the
+odometry (information-weighted) when the two agree within a chi-square gate; when they disagree
+the match alone is used (the wheels slipped, stalled or jumped) if it is constrained in every
+direction, else the odometry (a corridor's walls alone do not say how far the robot went along
+it); without a good match the odometry is used as it is.
 """
 
 from __future__ import annotations
@@ -187,6 +194,19 @@ class ScanMatchConfig:
     #: added to the odometry's covariance in the fusion (x, y in m, theta in rad)
     odometry_floor_sd: tuple[float, float, float] = (0.02, 0.02, 0.02)
     min_range: float = 0.05
+    #: the reference scan is kept while the scans lie closer than this (m) and turned less
+    #: than this (rad) from it; 0 (the default): every scan is the next one's reference
+    reference_distance: float = 0.0
+    reference_turn: float = 0.0
+    #: more seeds: the last increment turned by each of these (rad), each matched for five
+    #: iterations and the best by score to the end; none by default, as the odometry's seed is
+    #: close; laser-only mapping sets them, as a scanner that starts to turn is far from both
+    #: of its seeds (no motion and the last increment)
+    seed_turns: tuple[float, ...] = ()
+    #: the odometry's increment is replaced by the last increment (its covariance kept): the
+    #: motion model of laser-only mapping, whose "odometry" is only a wide "no motion", so
+    #: that a match weak along a corridor, and a scan without a match, keep the robot's pace
+    constant_velocity: bool = False
 
     @classmethod
     def for_scanner(cls, quantum: float, **overrides) -> ScanMatchConfig:
@@ -204,9 +224,11 @@ class ScanMatchConfig:
         }
         return cls(**{**values, **overrides})
 
-    def match(self, src, ref, seed, max_distance: float | None = None):
+    def match(
+        self, src, ref, seed, max_distance: float | None = None, iterations: int | None = None
+    ):
         """:func:`pl_icp` of ``src`` against ``ref`` from ``seed`` with these parameters
-        (``max_distance`` overrides the pairing distance)."""
+        (``max_distance`` overrides the pairing distance, ``iterations`` the iterations)."""
         return pl_icp(
             src,
             ref,
@@ -214,7 +236,7 @@ class ScanMatchConfig:
             self.max_distance if max_distance is None else max_distance,
             self.max_gap,
             self.trim,
-            self.max_iterations,
+            self.max_iterations if iterations is None else iterations,
             self.score_clip,
         )
 
@@ -223,6 +245,8 @@ class ScanMatchConfig:
             raise ScanMatchError("scan matching needs positive distances and 0 < trim <= 1")
         if not 0 < self.gate_probability < 1 or min(self.floor_sd) <= 0:
             raise ScanMatchError("scan matching needs a gate in (0, 1) and a positive floor")
+        if not (self.reference_distance >= 0 and self.reference_turn >= 0):
+            raise ScanMatchError("the reference scan's distance and turn must be >= 0")
 
 
 def laser_points(scan: Scan, min_range: float) -> np.ndarray:
@@ -250,15 +274,19 @@ def conjugate(T: Pose2, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class ScanMatcher:
     """The front end: turns (odometry since the last scan, scan) into the increment the
     estimator predicts with (see the module docstring). ``counts`` says how often each source
-    was used; ``seconds`` is the time spent matching."""
+    was used, ``references`` how many reference scans were taken; ``seconds`` is the time spent
+    matching."""
 
     def __init__(self, T_robot_laser: Pose2, config: ScanMatchConfig | None = None):
         self.config = ScanMatchConfig() if config is None else config
         self.T_robot_laser = T_robot_laser
         self.T_laser_robot = T_robot_laser.inverse()
-        self.previous: np.ndarray | None = None
+        self.reference: np.ndarray | None = None  # the reference scan's points, its laser frame
+        self.T_ref_previous = Pose2(0.0, 0.0, 0.0)  # the last scan's laser in the reference's
         self.last = np.zeros(3)  # the last increment, laser frame
         self.counts = {"fused": 0, "match": 0, "odometry": 0}
+        self.references = 0
+        self._fresh = True
         self.seconds = 0.0
         from scipy.stats import chi2
 
@@ -268,16 +296,33 @@ class ScanMatcher:
         """The increment from the last scan to ``scan`` (robot frame), or ``odometry`` itself
         where there is nothing to match (the first scan, a scan without a good match)."""
         start = time.perf_counter()
-        cfg = self.config
-        points = laser_points(scan, cfg.min_range)
-        previous, self.previous = self.previous, points
-        if previous is None or odometry is None:
+        try:
+            return self._increment(odometry, laser_points(scan, self.config.min_range))
+        finally:
             self.seconds += time.perf_counter() - start
+
+    def _increment(self, odometry: Odometry | None, points: np.ndarray) -> Odometry | None:
+        cfg = self.config
+        if self.reference is None or odometry is None:
+            self._take_reference(points)
             return odometry
+        if cfg.constant_velocity:  # no odometry: the motion model is the last increment
+            odometry = Odometry(
+                odometry.stamp, conjugate(self.T_robot_laser, self.last)[0], odometry.cov
+            )
         u_laser, _ = conjugate(self.T_laser_robot, odometry.delta)
+        T_ref_previous = self.T_ref_previous
         best = None
-        for seed in (u_laser, self.last):
-            x, H, sigma2, pairs, score = cfg.match(points, previous, seed)
+        seeds = [T_ref_previous.compose(Pose2(*step)).as_array() for step in (u_laser, self.last)]
+        if cfg.seed_turns:  # the turned seeds matched briefly, the best of them to the end
+            turned = (
+                T_ref_previous.compose(Pose2(*(self.last + (0.0, 0.0, turn)))).as_array()
+                for turn in cfg.seed_turns
+            )
+            brief = [cfg.match(points, self.reference, seed, iterations=5) for seed in turned]
+            seeds.append(min(brief, key=lambda m: m[4])[0])
+        for seed in seeds:
+            x, H, sigma2, pairs, score = cfg.match(points, self.reference, seed)
             if (
                 pairs >= cfg.min_pairs
                 and score <= cfg.max_score
@@ -287,16 +332,41 @@ class ScanMatcher:
         if best is None:
             self.counts["odometry"] += 1
             self.last = u_laser
-            self.seconds += time.perf_counter() - start
+            self._take_reference(points)
             return odometry
         x, H, sigma2, _, _ = best
-        C_laser = sigma2 * np.linalg.inv(H) + np.diag(np.square(cfg.floor_sd))
-        z, J = conjugate(self.T_robot_laser, x)  # the match as a motion of the robot
+        # the match as the laser's motion since the last scan: T_ref_previous^-1 (+) x, whose
+        # Jacobian in x is the rotation by minus the previous scan's heading in the reference
+        step_laser = T_ref_previous.inverse().compose(Pose2(*x)).as_array()
+        c, s = math.cos(T_ref_previous.theta), math.sin(T_ref_previous.theta)
+        R = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        C_match = sigma2 * np.linalg.inv(H) + np.diag(np.square(cfg.floor_sd))
+        # past the reference's first scan the increment is the difference of two matches,
+        # each with the error of one: twice the variance
+        shared = 1.0 if self._fresh else 2.0
+        C_laser = shared * (R @ C_match @ R.T)
+        z, J = conjugate(self.T_robot_laser, step_laser)  # the match as a motion of the robot
         C = J @ C_laser @ J.T
         delta, cov = self._fuse(z, C, odometry)
         self.last, _ = conjugate(self.T_laser_robot, delta)
-        self.seconds += time.perf_counter() - start
+        # the pose handed on, in the reference's frame: the increments telescope
+        T_ref_current = T_ref_previous.compose(Pose2(*self.last))
+        if (
+            math.hypot(T_ref_current.x, T_ref_current.y) < cfg.reference_distance
+            and abs(T_ref_current.theta) < cfg.reference_turn
+        ):
+            self.T_ref_previous = T_ref_current
+            self._fresh = False
+        else:
+            self._take_reference(points)
         return Odometry(odometry.stamp, delta, cov)
+
+    def _take_reference(self, points: np.ndarray) -> None:
+        """The scan of ``points`` becomes the reference scan."""
+        self.reference = points
+        self.T_ref_previous = Pose2(0.0, 0.0, 0.0)
+        self._fresh = True  # the next scan's match is its increment
+        self.references += 1
 
     def _fuse(self, z, C, odometry: Odometry):
         """The match fused with the odometry if they agree (chi-square gate), else alone."""
@@ -329,5 +399,6 @@ class ScanMatcher:
         return {
             "engine": "pl-icp",
             **self.counts,
+            "reference_scans": self.references,
             "ms_per_scan": 1e3 * self.seconds / max(n, 1),
         }

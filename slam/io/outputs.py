@@ -58,7 +58,8 @@ def write_run_outputs(
     per_relation: dict | None = None,
     returns: np.ndarray | None = None,
 ) -> list[str]:
-    """summary.json, trajectory.tum, truth.tum (with a reference), odometry.tum, map.json and
+    """summary.json, trajectory.tum (and trajectory_as_it_was.tum for a smoother: each pose as
+    it stood at its own step), truth.tum (with a reference), odometry.tum, map.json and
     the map for robots and GIS tools (:mod:`slam.io.map_export`: map.pgm + map.yaml, whose free
     space comes from the kept ``scans`` of a :class:`~slam.io.map_export.ScanKeeper`, taken with the
     laser at ``T_robot_laser``, whose walls are occupied where ``returns`` (N, 2, world; default
@@ -93,6 +94,9 @@ def write_run_outputs(
     )
     files += ["map.geojson", "map.png"]
     write_tum(out / "trajectory.tum", result.stamps, result.estimate)
+    if result.estimate_as_it_was is not None:  # a smoother's: each pose as it stood at its step
+        write_tum(out / "trajectory_as_it_was.tum", result.stamps, result.estimate_as_it_was)
+        files.append("trajectory_as_it_was.tum")
     write_tum(out / "odometry.tum", result.stamps, result.odometry_poses)
     if result.truth is not None:
         write_tum(out / "truth.tum", result.stamps, result.truth)

@@ -113,6 +113,11 @@ def describe_replay(summary: dict, out) -> str:
             f"  relations: {r['matched']}/{r['total']} matched, translation "
             f"{r['trans_abs_mean_m']:.3f} ± {r['trans_abs_std_m']:.3f} m, rotation "
             f"{r['rot_abs_mean_deg']:.2f} ± {r['rot_abs_std_deg']:.2f}°"
+            + (
+                f" ({r['outside_span']} beyond the mapped time span, not scored)"
+                if r.get("outside_span")
+                else ""
+            )
         )
         if r.get("nees") and r["nees"].get("mean") is not None:
             n = r["nees"]
