@@ -1,0 +1,168 @@
+"""Benchmark of the reference relations' own error on the raw Freiburg logs, and of the default
+replay's relative-pose consistency with it counted.
+
+For every relation spanning less than ``--max-span`` seconds, three independent measurements of
+the same relative pose: the reference, the log's wheel odometry, and a point-to-line ICP of the
+two scans alone (the replay's scan matcher for the log's scanner, seeded with the odometry; a
+relation whose match fails is left out). Grubbs' three-cornered hat
+(:mod:`slam.evaluation.reference_noise`) gives each one's error sd. Then the default
+``lineslam replay LOG --relations R`` (in process, for the joint covariances) is scored by its
+relative-pose NEES per span bin, as it is and with the reference's estimated error added to
+each relation's covariance. Writes the ``slam.reference_noise`` section of
+``benchmarks/results.json``; skips when ../shared/datasets is absent."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from bench_features import RESULTS, write_section
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+LOGS = ("aces", "fr079", "intel")
+
+
+def sd_row(variance) -> dict:
+    """Variances (x, y m², θ rad²) as sds in cm and degrees (nan where an estimate is < 0)."""
+    v = np.asarray(variance, dtype=float)
+    sd = np.sqrt(np.where(v >= 0, v, np.nan))
+    return {"x_cm": 100 * sd[0], "y_cm": 100 * sd[1], "theta_deg": math.degrees(sd[2])}
+
+
+def measure(name: str, max_span: float) -> dict:
+    from sensors.carmen import read_carmen
+    from slam.config import resolve
+    from slam.core.se2 import relative_poses
+    from slam.evaluation.reference_noise import nees_with_reference, reference_noise
+    from slam.evaluation.relations import (
+        DEFAULT_TOLERANCE,
+        matched_pairs,
+        nees_by_span,
+        read_relations,
+        relative_nees,
+    )
+    from slam.frontend.scan_matching import conjugate, laser_points
+    from slam.jobs.replay import log_extraction, replay_log
+
+    log = read_carmen(DATASETS / "carmen-raw" / f"{name}.clf.bz2")
+    relations = read_relations(DATASETS / "relations" / f"{name}.relations")
+    config = resolve("replay", None, {}, None)
+    extraction, _ = log_extraction(log, config.noise, config.extraction.scanner)
+    matcher = config.front_end.matcher(extraction.systematic.q_r)
+    T_robot_laser = log.T_robot_laser
+    T_laser_robot = T_robot_laser.inverse()
+    stamps = np.array([r.scan.stamp for r in log.readings])
+    odometry = np.array([r.T_world_robot for r in log.readings])
+    i, j, ok = matched_pairs(stamps, relations, DEFAULT_TOLERANCE, 0.0)
+    span = np.abs(relations.t2 - relations.t1)
+    short = np.flatnonzero(ok & (span < max_span) & (i != j))
+    ref, odo, icp = [], [], []
+    for k in short:
+        a, b = i[k], j[k]
+        d_odo = relative_poses(odometry[a][None], odometry[b][None])[0]
+        seed, _ = conjugate(T_laser_robot, d_odo)
+        src = laser_points(log.readings[b].scan, matcher.min_range)
+        dst = laser_points(log.readings[a].scan, matcher.min_range)
+        x, _, _, pairs, score = matcher.match(src, dst, seed)
+        if pairs < matcher.min_pairs or score > matcher.max_score:
+            continue
+        d_icp, _ = conjugate(T_robot_laser, x)
+        ref.append(relations.delta[k])
+        odo.append(d_odo)
+        icp.append(np.asarray(d_icp))
+    hat = reference_noise(np.array(ref), np.array(odo), np.array(icp))
+    var_ref = hat["variance"]["reference"]
+
+    started = time.perf_counter()
+    result, summary, _, slam = replay_log(log, config, "log", relations=relations)
+    runtime = time.perf_counter() - started
+    i, j, ok = matched_pairs(result.stamps, relations, DEFAULT_TOLERANCE, 0.0)
+    pairs = np.column_stack((i[ok], j[ok]))
+    est, covs = slam.estimator.relative_poses(pairs)
+    spans = relations.t2[ok] - relations.t1[ok]
+    defined = pairs[:, 0] != pairs[:, 1]
+    plain = relative_nees(relations.delta[ok], est, covs)
+    counted = nees_with_reference(relations.delta[ok], est, covs, var_ref)
+    plain[~defined] = counted[~defined] = np.nan
+
+    def bins(values):
+        return [
+            {"span_s": b["span_s"], "count": b["count"], "in_95": b.get("in_interval_fraction")}
+            for b in nees_by_span(spans, values)
+        ]
+
+    def overall(values):
+        from slam.evaluation.relations import nees_summary
+
+        s = nees_summary(values)
+        return {"mean": s["mean"], "median": s["median"], "in_95": s["in_interval_fraction"]}
+
+    return {
+        "log": name,
+        "short_relations": int(short.size),
+        "measured": hat["count"],
+        "max_span_s": max_span,
+        "sd": {who: sd_row(v) for who, v in hat["variance"].items()},
+        "replay": {
+            "trans_abs_mean_m": summary["relations"]["trans_abs_mean_m"],
+            "runtime_s": runtime,
+            "nees": overall(plain),
+            "nees_by_span": bins(plain),
+            "nees_reference_counted": overall(counted),
+            "nees_by_span_reference_counted": bins(counted),
+        },
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--logs", default=",".join(LOGS))
+    parser.add_argument("--max-span", type=float, default=1.0)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args()
+    if not DATASETS.is_dir():
+        print(f"skipped: {DATASETS} is absent")
+        return
+    names = args.logs.split(",")
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    with ProcessPoolExecutor(args.workers) as pool:
+        runs = list(pool.map(measure, names, [args.max_span] * len(names)))
+    for run in runs:
+        sd, r = run["sd"], run["replay"]
+        print(
+            f"{run['log']}: {run['measured']} of {run['short_relations']} relations under "
+            f"{run['max_span_s']:g} s; sd reference "
+            f"{sd['reference']['x_cm']:.2f}/{sd['reference']['y_cm']:.2f} cm "
+            f"{sd['reference']['theta_deg']:.3f} deg, odometry "
+            f"{sd['odometry']['x_cm']:.2f}/{sd['odometry']['y_cm']:.2f} cm "
+            f"{sd['odometry']['theta_deg']:.3f} deg, scan matching "
+            f"{sd['scan_matching']['x_cm']:.2f}/{sd['scan_matching']['y_cm']:.2f} cm "
+            f"{sd['scan_matching']['theta_deg']:.3f} deg; NEES in 95 %: "
+            f"{r['nees']['in_95']:.3f} as it is, {r['nees_reference_counted']['in_95']:.3f} "
+            "with the reference's error; by span "
+            + ", ".join(
+                f"{a['in_95']:.2f}/{b['in_95']:.2f}"
+                for a, b in zip(r["nees_by_span"], r["nees_by_span_reference_counted"], strict=True)
+            )
+        )
+    if not args.no_write:
+        section = {
+            "measured_with": "python benchmarks/bench_reference_noise.py "
+            f"--max-span {args.max_span:g} (lineslam replay's defaults)",
+            "method": "Grubbs' three-cornered hat over the relations under max-span: the "
+            "reference, the log's odometry, an ICP of the two scans alone",
+            "utc_start": started,
+            "utc_end": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "runs": runs,
+        }
+        write_section(RESULTS, "slam.reference_noise", section)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
