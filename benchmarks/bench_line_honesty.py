@@ -1,6 +1,7 @@
 """Benchmark of line honesty: how many extracted lines lie outside their own 3σ ellipse.
 
-Every 2nd pose of each scenario's path (seed 1) is simulated with the scenario's own scanner
+Every pose of each scenario's path (seeds 1, 2 and 3: enough lines that 1 % outside is told
+from 0.27 %) is simulated with the scenario's own scanner
 model and with that scanner's systematic errors removed (``ScannerErrorModel.ideal``: noise and
 5 cm quanta stay), and the lines extracted at the defaults, with and without the end-beam rule
 (``ExtractionConfig.own_beams``), are scored against the true lines of the walls their beams
@@ -8,7 +9,7 @@ hit (:mod:`slam.evaluation.line_honesty`): the fraction outside the χ²(2) 99.7
 (11.83) under the naive and the inflated policy. An honest covariance has 0.27 % outside.
 
 Writes the ``features.line_honesty`` section of ``benchmarks/results.json``. Usage:
-``python benchmarks/bench_line_honesty.py [--every N] [--seed S] [--out PATH]``.
+``python benchmarks/bench_line_honesty.py [--every N] [--seeds S,S,...] [--out PATH]``.
 """
 
 from __future__ import annotations
@@ -21,17 +22,18 @@ from bench_features import RESULTS, machine, write_section
 
 from features import ExtractionConfig
 from scenarios.library import build_scenario, list_scenarios
-from slam.evaluation.line_honesty import THREE_SIGMA_CHI2, score_lines
+from slam.evaluation.line_honesty import THREE_SIGMA_CHI2, LineScores, score_lines
 
 POLICIES = ("naive", "inflated")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--every", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--every", type=int, default=1)
+    parser.add_argument("--seeds", default="1,2,3")
     parser.add_argument("--out", default=RESULTS)
     args = parser.parse_args()
+    seeds = [int(x) for x in args.seeds.split(",")]
     start = datetime.now(UTC)
     rows = []
     for name in (s["name"] for s in list_scenarios()):
@@ -41,8 +43,9 @@ def main() -> None:
             if scanner == "ideal":
                 scenario = dataclasses.replace(base, scanner=base.scanner.ideal())
             for own in (True, False):
-                s = score_lines(
-                    scenario, ExtractionConfig(own_beams=own), POLICIES, args.every, args.seed
+                config = ExtractionConfig(own_beams=own)
+                s = LineScores.joined(
+                    [score_lines(scenario, config, POLICIES, args.every, seed) for seed in seeds]
                 )
                 row = {"scenario": name, "scanner": scanner, "own_beams": own, **s.summary()}
                 rows.append(row)
@@ -58,7 +61,7 @@ def main() -> None:
         "features.line_honesty",
         {
             "measured_with": f"python benchmarks/bench_line_honesty.py --every {args.every} "
-            f"--seed {args.seed}",
+            f"--seeds {args.seeds}",
             "threshold_chi2": THREE_SIGMA_CHI2,
             "runs": rows,
             "machine": machine(),

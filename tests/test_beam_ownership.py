@@ -130,3 +130,20 @@ def test_a_constant_range_offset_does_not_cut_a_walls_own_grazing_beams():
         r = wall_ranges(bearings) + 0.05 + rng.normal(0.0, 0.005, bearings.size)
         cut += the_wall(extract_lines(Scan(bearings, r), cfg)).n_points < bearings.size
     assert cut <= 2
+
+
+def test_scores_of_several_seeds_join_into_one_set():
+    # two seeds' scores joined: every line kept in order, and the fraction outside 3 sigma is
+    # the line-weighted mean of the two (a known answer from the parts themselves)
+    from scenarios.library import build_scenario
+    from slam.evaluation.line_honesty import LineScores, score_lines
+
+    scenario = build_scenario("corridor")
+    parts = [score_lines(scenario, ExtractionConfig(), every=10, seed=s) for s in (1, 2)]
+    joined = LineScores.joined(parts)
+    n = [p.errors.shape[0] for p in parts]
+    assert joined.errors.shape == (sum(n), 2)
+    np.testing.assert_array_equal(joined.errors[n[0] :], parts[1].errors)
+    np.testing.assert_array_equal(joined.nees["inflated"][: n[0]], parts[0].nees["inflated"])
+    expected = sum(p.outside("naive") * k for p, k in zip(parts, n, strict=True)) / sum(n)
+    assert joined.outside("naive") == pytest.approx(expected, abs=1e-12)

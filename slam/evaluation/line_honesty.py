@@ -41,6 +41,16 @@ class LineScores:
     n_points: np.ndarray
     purity: np.ndarray
 
+    @classmethod
+    def joined(cls, parts: list[LineScores]) -> LineScores:
+        """The scores of several sets of scans (seeds) as one."""
+        return cls(
+            np.concatenate([p.errors for p in parts]).reshape(-1, 2),
+            {k: np.concatenate([p.nees[k] for p in parts]) for k in parts[0].nees},
+            np.concatenate([p.n_points for p in parts]),
+            np.concatenate([p.purity for p in parts]),
+        )
+
     def outside(self, policy: str) -> float:
         """The fraction of lines outside their 3σ ellipse under ``policy``."""
         values = self.nees[policy]
