@@ -69,6 +69,8 @@ class Emulator:
         self.stop_event = threading.Event()
         self.parser = pls.TelegramParser(from_scanner=False)
         self.power_on_at = None  # when a reset scanner has booted and sends its 90
+        self._idle = threading.Event()  # set while no serve() loop runs (in any thread)
+        self._idle.set()
 
     def _mismatched(self) -> bool:
         """The host listens at another baud rate: it would receive noise."""
@@ -170,6 +172,13 @@ class Emulator:
 
     def serve(self) -> None:
         """Answer commands and stream scans until :meth:`stop`."""
+        self._idle.clear()
+        try:
+            self._serve()
+        finally:
+            self._idle.set()
+
+    def _serve(self) -> None:
         next_scan = time.monotonic()
         while not self.stop_event.is_set():
             ready, _, _ = select.select([self.master], [], [], 0.005)
@@ -198,10 +207,11 @@ class Emulator:
         self.stop_event.set()
 
     def close(self) -> None:
+        """Stop serving and close the pty. The serving loop, in whatever thread it runs, is
+        out before its descriptors close: a loop still reading a closed descriptor's number
+        would read whatever file the process opens next under it."""
         self.stop()
-        thread = getattr(self, "thread", None)
-        if thread is not None:
-            thread.join(timeout=2.0)
+        self._idle.wait(timeout=2.0)
         for fd in (self.master, self.slave):
             try:
                 os.close(fd)

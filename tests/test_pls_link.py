@@ -626,3 +626,38 @@ def test_under_heavy_noise_every_session_finishes_its_scans(seed):
         driver.close()
         emulator.close()
     assert len(got) == 100
+
+
+def test_a_closed_emulator_reads_nothing_under_its_old_descriptor(tmp_path):
+    """An emulator served from a thread of the caller's own (not :meth:`Emulator.start`) and
+    closed from another: close() returns only when the serving loop is out, so a file the
+    process opens next, under the pty's freed descriptor number, is read whole by its reader
+    (a loop still selecting on that number read the first 4 kB of a session's summary.json;
+    with close() not waiting for the loop this test lost 4,096 of 12,000 bytes within 50
+    attempts, measured)."""
+    import os
+    import threading
+    import time
+
+    payload = b"".join(b"%05d " % i for i in range(2000))  # 12 kB, more than one read of it
+    for attempt in range(50):
+        emulator = Emulator(iter(()), baud=500000)
+        threading.Thread(target=emulator.serve, daemon=True).start()
+        host = os.open(emulator.path, os.O_RDWR | os.O_NOCTTY)  # a host that hangs up
+        time.sleep(0.01)  # the loop is serving
+        os.close(host)
+        master = emulator.master
+        emulator.close()
+        path = tmp_path / f"file{attempt}"
+        path.write_bytes(payload)
+        fd = os.open(path, os.O_RDONLY)
+        time.sleep(0.01)  # time enough for a stale loop's next read
+        try:
+            got = b""
+            while chunk := os.read(fd, 1 << 16):
+                got += chunk
+        finally:
+            os.close(fd)
+        assert got == payload, (
+            f"attempt {attempt}: {len(got)} of {len(payload)} bytes (fd {fd}, pty {master})"
+        )
