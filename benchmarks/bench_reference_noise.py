@@ -1,14 +1,19 @@
 """Benchmark of the reference relations' own error on the raw Freiburg logs, and of the default
 replay's relative-pose consistency with it counted.
 
-For every relation spanning less than ``--max-span`` seconds, three independent measurements of
-the same relative pose: the reference, the log's wheel odometry, and a point-to-line ICP of the
-two scans alone (the replay's scan matcher for the log's scanner, seeded with the odometry; a
-relation whose match fails is left out). Grubbs' three-cornered hat
-(:mod:`slam.evaluation.reference_noise`) gives each one's error sd. Then the default
-``lineslam replay LOG --relations R`` (in process, for the joint covariances) is scored by its
-relative-pose NEES per span bin, as it is and with the reference's estimated error added to
-each relation's covariance. Writes the ``slam.reference_noise`` section of
+For every relation spanning less than ``--max-span`` seconds, three measurements of the same
+relative pose: the reference, the log's wheel odometry, and a point-to-line ICP of the two scans
+alone (the replay's scan matcher for the log's scanner; a relation whose match fails is left
+out). Grubbs' three-cornered hat (:mod:`slam.evaluation.reference_noise`) gives each one's error
+sd. An ICP's answer depends on its seed where the scans constrain it weakly (along a corridor),
+and shares the seed's error there: seeded with the odometry it shares the odometry's, which the
+hat counts to the reference; seeded with the reference it shares the reference's, which the hat
+counts to the odometry. Both are run, and the two estimates of the reference's error bracket
+it. Then the default ``lineslam replay LOG --relations R`` (in process, for the joint
+covariances) is scored by its relative-pose NEES per span bin, as it is and with the lower of
+the two estimates of the reference's error (per component) added to each relation's
+covariance, whatever its span (the reference's error is taken not to grow with the span).
+Writes the ``slam.reference_noise`` section of
 ``benchmarks/results.json``; skips when ../shared/datasets is absent."""
 
 from __future__ import annotations
@@ -28,10 +33,15 @@ LOGS = ("aces", "fr079", "intel")
 
 
 def sd_row(variance) -> dict:
-    """Variances (x, y m², θ rad²) as sds in cm and degrees (nan where an estimate is < 0)."""
-    v = np.asarray(variance, dtype=float)
-    sd = np.sqrt(np.where(v >= 0, v, np.nan))
-    return {"x_cm": 100 * sd[0], "y_cm": 100 * sd[1], "theta_deg": math.degrees(sd[2])}
+    """Variances (x, y m², θ rad²) as sds in cm and degrees (None where an estimate is < 0:
+    two of the three errors are correlated)."""
+    v = [float(x) for x in variance]
+    sd = [math.sqrt(x) if x >= 0 else None for x in v]
+    return {
+        "x_cm": None if sd[0] is None else 100 * sd[0],
+        "y_cm": None if sd[1] is None else 100 * sd[1],
+        "theta_deg": None if sd[2] is None else math.degrees(sd[2]),
+    }
 
 
 def measure(name: str, max_span: float) -> dict:
@@ -61,22 +71,26 @@ def measure(name: str, max_span: float) -> dict:
     i, j, ok = matched_pairs(stamps, relations, DEFAULT_TOLERANCE, 0.0)
     span = np.abs(relations.t2 - relations.t1)
     short = np.flatnonzero(ok & (span < max_span) & (i != j))
-    ref, odo, icp = [], [], []
-    for k in short:
-        a, b = i[k], j[k]
-        d_odo = relative_poses(odometry[a][None], odometry[b][None])[0]
-        seed, _ = conjugate(T_laser_robot, d_odo)
-        src = laser_points(log.readings[b].scan, matcher.min_range)
-        dst = laser_points(log.readings[a].scan, matcher.min_range)
-        x, _, _, pairs, score = matcher.match(src, dst, seed)
-        if pairs < matcher.min_pairs or score > matcher.max_score:
-            continue
-        d_icp, _ = conjugate(T_robot_laser, x)
-        ref.append(relations.delta[k])
-        odo.append(d_odo)
-        icp.append(np.asarray(d_icp))
-    hat = reference_noise(np.array(ref), np.array(odo), np.array(icp))
-    var_ref = hat["variance"]["reference"]
+    hats = {}
+    for seeded_by in ("odometry", "reference"):
+        ref, odo, icp = [], [], []
+        for k in short:
+            a, b = i[k], j[k]
+            d_odo = relative_poses(odometry[a][None], odometry[b][None])[0]
+            seed, _ = conjugate(
+                T_laser_robot, d_odo if seeded_by == "odometry" else relations.delta[k]
+            )
+            src = laser_points(log.readings[b].scan, matcher.min_range)
+            dst = laser_points(log.readings[a].scan, matcher.min_range)
+            x, _, _, pairs, score = matcher.match(src, dst, seed)
+            if pairs < matcher.min_pairs or score > matcher.max_score:
+                continue
+            d_icp, _ = conjugate(T_robot_laser, x)
+            ref.append(relations.delta[k])
+            odo.append(d_odo)
+            icp.append(np.asarray(d_icp))
+        hats[seeded_by] = reference_noise(np.array(ref), np.array(odo), np.array(icp))
+    var_ref = np.clip(np.minimum(*(h["variance"]["reference"] for h in hats.values())), 0.0, None)
 
     started = time.perf_counter()
     result, summary, _, slam = replay_log(log, config, "log", relations=relations)
@@ -105,9 +119,15 @@ def measure(name: str, max_span: float) -> dict:
     return {
         "log": name,
         "short_relations": int(short.size),
-        "measured": hat["count"],
         "max_span_s": max_span,
-        "sd": {who: sd_row(v) for who, v in hat["variance"].items()},
+        "icp_seeded_by": {
+            seeded_by: {
+                "measured": h["count"],
+                "sd": {who: sd_row(v) for who, v in h["variance"].items()},
+            }
+            for seeded_by, h in hats.items()
+        },
+        "reference_sd_counted": sd_row(var_ref),
         "replay": {
             "trans_abs_mean_m": summary["relations"]["trans_abs_mean_m"],
             "runtime_s": runtime,
@@ -134,18 +154,26 @@ def main() -> None:
     with ProcessPoolExecutor(args.workers) as pool:
         runs = list(pool.map(measure, names, [args.max_span] * len(names)))
     for run in runs:
-        sd, r = run["sd"], run["replay"]
+        r = run["replay"]
+
+        def text(sd):
+            return ", ".join(
+                "-" if sd[key] is None else f"{sd[key]:.{digits}f}"
+                for key, digits in (("x_cm", 2), ("y_cm", 2), ("theta_deg", 3))
+            )
+
+        print(f"{run['log']}: {run['short_relations']} relations under {run['max_span_s']:g} s")
+        for seeded_by, h in run["icp_seeded_by"].items():
+            sd = h["sd"]
+            print(
+                f"  ICP seeded by the {seeded_by} ({h['measured']} matched): sd (x cm, y cm, "
+                f"theta deg) reference {text(sd['reference'])}; odometry "
+                f"{text(sd['odometry'])}; scan matching {text(sd['scan_matching'])}"
+            )
         print(
-            f"{run['log']}: {run['measured']} of {run['short_relations']} relations under "
-            f"{run['max_span_s']:g} s; sd reference "
-            f"{sd['reference']['x_cm']:.2f}/{sd['reference']['y_cm']:.2f} cm "
-            f"{sd['reference']['theta_deg']:.3f} deg, odometry "
-            f"{sd['odometry']['x_cm']:.2f}/{sd['odometry']['y_cm']:.2f} cm "
-            f"{sd['odometry']['theta_deg']:.3f} deg, scan matching "
-            f"{sd['scan_matching']['x_cm']:.2f}/{sd['scan_matching']['y_cm']:.2f} cm "
-            f"{sd['scan_matching']['theta_deg']:.3f} deg; NEES in 95 %: "
-            f"{r['nees']['in_95']:.3f} as it is, {r['nees_reference_counted']['in_95']:.3f} "
-            "with the reference's error; by span "
+            f"  NEES in 95 %: {r['nees']['in_95']:.3f} as it is, "
+            f"{r['nees_reference_counted']['in_95']:.3f} with the reference's error "
+            f"({text(run['reference_sd_counted'])}); by span "
             + ", ".join(
                 f"{a['in_95']:.2f}/{b['in_95']:.2f}"
                 for a, b in zip(r["nees_by_span"], r["nees_by_span_reference_counted"], strict=True)
@@ -156,7 +184,8 @@ def main() -> None:
             "measured_with": "python benchmarks/bench_reference_noise.py "
             f"--max-span {args.max_span:g} (lineslam replay's defaults)",
             "method": "Grubbs' three-cornered hat over the relations under max-span: the "
-            "reference, the log's odometry, an ICP of the two scans alone",
+            "reference, the log's odometry, an ICP of the two scans alone (seeded by the "
+            "odometry, and by the reference); the NEES counts the lower reference estimate",
             "utc_start": started,
             "utc_end": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "runs": runs,

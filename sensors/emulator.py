@@ -71,6 +71,8 @@ class Emulator:
         self.power_on_at = None  # when a reset scanner has booted and sends its 90
         self._idle = threading.Event()  # set while no serve() loop runs (in any thread)
         self._idle.set()
+        self._loops = 0  # serve() loops running
+        self._loops_lock = threading.Lock()
 
     def _mismatched(self) -> bool:
         """The host listens at another baud rate: it would receive noise."""
@@ -172,11 +174,16 @@ class Emulator:
 
     def serve(self) -> None:
         """Answer commands and stream scans until :meth:`stop`."""
-        self._idle.clear()
+        with self._loops_lock:
+            self._loops += 1
+            self._idle.clear()
         try:
             self._serve()
         finally:
-            self._idle.set()
+            with self._loops_lock:
+                self._loops -= 1
+                if self._loops == 0:
+                    self._idle.set()
 
     def _serve(self) -> None:
         next_scan = time.monotonic()

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from features import ExtractionConfig, Scan, extract_lines, wrap_angle
+from features import ExtractionConfig, LineslamError, Scan, extract_lines, wrap_angle
 from slam.evaluation.line_honesty import THREE_SIGMA_CHI2
 
 SIGMA = 0.01
@@ -145,5 +145,9 @@ def test_scores_of_several_seeds_join_into_one_set():
     assert joined.errors.shape == (sum(n), 2)
     np.testing.assert_array_equal(joined.errors[n[0] :], parts[1].errors)
     np.testing.assert_array_equal(joined.nees["inflated"][: n[0]], parts[0].nees["inflated"])
+    np.testing.assert_array_equal(joined.n_points, np.concatenate([p.n_points for p in parts]))
+    np.testing.assert_array_equal(joined.purity, np.concatenate([p.purity for p in parts]))
     expected = sum(p.outside("naive") * k for p, k in zip(parts, n, strict=True)) / sum(n)
     assert joined.outside("naive") == pytest.approx(expected, abs=1e-12)
+    with pytest.raises(LineslamError, match="at least one"):
+        LineScores.joined([])

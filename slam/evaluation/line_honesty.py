@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from features import ExtractionConfig, NoisePolicy, Pose2, wrap_angle
+from features import ExtractionConfig, LineslamError, NoisePolicy, Pose2, wrap_angle
 from features.extraction import SharedExtraction
 from features.geometry import line_to_child
 from scenarios.library import Scenario
@@ -44,6 +44,8 @@ class LineScores:
     @classmethod
     def joined(cls, parts: list[LineScores]) -> LineScores:
         """The scores of several sets of scans (seeds) as one."""
+        if not parts:
+            raise LineslamError("joining line scores needs at least one set of them")
         return cls(
             np.concatenate([p.errors for p in parts]).reshape(-1, 2),
             {k: np.concatenate([p.nees[k] for p in parts]) for k in parts[0].nees},

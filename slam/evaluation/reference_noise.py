@@ -14,12 +14,13 @@ instruments and product variability", J. Am. Stat. Assoc. 43, 1948)::
     var(a) = (V(a−b) + V(a−c) − V(b−c)) / 2,  and the same for b and c by symmetry.
 
 For the relations spanning less than a second, the three are the reference, the wheel
-odometry and a scan match of the two scans alone (each made independently of the mapping).
-The method assumes their errors independent; an error that two of them share drops out of
-their difference and is given to the third, so the reference's figure is the part of its
-error that neither the odometry nor the scan match shares: a lower bound on its error against
-the truth. (A negative estimate says that the assumption fails for that quantity: two of the
-errors are correlated.)
+odometry and a scan match of the two scans alone (none of them made by the mapping). The
+method assumes their errors independent. An error that two of them share moves the figures:
+``var(a)`` comes out as ``var(a) + cov(b, c) − cov(a, b) − cov(a, c)``, so an error the
+odometry and the scan match share (a match seeded with the odometry keeps some of the seed's
+error where the scans constrain it weakly) is counted to the reference, and one the reference
+and the scan match share is counted to the odometry. The figures are estimates under that
+assumption, not bounds. (A negative estimate says that it fails for that quantity.)
 
 :func:`nees_with_reference` is the relative-pose NEES of :func:`relative_nees` with the
 reference's own covariance added to the estimate's: the consistency of an estimate against a
