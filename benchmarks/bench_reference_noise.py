@@ -53,8 +53,8 @@ def measure(name: str, max_span: float) -> dict:
         DEFAULT_TOLERANCE,
         matched_pairs,
         nees_by_span,
+        nees_summary,
         read_relations,
-        relative_nees,
     )
     from slam.frontend.scan_matching import conjugate, laser_points
     from slam.jobs.replay import log_extraction, replay_log
@@ -71,19 +71,21 @@ def measure(name: str, max_span: float) -> dict:
     i, j, ok = matched_pairs(stamps, relations, DEFAULT_TOLERANCE, 0.0)
     span = np.abs(relations.t2 - relations.t1)
     short = np.flatnonzero(ok & (span < max_span) & (i != j))
+    pairs = []  # (relation, odometry's relative pose, the two scans' points), once
+    for k in short:
+        a, b = i[k], j[k]
+        d_odo = relative_poses(odometry[a][None], odometry[b][None])[0]
+        src = laser_points(log.readings[b].scan, matcher.min_range)
+        dst = laser_points(log.readings[a].scan, matcher.min_range)
+        pairs.append((k, d_odo, src, dst))
     hats = {}
     for seeded_by in ("odometry", "reference"):
         ref, odo, icp = [], [], []
-        for k in short:
-            a, b = i[k], j[k]
-            d_odo = relative_poses(odometry[a][None], odometry[b][None])[0]
-            seed, _ = conjugate(
-                T_laser_robot, d_odo if seeded_by == "odometry" else relations.delta[k]
-            )
-            src = laser_points(log.readings[b].scan, matcher.min_range)
-            dst = laser_points(log.readings[a].scan, matcher.min_range)
-            x, _, _, pairs, score = matcher.match(src, dst, seed)
-            if pairs < matcher.min_pairs or score > matcher.max_score:
+        for k, d_odo, src, dst in pairs:
+            guess = d_odo if seeded_by == "odometry" else relations.delta[k]
+            seed, _ = conjugate(T_laser_robot, guess)
+            x, _, _, n, score = matcher.match(src, dst, seed)
+            if not matcher.good(n, score):
                 continue
             d_icp, _ = conjugate(T_robot_laser, x)
             ref.append(relations.delta[k])
@@ -95,26 +97,23 @@ def measure(name: str, max_span: float) -> dict:
     started = time.perf_counter()
     result, summary, _, slam = replay_log(log, config, "log", relations=relations)
     runtime = time.perf_counter() - started
+    # against the references as they are: the replay's own figures; with their error counted:
+    # the same relative poses and covariances, the reference's variance added
     i, j, ok = matched_pairs(result.stamps, relations, DEFAULT_TOLERANCE, 0.0)
-    pairs = np.column_stack((i[ok], j[ok]))
-    est, covs = slam.estimator.relative_poses(pairs)
-    spans = relations.t2[ok] - relations.t1[ok]
-    defined = pairs[:, 0] != pairs[:, 1]
-    plain = relative_nees(relations.delta[ok], est, covs)
+    steps = np.column_stack((i[ok], j[ok]))
+    est, covs = slam.estimator.relative_poses(steps)
     counted = nees_with_reference(relations.delta[ok], est, covs, var_ref)
-    plain[~defined] = counted[~defined] = np.nan
+    counted[steps[:, 0] == steps[:, 1]] = np.nan  # both stamps on one pose: no relative pose
+    spans = relations.t2[ok] - relations.t1[ok]
 
-    def bins(values):
+    def brief(s):
+        return {"mean": s["mean"], "median": s["median"], "in_95": s["in_interval_fraction"]}
+
+    def bins(by_span):
         return [
             {"span_s": b["span_s"], "count": b["count"], "in_95": b.get("in_interval_fraction")}
-            for b in nees_by_span(spans, values)
+            for b in by_span
         ]
-
-    def overall(values):
-        from slam.evaluation.relations import nees_summary
-
-        s = nees_summary(values)
-        return {"mean": s["mean"], "median": s["median"], "in_95": s["in_interval_fraction"]}
 
     return {
         "log": name,
@@ -131,10 +130,10 @@ def measure(name: str, max_span: float) -> dict:
         "replay": {
             "trans_abs_mean_m": summary["relations"]["trans_abs_mean_m"],
             "runtime_s": runtime,
-            "nees": overall(plain),
-            "nees_by_span": bins(plain),
-            "nees_reference_counted": overall(counted),
-            "nees_by_span_reference_counted": bins(counted),
+            "nees": brief(summary["relations"]["nees"]),
+            "nees_by_span": bins(summary["relations"]["nees_by_span"]),
+            "nees_reference_counted": brief(nees_summary(counted)),
+            "nees_by_span_reference_counted": bins(nees_by_span(spans, counted)),
         },
     }
 

@@ -200,16 +200,15 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    import os
 
     from tqdm import tqdm
 
     from scenarios.library import build_scenario
     from slam.io.report import compare_markdown, describe_compare
-    from slam.jobs.compare import RunTask, aggregate, make_executor, run_sweep
+    from slam.jobs.compare import RunTask, aggregate, local_cores, make_executor, run_sweep
     from viz.compare_figures import write_compare_figures
 
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    workers = args.workers if args.workers is not None else local_cores()
     config = _config(args)
     build_scenario(args.scenario)  # a clear error for an unknown name, before any work
     pairs = tuple((b, n) for b in args.backends for n in args.noise)

@@ -31,8 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from features import LineslamError, wrap_angle
-from slam.evaluation.relations import relative_nees
+from features import LineslamError
+from slam.evaluation.relations import pose_difference, relative_nees
 
 
 class ReferenceNoiseError(LineslamError):
@@ -53,14 +53,6 @@ def three_cornered_hat(
         )
     v_ab, v_ac, v_bc = (np.var(x, axis=0, ddof=1) for x in d)
     return (v_ab + v_ac - v_bc) / 2.0, (v_ab + v_bc - v_ac) / 2.0, (v_ac + v_bc - v_ab) / 2.0
-
-
-def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 3) ``a − b`` of relative poses (x, y, θ), θ wrapped: the error convention of
-    :func:`slam.evaluation.relations.relative_nees`."""
-    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    d[:, 2] = wrap_angle(d[:, 2])
-    return d
 
 
 def reference_noise(reference: np.ndarray, odometry: np.ndarray, matched: np.ndarray) -> dict:

@@ -217,11 +217,18 @@ def evaluate_relations(
     return out
 
 
+def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3) ``a − b`` of relative poses (x, y, θ), θ wrapped: the error of an estimate
+    ``a`` against ``b`` as :func:`relative_nees` takes it."""
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    d[:, 2] = wrap_angle(d[:, 2])
+    return d
+
+
 def relative_nees(true_delta: np.ndarray, est_delta: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """(N,) NEES of N estimated relative poses (x, y, θ) with (N, 3, 3) covariances against
     the true ones (module docstring); nan where a covariance is singular."""
-    e = np.asarray(est_delta, dtype=float) - np.asarray(true_delta, dtype=float)
-    e[:, 2] = wrap_angle(e[:, 2])
+    e = pose_difference(est_delta, true_delta)
     out = np.full(len(e), np.nan)
     for n in range(len(e)):
         try:

@@ -252,7 +252,7 @@ class LoopCloser:
                 )
             else:
                 x, H, sigma2, pairs, score = m.match(src, ref, seed)
-            if pairs >= m.min_pairs and score <= m.max_score and (best is None or score < best[4]):
+            if m.good(pairs, score) and (best is None or score < best[4]):
                 best = (x, H, sigma2, pairs, score)
         if best is None:
             return None

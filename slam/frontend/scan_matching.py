@@ -224,6 +224,10 @@ class ScanMatchConfig:
         }
         return cls(**{**values, **overrides})
 
+    def good(self, pairs: int, score: float) -> bool:
+        """Whether a match of ``pairs`` pairs and ``score`` is one: enough pairs, a low score."""
+        return pairs >= self.min_pairs and score <= self.max_score
+
     def match(
         self, src, ref, seed, max_distance: float | None = None, iterations: int | None = None
     ):
@@ -323,11 +327,7 @@ class ScanMatcher:
             seeds.append(min(brief, key=lambda m: m[4])[0])
         for seed in seeds:
             x, H, sigma2, pairs, score = cfg.match(points, self.reference, seed)
-            if (
-                pairs >= cfg.min_pairs
-                and score <= cfg.max_score
-                and (best is None or score < best[4])
-            ):
+            if cfg.good(pairs, score) and (best is None or score < best[4]):
                 best = (x, H, sigma2, pairs, score)
         if best is None:
             self.counts["odometry"] += 1

@@ -11,6 +11,7 @@ task whose *worker* died is resubmitted."""
 from __future__ import annotations
 
 import math
+import os
 import traceback
 import warnings
 from dataclasses import dataclass, field, replace
@@ -219,6 +220,13 @@ def bias_statistics(biases: list[dict]) -> dict:
             else None,
         }
     return out
+
+
+def local_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system has one): the
+    default number of local worker processes."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity else os.cpu_count() or 1
 
 
 def make_executor(workers: int = 1, scheduler: str | None = None, dask_local: int | None = None):

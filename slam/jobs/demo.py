@@ -12,7 +12,6 @@ first; each row's runtime is its own run's.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -25,6 +24,7 @@ from slam.config import SlamConfig
 from slam.evaluation.metrics import summarize
 from slam.io.outputs import run_trace, write_json
 from slam.io.report import demo_report, demo_table
+from slam.jobs.compare import local_cores
 from slam.line_slam import build_line_slam
 from slam.pipeline import Observers, ProgressObserver, run
 from slam.sources import SimulatedSource
@@ -130,9 +130,8 @@ def run_demo(
     base = replace(base, ekf=replace(base.ekf, engine=ekf_engine))
     from viz.slam_figures import write_demo_figures
 
-    if workers is None:  # the cores this process may run on
-        affinity = getattr(os, "sched_getaffinity", None)
-        workers = len(affinity(0)) if affinity else os.cpu_count() or 1
+    if workers is None:
+        workers = local_cores()
     rows = run_rows(
         DEFAULT_SCENARIO, seed, steps, backends, policies, quiet, version, base, workers
     )
