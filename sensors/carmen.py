@@ -416,3 +416,26 @@ def move_log(src: str | Path, dst: str | Path, T_new_old: Pose2) -> int:
         reason = getattr(exc, "strerror", None) or str(exc)
         raise CarmenError(f"cannot move CARMEN log {src}: {reason}") from None
     return count
+
+
+def thin_log(src: str | Path, dst: str | Path, every: int) -> int:
+    """Write the CARMEN log ``src`` (plain or compressed) to ``dst`` (plain text) with only
+    every ``every``-th laser line (``FLASER``, ``ROBOTLASER1``; the first kept) and every other
+    line as it was: the same run logged at a lower scan rate, as a log of one scan in 0.7 s
+    has it. Returns the number of laser lines kept."""
+    if not (isinstance(every, int) and every >= 1):
+        raise CarmenError(f"thinning keeps every n-th scan, n >= 1; got {every!r}")
+    seen = kept = 0
+    try:
+        with open_text(src) as fh, open(dst, "w", encoding="utf-8") as out:
+            for line in fh:
+                if line.split(maxsplit=1)[:1] in (["FLASER"], ["ROBOTLASER1"]):
+                    seen += 1
+                    if (seen - 1) % every:
+                        continue
+                    kept += 1
+                out.write(line)
+    except READ_ERRORS as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+        raise CarmenError(f"cannot thin CARMEN log {src}: {reason}") from None
+    return kept

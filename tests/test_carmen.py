@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from features import Pose2
-from sensors.carmen import CarmenError, choose_clock, flaser_bearings, is_carmen, read_carmen
+from sensors.carmen import (
+    CarmenError,
+    choose_clock,
+    flaser_bearings,
+    is_carmen,
+    read_carmen,
+    thin_log,
+)
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 CARMEN = DATASETS / "carmen"
@@ -314,3 +321,25 @@ def test_refusals_are_counted_by_reason(tmp_path):
     path.write_text(flaser([1.0] * 5) + "FLASER 1 1.0 0 0 0 0 0 0 0 h 0\n" * 3 + "FLASER x\n")
     counts = read_carmen(path).report()["refused_by_reason"]
     assert sum(counts.values()) == 4 and max(counts.values()) == 3
+
+
+def test_a_thinned_log_keeps_every_nth_scan_and_every_other_line(tmp_path):
+    """Seven scans (FLASER and ROBOTLASER1 mixed) with ODOM lines between them, thinned to
+    every 3rd: scans 1, 4 and 7 are kept, in order with their own stamps, and every ODOM,
+    PARAM and comment line stays."""
+    lines = ["# c\n", "PARAM robot_frontlaser_offset 0.25 host 0\n"]
+    for k in range(7):
+        lines.append(f"ODOM {k} 0 0 0 0 0 {k + 0.5:.6f} host {k + 0.5:.6f}\n")
+        if k % 2:
+            lines.append(robotlaser([1.0] * 5, -1.5, 0.75, 30, (k, 0, 0), (k, 0, 0), float(k)))
+        else:
+            lines.append(flaser([1.0] * 5, (k, 0, 0), (k, 0, 0), float(k)))
+    src, dst = tmp_path / "a.log", tmp_path / "thin.log"
+    src.write_text("".join(lines))
+    assert thin_log(src, dst, 3) == 3
+    log = read_carmen(dst)
+    assert [r.scan.stamp for r in log.readings] == [0.0, 3.0, 6.0]
+    assert len(log.odometry) == 7 and log.params
+    assert thin_log(src, dst, 1) == 7 and dst.read_text() == src.read_text()
+    with pytest.raises(CarmenError):
+        thin_log(src, dst, 0)

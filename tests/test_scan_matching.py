@@ -49,11 +49,11 @@ ROOM = np.concatenate(
 )
 
 
-def scans_of_a_room(scanner: ScannerErrorModel, T_a: Pose2, T_b: Pose2, rng):
-    """Two PLS scans of :data:`ROOM` from the laser poses T_a and T_b."""
+def scans_of_a_room(scanner: ScannerErrorModel, T_a: Pose2, T_b: Pose2, rng, interval=0.0):
+    """Two PLS scans of :data:`ROOM` from the laser poses T_a and T_b, ``interval`` s apart."""
     walls = ROOM
     pls = SimulatedPLS(scanner)
-    return pls.measure(walls, T_a, rng).scan, pls.measure(walls, T_b, rng).scan
+    return pls.measure(walls, T_a, rng).scan, pls.measure(walls, T_b, rng, interval).scan
 
 
 def match(scan_a, scan_b, seed):
@@ -221,3 +221,64 @@ def test_turned_seeds_find_a_turn_that_neither_seed_is_near():
     assert counts["odometry"] == 1 and np.array_equal(lost, np.zeros(3))
     assert abs(math.degrees(delta[2]) - 35.0) < 0.2
     np.testing.assert_allclose(delta[:2], step[:2], atol=0.02)  # twice the 1 cm floor
+
+
+def test_the_score_counts_only_what_the_reference_could_have_seen():
+    """A scanner turned 90° on the spot: half its points lie outside the 180° the first scan
+    saw, and cannot pair however right the match is. Scored over all points (as a closing
+    match is) they count as misses, half of ``score_clip²``, which refuses the
+    match; scored within the reference's bearings the exact ranges score ~0 and the match is
+    good. The pose found is the same either way (to 1e-6)."""
+    scanner = build_scenario("office").scanner.ideal().noiseless()
+    T_a = Pose2(2.0, 2.0, 0.0)
+    step = np.array([0.0, 0.0, math.radians(90.0)])
+    scan_a, scan_b = scans_of_a_room(
+        scanner, T_a, T_a.compose(Pose2(*step)), np.random.default_rng(0)
+    )
+    out = {}
+    for in_view in (False, True):
+        cfg = ScanMatchConfig(score_in_view=in_view)
+        src, ref = laser_points(scan_b, cfg.min_range), laser_points(scan_a, cfg.min_range)
+        out[in_view] = cfg.match(src, ref, step + [0.03, -0.02, 0.02]), cfg
+    (x_all, *_, score_all), cfg_all = out[False]
+    (x_view, _, _, pairs, score_view), cfg_view = out[True]
+    np.testing.assert_allclose(x_all, x_view, atol=1e-6)
+    np.testing.assert_allclose(x_view, step, atol=1e-5)
+    assert score_all > cfg_all.score_clip**2 / 3 and not cfg_all.good(pairs, score_all)
+    assert score_view < 1e-5 and cfg_view.good(pairs, score_view)
+
+
+@pytest.mark.parametrize("interval", [0.2, 0.7])
+def test_a_turn_the_wheels_missed_is_rescued_between_scans_far_apart(interval):
+    """A 45° turn whose wheels report 15° (they slipped): neither seed (the odometry's, and
+    the last increment, none) reaches the match's basin (about 25° wide in this room). 0.7 s
+    apart (a log of few scans a second) the rescue's turned seeds find the turn within 0.2°
+    (0.14° measured) and 2 cm
+    (twice the floor); 0.2 s apart (a scanner's own rate) no rescue is tried and the
+    odometry is used, as before."""
+    rng = np.random.default_rng(3)
+    T_a = Pose2(1.0, 2.0, 0.2)
+    step = np.array([0.05, 0.02, math.radians(45.0)])
+    scan_a, scan_b = scans_of_a_room(
+        ScannerErrorModel(),
+        T_a.compose(MOUNT),
+        T_a.compose(Pose2(*step)).compose(MOUNT),
+        rng,
+        interval,
+    )
+    slipped = step - [0.0, 0.0, math.radians(30.0)]
+    front = ScanMatcher(MOUNT)
+    front.increment(None, scan_a)
+    out = front.increment(Odometry(interval, slipped, np.diag([1e-4, 1e-4, 1e-4])), scan_b)
+    if interval < front.config.rescue_interval:
+        assert front.counts["odometry"] == 1 and front.rescued == 0
+        np.testing.assert_array_equal(out.delta, slipped)
+    else:
+        assert front.rescued == 1 and front.counts["match"] == 1
+        assert abs(math.degrees(out.delta[2]) - 45.0) < 0.2
+        np.testing.assert_allclose(out.delta[:2], step[:2], atol=0.02)
+
+
+def test_the_rescue_interval_must_not_be_negative():
+    with pytest.raises(ScanMatchError):
+        ScanMatchConfig(rescue_interval=-0.1)

@@ -22,7 +22,12 @@ the scanner stays near its reference (a scanner standing still stays where its f
 it, instead of drifting as a random walk of scan-to-scan errors); its covariance is twice a
 match's, the variance of a difference of two matches' errors. It seeds the match twice — with
 the odometry increment and with the last increment (constant velocity: raw odometry stalls and
-then jumps) — and keeps the better by the matcher's own score. A good match is fused with the
+then jumps) — and keeps the better by the matcher's own score, which counts only the points
+the reference scan could have seen (a scanner that turned 50° between two scans has a quarter
+of its points outside the reference's 180°, and they say nothing of the match). Where neither
+seed gives a good match of two scans far apart in time, it matches once more from the
+odometry's seed turned by ``rescue_turns`` (the wheels' turn is the part of odometry that
+slips). A good match is fused with the
 odometry (information-weighted) when the two agree within a chi-square gate; when they disagree
 the match alone is used (the wheels slipped, stalled or jumped) if it is constrained in every
 direction, else the odometry (a corridor's walls alone do not say how far the robot went along
@@ -102,13 +107,16 @@ def _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal):
 
 
 @njit(cache=True)
-def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip):
+def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip, in_view):
     """Point-to-line ICP of ``src`` (N, 2) against ``ref`` (M, 2, in beam order: bearings
     ascending, as :func:`laser_points` gives them), from the guess ``x0`` (the pose of src's
     frame in ref's frame). Returns ``(x, H, sigma2, pairs,
     score)``: the pose, the Gauss-Newton normal matrix and residual variance at it, the number
-    of pairs used, and the score (the mean of min(residual², score_clip²) over all of src,
-    unpaired points counting score_clip²: lower is better)."""
+    of pairs used, and the score (the mean of min(residual², score_clip²), unpaired points
+    counting score_clip²: lower is better). The mean is over all of src, or with ``in_view``
+    over the points of src whose bearing from ref's origin lies within ref's span of
+    bearings: a point the reference scan could not have seen says nothing of the match, and
+    a scanner that turned between the two scans has many of them."""
     x = x0.copy()
     n = src.shape[0]
     bearings = np.arctan2(ref[:, 1], ref[:, 0])
@@ -163,11 +171,21 @@ def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip
             break
     _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal)
     score = 0.0
+    counted = 0
     clip2 = score_clip * score_clip
+    c, s = math.cos(x[2]), math.sin(x[2])
     for i in range(n):
         r2 = residual[i] * residual[i]
-        score += r2 if np.isfinite(residual[i]) and r2 < clip2 else clip2
-    return x, H, sigma2, pairs, score / max(n, 1)
+        paired = np.isfinite(residual[i])
+        if in_view and not paired:
+            qx = c * src[i, 0] - s * src[i, 1] + x[0]
+            qy = s * src[i, 0] + c * src[i, 1] + x[1]
+            b = math.atan2(qy, qx)
+            if b < bearings[0] or b > bearings[-1]:
+                continue  # outside what the reference scan saw
+        score += r2 if paired and r2 < clip2 else clip2
+        counted += 1
+    return x, H, sigma2, pairs, score / max(counted, 1)
 
 
 @dataclass(frozen=True)
@@ -203,6 +221,17 @@ class ScanMatchConfig:
     #: close; laser-only mapping sets them, as a scanner that starts to turn is far from both
     #: of its seeds (no motion and the last increment)
     seed_turns: tuple[float, ...] = ()
+    #: the score is the mean over the points within the reference scan's span of bearings
+    #: (see :func:`pl_icp`); False: over all points (a submap's span is all around anyway)
+    score_in_view: bool = True
+    #: where neither seed gives a good match of two scans at least ``rescue_interval`` (s)
+    #: apart, the odometry's seed turned by each of ``rescue_turns`` (rad) is matched briefly
+    #: and the best by score to the end: wheels slip in a turn, and over a long interval (a log
+    #: of one scan in 0.6-0.8 s) their turn can be 15° from the scanner's, beyond the basin of
+    #: either seed. At a scanner's own rate the seeds are near, and a far seed is more often a
+    #: risk than a rescue (see docs/architecture.md, "The front end")
+    rescue_turns: tuple[float, ...] = tuple(math.radians(t) for t in (-20.0, -10.0, 10.0, 20.0))
+    rescue_interval: float = 0.4
     #: the odometry's increment is replaced by the last increment (its covariance kept): the
     #: motion model of laser-only mapping, whose "odometry" is only a wide "no motion", so
     #: that a match weak along a corridor, and a scan without a match, keep the robot's pace
@@ -242,6 +271,7 @@ class ScanMatchConfig:
             self.trim,
             self.max_iterations if iterations is None else iterations,
             self.score_clip,
+            self.score_in_view,
         )
 
     def __post_init__(self) -> None:
@@ -249,6 +279,8 @@ class ScanMatchConfig:
             raise ScanMatchError("scan matching needs positive distances and 0 < trim <= 1")
         if not 0 < self.gate_probability < 1 or min(self.floor_sd) <= 0:
             raise ScanMatchError("scan matching needs a gate in (0, 1) and a positive floor")
+        if not self.rescue_interval >= 0:
+            raise ScanMatchError("the rescue interval must be >= 0 s")
         if not (self.reference_distance >= 0 and self.reference_turn >= 0):
             raise ScanMatchError("the reference scan's distance and turn must be >= 0")
 
@@ -290,6 +322,8 @@ class ScanMatcher:
         self.last = np.zeros(3)  # the last increment, laser frame
         self.counts = {"fused": 0, "match": 0, "odometry": 0}
         self.references = 0
+        self.rescued = 0  # matches found only from the rescue turns
+        self._stamp: float | None = None  # the last scan's stamp
         self._fresh = True
         self.seconds = 0.0
         from scipy.stats import chi2
@@ -300,12 +334,16 @@ class ScanMatcher:
         """The increment from the last scan to ``scan`` (robot frame), or ``odometry`` itself
         where there is nothing to match (the first scan, a scan without a good match)."""
         start = time.perf_counter()
+        interval = math.inf if self._stamp is None else abs(scan.stamp - self._stamp)
+        self._stamp = scan.stamp
         try:
-            return self._increment(odometry, laser_points(scan, self.config.min_range))
+            return self._increment(odometry, laser_points(scan, self.config.min_range), interval)
         finally:
             self.seconds += time.perf_counter() - start
 
-    def _increment(self, odometry: Odometry | None, points: np.ndarray) -> Odometry | None:
+    def _increment(
+        self, odometry: Odometry | None, points: np.ndarray, interval: float
+    ) -> Odometry | None:
         cfg = self.config
         if self.reference is None or odometry is None:
             self._take_reference(points)
@@ -316,19 +354,14 @@ class ScanMatcher:
             )
         u_laser, _ = conjugate(self.T_laser_robot, odometry.delta)
         T_ref_previous = self.T_ref_previous
-        best = None
         seeds = [T_ref_previous.compose(Pose2(*step)).as_array() for step in (u_laser, self.last)]
         if cfg.seed_turns:  # the turned seeds matched briefly, the best of them to the end
-            turned = (
-                T_ref_previous.compose(Pose2(*(self.last + (0.0, 0.0, turn)))).as_array()
-                for turn in cfg.seed_turns
-            )
-            brief = [cfg.match(points, self.reference, seed, iterations=5) for seed in turned]
-            seeds.append(min(brief, key=lambda m: m[4])[0])
-        for seed in seeds:
-            x, H, sigma2, pairs, score = cfg.match(points, self.reference, seed)
-            if cfg.good(pairs, score) and (best is None or score < best[4]):
-                best = (x, H, sigma2, pairs, score)
+            seeds.append(self._best_turned(points, self.last, cfg.seed_turns))
+        best = self._best_match(points, seeds)
+        if best is None and cfg.rescue_turns and interval >= cfg.rescue_interval:
+            best = self._best_match(points, [self._best_turned(points, u_laser, cfg.rescue_turns)])
+            if best is not None:
+                self.rescued += 1
         if best is None:
             self.counts["odometry"] += 1
             self.last = u_laser
@@ -360,6 +393,25 @@ class ScanMatcher:
         else:
             self._take_reference(points)
         return Odometry(odometry.stamp, delta, cov)
+
+    def _best_turned(self, points: np.ndarray, step: np.ndarray, turns) -> np.ndarray:
+        """The pose reached by five iterations from the seed ``step`` (laser frame, from the
+        last scan) turned by each of ``turns``, the best of them by score."""
+        seeds = (
+            self.T_ref_previous.compose(Pose2(*(step + (0.0, 0.0, turn)))).as_array()
+            for turn in turns
+        )
+        brief = [self.config.match(points, self.reference, seed, iterations=5) for seed in seeds]
+        return min(brief, key=lambda m: m[4])[0]
+
+    def _best_match(self, points: np.ndarray, seeds):
+        """The best good match of ``points`` against the reference from ``seeds``, or None."""
+        best = None
+        for seed in seeds:
+            x, H, sigma2, pairs, score = self.config.match(points, self.reference, seed)
+            if self.config.good(pairs, score) and (best is None or score < best[4]):
+                best = (x, H, sigma2, pairs, score)
+        return best
 
     def _take_reference(self, points: np.ndarray) -> None:
         """The scan of ``points`` becomes the reference scan."""
@@ -400,5 +452,6 @@ class ScanMatcher:
             "engine": "pl-icp",
             **self.counts,
             "reference_scans": self.references,
+            "rescued": self.rescued,
             "ms_per_scan": 1e3 * self.seconds / max(n, 1),
         }
