@@ -43,6 +43,7 @@ bench: venv
 	$(BIN)/python benchmarks/bench_raw_logs.py
 	$(BIN)/python benchmarks/bench_reference_noise.py
 	$(BIN)/python benchmarks/bench_front_end.py
+	$(BIN)/python benchmarks/bench_sparse_logs.py
 	$(BIN)/python benchmarks/bench_map.py
 	$(BIN)/python benchmarks/bench_compare.py
 

@@ -7,7 +7,8 @@ scans, with the wheels' turn up to 15° from the scanner's: what it measures is 
 basin, its score over what the reference saw, and its rescue (``slam/frontend/scan_matching.py``).
 
 ``--config FILE`` replays with a configuration (for example the rescue off:
-``[front_end.matching] rescue_turns = []``), ``--section`` names the results.json section
+``[front_end.matching] rescue_turns = []``; ``--thinned-only`` leaves the whole-log rows
+out), ``--section`` names the results.json section
 (``slam.sparse_logs``), ``--workers`` replays that many at once. Skips when ../shared/datasets
 is absent."""
 
@@ -81,9 +82,10 @@ def describe(row: dict) -> str:
             f"(rescued {fe.get('rescued', 0)}, odometry alone {fe.get('odometry', 0)})"
         )
 
+    whole = f"; whole log {one(row['whole'])}" if row["whole"] else ""
     return (
         f"{row['log']:6s} every {row['every']} ({row['relations']} relations): thinned "
-        f"{one(row['thinned'])}; whole log {one(row['whole'])}"
+        f"{one(row['thinned'])}{whole}"
     )
 
 
@@ -92,6 +94,9 @@ def main() -> None:
     parser.add_argument("--logs", default=",".join(LOGS))
     parser.add_argument("--every", default=",".join(map(str, EVERY)), help="comma-separated")
     parser.add_argument("--config", type=Path, default=None, help="a TOML for every replay")
+    parser.add_argument(
+        "--thinned-only", action="store_true", help="no whole-log rows (a configuration's)"
+    )
     parser.add_argument("--workers", type=int, default=2, help="replays at once (2)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--section", default="slam.sparse_logs", help="results.json section")
@@ -105,13 +110,16 @@ def main() -> None:
         work = Path(tmp)
         cases = [(name, n, *thinned(name, n, work)) for name in logs for n in every]
         jobs = [(log, rel) for _, _, log, rel, _ in cases]
-        jobs += [(DATASETS / "carmen-raw" / f"{name}.clf.bz2", rel) for name, _, _, rel, _ in cases]
+        if not args.thinned_only:
+            jobs += [
+                (DATASETS / "carmen-raw" / f"{name}.clf.bz2", rel) for name, _, _, rel, _ in cases
+            ]
         with ThreadPoolExecutor(max_workers=max(1, args.workers)) as pool:
             out = list(pool.map(lambda job: replay(*job, args.config, TIME_LIMIT), jobs))
     rows = []
     for k, (name, n, _, _, count) in enumerate(cases):
         row = {"log": name, "every": n, "relations": count}
-        row.update(thinned=out[k], whole=out[len(cases) + k])
+        row.update(thinned=out[k], whole=out[len(cases) + k] if len(out) > len(cases) else None)
         rows.append(row)
         print(describe(row))
     write_section(
@@ -119,7 +127,7 @@ def main() -> None:
         args.section,
         {
             "rows": rows,
-            "config": str(args.config) if args.config else "defaults",
+            "config": args.config.read_text() if args.config else "defaults",
             "workers": args.workers,
         },
     )

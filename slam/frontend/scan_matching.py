@@ -27,7 +27,8 @@ the reference scan could have seen (a scanner that turned 50° between two scans
 of its points outside the reference's 180°, and they say nothing of the match). Where neither
 seed gives a good match of two scans far apart in time, it matches once more from the
 odometry's seed turned by ``rescue_turns`` (the wheels' turn is the part of odometry that
-slips). A good match is fused with the
+slips) and from it reversed (odometry that counts a reversing robot's travel as forward).
+A good match is fused with the
 odometry (information-weighted) when the two agree within a chi-square gate; when they disagree
 the match alone is used (the wheels slipped, stalled or jumped) if it is constrained in every
 direction, else the odometry (a corridor's walls alone do not say how far the robot went along
@@ -225,11 +226,12 @@ class ScanMatchConfig:
     #: (see :func:`pl_icp`); False: over all points (a submap's span is all around anyway)
     score_in_view: bool = True
     #: where neither seed gives a good match of two scans at least ``rescue_interval`` (s)
-    #: apart, the odometry's seed turned by each of ``rescue_turns`` (rad) is matched briefly
-    #: and the best by score to the end: wheels slip in a turn, and over a long interval (a log
-    #: of one scan in 0.6-0.8 s) their turn can be 15° from the scanner's, beyond the basin of
-    #: either seed. At a scanner's own rate the seeds are near, and a far seed is more often a
-    #: risk than a rescue (see docs/architecture.md, "The front end")
+    #: apart, the odometry's seed turned by each of ``rescue_turns`` (rad), and that seed with
+    #: its travel reversed turned by none and each of them, are matched briefly and the best of
+    #: each to the end: wheels slip in a turn, and over a long interval (a log of one scan in
+    #: 0.6-0.8 s) their turn can be 15° from the scanner's, or their travel 0.8 m from it where
+    #: they count reversing as forward, beyond the basin of either seed. At a scanner's own
+    #: rate the seeds are near (docs/raw-logs.md, "Logs of few scans a second")
     rescue_turns: tuple[float, ...] = tuple(math.radians(t) for t in (-20.0, -10.0, 10.0, 20.0))
     rescue_interval: float = 0.4
     #: the odometry's increment is replaced by the last increment (its covariance kept): the
@@ -359,7 +361,14 @@ class ScanMatcher:
             seeds.append(self._best_turned(points, self.last, cfg.seed_turns))
         best = self._best_match(points, seeds)
         if best is None and cfg.rescue_turns and interval >= cfg.rescue_interval:
-            best = self._best_match(points, [self._best_turned(points, u_laser, cfg.rescue_turns)])
+            # the wheels' turn off, or their direction: odometry that counts a reversing
+            # robot's travel as forward (FR079's does, on 2 % of its scans)
+            backward, _ = conjugate(self.T_laser_robot, odometry.delta * (-1.0, -1.0, 1.0))
+            rescue = [
+                self._best_turned(points, u_laser, cfg.rescue_turns),
+                self._best_turned(points, backward, (0.0, *cfg.rescue_turns)),
+            ]
+            best = self._best_match(points, rescue)
             if best is not None:
                 self.rescued += 1
         if best is None:
