@@ -282,3 +282,32 @@ def test_a_turn_the_wheels_missed_is_rescued_between_scans_far_apart(interval):
 def test_the_rescue_interval_must_not_be_negative():
     with pytest.raises(ScanMatchError):
         ScanMatchConfig(rescue_interval=-0.1)
+
+
+def test_travel_the_wheels_counted_forward_while_reversing_is_rescued():
+    """In a corridor of corridor-loop, the robot backs 0.4 m (and turns 5°) in 0.8 s while its
+    wheels report 0.4 m forward (odometry that counts reversing as forward, as FR079's does):
+    both seeds are 0.8 m from the truth and no match is found from them (the odometry is
+    used); the rescue's reversed seed finds the motion within 2 cm (twice the floor) and
+    0.2° (0.5 cm and 0.1° measured)."""
+    scenario = build_scenario("corridor-loop")
+    a, b = np.asarray(scenario.path.waypoints, dtype=float)[4:6, :2]
+    q = a + 0.1 * (b - a)
+    T_a = Pose2(q[0], q[1], math.atan2(*(b - a)[::-1]) + math.pi)
+    step = np.array([-0.4, -0.01, math.radians(5.0)])
+    pls = SimulatedPLS(ScannerErrorModel())
+    rng = np.random.default_rng(4)
+    scan_a = pls.measure(scenario.world.walls, T_a, rng).scan
+    scan_b = pls.measure(scenario.world.walls, T_a.compose(Pose2(*step)), rng, 0.8).scan
+    forward = Odometry(0.8, step * (-1.0, -1.0, 1.0), np.diag([1e-4, 1e-4, 1e-4]))
+    found = {}
+    for turns in ((), ScanMatchConfig.rescue_turns):
+        front = ScanMatcher(Pose2(0.0, 0.0, 0.0), ScanMatchConfig(rescue_turns=turns))
+        front.increment(None, scan_a)
+        found[turns] = front.increment(forward, scan_b), front
+    lost, without = found[()]
+    out, front = found[ScanMatchConfig.rescue_turns]
+    assert without.counts["odometry"] == 1 and np.array_equal(lost.delta, forward.delta)
+    assert front.rescued == 1
+    np.testing.assert_allclose(out.delta[:2], step[:2], atol=0.02)
+    assert abs(out.delta[2] - step[2]) < math.radians(0.2)
