@@ -19,6 +19,7 @@ from slam.frontend.scan_matching import (
     ScanMatcher,
     ScanMatchError,
     conjugate,
+    in_view_score,
     laser_points,
 )
 
@@ -223,29 +224,27 @@ def test_turned_seeds_find_a_turn_that_neither_seed_is_near():
     np.testing.assert_allclose(delta[:2], step[:2], atol=0.02)  # twice the 1 cm floor
 
 
-def test_the_score_counts_only_what_the_reference_could_have_seen():
+def test_a_match_is_judged_by_what_the_reference_could_have_seen():
     """A scanner turned 90° on the spot: half its points lie outside the 180° the first scan
-    saw, and cannot pair however right the match is. Scored over all points (as a closing
-    match is) they count as misses, half of ``score_clip²``, which refuses the
-    match; scored within the reference's bearings the exact ranges score ~0 and the match is
-    good. The pose found is the same either way (to 1e-6)."""
+    saw, and cannot pair however right the match is. Over all its points (the score matches
+    are compared by, and closing matches judged by) they count as misses, half of
+    ``score_clip²``, which fails ``max_score``; over the points in view the exact ranges score
+    ~0, and the front end accepts the match (unless told not to)."""
     scanner = build_scenario("office").scanner.ideal().noiseless()
     T_a = Pose2(2.0, 2.0, 0.0)
     step = np.array([0.0, 0.0, math.radians(90.0)])
     scan_a, scan_b = scans_of_a_room(
         scanner, T_a, T_a.compose(Pose2(*step)), np.random.default_rng(0)
     )
-    out = {}
-    for in_view in (False, True):
-        cfg = ScanMatchConfig(score_in_view=in_view)
-        src, ref = laser_points(scan_b, cfg.min_range), laser_points(scan_a, cfg.min_range)
-        out[in_view] = cfg.match(src, ref, step + [0.03, -0.02, 0.02]), cfg
-    (x_all, *_, score_all), cfg_all = out[False]
-    (x_view, _, _, pairs, score_view), cfg_view = out[True]
-    np.testing.assert_allclose(x_all, x_view, atol=1e-6)
-    np.testing.assert_allclose(x_view, step, atol=1e-5)
-    assert score_all > cfg_all.score_clip**2 / 3 and not cfg_all.good(pairs, score_all)
-    assert score_view < 1e-5 and cfg_view.good(pairs, score_view)
+    cfg = ScanMatchConfig()
+    src, ref = laser_points(scan_b, cfg.min_range), laser_points(scan_a, cfg.min_range)
+    x, _, _, pairs, score = cfg.match(src, ref, step + [0.03, -0.02, 0.02])
+    np.testing.assert_allclose(x, step, atol=1e-5)
+    assert score > cfg.score_clip**2 / 3 and not cfg.good(pairs, score)
+    view = in_view_score(src, ref, x, cfg.max_distance, cfg.max_gap, cfg.score_clip)
+    assert view < 1e-5
+    assert cfg.accepts(src, ref, x, pairs, score)
+    assert not ScanMatchConfig(score_in_view=False).accepts(src, ref, x, pairs, score)
 
 
 @pytest.mark.parametrize("interval", [0.2, 0.7])

@@ -72,8 +72,9 @@ class LoopClosureConfig:
     #: direction; ``gate_probability`` is the gate against the estimated relative pose; and the
     #: covariance floor is three times the LMS front end's (whatever the range quantum),
     #: because between scans taken from different viewpoints the scanner's systematic range
-    #: errors (incidence, range) do not cancel as between consecutive scans; the score counts
-    #: every point of the scan, seen by the submap or not, so that a closure needs overlap
+    #: errors (incidence, range) do not cancel as between consecutive scans; a closing match
+    #: is judged by its score over every point of the scan (:meth:`ScanMatchConfig.good`), seen
+    #: by the submap or not, so that a closure needs overlap
     match: ScanMatchConfig = field(
         default_factory=lambda: ScanMatchConfig(
             score_in_view=False,

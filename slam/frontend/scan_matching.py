@@ -22,9 +22,10 @@ the scanner stays near its reference (a scanner standing still stays where its f
 it, instead of drifting as a random walk of scan-to-scan errors); its covariance is twice a
 match's, the variance of a difference of two matches' errors. It seeds the match twice — with
 the odometry increment and with the last increment (constant velocity: raw odometry stalls and
-then jumps) — and keeps the better by the matcher's own score, which counts only the points
-the reference scan could have seen (a scanner that turned 50° between two scans has a quarter
-of its points outside the reference's 180°, and they say nothing of the match). Where neither
+then jumps) — and keeps the better by the matcher's own score. A match is good if that score
+is low over all its points, or over the points the reference scan could have seen (a scanner
+that turned 50° between two scans has a quarter of its points outside the reference's 180°,
+and they say nothing of the match). Where neither
 seed gives a good match of two scans far apart in time, it matches once more from the
 odometry's seed turned by ``rescue_turns`` (the wheels' turn is the part of odometry that
 slips) and from it reversed (odometry that counts a reversing robot's travel as forward).
@@ -108,22 +109,27 @@ def _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal):
 
 
 @njit(cache=True)
-def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip, in_view):
+def _bearings(ref):
+    """The bearings of ``ref``'s points from its origin, made non-decreasing (so that the
+    search windows of :func:`_window` stay valid for any input)."""
+    bearings = np.arctan2(ref[:, 1], ref[:, 0])
+    for k in range(1, bearings.shape[0]):
+        if bearings[k] < bearings[k - 1]:
+            bearings[k] = bearings[k - 1]
+    return bearings
+
+
+@njit(cache=True)
+def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip):
     """Point-to-line ICP of ``src`` (N, 2) against ``ref`` (M, 2, in beam order: bearings
     ascending, as :func:`laser_points` gives them), from the guess ``x0`` (the pose of src's
     frame in ref's frame). Returns ``(x, H, sigma2, pairs,
     score)``: the pose, the Gauss-Newton normal matrix and residual variance at it, the number
-    of pairs used, and the score (the mean of min(residual², score_clip²), unpaired points
-    counting score_clip²: lower is better). The mean is over all of src, or with ``in_view``
-    over the points of src whose bearing from ref's origin lies within ref's span of
-    bearings: a point the reference scan could not have seen says nothing of the match, and
-    a scanner that turned between the two scans has many of them."""
+    of pairs used, and the score (the mean of min(residual², score_clip²) over all of src,
+    unpaired points counting score_clip²: lower is better)."""
     x = x0.copy()
     n = src.shape[0]
-    bearings = np.arctan2(ref[:, 1], ref[:, 0])
-    for k in range(1, bearings.shape[0]):  # keep the search windows valid for any input
-        if bearings[k] < bearings[k - 1]:
-            bearings[k] = bearings[k - 1]
+    bearings = _bearings(ref)
     residual = np.empty(n)
     normal = np.zeros((n, 2))
     H = np.zeros((3, 3))
@@ -171,22 +177,43 @@ def pl_icp(src, ref, x0, max_distance, max_gap, trim, max_iterations, score_clip
         if abs(dx[0]) + abs(dx[1]) < 1e-5 and abs(dx[2]) < 1e-6:
             break
     _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal)
+    return x, H, sigma2, pairs, _score(src, bearings, x, residual, score_clip, False)
+
+
+@njit(cache=True)
+def _score(src, bearings, x, residual, score_clip, in_view):
+    """The mean of min(residual², score_clip²), unpaired points counting score_clip²: over
+    all of src, or with ``in_view`` over the points of src (moved by ``x``) whose bearing
+    from the reference's origin lies within the reference's ``bearings``."""
     score = 0.0
     counted = 0
     clip2 = score_clip * score_clip
     c, s = math.cos(x[2]), math.sin(x[2])
-    for i in range(n):
+    for i in range(src.shape[0]):
         r2 = residual[i] * residual[i]
         paired = np.isfinite(residual[i])
         if in_view and not paired:
-            qx = c * src[i, 0] - s * src[i, 1] + x[0]
-            qy = s * src[i, 0] + c * src[i, 1] + x[1]
-            b = math.atan2(qy, qx)
+            b = math.atan2(
+                s * src[i, 0] + c * src[i, 1] + x[1], c * src[i, 0] - s * src[i, 1] + x[0]
+            )
             if b < bearings[0] or b > bearings[-1]:
                 continue  # outside what the reference scan saw
         score += r2 if paired and r2 < clip2 else clip2
         counted += 1
-    return x, H, sigma2, pairs, score / max(counted, 1)
+    return score / max(counted, 1)
+
+
+@njit(cache=True)
+def in_view_score(src, ref, x, max_distance, max_gap, score_clip):
+    """The score of :func:`pl_icp` at the pose ``x`` counted over the points of ``src`` that
+    the reference scan ``ref`` could have seen (their bearing within its span): a point
+    outside it says nothing of the match, and a scanner that turned between the two scans
+    has many of them."""
+    bearings = _bearings(ref)
+    residual = np.empty(src.shape[0])
+    normal = np.zeros((src.shape[0], 2))
+    _pair(src, ref, bearings, x, max_distance, max_gap, residual, normal)
+    return _score(src, bearings, x, residual, score_clip, True)
 
 
 @dataclass(frozen=True)
@@ -222,8 +249,10 @@ class ScanMatchConfig:
     #: close; laser-only mapping sets them, as a scanner that starts to turn is far from both
     #: of its seeds (no motion and the last increment)
     seed_turns: tuple[float, ...] = ()
-    #: the score is the mean over the points within the reference scan's span of bearings
-    #: (see :func:`pl_icp`); False: over all points (a submap's span is all around anyway)
+    #: a match whose score over all its points fails ``max_score`` is still good if its score
+    #: over the points the reference could have seen passes (:func:`in_view_score`); matches
+    #: are compared with each other over all their points, so that a pose is never preferred
+    #: for putting points out of view
     score_in_view: bool = True
     #: where neither seed gives a good match of two scans at least ``rescue_interval`` (s)
     #: apart, the odometry's seed turned by each of ``rescue_turns`` (rad), and that seed with
@@ -273,7 +302,24 @@ class ScanMatchConfig:
             self.trim,
             self.max_iterations if iterations is None else iterations,
             self.score_clip,
-            self.score_in_view,
+        )
+
+    def accepts(self, src, ref, x, pairs: int, score: float) -> bool:
+        """Whether the match ``x`` of ``src`` against ``ref`` (``pairs`` pairs, ``score`` over
+        all points) is good: by :meth:`good`, or with ``score_in_view`` by its score over the
+        points the reference could have seen."""
+        if self.good(pairs, score):
+            return True
+        return self.score_in_view and self.good(
+            pairs,
+            in_view_score(
+                src,
+                ref,
+                np.asarray(x, dtype=float),
+                self.max_distance,
+                self.max_gap,
+                self.score_clip,
+            ),
         )
 
     def __post_init__(self) -> None:
@@ -418,7 +464,9 @@ class ScanMatcher:
         best = None
         for seed in seeds:
             x, H, sigma2, pairs, score = self.config.match(points, self.reference, seed)
-            if self.config.good(pairs, score) and (best is None or score < best[4]):
+            if (best is None or score < best[4]) and self.config.accepts(
+                points, self.reference, x, pairs, score
+            ):
                 best = (x, H, sigma2, pairs, score)
         return best
 
