@@ -77,7 +77,6 @@ class LoopClosureConfig:
     #: by the submap or not, so that a closure needs overlap
     match: ScanMatchConfig = field(
         default_factory=lambda: ScanMatchConfig(
-            score_in_view=False,
             max_distance=0.6,
             min_pairs=80,
             max_score=0.004,

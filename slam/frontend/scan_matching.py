@@ -25,12 +25,11 @@ the odometry increment and with the last increment (constant velocity: raw odome
 then jumps) — and keeps the better by the matcher's own score. A match is good if that score
 is low over all its points, or over the points the reference scan could have seen (a scanner
 that turned 50° between two scans has a quarter of its points outside the reference's 180°,
-and they say nothing of the match). Where neither
-seed gives a good match of two scans far apart in time, it matches once more from the
-odometry's seed turned by ``rescue_turns`` (the wheels' turn is the part of odometry that
-slips) and from it reversed (odometry that counts a reversing robot's travel as forward).
-A good match is fused with the
-odometry (information-weighted) when the two agree within a chi-square gate; when they disagree
+and they say nothing of the match). Where neither seed gives a good match of two scans far
+apart in time, it matches once more from the odometry's seed turned by ``rescue_turns`` (the
+wheels' turn is the part of odometry that slips) and from it reversed (odometry that counts a
+reversing robot's travel as forward). A good match is fused with the odometry
+(information-weighted) when the two agree within a chi-square gate; when they disagree
 the match alone is used (the wheels slipped, stalled or jumped) if it is constrained in every
 direction, else the odometry (a corridor's walls alone do not say how far the robot went along
 it); without a good match the odometry is used as it is.
@@ -370,7 +369,7 @@ class ScanMatcher:
         self.last = np.zeros(3)  # the last increment, laser frame
         self.counts = {"fused": 0, "match": 0, "odometry": 0}
         self.references = 0
-        self.rescued = 0  # matches found only from the rescue turns
+        self.rescued = 0  # matches found only from the rescue's seeds (turned, reversed)
         self._stamp: float | None = None  # the last scan's stamp
         self._fresh = True
         self.seconds = 0.0
