@@ -133,3 +133,35 @@ def test_a_match_that_needs_the_drift_allowance_waits_for_a_second_one_that_agre
     closer.searches += 1
     second = LoopConstraint(0, 30, np.array([3.4, 0.0, 0.0]), cov, 0.0)
     assert closer._confirmed(second, Estimate(), np.array([4.0, 0.0, 0.0])) == [first, second]
+
+
+def test_an_uncertain_estimate_tries_the_keyframes_beyond_the_nearest_in_turn():
+    """Ten old keyframes 0.5 m apart: an estimate sure to 10 cm tries the three nearest; one
+    unsure by 1 m (more than the keyframe spacing) tries two more as well, the ones tried least
+    recently, so that the next search moves on to others."""
+    from slam.frontend.loop_closure import LoopCloser
+
+    class Estimate:
+        def __init__(self, sd):
+            self.pose_cov = np.diag([sd**2, sd**2, 1e-4])
+
+        def pose_at(self, step):
+            return np.array([0.5 * step, 0.0, 0.0])
+
+    closer = LoopCloser(Pose2(0.0, 0.0, 0.0))
+    closer.keyframes = [(k, 0.0, None, None) for k in range(10)]
+    closer.travel = 100.0  # all of them far enough back in travel
+    tried: list[int] = []
+    closer._reference = lambda index, old, key_pose, estimator: None
+    closer._verify = lambda k_from, k_to, pose_from, pose_to, ref, src: tried.append(k_from)
+    searches = []
+    for sd in (0.1, 1.0, 1.0, 1.0):
+        tried.clear()
+        assert closer._search(99, np.zeros(3), Estimate(sd), None) == []
+        searches.append(list(tried))
+    assert searches == [[0, 1, 2], [0, 1, 2, 3, 4], [0, 1, 2, 5, 6], [0, 1, 2, 7, 8]]
+
+
+def test_a_negative_number_of_explored_keyframes_is_refused():
+    with pytest.raises(LoopClosureError):
+        LoopClosureConfig(explore=-1)

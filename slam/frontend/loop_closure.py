@@ -50,6 +50,11 @@ class LoopClosureConfig:
     min_travel: float = 8.0
     search_radius: float = 3.0
     candidates: int = 3
+    #: ... and, while the position's sd exceeds ``keyframe_distance`` (so that the nearest
+    #: keyframes by the estimate need not be the nearest ones), this many more of those within
+    #: reach, the ones tried least recently: else the same few fail search after search while
+    #: the place seen again lies among the others
+    explore: int = 2
     seed_turn: float = math.radians(8.0)
     #: the submap a revisit is matched against: the candidate keyframe and this many of its
     #: neighbours on each side (those old enough to be candidates themselves), fused in the
@@ -89,6 +94,8 @@ class LoopClosureConfig:
     def __post_init__(self) -> None:
         if self.keyframe_distance <= 0 or self.search_radius <= 0 or self.every < 1:
             raise LoopClosureError("loop closure needs positive distances and every >= 1")
+        if self.candidates < 1 or self.explore < 0:
+            raise LoopClosureError("loop closure needs candidates >= 1 and explore >= 0")
 
 
 @dataclass(frozen=True)
@@ -122,6 +129,8 @@ class LoopCloser:
         #: matches that need the drift allowance, held for confirmation: (search, correction,
         #: constraint)
         self._held: list[tuple[int, Pose2, LoopConstraint]] = []
+        #: the search at which each keyframe (by index) was last matched against
+        self._tried: dict[int, int] = {}
         self.accepted = 0
         self.constraints: list[LoopConstraint] = []  # every constraint found
         from scipy.stats import chi2
@@ -163,8 +172,11 @@ class LoopCloser:
             if distance <= radius:
                 near.append((distance, index, key_pose, self.travel - travel))
         near.sort(key=lambda item: item[0])
+        explore = cfg.explore if sd > cfg.keyframe_distance else 0
+        rest = sorted(near[cfg.candidates :], key=lambda item: self._tried.get(item[1], -1))
         found = []
-        for _, index, key_pose, travel in near[: cfg.candidates]:
+        for _, index, key_pose, travel in near[: cfg.candidates] + rest[:explore]:
+            self._tried[index] = self.searches
             step = self.keyframes[index][0]
             ref = self._reference(index, old, key_pose, estimator)
             c = self._verify(step, k, key_pose, pose, ref, points)
