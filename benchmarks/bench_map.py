@@ -1,6 +1,7 @@
 """Benchmark of the line map on the raw Freiburg logs, as published and moved into a far world
 frame: each log is replayed with ``lineslam replay --relations`` at its defaults, once as it
 is and once with every pose moved by (4 km, -2.5 km, 37°) (:func:`sensors.carmen.move_log`),
+or with ``--frames all`` into each of :data:`FRAMES` (the section ``slam.map_quality_frames``),
 and scored by the relations error, the real-time factor and the map's support by the log's
 returns (the fraction of drawn wall length within 10 cm of a return, and the unsupported
 metres: ``summary.json`` ``map``). ``--workers`` replays that many at once (the times are then
@@ -25,6 +26,16 @@ DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 LOGS = ("aces", "fr079", "intel")
 #: the far frame the moved logs are carried to: (x m, y m, theta deg)
 FAR = (4000.0, -2500.0, 37.0)
+#: the frames of ``--frames all``: the far one, a near one, two turned by a right angle or more,
+#: and the log turned about the origin: round-off that differs from frame to frame can change
+#: a decision of the mapper (a closure accepted or not), and a log's figure is then the spread
+FRAMES = (
+    FAR,
+    (100.0, 50.0, 10.0),
+    (-300.0, 200.0, 90.0),
+    (1000.0, 1000.0, -60.0),
+    (0.0, 0.0, 180.0),
+)
 TIME_LIMIT = 3600.0
 
 
@@ -58,6 +69,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--logs", default=",".join(LOGS))
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--frames", choices=("far", "all"), default="far")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     if not (DATASETS / "carmen-raw").exists():
@@ -67,23 +79,25 @@ def main() -> None:
     from features import Pose2
     from sensors.carmen import move_log
 
-    x, y, deg = FAR
-    T = Pose2(x, y, math.radians(deg))
+    frames = (FAR,) if args.frames == "far" else FRAMES
     logs = [s.strip() for s in args.logs.split(",") if s.strip()]
     start = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     with tempfile.TemporaryDirectory() as tmp:
         jobs = []
         for name in logs:
             raw = DATASETS / "carmen-raw" / f"{name}.clf.bz2"
-            moved = Path(tmp) / f"{name}-moved.clf"
-            move_log(raw, moved, T)
-            jobs += [(name, raw, "as published"), (name, moved, f"moved by {FAR}")]
+            jobs.append((name, raw, "as published"))
+            for i, (x, y, deg) in enumerate(frames):
+                moved = Path(tmp) / f"{name}-moved-{i}.clf"
+                move_log(raw, moved, Pose2(x, y, math.radians(deg)))
+                jobs.append((name, moved, f"moved by {(x, y, deg)}"))
         with ThreadPoolExecutor(max_workers=args.workers) as pool:
             rows = list(pool.map(lambda job: replay(*job), jobs))
     section = {
         "measured_with": "lineslam replay LOG --relations R --json (every option at its "
-        "default), each log as published and moved by (4 km, -2.5 km, 37 deg); "
-        f"{args.workers} replays at once",
+        "default), each log as published and moved by "
+        + ("(4 km, -2.5 km, 37 deg)" if args.frames == "far" else f"each of {FRAMES} (m, m, deg)")
+        + f"; {args.workers} replays at once",
         "machine": {
             "processor": platform.processor() or platform.machine(),
             "python": sys.version.split()[0],
@@ -92,13 +106,14 @@ def main() -> None:
         "utc_end": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "runs": rows,
     }
-    write_section(args.out, "slam.map_quality", section)
+    name = "slam.map_quality" if args.frames == "far" else "slam.map_quality_frames"
+    write_section(args.out, name, section)
     for r in rows:
         if "error" in r or "timed_out_after_s" in r:
-            print(f"{r['log']:6} {r['frame']:28} {r.get('error') or r}")
+            print(f"{r['log']:6} {r['frame']:36} {r.get('error') or r}")
             continue
         print(
-            f"{r['log']:6} {r['frame']:28} relations {r['trans_abs_mean_m']:.4f} m, "
+            f"{r['log']:6} {r['frame']:36} relations {r['trans_abs_mean_m']:.4f} m, "
             f"{r['walls']} walls, {r['drawn_m']:.0f} m drawn, "
             f"{100 * r['backed_fraction']:.1f} % backed ({r['unsupported_m']:.1f} m unsupported), "
             f"{r['real_time_factor']:.0f}x real time"

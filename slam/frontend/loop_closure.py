@@ -5,18 +5,21 @@ own *keyframes* among them — the laser points of a scan every ``keyframe_dista
 ``keyframe_angle`` of turn), with the step they were taken at and each point's normal. At every
 ``every``-th scan it sees it looks for keyframes that are old (at least ``min_travel`` of travel
 ago, so not the scans the front end just matched) and near: within ``search_radius`` plus three
-standard deviations of the current position. It matches the current scan against the nearest few by
-point-to-line ICP (:func:`slam.frontend.scan_matching.pl_icp`) from the estimated relative pose and
-from that pose turned by ±``seed_turn`` (drift is mostly heading), and accepts a match only if it
-is good (enough pairs, a low score) and well constrained in every direction (the matched
-covariance's largest standard deviation at most ``max_sd``: a corridor's walls alone do not say
-where along it the robot is), and only if it agrees with the estimated relative pose of the two
-steps within a chi-square gate that includes the estimate's own joint uncertainty and an allowance
-for drift that grows with the travel between the two scans (a corridor's next door looks like this
-one). An accepted match is a constraint between the keyframe's pose and the current one, with the
-match's covariance; the estimator adds it under a robust kernel, so that one false closure cannot
-wreck the map. A match that only the drift allowance explains waits for a match of a later scan
-that implies the same correction of the map (:meth:`LoopCloser._confirmed`)."""
+standard deviations of the current position. It matches the current scan against the nearest few
+(and, while the position is less sure than the keyframes' spacing, a few more of those within
+reach, the ones tried least recently, so that search after search the same wrong ones are not
+all it tries) by point-to-line ICP (:func:`slam.frontend.scan_matching.pl_icp`) from the
+estimated relative pose and from that pose turned by ±``seed_turn`` (drift is mostly heading),
+and accepts a match only if it is good (enough pairs, a low score) and well constrained in every
+direction (the matched covariance's largest standard deviation at most ``max_sd``: a corridor's
+walls alone do not say where along it the robot is), and only if it agrees with the estimated
+relative pose of the two steps within a chi-square gate that includes the estimate's own joint
+uncertainty and an allowance for drift that grows with the travel between the two scans (a
+corridor's next door looks like this one). An accepted match is a constraint between the
+keyframe's pose and the current one, with the match's covariance; the estimator adds it under a
+robust kernel, so that one false closure cannot wreck the map. A match that only the drift
+allowance explains waits for a match of a later scan that implies the same correction of the map
+(:meth:`LoopCloser._confirmed`)."""
 
 from __future__ import annotations
 
