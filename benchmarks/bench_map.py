@@ -26,8 +26,8 @@ DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 LOGS = ("aces", "fr079", "intel")
 #: the far frame the moved logs are carried to: (x m, y m, theta deg)
 FAR = (4000.0, -2500.0, 37.0)
-#: the frames of ``--frames all``: the far one, a near one, two turned by a right angle or more,
-#: and the log turned about the origin: round-off that differs from frame to frame can change
+#: the frames of ``--frames all``: the far one, a near one, two turned by 90° and -60°, and the
+#: log turned about the origin: round-off that differs from frame to frame can change
 #: a decision of the mapper (a closure accepted or not), and a log's figure is then the spread
 FRAMES = (
     FAR,

@@ -176,7 +176,11 @@ class LoopCloser:
                 near.append((distance, index, key_pose, self.travel - travel))
         near.sort(key=lambda item: item[0])
         explore = cfg.explore if sd > cfg.keyframe_distance else 0
-        rest = sorted(near[cfg.candidates :], key=lambda item: self._tried.get(item[1], -1))
+        rest = (  # beyond the nearest, the least recently tried first
+            sorted(near[cfg.candidates :], key=lambda item: self._tried.get(item[1], -1))
+            if explore
+            else []
+        )
         found = []
         for _, index, key_pose, travel in near[: cfg.candidates] + rest[:explore]:
             self._tried[index] = self.searches
