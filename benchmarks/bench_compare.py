@@ -1,8 +1,10 @@
 """Benchmark of ``lineslam compare``: by default 100 runs of corridor-loop, EKF, naive and
 inflated, on the local process pool (the machine's cores), against the target of <= 120 s,
 written to the ``slam.compare`` section of ``benchmarks/results.json`` with the time and the
-verdicts. ``--scenario``, ``--backends``, ``--noise``, ``--seed``, ``--workers`` and
-``--section`` run and record another comparison (e.g. the correlated policies' 100 runs);
+verdicts. ``--scenario``, ``--backends``, ``--noise``, ``--seed``, ``--scanner``, ``--config``,
+``--workers`` and ``--section`` run and record another comparison (e.g. the correlated
+policies' 100 runs, or the white scanner's with the naive policy's ``sigma_r`` set to its
+noise);
 ``--repeats`` times it that many times (the median is recorded, and every repeat's figures
 must agree: the same seeds give the same numbers)."""
 
@@ -42,12 +44,18 @@ def main() -> None:
     parser.add_argument("--backends", default="ekf")
     parser.add_argument("--noise", default="naive,inflated")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scanner", default="drawn", help="lineslam compare --scanner")
+    parser.add_argument("--config", default=None, help="lineslam compare --config FILE")
     parser.add_argument("--workers", type=int, default=None, help="default: the machine's cores")
     parser.add_argument("--section", default="slam.compare")
     parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args()
     argv = ["compare", "--scenario", args.scenario, "--runs", str(args.runs)]
     argv += ["--backends", args.backends, "--noise", args.noise, "--seed", str(args.seed)]
+    if args.scanner != "drawn":
+        argv += ["--scanner", args.scanner]
+    if args.config is not None:
+        argv += ["--config", args.config]
     if args.workers is not None:
         argv += ["--workers", str(args.workers)]
     times, summaries = [], []

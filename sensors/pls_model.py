@@ -33,6 +33,12 @@ from features import FeatureError, SystematicParams
 from features.polar_fit import as_real
 from sensors.quantizer import quantize_ranges
 
+#: the kinds of simulated scanner a Monte Carlo run may have: ``drawn`` — its own systematic
+#: errors within the bounds (:meth:`ScannerErrorModel.draw`); ``ideal`` — that scanner
+#: without them (:meth:`ScannerErrorModel.ideal`); ``white`` — without quanta too
+#: (:meth:`ScannerErrorModel.white`)
+SCANNER_KINDS = ("drawn", "ideal", "white")
+
 
 @dataclass(frozen=True, slots=True)
 class ScannerErrorModel:
@@ -88,6 +94,11 @@ class ScannerErrorModel:
     def ideal(self) -> ScannerErrorModel:
         """The same scanner with no systematic errors (noise and quantization stay)."""
         return replace(self, r_b=0.0, k=0.0, w=0.0, warmup_drift=0.0)
+
+    def white(self) -> ScannerErrorModel:
+        """The same scanner with no systematic errors and no quantization: white Gaussian
+        range noise of ``sigma_n`` alone."""
+        return replace(self.ideal(), q_r=0.0)
 
     def noiseless(self) -> ScannerErrorModel:
         """The same systematic errors without noise or quantization."""

@@ -206,3 +206,65 @@ def test_a_diverged_run_is_a_failure():
     assert divergence({"ate_rmse_m": 0.92, "odometry_ate_rmse_m": 0.9}) is None
     assert divergence({"ate_rmse_m": 0.5, "odometry_ate_rmse_m": 0.02}) is None  # 10 cm floor
     assert divergence({"odometry_ate_rmse_m": 0.9}) is None  # no truth: nothing to say
+
+
+def test_the_scanner_kinds_share_the_draw_and_drop_what_they_say():
+    from features import LineslamError
+    from sensors.pls_model import SCANNER_KINDS
+    from slam.jobs.compare import simulated_scanner
+
+    drawn, ideal, white = (simulated_scanner(kind, 7) for kind in SCANNER_KINDS)
+    assert drawn.r_b != 0.0 and drawn.k > 0.0 and drawn.w > 0.0 and drawn.warmup_drift > 0.0
+    for clean in (ideal, white):  # no systematic error, the same noise and band width
+        assert (clean.r_b, clean.k, clean.w, clean.warmup_drift) == (0.0, 0.0, 0.0, 0.0)
+        assert (clean.sigma_n, clean.band_width) == (drawn.sigma_n, drawn.band_width)
+    assert ideal.q_r == drawn.q_r == 0.05 and white.q_r == 0.0
+    with pytest.raises(LineslamError, match="unknown scanner 'perfect'"):
+        simulated_scanner("perfect", 7)
+
+
+def test_a_white_scanner_reports_the_true_range_plus_white_noise_of_sigma_n():
+    """What ``--scanner white`` promises the naive policy: range errors N(0, sigma_n^2),
+    independent of the range and the incidence. Over 40 scans of a corridor (about 10,000
+    beams) the sample variance lies inside its chi-square 99.9 % interval, the mean within
+    3.3 standard errors of 0, and the error is uncorrelated with the range (|r| < 0.05)."""
+    from scipy.stats import chi2
+
+    from scenarios.library import build_scenario
+    from sensors.simulated_pls import SimulatedPLS
+    from slam.jobs.compare import simulated_scanner
+
+    scenario = build_scenario("corridor")
+    scanner = simulated_scanner("white", 3)
+    pls = SimulatedPLS(scanner)
+    walls = np.asarray(scenario.world.walls, dtype=float)
+    _, poses = scenario.timeline()
+    rng = np.random.default_rng(11)
+    errors, ranges = [], []
+    for pose in poses[:400:10]:
+        sim = pls.measure(walls, pose.compose(scenario.T_robot_laser), rng)
+        hit = np.isfinite(sim.true_ranges) & np.isfinite(sim.scan.ranges)
+        errors.append(sim.scan.ranges[hit] - sim.true_ranges[hit])
+        ranges.append(sim.true_ranges[hit])
+    e, r = np.concatenate(errors), np.concatenate(ranges)
+    n = e.size
+    assert n > 5000
+    low, high = chi2.ppf([0.0005, 0.9995], n - 1) / (n - 1)
+    assert low < np.var(e, ddof=1) / scanner.sigma_n**2 < high
+    assert abs(np.mean(e)) < 3.3 * scanner.sigma_n / np.sqrt(n)
+    assert abs(np.corrcoef(e, r)[0, 1]) < 0.05
+
+
+def test_compare_names_its_scanner_in_its_files(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    argv = ["compare", "--scenario", "corridor", "--runs", "2", "--steps", "20"]
+    argv += ["--noise", "naive", "--scanner", "white", "--workers", "1", "--out", str(out)]
+    assert main(argv) == 0
+    assert "runs of corridor, white scanner in" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scanner"] == "white"
+    assert "a scanner of white range noise alone" in (out / "report.md").read_text()
+    # an unknown kind: a one-line error and a non-zero exit, before any work
+    assert main(["compare", "--scanner", "perfect", "--out", str(tmp_path / "no")]) == 2
+    assert "invalid choice: 'perfect'" in capsys.readouterr().err
+    assert not (tmp_path / "no").exists()

@@ -217,7 +217,7 @@ def _cmd_compare(args) -> int:
     out = writable_folder(args.out)
     engine = config.ekf.engine
     tasks = [
-        RunTask(args.scenario, args.seed + i, pairs, args.steps, engine, config)
+        RunTask(args.scenario, args.seed + i, pairs, args.steps, engine, config, args.scanner)
         for i in range(args.runs)
     ]
     bar = tqdm(  # off with --quiet or --json, and when stderr is not a terminal
@@ -239,6 +239,7 @@ def _cmd_compare(args) -> int:
     meta = {
         "scenario": args.scenario,
         "seed": args.seed,
+        "scanner": args.scanner,
         "steps": args.steps,
         "engine": "dask" if (args.scheduler or args.dask_local) else f"{workers} workers",
         "ekf_engine": engine,

@@ -11,6 +11,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 from features.noise import COMPARED_POLICIES as POLICIES
 from features.noise import NoisePolicy
+from sensors.pls_model import SCANNER_KINDS
 from slam.backends.options import EKF_ENGINES, ROBUST_KERNELS, UPDATE_MODES
 from slam.backends.registry import ESTIMATOR_NAMES, ESTIMATORS, LIVE_ESTIMATORS
 from slam.config import COMMANDS, FRONT_ENDS, REAL_BACKENDS, REAL_KEYFRAMES
@@ -381,6 +382,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated (default " + ",".join(POLICIES) + "): " + ", ".join(NOISE_CHOICES),
     )
     cmp_.add_argument("--seed", type=non_negative_int, default=0)
+    cmp_.add_argument(
+        "--scanner",
+        choices=SCANNER_KINDS,
+        default="drawn",
+        help="drawn (default): each run its own systematic errors within the bounds; ideal: "
+        "none (noise and quanta stay); white: white range noise alone, what the naive policy "
+        "assumes when its sigma_r is the noise's 1.7 cm",
+    )
     cmp_.add_argument(
         "--steps", type=step_count, default=None, help="only the first K steps of each run"
     )

@@ -159,7 +159,9 @@ def describe_compare(
     summary: dict, runs: int, scenario: str, elapsed: float, engine: str, out
 ) -> str:
     """The human summary of ``lineslam compare``."""
-    lines = [f"lineslam compare: {runs} runs of {scenario} in {elapsed:.0f} s ({engine})"]
+    kind = summary.get("scanner", "drawn")
+    scanner = "" if kind == "drawn" else f", {kind} scanner"
+    lines = [f"lineslam compare: {runs} runs of {scenario}{scanner} in {elapsed:.0f} s ({engine})"]
     for p in summary["pairs"]:
         if p["runs_ok"]:
             lines.append(
@@ -273,14 +275,22 @@ def demo_report(summaries: list[dict], overhead: float) -> str:
     return "\n".join(lines)
 
 
+#: how a comparison's report names its simulated scanner (``lineslam compare --scanner``)
+SIMULATED_SCANNERS = {
+    "drawn": "its own scanner drawn within the inflated policy's bounds",
+    "ideal": "a scanner without systematic errors (range noise and quanta only)",
+    "white": "a scanner of white range noise alone (no systematic error, no quanta)",
+}
+
+
 def compare_markdown(summary: dict, meta: dict) -> str:
     lines = [
         "# lineslam compare",
         "",
         f"Scenario `{meta['scenario']}`, {summary['runs']} runs (seeds {meta['seed']}–"
-        f"{meta['seed'] + summary['runs'] - 1}), each with its own scanner drawn within the "
-        "inflated policy's bounds, its own odometry and measurement noise; the same data for "
-        "every pair.",
+        f"{meta['seed'] + summary['runs'] - 1}), each with "
+        + SIMULATED_SCANNERS[meta.get("scanner", "drawn")]
+        + ", its own odometry and measurement noise; the same data for every pair.",
         "",
         "| back end | noise | ANEES (95 % band) | steps in band | first step above | NIS/dof |"
         " ATE mean / p90 [m] | final err. [m] | map d median [cm] | failures | verdict |",

@@ -1,7 +1,9 @@
 """Monte Carlo comparison of back ends and noise policies (``lineslam compare``).
 
 Run i draws its own scanner (systematic parameters within the bounds the inflated policy assumes),
-odometry noise and measurement noise, all from the seed ``S + i``; the same simulated data goes
+odometry noise and measurement noise, all from the seed ``S + i``; a sweep may instead simulate a
+scanner without systematic errors (:func:`simulated_scanner`), the test of what
+the estimator itself holds when its noise model is the simulation's; the same simulated data goes
 through every back end x policy pair (the data are regenerated from the same seed, so they are
 identical). Runs execute on any ``concurrent.futures``-style executor: a local process pool, or a
 Dask cluster's executor (:func:`make_executor`). A run that raises inside a back end, or that
@@ -22,7 +24,7 @@ from threadpoolctl import threadpool_limits
 from features import LineslamError, SystematicParams
 from features.extraction import SharedExtraction
 from scenarios.library import build_scenario
-from sensors.pls_model import ScannerErrorModel
+from sensors.pls_model import SCANNER_KINDS, ScannerErrorModel
 from slam.config import SlamConfig
 from slam.core.statistics import chi2_band
 from slam.evaluation.metrics import divergence, per_step_metrics, summarize
@@ -31,6 +33,19 @@ from slam.pipeline import run
 from slam.sources import SimulatedSource
 
 VERDICTS = ("consistent", "optimistic", "conservative")
+
+
+def simulated_scanner(kind: str, seed: int) -> ScannerErrorModel:
+    """The scanner of the run with ``seed``, of ``kind`` (:data:`sensors.pls_model.SCANNER_KINDS`):
+    ``drawn``, its systematic errors drawn from the seed within the inflated policy's bounds;
+    ``ideal`` and ``white``, that scanner without them (and without quanta): what the estimator
+    holds when its noise model is the simulation's (``white`` is exactly the naive policy's
+    model when its ``sigma_r`` is the scanner's ``sigma_n``)."""
+    if kind not in SCANNER_KINDS:
+        kinds = ", ".join(SCANNER_KINDS)
+        raise LineslamError(f"unknown scanner {kind!r}; choose one of {kinds}")
+    drawn = ScannerErrorModel.draw(np.random.default_rng([seed, 1]), SystematicParams())
+    return {"drawn": drawn, "ideal": drawn.ideal(), "white": drawn.white()}[kind]
 
 
 @dataclass(frozen=True)
@@ -44,6 +59,8 @@ class RunTask:
     ekf_engine: str = "sparse"
     #: the configuration of every pair (its back end and noise policy replaced by the pair's)
     base: SlamConfig = field(default_factory=SlamConfig)
+    #: the simulated scanner (:func:`simulated_scanner`)
+    scanner: str = "drawn"
 
 
 def run_task(task: RunTask) -> dict:
@@ -57,7 +74,7 @@ def run_task(task: RunTask) -> dict:
 
 def _run_task(task: RunTask) -> dict:
     scenario = build_scenario(task.scenario)
-    scanner = ScannerErrorModel.draw(np.random.default_rng([task.seed, 1]), SystematicParams())
+    scanner = simulated_scanner(task.scanner, task.seed)
     out = {
         "seed": task.seed,
         "scanner": {
@@ -66,6 +83,8 @@ def _run_task(task: RunTask) -> dict:
             "w": scanner.w,
             "band_width": scanner.band_width,
             "warmup_drift": scanner.warmup_drift,
+            "sigma_n": scanner.sigma_n,
+            "q_r": scanner.q_r,
         },
         "pairs": {},
     }
