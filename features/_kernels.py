@@ -785,14 +785,16 @@ def segment_scan(
     own_w,
     own_b,
     own_tan_max,
+    min_cos_incidence,
 ):
     """The whole segmentation and fit of one scan's valid points, in one compiled call.
 
     runs -> split -> merge -> boundary refinement (-> merge again) -> final Gauss-Newton fits of
     the segments with at least ``min_points`` points -> end beams that are not the segment's
     cut (:func:`trim_ends`, at most ``window`` an end; ``own_chi2 <= 0``: none) -> end points
-    and length -> filters. Returns (starts, ends, alpha, d, cov, sigma, endpoints (m, 2, 2),
-    length).
+    and length -> filters: a good fit, ``min_length``, ``min_points``, and some beam meeting
+    the line at an incidence whose cosine is at least ``min_cos_incidence`` (0: any). Returns
+    (starts, ends, alpha, d, cov, sigma, endpoints (m, 2, 2), length).
     """
     x = np.empty(phi.size)
     y = np.empty(phi.size)
@@ -866,8 +868,14 @@ def segment_scan(
         length[j] = math.hypot(
             endpoints[j, 1, 0] - endpoints[j, 0, 0], endpoints[j, 1, 1] - endpoints[j, 0, 1]
         )
+    seen = np.zeros(m, dtype=np.bool_)
+    for j in range(m):  # some beam within the incidence the model covers
+        for i in range(seg_s[j], seg_e[j]):
+            if abs(math.cos(alpha[j] - phi[i])) >= min_cos_incidence:
+                seen[j] = True
+                break
     keep = np.flatnonzero(
-        (status == FIT_OK) & (length >= min_length) & (seg_e - seg_s >= min_points)
+        (status == FIT_OK) & (length >= min_length) & (seg_e - seg_s >= min_points) & seen
     )
     return (
         seg_s[keep],

@@ -4,7 +4,8 @@ The recipe, one step a call:
 valid beams -> runs (adaptive breakpoints) -> pieces (iterative end-point split) -> merged
 collinear neighbours, each fitted in polar coordinates (eqs. 7-11) -> filtered by size ->
 boundary points moved to the closer neighbour -> end beams that are not the line's cut ->
-systematic bounds (sec. 2.2) -> covariance chosen by the noise policy.
+lines seen only beyond the incidence the model covers dropped -> systematic bounds (sec. 2.2)
+-> covariance chosen by the noise policy.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from features.polar_fit import MAX_RANGE, as_real
 from features.scan import Scan
 from features.segmentation import seam_start, segment_scan
 from features.systematic import (
+    CALIBRATED_INCIDENCE,
     SystematicBound,
     SystematicParams,
     bias_sensitivities,
@@ -63,6 +65,12 @@ class ExtractionConfig:
         How many points on each side of a boundary between touching segments may move to the
         other segment during boundary refinement, and how many end beams a segment may lose to
         ``own_beams``.
+    max_incidence : float
+        A line none of whose beams meets it within this incidence (rad, from its normal) is
+        dropped: the paper calibrated its incidence error (eqs. 23-24, Fig. 6) to ±70°, the
+        default, and beyond it a line's error is not what its bounds say (in simulation the
+        lines seen only at 75-80° fell outside their naive 3σ ellipse 37 % of the time, those
+        with a beam within 50° 0.9 %; docs/architecture.md, step 6). ``pi / 2``: none is.
     own_beams : bool
         Cut a segment's end beams that are not its own: whose range misses the line of the
         other beams by more than their range noise (chi-square(1) at ``merge_probability``)
@@ -83,6 +91,7 @@ class ExtractionConfig:
     min_points: int = 8
     min_length: float = 0.3
     boundary_window: int = 4
+    max_incidence: float = CALIBRATED_INCIDENCE
     own_beams: bool = True
     systematic: SystematicParams = field(default_factory=SystematicParams)
     policy: NoisePolicy = NoisePolicy.INFLATED
@@ -100,6 +109,7 @@ class ExtractionConfig:
             "split_threshold",
             "merge_probability",
             "min_length",
+            "max_incidence",
         ):
             object.__setattr__(self, name, as_real(getattr(self, name), name))
         if self.sigma_r is not None:
@@ -129,6 +139,8 @@ class ExtractionConfig:
             )
         if not self.min_length >= 0.0:
             raise FeatureError(f"min_length must be non-negative, got {self.min_length}")
+        if not (0.0 < self.max_incidence <= 0.5 * math.pi):
+            raise FeatureError(f"max_incidence must be in (0, pi/2], got {self.max_incidence}")
 
     @property
     def merge_chi2(self) -> float:

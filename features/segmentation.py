@@ -139,7 +139,8 @@ def segment_scan(phi: np.ndarray, r: np.ndarray, config, sigma_r: float, sigma_b
     """All stages plus the final Gauss-Newton fits for one scan's valid points.
 
     Returns (starts, ends, alpha, d, cov (m, 2, 2), sigma, endpoints (m, 2, 2), length) of the
-    segments passing ``config.min_points`` and ``config.min_length``.
+    segments passing ``config.min_points`` and ``config.min_length`` with a beam within
+    ``config.max_incidence`` of their normal.
     """
     return kernels().segment_scan(
         phi,
@@ -160,4 +161,5 @@ def segment_scan(phi: np.ndarray, r: np.ndarray, config, sigma_r: float, sigma_b
         float(config.systematic.w),
         float(config.systematic.b),
         math.tan(CALIBRATED_INCIDENCE),
+        math.cos(config.max_incidence),
     )

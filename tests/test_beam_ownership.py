@@ -100,8 +100,10 @@ def test_a_clean_wall_keeps_exactly_the_papers_fit():
 def test_lines_of_a_simulated_building_are_inside_their_own_3_sigma_ellipses():
     # the known answer of line honesty: corridor-loop's scanner without systematic errors
     # (noise and 5 cm quanta stay), every 2nd pose, seed 1; the inflated covariance holds at
-    # most 1 % of the lines outside 3 sigma only when the end beams are the lines' own
-    # (measured: 0.35 % with, 1.64 % without; bench_line_honesty.py)
+    # most 1 % of the lines outside 3 sigma only with the end beams the lines' own and the
+    # lines seen only beyond the calibrated incidence dropped (measured, inflated / naive:
+    # 0.05 / 0.97 % with both rules, 0.35 / 2.49 % with the end-beam rule alone, 1.64 /
+    # 5.67 % with neither)
     import dataclasses
 
     from scenarios.library import build_scenario
@@ -109,10 +111,14 @@ def test_lines_of_a_simulated_building_are_inside_their_own_3_sigma_ellipses():
 
     scenario = build_scenario("corridor-loop")
     scenario = dataclasses.replace(scenario, scanner=scenario.scanner.ideal())
-    owned = score_lines(scenario, ExtractionConfig(), every=2, seed=1)
-    plain = score_lines(scenario, ExtractionConfig(own_beams=False), every=2, seed=1)
-    assert owned.errors.shape[0] > 1500
-    assert owned.outside("inflated") <= 0.01 < plain.outside("inflated")
+    both = score_lines(scenario, ExtractionConfig(), every=2, seed=1)
+    owned = score_lines(scenario, ExtractionConfig(max_incidence=math.pi / 2), every=2, seed=1)
+    neither = score_lines(
+        scenario, ExtractionConfig(own_beams=False, max_incidence=math.pi / 2), every=2, seed=1
+    )
+    assert both.errors.shape[0] > 1500
+    assert both.outside("inflated") <= 0.01 < neither.outside("inflated")
+    assert both.outside("naive") < 0.5 * owned.outside("naive")
 
 
 def test_a_constant_range_offset_does_not_cut_a_walls_own_grazing_beams():
@@ -151,3 +157,24 @@ def test_scores_of_several_seeds_join_into_one_set():
     assert joined.outside("naive") == pytest.approx(expected, abs=1e-12)
     with pytest.raises(LineslamError, match="at least one"):
         LineScores.joined([])
+
+
+def test_a_line_seen_only_beyond_the_calibrated_incidence_is_dropped():
+    # the wall y = 1 m from the origin: bearings 10-18° meet it at 72-80° incidence, beyond
+    # the 70° the paper calibrated its incidence error to, so no line of it is kept; with
+    # one more beam at 20° (70° incidence) the line is kept, and with max_incidence = pi/2
+    # the grazing one is too
+    rng = np.random.default_rng(2)
+    grazing = np.radians(np.arange(10.0, 18.01, 0.5))
+    r = wall_ranges(grazing) + rng.normal(0.0, SIGMA, grazing.size)
+    cfg = ExtractionConfig(sigma_r=SIGMA, min_length=0.3)
+    assert extract_lines(Scan(grazing, r), cfg) == []
+    kept = extract_lines(
+        Scan(grazing, r), ExtractionConfig(sigma_r=SIGMA, max_incidence=math.pi / 2)
+    )
+    assert len(kept) == 1
+    reach = np.radians(np.arange(10.0, 20.01, 0.5))
+    r2 = wall_ranges(reach) + rng.normal(0.0, SIGMA, reach.size)
+    assert len(extract_lines(Scan(reach, r2), cfg)) == 1
+    with pytest.raises(LineslamError, match="max_incidence"):
+        ExtractionConfig(max_incidence=0.0)

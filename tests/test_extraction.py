@@ -40,11 +40,13 @@ POSES = {
 CASES = [(world, i) for world in WORLDS for i in range(3)]
 
 
-def visible_walls(phi, true_ranges, wall_ids, lines_sensor, max_incidence_deg=75.0):
-    """Walls a line extractor must find: >= 10 beams and >= 0.5 m seen at incidence <= 75°.
+def visible_walls(phi, true_ranges, wall_ids, lines_sensor, max_incidence_deg=70.0):
+    """Walls a line extractor must find: >= 10 beams and >= 0.5 m seen at incidence <= 70°.
 
-    The breakpoint detector (lambda = 10°) treats beams beyond 80° incidence as discontinuous
-    by design, so grazing parts of a wall do not count towards its visibility.
+    The extractor drops a line seen only beyond the 70° its incidence error was calibrated to
+    (``ExtractionConfig.max_incidence``), and its breakpoint detector (lambda = 10°) treats
+    beams beyond 80° incidence as discontinuous, both by design, so grazing parts of a wall do
+    not count towards its visibility.
     """
     out = []
     for w in np.unique(wall_ids[wall_ids >= 0]):

@@ -41,6 +41,14 @@ from slam.sources import REPLAY_ODOMETRY, LogSource
 #: logged reference poses held fixed, the mean NIS per dof of the line updates is about 1 (the
 #: figures are in docs/real-logs.md). r_b = 3 cm is twice the data sheet's typical +-15 mm: the
 #: reference poses' own errors and the clutter of real rooms add to the scanner's.
+#: The incidence within which a line of an LMS or an unnamed scanner needs a beam: any
+#: (``ExtractionConfig.max_incidence``). The PLS profile drops a line seen only beyond the
+#: ±70° the paper calibrated the PLS's incidence error to; no one calibrated these scanners',
+#: and on the raw logs dropping such lines changed nothing on FR079 (0.0327 m against
+#: 0.0328 m) and Intel (0.0201 against 0.0191 m) and cost ACES its long loops (0.050-0.052 m
+#: in three world frames, 40-44 % of its relations over 100 s inside their 95 % interval,
+#: against 0.045-0.054 m and 55 %; docs/raw-logs.md)
+UNCALIBRATED_INCIDENCE = 0.5 * math.pi
 LMS_SYSTEMATIC = SystematicParams(r_b=0.03, k=0.02, w=0.014, b=0.0, q_r=0.01)
 #: The range step (m) of an LMS 2xx in centimetre mode, and of the PLS.
 LMS_QUANTUM = 0.01
@@ -101,9 +109,10 @@ def generic_extraction(
 ) -> ExtractionConfig:
     """The extraction profile of a scanner nobody named: range noise :data:`GENERIC_SIGMA_R`,
     systematic errors :data:`GENERIC_SYSTEMATIC` with ``q_r = quantum`` (1 mm for unquantized
-    ranges, ``None``), and a split threshold of 10 cm, about three times that noise. The
-    scanner's own maximum range has already made the returns beyond it "no return" (a
-    LaserScan's ``range_max``), so ``max_range`` is only an outer bound."""
+    ranges, ``None``), a split threshold of 10 cm, about three times that noise, and lines at
+    any incidence (:data:`UNCALIBRATED_INCIDENCE`). The scanner's own maximum range has
+    already made the returns beyond it "no return" (a LaserScan's ``range_max``), so
+    ``max_range`` is only an outer bound."""
     q_r = GENERIC_SYSTEMATIC.q_r if quantum is None else float(quantum)
     if not (math.isfinite(q_r) and q_r > 0.0):
         raise ReplayError(f"a range quantum must be a positive number of metres, got {quantum}")
@@ -111,6 +120,7 @@ def generic_extraction(
         max_range=max_range,
         sigma_r=GENERIC_SIGMA_R,
         split_threshold=0.10,
+        max_incidence=UNCALIBRATED_INCIDENCE,
         systematic=replace(GENERIC_SYSTEMATIC, q_r=q_r),
         policy=NoisePolicy.parse(policy),
     )
@@ -126,7 +136,8 @@ def lms_extraction(
     2.4 cm for the quantizer's output (sec. 4.2). The split threshold stays 5 cm, three times
     the LMS's noise plus its systematic spread, whatever the quantum: a split that noise
     causes is undone by the merge's chi-square test, which reads the noise, while a corner the
-    split misses is never found."""
+    split misses is never found. Lines are kept at any incidence
+    (:data:`UNCALIBRATED_INCIDENCE`)."""
     quantum = float(quantum)
     if not (math.isfinite(quantum) and quantum > 0.0):
         raise ReplayError(f"a range quantum must be a positive number of metres, got {quantum}")
@@ -134,6 +145,7 @@ def lms_extraction(
         max_range=max_range,
         sigma_r=PLS_SIGMA_R if quantum >= PLS_QUANTUM else LMS_SIGMA_R,
         split_threshold=0.05,
+        max_incidence=UNCALIBRATED_INCIDENCE,
         systematic=replace(LMS_SYSTEMATIC, q_r=quantum),
         policy=NoisePolicy.parse(policy),
     )
