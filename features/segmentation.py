@@ -161,5 +161,5 @@ def segment_scan(phi: np.ndarray, r: np.ndarray, config, sigma_r: float, sigma_b
         float(config.systematic.w),
         float(config.systematic.b),
         math.tan(CALIBRATED_INCIDENCE),
-        math.cos(config.max_incidence),
+        0.0 if config.max_incidence >= 0.5 * math.pi else math.cos(config.max_incidence),
     )

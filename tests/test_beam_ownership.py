@@ -118,6 +118,7 @@ def test_lines_of_a_simulated_building_are_inside_their_own_3_sigma_ellipses():
     )
     assert both.errors.shape[0] > 1500
     assert both.outside("inflated") <= 0.01 < neither.outside("inflated")
+    assert owned.outside("inflated") <= 0.01  # the end-beam rule alone suffices for inflated
     assert both.outside("naive") < 0.5 * owned.outside("naive")
 
 
@@ -161,9 +162,9 @@ def test_scores_of_several_seeds_join_into_one_set():
 
 def test_a_line_seen_only_beyond_the_calibrated_incidence_is_dropped():
     # the wall y = 1 m from the origin: bearings 10-18° meet it at 72-80° incidence, beyond
-    # the 70° the paper calibrated its incidence error to, so no line of it is kept; with
-    # one more beam at 20° (70° incidence) the line is kept, and with max_incidence = pi/2
-    # the grazing one is too
+    # the 70° the paper calibrated its incidence error to, so no line of it is kept; seen on
+    # to 30° (60° incidence, well inside whatever the fit's angle error) the line is kept,
+    # and with max_incidence = pi/2 the grazing one is too
     rng = np.random.default_rng(2)
     grazing = np.radians(np.arange(10.0, 18.01, 0.5))
     r = wall_ranges(grazing) + rng.normal(0.0, SIGMA, grazing.size)
@@ -173,7 +174,7 @@ def test_a_line_seen_only_beyond_the_calibrated_incidence_is_dropped():
         Scan(grazing, r), ExtractionConfig(sigma_r=SIGMA, max_incidence=math.pi / 2)
     )
     assert len(kept) == 1
-    reach = np.radians(np.arange(10.0, 20.01, 0.5))
+    reach = np.radians(np.arange(10.0, 30.01, 0.5))
     r2 = wall_ranges(reach) + rng.normal(0.0, SIGMA, reach.size)
     assert len(extract_lines(Scan(reach, r2), cfg)) == 1
     with pytest.raises(LineslamError, match="max_incidence"):

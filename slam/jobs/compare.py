@@ -38,9 +38,9 @@ VERDICTS = ("consistent", "optimistic", "conservative")
 def simulated_scanner(kind: str, seed: int) -> ScannerErrorModel:
     """The scanner of the run with ``seed``, of ``kind`` (:data:`sensors.pls_model.SCANNER_KINDS`):
     ``drawn``, its systematic errors drawn from the seed within the inflated policy's bounds;
-    ``ideal`` and ``white``, that scanner without them (and without quanta): what the estimator
-    holds when its noise model is the simulation's (``white`` is exactly the naive policy's
-    model when its ``sigma_r`` is the scanner's ``sigma_n``)."""
+    ``ideal``, that scanner without them (noise and quanta stay); ``white``, without quanta
+    too: what the estimator holds when its noise model is the simulation's (``white`` is
+    exactly the naive policy's model when its ``sigma_r`` is the scanner's ``sigma_n``)."""
     if kind not in SCANNER_KINDS:
         kinds = ", ".join(SCANNER_KINDS)
         raise LineslamError(f"unknown scanner {kind!r}; choose one of {kinds}")
@@ -64,7 +64,7 @@ class RunTask:
 
 
 def run_task(task: RunTask) -> dict:
-    """One Monte Carlo run: a drawn scanner and noise from ``task.seed``, every pair on the
+    """One Monte Carlo run: the task's scanner and noise from ``task.seed``, every pair on the
     same data, with one BLAS thread (the matrices are small and the runs are the parallel
     work: a worker's own BLAS threads only contend with the other workers). Never raises for a
     back end's failure: it is recorded per pair."""
