@@ -34,6 +34,15 @@ from features.systematic import (
 
 #: Range noise of the PLS quantizer output used by the paper for eq. 11 (metres).
 PLS_SIGMA_R = 0.024
+#: The incidence within which a line of a real scanner needs a beam: any
+#: (``ExtractionConfig.max_incidence``). The default, the ±70° the paper calibrated the PLS's
+#: incidence error to, is the simulated PLS's, whose incidence error follows eqs. 23-24 beyond
+#: that calibration while its bounds hold it at 70°. On real data dropping the lines seen only
+#: beyond 70° gained nothing on FR079 (0.0327 m against 0.0328 m) or Intel (0.0201 against
+#: 0.0191 m), cost ACES its long loops (0.050-0.052 m in three world frames against
+#: 0.045-0.054 m), and took a cut, moved ACES read as a PLS's from 0.037 to 0.071 m
+#: (docs/raw-logs.md)
+UNCALIBRATED_INCIDENCE = 0.5 * math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,9 +77,10 @@ class ExtractionConfig:
     max_incidence : float
         A line none of whose beams meets it within this incidence (rad, from its normal) is
         dropped: the paper calibrated its incidence error (eqs. 23-24, Fig. 6) to ±70°, the
-        default, and beyond it a line's error is not what its bounds say (in simulation the
-        lines seen only at 75-80° fell outside their naive 3σ ellipse 37 % of the time, those
-        with a beam within 50° 0.9 %; docs/architecture.md, step 6). ``pi / 2``: none is.
+        default, and beyond it a simulated line's error is not what its bounds say (the lines
+        seen only at 75-80° fell outside their naive 3σ ellipse 37 % of the time, those with a
+        beam within 50° 0.9 %; docs/architecture.md, step 6). ``pi / 2``: none is, as for a
+        real scanner (:func:`pls_profile`, :data:`UNCALIBRATED_INCIDENCE`).
     own_beams : bool
         Cut a segment's end beams that are not its own: whose range misses the line of the
         other beams by more than their range noise (chi-square(1) at ``merge_probability``)
@@ -212,6 +222,16 @@ class LineFeature:
     sensitivity: np.ndarray | None = None
     bias_root: np.ndarray | None = None
     geometry: np.ndarray | None = None
+
+
+def pls_profile(
+    policy: str | NoisePolicy = NoisePolicy.INFLATED, real: bool = False
+) -> ExtractionConfig:
+    """The PLS extraction profile (the defaults of :class:`ExtractionConfig`) with the noise
+    policy ``policy``; a ``real`` scanner's (a live one, a recorded log) keeps lines at any
+    incidence (:data:`UNCALIBRATED_INCIDENCE`)."""
+    config = ExtractionConfig(policy=NoisePolicy.parse(policy))
+    return replace(config, max_incidence=UNCALIBRATED_INCIDENCE) if real else config
 
 
 def extract_lines(

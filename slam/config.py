@@ -37,6 +37,7 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 
 from features import ExtractionConfig, LineslamError, NoisePolicy, SystematicParams
+from features.extraction import pls_profile
 from slam.backends.options import EKFConfig, GraphConfig
 from slam.backends.registry import estimator_spec
 from slam.frontend.association import AssociationConfig
@@ -326,7 +327,7 @@ def printed_defaults(command: str) -> SlamConfig:
     config = command_defaults(command)
     if command == "replay":
         return config
-    extraction = config.extraction.apply(ExtractionConfig(policy=NoisePolicy.parse(config.noise)))
+    extraction = config.extraction.apply(pls_profile(config.noise, real=command == "online"))
     matcher = config.front_end.matcher(extraction.systematic.q_r)
     matching = {f.name: getattr(matcher, f.name) for f in fields(matcher)}
     return dataclasses.replace(

@@ -32,6 +32,7 @@ from features import (
     Scan,
     extract_lines,
 )
+from features.extraction import pls_profile
 from sensors.odometry import Odometry
 from slam.backends.registry import EstimatorOptions, build_estimator
 from slam.config import ConfigError, ExtractionSection, FrontEndSection, SlamConfig
@@ -277,11 +278,6 @@ def correlated_bias(extraction: ExtractionConfig) -> CorrelatedBias | None:
     )
 
 
-def default_extraction(policy: str | NoisePolicy) -> ExtractionConfig:
-    """The PLS extraction profile with the noise policy ``policy``."""
-    return ExtractionConfig(policy=NoisePolicy.parse(policy))
-
-
 def build_line_slam(
     config: SlamConfig,
     pose0,
@@ -289,10 +285,12 @@ def build_line_slam(
     extraction: ExtractionConfig | None = None,
     extract=None,
     scanner: str = "pls",
+    real_scanner: bool = False,
 ) -> LineSlam:
     """The recipe for ``config`` starting at ``pose0``. ``extraction`` is the scanner's
-    profile (default: the PLS profile with the config's noise policy; ``scanner`` names it),
-    which the config's ``[extraction]`` overrides; ``extract`` see :class:`LineSlam`. The
+    profile (default: the PLS profile with the config's noise policy, a ``real_scanner``'s
+    with lines at any incidence, :func:`features.extraction.pls_profile`; ``scanner`` names
+    it), which the config's ``[extraction]`` overrides; ``extract`` see :class:`LineSlam`. The
     recipe's :attr:`LineSlam.config` is ``config`` resolved: the extraction and the scan
     matcher as used, every value explicit."""
     if extraction is None:
@@ -301,7 +299,7 @@ def build_line_slam(
                 f"the {config.extraction.scanner} profile needs a log that names its range step: "
                 "a simulated or live scanner maps with the pls profile"
             )
-        extraction = default_extraction(config.noise)
+        extraction = pls_profile(config.noise, real=real_scanner)
     extraction = config.extraction.apply(extraction)
     extents = Extents()
     estimator = build_estimator(

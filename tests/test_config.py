@@ -44,13 +44,16 @@ def test_each_commands_defaults_round_trip_through_toml(command, capsys):
         assert parsed["extraction"]["scanner"] == "pls"
         assert parsed["extraction"]["split_threshold"] == 0.08
         assert parsed["extraction"]["systematic"]["r_b"] == 0.05
-        assert config_from_dict(parsed).extraction.apply(profile(defaults)) == profile(defaults)
+        real = profile(defaults, command)
+        assert config_from_dict(parsed).extraction.apply(real) == real
 
 
-def profile(config):
-    from features import ExtractionConfig, NoisePolicy
+def profile(config, command: str = "run"):
+    """The PLS profile a command's scanner maps with: a live one's (``online``) keeps lines at
+    any incidence."""
+    from features.extraction import pls_profile
 
-    return ExtractionConfig(policy=NoisePolicy.parse(config.noise))
+    return pls_profile(config.noise, real=command == "online")
 
 
 def test_the_defaults_are_the_commands_own():
@@ -222,3 +225,25 @@ def test_config_prints_a_file_merged_into_the_defaults(tmp_path, capsys):
     assert main([*argv, "--json"]) == 0
     capsys.readouterr()
     assert (a / "trajectory.tum").read_bytes() == (b / "trajectory.tum").read_bytes()
+
+
+def test_a_live_scanner_keeps_lines_at_any_incidence_and_a_simulated_one_does_not(capsys):
+    """The simulated PLS drops a line seen only beyond the 70° its incidence error was
+    calibrated to; a real one (a live session, its recording, a recorded log) keeps it: what
+    ``lineslam config`` prints is what each recipe uses."""
+    import numpy as np
+
+    from features import Pose2
+    from features.systematic import CALIBRATED_INCIDENCE
+    from slam.cli import _live_slam
+    from slam.line_slam import build_line_slam
+
+    assert main(["config", "online"]) == 0
+    assert tomllib.loads(capsys.readouterr().out)["extraction"]["max_incidence"] == math.pi / 2
+    assert main(["config", "run"]) == 0
+    printed = tomllib.loads(capsys.readouterr().out)["extraction"]["max_incidence"]
+    assert printed == CALIBRATED_INCIDENCE
+    live = _live_slam(resolve("online"))
+    simulated = build_line_slam(resolve("run"), np.zeros(3), Pose2(0.0, 0.0, 0.0))
+    assert live.extraction.max_incidence == math.pi / 2
+    assert simulated.extraction.max_incidence == CALIBRATED_INCIDENCE

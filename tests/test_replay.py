@@ -4,7 +4,9 @@ a short stretch of a shipped log."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -243,7 +245,11 @@ def test_a_log_that_does_not_name_its_scanner_gets_the_quantum_its_ranges_show(
     write_simulated_log(
         path, "truth", steps=5, laser_type="PLS", decimals=decimals, scanner=scanner
     )
-    assert log_extraction(read_carmen(path), "inflated") == (ExtractionConfig(), "pls")
+    # a recorded PLS's profile keeps lines at any incidence, the simulated PLS's drops those
+    # seen only beyond the calibrated 70°
+    extraction, name = log_extraction(read_carmen(path), "inflated")
+    assert (name, extraction.max_incidence) == ("pls", math.pi / 2)
+    assert extraction == dataclasses.replace(ExtractionConfig(), max_incidence=math.pi / 2)
     with pytest.raises(ReplayError, match="quantum"):
         lms_extraction("inflated", quantum=0.0)
 

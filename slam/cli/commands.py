@@ -314,7 +314,7 @@ def _live_slam(config: SlamConfig, mount=(0.0, 0.0, 0.0)):
     from features import Pose2
     from slam.line_slam import build_line_slam
 
-    return build_line_slam(config, np.zeros(3), Pose2(*mount))
+    return build_line_slam(config, np.zeros(3), Pose2(*mount), real_scanner=True)
 
 
 def _finish_session(

@@ -16,7 +16,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 from features import ExtractionConfig, LineslamError, NoisePolicy, SystematicParams
-from features.extraction import PLS_SIGMA_R
+from features.extraction import PLS_SIGMA_R, UNCALIBRATED_INCIDENCE, pls_profile
 from sensors.carmen import CarmenLog
 from sensors.odometry import OdometryModel
 from sensors.quantizer import range_quantum
@@ -42,14 +42,6 @@ from slam.sources import REPLAY_ODOMETRY, LogSource
 #: figures are in docs/real-logs.md). r_b = 3 cm is twice the data sheet's typical +-15 mm: the
 #: reference poses' own errors and the clutter of real rooms add to the scanner's.
 LMS_SYSTEMATIC = SystematicParams(r_b=0.03, k=0.02, w=0.014, b=0.0, q_r=0.01)
-#: The incidence within which a line of an LMS or an unnamed scanner needs a beam: any
-#: (``ExtractionConfig.max_incidence``). The PLS profile drops a line seen only beyond the
-#: ±70° the paper calibrated the PLS's incidence error to; no one calibrated these scanners',
-#: and on the raw logs dropping such lines gained nothing on FR079 (0.0327 m against
-#: 0.0328 m) or Intel (0.0201 against 0.0191 m) and cost ACES its long loops (0.050-0.052 m
-#: in three world frames, 40-44 % of its relations over 100 s inside their 95 % interval,
-#: against 0.045-0.054 m and 55 %; docs/raw-logs.md)
-UNCALIBRATED_INCIDENCE = 0.5 * math.pi
 #: The range step (m) of an LMS 2xx in centimetre mode, and of the PLS.
 LMS_QUANTUM = 0.01
 PLS_QUANTUM = SystematicParams().q_r
@@ -84,8 +76,8 @@ def log_extraction(
     (:func:`sensors.quantizer.range_quantum`)."""
     if scanner == "auto":
         scanner = log_scanner(log)
-    if scanner == "pls":
-        return ExtractionConfig(policy=NoisePolicy.parse(policy)), "pls"
+    if scanner == "pls":  # a real one's: lines at any incidence
+        return pls_profile(policy, real=True), "pls"
     quantum = range_quantum(reading.scan.ranges for reading in log.readings)
     if scanner == "generic":
         return generic_extraction(policy, quantum=quantum), "generic"
