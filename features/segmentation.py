@@ -70,8 +70,10 @@ def seam_start(phi: np.ndarray, r: np.ndarray, lambda_rad: float, sigma_r: float
     if phi.size < 3:
         return 0
     gap = abs(wrap_angle(phi[0] - phi[-1]))
+    if gap >= lambda_rad:  # a scan with a wide seam (such as 180°) is not full-circle
+        return 0
     cover = float(np.sum(np.abs(wrap_angle(np.diff(phi))))) + gap
-    if gap >= lambda_rad or cover < 2.0 * np.pi - 1e-9:
+    if cover < 2.0 * np.pi - 1e-9:
         return 0
     starts, _ = find_runs(phi, r, lambda_rad, sigma_r)
     return int(starts[1]) if starts.size > 1 else int(np.argmax(r))

@@ -251,7 +251,7 @@ def _observation(line: LineFeature, assoc, i: int) -> Observation:
         None if j == NEW else j,
         line.bias_root,
         line.geometry,
-        np.mean(line.endpoints, axis=0),  # the middle of the segment: its reference point
+        0.5 * (line.endpoints[0] + line.endpoints[1]),  # the segment's middle: its reference point
     )
 
 

@@ -160,6 +160,24 @@ def test_association_scoring_counts_correct_made_and_possible():
     assert labels == {0: 0, 1: 1}  # matching creates no label
 
 
+def test_a_lines_wall_is_the_one_most_of_its_beams_hit():
+    """Known answers: the majority wall, the lowest id of a tie, no-return beams ignored,
+    -1 for a line of no-return beams only."""
+    from types import SimpleNamespace
+
+    from slam.evaluation.metrics import most_hit_walls
+
+    wall_ids = np.array([3, 3, 1, -1, -1, -1, 2, 5, 5, 2, -1, -1])
+    lines = [
+        SimpleNamespace(indices=np.array([0, 1, 2, 3])),  # 3, 3, 1 and no return: wall 3
+        SimpleNamespace(indices=np.array([6, 7, 8, 9])),  # 2, 5, 5, 2: a tie, the lower id
+        SimpleNamespace(indices=np.array([4, 5, 10, 11])),  # no return at all
+        SimpleNamespace(indices=np.array([2])),
+    ]
+    assert most_hit_walls(lines, wall_ids).tolist() == [3, 2, -1, 1]
+    assert most_hit_walls([], wall_ids).size == 0
+
+
 def test_jcbb_finds_the_exhaustive_searchs_best_set():
     """On random scans of a random map, JCBB (one linearisation per scan, sets as slices)
     returns the largest jointly compatible set with the smallest joint distance, as an

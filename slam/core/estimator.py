@@ -149,18 +149,19 @@ def check_observations(
         if i is None:  # the shapes are right: what they hold is not numbers
             raise EstimatorError("an observation's line or covariance is not numeric")
         raise EstimatorError(f"observation {i} needs a (2,) line and a (2, 2) covariance")
-    ids = np.array([-1 if o.landmark is None else int(o.landmark) for o in observations])
-    new = np.array([o.landmark is None for o in observations])
+    landmarks = [o.landmark for o in observations]
+    new = np.array([j is None for j in landmarks])
+    ids = np.array([-1 if j is None else int(j) for j in landmarks])
     with np.errstate(invalid="ignore"):
-        finite = np.isfinite(Z).all(axis=1) & np.isfinite(R).all(axis=(1, 2))
+        finite = np.isfinite(np.concatenate((Z, R.reshape(k, 4)), axis=1)).all(axis=1)
         det = R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0]
         spd = (R[:, 0, 1] == R[:, 1, 0]) & (R[:, 0, 0] > 0.0) & (det > 0.0)
     exists = new | ((ids >= 0) & (ids < n_landmarks))
-    sensitive = np.ones(k, dtype=bool)
+    valid = finite & spd & exists
+    sensitive = rooted = rooted_finite = True
     if n_bias:
         sensitive = np.array([np.shape(o.sensitivity) == (2, n_bias) for o in observations])
-    rooted = np.ones(k, dtype=bool)
-    rooted_finite = np.ones(k, dtype=bool)
+        valid &= sensitive
     if correlated_sources:
         rooted = np.array(
             [
@@ -177,7 +178,11 @@ def check_observations(
                 for o, ok in zip(observations, rooted, strict=True)
             ]
         )
-    rules = (
+        valid &= rooted & rooted_finite
+    if valid.all():
+        return
+    i = int(np.flatnonzero(~valid)[0])
+    rules = (  # in the order they are named: the first that observation i fails
         (finite, "observation {i} has a non-finite line or covariance"),
         (finite & spd, "observation {i}'s covariance is not symmetric positive definite"),
         (
@@ -193,11 +198,7 @@ def check_observations(
         ),
         (rooted_finite, "observation {i} has a non-finite bias root or geometry"),
     )
-    valid = np.logical_and.reduce([ok for ok, _ in rules])
-    if valid.all():
-        return
-    i = int(np.flatnonzero(~valid)[0])
-    message = next(text for ok, text in rules if not ok[i])
+    message = next(text for ok, text in rules if not np.broadcast_to(ok, (k,))[i])
     raise EstimatorError(message.format(i=i, landmark=observations[i].landmark))
 
 

@@ -23,6 +23,7 @@ from features.geometry import line_to_child
 from scenarios.library import Scenario
 from scenarios.world import true_line_ids
 from sensors.simulated_pls import SimulatedPLS
+from slam.evaluation.metrics import most_hit_walls
 
 #: the probability of a 3σ interval, and the χ²(2) quantile at it (-2 ln(1 - p))
 THREE_SIGMA = 0.9973
@@ -102,12 +103,13 @@ def score_lines(
         T_world_laser = pose.compose(scenario.T_robot_laser)
         sim = pls.measure(walls, T_world_laser, rng, reflectivity=scenario.world.reflectivity)
         by_policy = {p: extract(sim.scan, replace(config, policy=p)) for p in chosen}
-        for n, line in enumerate(by_policy[chosen[0]]):
+        lines = by_policy[chosen[0]]
+        for n, wall in enumerate(most_hit_walls(lines, sim.wall_ids).tolist()):
+            if wall < 0:
+                continue
+            line = lines[n]
             hits = sim.wall_ids[line.indices]
             hits = hits[hits >= 0]
-            if hits.size == 0:
-                continue
-            wall = int(np.argmax(np.bincount(hits)))
             same_line = line_ids[hits] == line_ids[wall]  # collinear walls are one line
             alpha, d = true_line(walls, wall, T_world_laser)
             e = np.array([wrap_angle(line.alpha - alpha), line.d - d])

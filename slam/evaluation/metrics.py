@@ -109,12 +109,10 @@ def score_association(
     recall = correct / possible."""
     correct = made = possible = 0
     known = set(labels.values())
-    for i, line in enumerate(record.lines):
-        hits = wall_ids[line.indices]
-        hits = hits[hits >= 0]
-        if hits.size == 0:
+    for i, wall in enumerate(most_hit_walls(record.lines, wall_ids).tolist()):
+        if wall < 0:
             continue
-        true_line = int(wall_line_ids[np.argmax(np.bincount(hits))])  # the most hit wall
+        line, true_line = record.lines[i], int(wall_line_ids[wall])
         if record.created[i]:
             labels[int(record.landmarks[i])] = true_line
         if true_line in known and line.length >= min_length:
@@ -123,6 +121,24 @@ def score_association(
             made += 1
             correct += labels.get(int(record.assignment[i]), -2) == true_line
     return correct, made, possible
+
+
+def most_hit_walls(lines, wall_ids) -> np.ndarray:
+    """(m,) the wall most of each line's beams hit (``wall_ids`` (beams,): the wall each beam
+    hit, -1 none); of equally many, the lowest wall id; -1 for a line none of whose beams hit
+    a wall."""
+    if not lines:
+        return np.zeros(0, dtype=int)
+    beams = np.concatenate([ln.indices for ln in lines])
+    owner = np.repeat(np.arange(len(lines)), [ln.indices.size for ln in lines])
+    hits = np.asarray(wall_ids)[beams]
+    seen = hits >= 0
+    n_walls = int(hits.max()) + 1 if seen.any() else 1
+    m = len(lines)
+    tally = np.bincount(owner[seen] * n_walls + hits[seen], minlength=m * n_walls)
+    tally = tally.reshape(m, n_walls)
+    best = np.argmax(tally, axis=1)  # the first of equal counts: the lowest wall id
+    return np.where(tally.any(axis=1), best, -1)
 
 
 class AssociationScore:
