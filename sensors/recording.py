@@ -10,6 +10,7 @@ reader stops cleanly at a truncated last record and reports it.
 
 from __future__ import annotations
 
+import math
 import os
 import struct
 from dataclasses import dataclass
@@ -68,20 +69,35 @@ class Record:
     payload: bytes
 
 
-def read_recording(path: str | Path) -> tuple[list[Record], bool]:
-    """All complete records, and whether the file ended in a truncated one."""
+#: the kinds of record a recorder writes
+KINDS = ("T", "O", "M")
+
+
+def read_recording(path: str | Path) -> tuple[list[Record], str | None]:
+    """Every record up to the end of the file or the first damaged one, and None for a file
+    read to its end, else a sentence saying where reading stopped and why: a truncated last
+    record (a session killed mid-write), or a record whose header is not one a recorder
+    writes (an unknown kind or a stamp that is not finite), after which no length can be
+    trusted."""
     data = Path(path).read_bytes()
     if not data.startswith(MAGIC):
         raise RecordingError(f"{path} is not a lineslam recording (no {MAGIC.decode()} header)")
     records, i = [], len(MAGIC)
     while i + HEADER.size <= len(data):
         kind, stamp, length = HEADER.unpack_from(data, i)
+        if kind.decode("latin-1") not in KINDS or not math.isfinite(stamp):
+            return records, (
+                f"a damaged record at byte {i} (kind {kind!r}, stamp {stamp!r}): "
+                f"read up to it ({len(records)} records)"
+            )
         if i + HEADER.size + length > len(data):
-            return records, True
+            return records, f"the last record is truncated: read up to it ({len(records)} records)"
         payload = data[i + HEADER.size : i + HEADER.size + length]
         records.append(Record(kind.decode(), stamp, payload))
         i += HEADER.size + length
-    return records, i != len(data)
+    if i != len(data):
+        return records, f"the last record is truncated: read up to it ({len(records)} records)"
+    return records, None
 
 
 def is_recording(path: str | Path) -> bool:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from features import LineslamError, Pose2, Scan, wrap_angle
+from features import FeatureError, LineslamError, Pose2, Scan, wrap_angle
 from scenarios.library import Scenario
 from scenarios.world import true_line_ids
 from sensors.carmen import CarmenLog
@@ -199,20 +199,31 @@ class LogSource:
             )
 
 
-def recording_scans(path) -> tuple[list[Scan], bool]:
+def recording_scans(path) -> tuple[list[Scan], list[str]]:
     """The scans of a ``lineslam online`` recording (its PLS telegrams decoded, 361 beams over
-    180°), and whether its last record was truncated."""
+    180°), and notes on what could not be read: where reading stopped before the end of the
+    file (:func:`sensors.recording.read_recording`), and how many telegrams were damaged (a
+    bad CRC, a short frame, a count of values other than 361: skipped, since they hold no
+    scan). A recording without a scan is a :class:`sensors.recording.RecordingError`."""
     from sensors import pls
-    from sensors.recording import read_recording
+    from sensors.recording import RecordingError, read_recording
 
-    records, truncated = read_recording(path)
+    records, stopped = read_recording(path)
     bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
-    scans = [
-        Scan(bearings, pls.decode_measured_values(r.payload).ranges, r.stamp)
-        for r in records
-        if r.kind == "T"
-    ]
-    return scans, truncated
+    scans, damaged = [], []
+    for r in records:
+        if r.kind != "T":
+            continue
+        try:
+            scans.append(Scan(bearings, pls.decode_measured_values(r.payload).ranges, r.stamp))
+        except (pls.ProtocolError, FeatureError) as exc:
+            damaged.append(str(exc))
+    notes = [] if stopped is None else [stopped]
+    if damaged:
+        notes.append(f"{len(damaged)} damaged telegrams skipped (the first: {damaged[0]})")
+    if not scans:
+        raise RecordingError(f"{path} holds no scan" + "".join(f"; {n}" for n in notes))
+    return scans, notes
 
 
 class LiveSource:

@@ -171,7 +171,7 @@ def test_online_mapping_with_a_recording_that_replays_bit_for_bit(tmp_path, caps
     assert online["telegrams_lost"] == 0 and online["garbage_bytes"] == 0
     assert main(["replay", str(record), "--backend", "ekf", "--json"]) == 0
     replay = json.loads(capsys.readouterr().out)
-    assert replay["scans_received"] == 60 and not replay["truncated_last_record"]
+    assert replay["scans_received"] == 60 and replay["read_notes"] == []
     assert replay["map"] == online["map"] and replay["pose"] == online["pose"]  # bit for bit
     assert replay["mount"] == online["mount"]
 
@@ -237,9 +237,9 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
     time.sleep(0.05)
     proc.kill()  # SIGKILL: no chance to clean up
     proc.wait(5)
-    records, truncated = read_recording(path)
+    records, stopped = read_recording(path)
     assert len(records) >= 20 and all(len(r.payload) == 732 for r in records)
-    assert isinstance(truncated, bool)  # at most the record in flight is lost
+    assert stopped is None or stopped.startswith("the last record is truncated")  # in flight
 
 
 def test_baud_change_and_recovery_after_a_reset():
@@ -661,3 +661,72 @@ def test_a_closed_emulator_reads_nothing_under_its_old_descriptor(tmp_path):
         assert got == payload, (
             f"attempt {attempt}: {len(got)} of {len(payload)} bytes (fd {fd}, pty {master})"
         )
+
+
+def _recording_of(tmp_path, name, n_scans=5):
+    """A recording of ``n_scans`` telegrams of a wall 2 m ahead, as ``online`` writes it."""
+    from sensors.emulator import scan_telegram
+    from sensors.recording import Recorder
+
+    bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
+    ranges = np.minimum(2.0 / np.maximum(np.cos(bearings), 1e-3), 8.0)
+    path = tmp_path / name
+    recorder = Recorder(path)
+    recorder.mount((0.1, 0.0, 0.0), 0.0)
+    for k in range(n_scans):
+        recorder.telegram(scan_telegram(ranges), 0.1 * (k + 1))
+    recorder.close()
+    return path
+
+
+def test_a_damaged_record_ends_the_reading_and_keeps_the_records_before_it(tmp_path):
+    from sensors.recording import HEADER, MAGIC, read_recording
+    from slam.sources import recording_scans
+
+    path = _recording_of(tmp_path, "damaged.rec")
+    data = bytearray(path.read_bytes())
+    records, stopped = read_recording(path)
+    assert len(records) == 6 and stopped is None  # a mount and five telegrams, read to the end
+    # the kind byte of the fourth telegram (the fifth record) set to 0xff
+    offset = len(MAGIC) + sum(HEADER.size + len(r.payload) for r in records[:4])
+    data[offset] = 0xFF
+    path.write_bytes(bytes(data))
+    records, stopped = read_recording(path)
+    assert len(records) == 4 and stopped.startswith(f"a damaged record at byte {offset}")
+    scans, notes = recording_scans(path)
+    assert len(scans) == 3 and notes == [stopped]
+
+
+def test_a_telegram_with_a_bad_crc_is_skipped_and_counted(tmp_path):
+    from sensors.recording import HEADER, MAGIC, read_recording
+    from slam.sources import recording_scans
+
+    path = _recording_of(tmp_path, "crc.rec")
+    records, _ = read_recording(path)
+    data = bytearray(path.read_bytes())
+    offset = len(MAGIC) + sum(HEADER.size + len(r.payload) for r in records[:2]) + HEADER.size
+    data[offset + 10] ^= 0x01  # a range bit of the second telegram: its CRC no longer holds
+    path.write_bytes(bytes(data))
+    scans, notes = recording_scans(path)
+    assert len(scans) == 4
+    assert len(notes) == 1 and notes[0].startswith("1 damaged telegrams skipped")
+
+
+def test_a_recording_without_a_scan_is_refused_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    from sensors.recording import Recorder, RecordingError
+    from slam.sources import recording_scans
+
+    path = tmp_path / "empty.rec"
+    Recorder(path).close()
+    with pytest.raises(RecordingError, match="holds no scan"):
+        recording_scans(path)
+    out = subprocess.run(
+        [sys.executable, "-m", "slam.cli", "replay", str(path), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert "holds no scan" in out.stderr and len(out.stderr.strip().splitlines()) == 1

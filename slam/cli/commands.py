@@ -440,8 +440,7 @@ def _replay_recording(path: Path, args) -> int:
         if vars(args)[option] is not None:
             flag = option.replace("_", "-")
             raise LineslamError(f"--{flag} applies to CARMEN logs; {path} is a lineslam recording")
-    # a recording is mapped again as the live session mapped it
-    config = _config(args, backend=REAL_BACKENDS["online"])
+    config = _config(args, backend=REAL_BACKENDS["online"])  # as the live session mapped it
     if config.backend not in LIVE_ESTIMATORS:
         raise LineslamError(
             f"a recording maps with a live back end ({', '.join(LIVE_ESTIMATORS)}), "
@@ -450,7 +449,9 @@ def _replay_recording(path: Path, args) -> int:
     from slam.jobs.live_view import closed_if_failed, open_live_view
 
     _outputs(args)
-    scans, truncated = recording_scans(path)
+    scans, notes = recording_scans(path)
+    for note in notes:
+        print(f"lineslam replay: note: {note}", file=sys.stderr)
     if args.steps is not None:
         scans = scans[: args.steps]
     mount = recording_mount(path) or (0.0, 0.0, 0.0)
@@ -463,7 +464,7 @@ def _replay_recording(path: Path, args) -> int:
         )
     extra = {
         "log": str(path),
-        "truncated_last_record": truncated,
+        "read_notes": notes,
         "mount": list(mount),
         **slam.config.summary(),
     }
