@@ -143,6 +143,7 @@ class CarmenLog:
             "malformed_examples": [f"line {n}: {why}" for n, why in self.malformed[:5]],
             "refused_by_reason": refusals(self.malformed),
             "ended_early": self.ended_early,
+            "ignored_lines": dict(self.ignored),
             "clock": self.clock,
             "clock_steps_back": self.clock_steps_back,
             "duration_s": self.duration_s,
@@ -257,6 +258,7 @@ def read_carmen(path: str | Path) -> CarmenLog:
     ignored: dict[str, int] = {}
     n_lines = 0
     ended = None
+    line = ""
     try:
         with open_text(path) as fh:
             for line_no, line in enumerate(fh, start=1):
@@ -269,6 +271,9 @@ def read_carmen(path: str | Path) -> CarmenLog:
         # a file cut short (a logger killed, a download stopped): keep every whole line read;
         # the last line read may be torn, and is then refused as malformed
         ended = f"after line {n_lines}: {reason}"
+    if ended is None and not line.endswith("\n") and malformed and malformed[-1][0] == n_lines:
+        # a plain file cut short: its last line torn (no end of line) and refused
+        ended = f"after line {n_lines - 1}: the last line is cut short (no end of line)"
     log = _assemble(path, params, raw, odom, malformed, ignored, n_lines)
     log.ended_early = ended
     return log

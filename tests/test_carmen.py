@@ -310,8 +310,11 @@ def test_a_log_cut_short_keeps_every_whole_line(tmp_path, compress):
     whole = [r.scan.stamp for r in log.readings]
     assert whole == [float(k) for k in range(len(log))]  # every scan before the cut, in order
     report = log.report()
-    if compress == "plain":  # a torn last line: refused, no error
-        assert report["ended_early"] is None and report["malformed_lines"] == 1
+    if compress == "plain":  # a torn last line: refused, and said to be cut short
+        assert report["malformed_lines"] == 1
+        assert report["ended_early"] == (
+            f"after line {len(log)}: the last line is cut short (no end of line)"
+        )
     else:
         assert report["ended_early"].startswith("after line")
 
@@ -343,3 +346,31 @@ def test_a_thinned_log_keeps_every_nth_scan_and_every_other_line(tmp_path):
     assert thin_log(src, dst, 1) == 7 and dst.read_text() == src.read_text()
     with pytest.raises(CarmenError):
         thin_log(src, dst, 0)
+
+
+def test_lines_of_no_known_kind_and_dropped_scans_are_noted_but_other_messages_are_not(tmp_path):
+    from types import SimpleNamespace
+
+    from slam.io.report import read_notes
+
+    wall = [2.0] * 181
+    text = "".join(flaser(wall, t=0.1 * k) for k in range(5))
+    text += "TRUEPOS 0 0 0 0 0 0 0.5 host 0.5\n"  # a CARMEN message lineslam does not read
+    text += "\x07@x" + flaser(wall, t=0.6)  # a laser line glued to garbage
+    path = tmp_path / "glued.clf"
+    path.write_text(text)
+    log = read_carmen(path)
+    assert len(log.readings) == 5
+    assert log.report()["ignored_lines"] == {"TRUEPOS": 1, "\x07@xFLASER": 1}
+    notes = read_notes(log)
+    assert notes == ["1 line of no known kind skipped (the first: '\\x07@xFLASER')"]
+    # a reader's dropped scans (a bag's scans outside its odometry) are noted as such
+    dropped = SimpleNamespace(
+        report=lambda: {
+            "scans": 3,
+            "ended_early": None,
+            "malformed_lines": 0,
+            "ignored_lines": {"scan after the last odometry": 1490},
+        }
+    )
+    assert read_notes(dropped) == ["1490 scans dropped: scan after the last odometry"]

@@ -7,6 +7,7 @@ computes an estimate or prints.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 
@@ -380,9 +381,27 @@ def describe_scenarios(rows: list[dict]) -> str:
 
 def read_notes(log) -> list[str]:
     """One line each for what a reader could not read of a log: that it ended early (where
-    and why), and that more than 1 % of its laser lines were refused (the commonest reason)."""
+    and why), that more than 1 % of its laser lines were refused (the commonest reason),
+    scans a reader dropped (a bag's scans outside its odometry), and lines of no kind a CARMEN
+    log names (a kind that is not upper-case letters, digits and underscores: text glued to
+    garbage, say). The CARMEN messages lineslam does not read (``TRUEPOS``, ``RAWLASER1``, ...)
+    are counted in ``ignored_lines`` without a note."""
     report = log.report()
     notes = []
+    for reason, n in report.get("ignored_lines", {}).items():
+        if " " in reason:  # a reason, not a line kind
+            notes.append(f"{n} {'scans' if n > 1 else 'scan'} dropped: {reason}")
+    unknown = {
+        k: n
+        for k, n in report.get("ignored_lines", {}).items()
+        if " " not in k and not re.fullmatch(r"[A-Z][A-Z0-9_]*", k)
+    }
+    if unknown:
+        first, n = next(iter(unknown)), sum(unknown.values())
+        notes.append(
+            f"{n} {'lines' if n > 1 else 'line'} of no known kind skipped "
+            f"(the first: {first[:20]!r})"
+        )
     if report.get("ended_early"):
         notes.append(
             f"{report['path']} ended early, {report['ended_early']}; mapping the "
