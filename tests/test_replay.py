@@ -432,3 +432,27 @@ def test_laser_only_mapping_follows_a_moving_robot(tmp_path, capsys):
     argv = ["replay", str(path), "--odometry", "none", "--front-end", "none", "--quiet"]
     assert main(argv) == 1
     assert "needs the icp front end" in capsys.readouterr().err
+
+
+def test_a_map_is_checked_against_its_own_log_and_refused_against_another(tmp_path, capsys):
+    """``eval --map`` of a run against the log it mapped: the returns back its walls; against
+    a log none of whose scans has a pose in the run's trajectory: a one-line error, not a
+    score of nothing."""
+    log, other = tmp_path / "sim.log", tmp_path / "other.log"
+    write_simulated_log(log, "truth", steps=40)
+    shifted = []  # the same scans, an hour later
+    for line in log.read_text().splitlines():
+        f = line.split()
+        if f and f[0] == "FLASER":
+            f[-3], f[-1] = (f"{float(f[i]) + 3600.0:.6f}" for i in (-3, -1))
+        shifted.append(" ".join(f))
+    other.write_text("\n".join(shifted) + "\n")
+    out = tmp_path / "run"
+    assert main(["replay", str(log), "--odometry", "synthetic", "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["eval", "--map", str(out), "--log", str(log), "--json"]) == 0
+    checked = json.loads(capsys.readouterr().out)["map"]
+    assert checked["scans_used"] == 40 and checked["backed_fraction"] > 0.9
+    assert main(["eval", "--map", str(out), "--log", str(other)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no scan of" in err[0] and "Traceback" not in err[0]

@@ -45,6 +45,11 @@ def check_map(run_dir, log_path, trajectory=None, tolerance: float = 0.01) -> di
     scan_stamps = np.array([r.scan.stamp for r in log.readings])
     index = match_stamps(stamps, scan_stamps, tolerance)
     placed = index >= 0
+    if not placed.any():
+        raise MapCheckError(
+            f"no scan of {log_path} has a pose in the trajectory within {tolerance:g} s: "
+            "is it the log the run mapped?"
+        )
     scans = [
         (int(index[n]), r.scan.angles, r.scan.ranges)
         for n, r in enumerate(log.readings)
