@@ -11,7 +11,9 @@ What is read:
   ``[range_min, range_max)`` is "no return" and becomes ``nan``. The beams are put in
   ascending bearing order within ``[-pi, pi)`` (a 360° scanner that reports ``0 .. 2 pi``, or
   one that turns clockwise with a negative increment, gives the same scan as any other). A
-  bag with more than one LaserScan topic needs ``scan_topic`` (``--scan-topic``).
+  scan whose ``angle_increment`` is 0 or not finite places no beam: it is dropped and counted
+  in :attr:`CarmenLog.ignored`. A bag with more than one LaserScan topic needs
+  ``scan_topic`` (``--scan-topic``).
 - Stamps: a message's ``header.stamp`` (``sec + nanosec·1e-9``); a zero header stamp (drivers
   that leave it unset) is replaced by the time the bag recorded the message. The readings are
   in stamp order; the log's clock is ``"bag"``.
@@ -115,6 +117,8 @@ class _Raw:
     odometry: list[tuple[float, str, Pose2]]  # (stamp, child frame, pose)
     static: list[_Transform]
     messages: int
+    #: scans whose bearings cannot be placed (an angle_increment of 0 or not finite)
+    unplaced: int = 0
 
 
 def read_bag(
@@ -284,12 +288,17 @@ def _read_open(reader, scan_topic: str | None, odom_topic: str | None) -> _Raw:
     static_names = {c.topic for c in static_conns}
     wanted = [*scan_conns, *odom_conns, *static_conns, *([] if odom_conns else dynamic_conns)]
     scans, odometry, static, tf_odometry = [], [], [], []
+    unplaced = 0
     pair: tuple[str, str] | None = None
     for connection, recorded_ns, rawdata in reader.messages(connections=wanted):
         msg = reader.deserialize(rawdata, connection.msgtype)
         if connection.topic == scan_name:
             stamp = _stamp(msg.header, recorded_ns)
-            scans.append((len(scans), msg.header.frame_id, _scan(msg, stamp)))
+            scan = _scan(msg, stamp)
+            if scan is None:
+                unplaced += 1
+            else:
+                scans.append((len(scans) + unplaced, msg.header.frame_id, scan))
         elif connection.topic == odom_name:
             p = msg.pose.pose
             pose = Pose2(float(p.position.x), float(p.position.y), _yaw(p.orientation))
@@ -313,16 +322,20 @@ def _read_open(reader, scan_topic: str | None, odom_topic: str | None) -> _Raw:
         odometry = tf_odometry  # none at all: a laser-only bag
     elif not odometry:
         raise BagError("the bag's Odometry topic holds no messages")
-    return _Raw(scans, odometry, static, reader.message_count)
+    return _Raw(scans, odometry, static, reader.message_count, unplaced)
 
 
 def _is_static(topic: str) -> bool:
     return topic.rstrip("/").endswith("tf_static")
 
 
-def _scan(msg, stamp: float) -> Scan:
+def _scan(msg, stamp: float) -> Scan | None:
     """A LaserScan as a :class:`Scan` (bearings, their order and the no-return rule of the
-    module doc)."""
+    module doc); None for one whose bearings cannot be placed (an ``angle_increment`` of 0 or
+    not finite, an ``angle_min`` not finite)."""
+    step, start = float(msg.angle_increment), float(msg.angle_min)
+    if not (math.isfinite(step) and step != 0.0 and math.isfinite(start)):
+        return None
     ranges = np.asarray(msg.ranges, dtype=float)
     bearings = msg.angle_min + np.arange(ranges.size) * msg.angle_increment
     with np.errstate(invalid="ignore"):
@@ -386,10 +399,13 @@ def interpolate_poses(
 
 def _assemble(path: str, raw: _Raw) -> CarmenLog:
     if not raw.scans:
-        raise BagError(f"{path}: the LaserScan topic holds no messages")
+        what = "no scan whose bearings can be placed" if raw.unplaced else "no messages"
+        raise BagError(f"{path}: the LaserScan topic holds {what}")
     scans = sorted(raw.scans, key=lambda s: s[2].stamp)
     stamps = np.array([s[2].stamp for s in scans])
     ignored: dict[str, int] = {}
+    if raw.unplaced:
+        ignored["scan whose angle_increment is 0 or not finite"] = raw.unplaced
     if raw.odometry:
         odom = sorted(raw.odometry, key=lambda o: o[0])
         odom_stamps = np.array([o[0] for o in odom])

@@ -541,3 +541,22 @@ def test_a_bag_rosbags_cannot_read_gets_a_one_line_error_that_says_what_it_is(tm
     old.write_bytes(b"#ROSBAG V1.2\n" + bytes(64))
     with pytest.raises(BagError, match="format 1.2.*rosbag fix"):
         read_bag(old)
+
+
+def test_a_scan_whose_bearings_cannot_be_placed_is_skipped_and_counted(tmp_path):
+    """An angle_increment of 0 (or not finite) places no beam: that scan is skipped and
+    counted in ``ignored`` (and noted by replay), and a bag of nothing else is refused."""
+    from slam.io.report import read_notes
+
+    mixed = bag_path(tmp_path, "ros1", "mixed")
+    with BagWriter(mixed, "ros1") as bag:
+        for k in range(4):
+            bag.scan("/scan", 1.0 + k, [1.0] * 5, -0.5, 0.0 if k == 2 else 0.25)
+    log = read_bag(mixed)
+    assert len(log) == 3 and [r.scan.stamp for r in log.readings] == [1.0, 2.0, 4.0]
+    assert log.ignored == {"scan whose angle_increment is 0 or not finite": 1}
+    assert read_notes(log) == ["1 scan dropped: scan whose angle_increment is 0 or not finite"]
+    flat = bag_path(tmp_path, "ros1", "flat")
+    with BagWriter(flat, "ros1") as bag:
+        bag.scan("/scan", 1.0, [1.0] * 5, -0.5, 0.0)
+    assert_one_line_error(flat, "no scan whose bearings can be placed")
