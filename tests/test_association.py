@@ -181,16 +181,18 @@ def test_a_lines_wall_is_the_one_most_of_its_beams_hit():
 def test_jcbb_finds_the_exhaustive_searchs_best_set():
     """On random scans of a random map, JCBB (one linearisation per scan, sets as slices)
     returns the largest jointly compatible set with the smallest joint distance, as an
-    exhaustive search does that linearises every set from scratch (compatible: every prefix
-    of the set, in line order, passes its joint gate — the sets JCBB's tree holds)."""
+    exhaustive search does that linearises every set from scratch (compatible: the set's
+    joint distance passes its own gate, whatever the order of its pairings). Some of the
+    trials' best sets have a prefix in line order that fails its smaller gate: a search that
+    held every prefix to its gate, as the textbook JCBB does, would not reach them."""
     import itertools
 
     from slam.core.statistics import chi2_quantile
     from slam.frontend.association import _jcbb
 
     rng = np.random.default_rng(7)
-    sizes = []
-    for trial in range(12):
+    sizes, beyond_prefixes = [], 0
+    for trial in range(24):
         pose = rng.normal(0, 0.3, 3)
         # three walls, each with a near twin (2° and 15 cm away): individually ambiguous
         base = np.column_stack((rng.uniform(-np.pi, np.pi, 3), rng.uniform(1.0, 6.0, 3)))
@@ -223,6 +225,7 @@ def test_jcbb_finds_the_exhaustive_searchs_best_set():
         # exhaustive: every assignment of lines to individually compatible landmarks or none
         options = [[None] + [j for j in range(L) if d2[i, j] <= gate] for i in range(m)]
         best = (0, np.inf, None)
+        best_by_prefixes = (0, np.inf, None)
         for combo in itertools.product(*options):
             pairs = [(i, j) for i, j in enumerate(combo) if j is not None]
             if not pairs:  # (two lines may pair with one landmark: a wall seen in two pieces)
@@ -231,12 +234,19 @@ def test_jcbb_finds_the_exhaustive_searchs_best_set():
             for n in range(1, len(pairs) + 1):
                 nu, S = view.innovation([(j, z[i], R[i]) for i, j in pairs[:n]])
                 values.append(float(nu @ np.linalg.solve(S, nu)))
-            if any(v > chi2_quantile(0.999, 2 * (n + 1)) for n, v in enumerate(values)):
+            value, p = values[-1], len(pairs)
+            if value > chi2_quantile(0.999, 2 * p):
                 continue
-            value = values[-1]
-            if len(pairs) > best[0] or (len(pairs) == best[0] and value < best[1]):
-                best = (len(pairs), value, combo)
+            if p > best[0] or (p == best[0] and value < best[1]):
+                best = (p, value, combo)
+            gates = [chi2_quantile(0.999, 2 * (n + 1)) for n in range(p)]
+            prefixes_pass = all(v <= g for v, g in zip(values, gates, strict=True))
+            bp, bv = best_by_prefixes[:2]
+            if prefixes_pass and (p > bp or (p == bp and value < bv)):
+                best_by_prefixes = (p, value, combo)
         expected = [SKIP if j is None else j for j in best[2]] if best[2] else [SKIP] * m
         assert list(got) == expected, trial
+        beyond_prefixes += best[2] != best_by_prefixes[2]
         sizes.append(sum(a >= 0 for a in got))
     assert max(sizes) >= 3 and min(sizes) < max(sizes)  # the trials are not all alike
+    assert beyond_prefixes >= 1, beyond_prefixes

@@ -291,14 +291,18 @@ def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
     """Joint compatibility branch and bound over m lines: line i may pair with its candidates
     ``0 .. n_cand[i] - 1``, whose rows in the stacked ``nu_all`` / ``S_all`` start at
     ``cand_rows[i, c]``, or stay unpaired. A set of p pairings is jointly compatible when its
-    distance ``nuᵀ S⁻¹ nu`` over their block is at most ``thresholds[p]`` for it and for every
-    prefix in line order. Returns (m,) the chosen candidate of each line (-1: unpaired) of the
-    largest compatible set, the smallest distance among equals, the first found in the order
-    candidates first (as given), unpaired last.
+    distance ``nuᵀ S⁻¹ nu`` over their block is at most ``thresholds[p]`` (increasing in p),
+    whatever the distances of its subsets: a set is not held to the smaller gates of its
+    prefixes, so which sets count does not depend on the order of the lines. Returns (m,) the
+    chosen candidate of each line (-1: unpaired) of the largest compatible set, the smallest
+    distance among equals, the first found in the order candidates first (as given), unpaired
+    last.
 
-    Depth first with an explicit stack; the set's Cholesky factor grows by two rows per
-    pairing, so each test costs the new rows only, with the arithmetic of a factorisation
-    from scratch (the same bits)."""
+    Depth first with an explicit stack; a branch ends where its distance exceeds the gate of
+    the largest set it can still reach (the distance only grows as pairings are added) or it
+    cannot beat the best set. The set's Cholesky factor grows by two rows per pairing, so each
+    test costs the new rows only, with the arithmetic of a factorisation from scratch (the
+    same bits)."""
     m = n_cand.size
     k = 2 * m
     L = np.zeros((k, k))
@@ -319,6 +323,9 @@ def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
         if entering:
             entering = False
             if i == m:
+                if d2 > thresholds[p]:
+                    i -= 1  # not compatible as a whole
+                    continue
                 if p > best_n or (p == best_n and d2 < best_d2):
                     best[:] = chosen
                     best_n = p
@@ -334,7 +341,9 @@ def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
         option[i] = c + 1
         if c < n_cand[i]:
             value = _extend_joint(S_all, nu_all, idx, L, w, 2 * p, cand_rows[i, c], d2)
-            if value <= thresholds[p + 1]:
+            # a set reached from here has at most p + 1 + (m - i - 1) pairings and a joint
+            # distance of at least this one
+            if value <= thresholds[p + (m - i)]:
                 chosen[i] = c
                 n_at[i + 1] = p + 1
                 d2_at[i + 1] = value
