@@ -19,7 +19,9 @@ Individual compatibility of a line i and a landmark j needs both
 whose best two candidates are both compatible and within ``ambiguity_margin`` of each other.
 ``jcbb`` (Neira & Tardós 2001) finds the largest jointly compatible set of pairings for the whole
 scan (joint chi-square test on the stacked innovation, which accounts for the shared pose),
-smallest joint distance among equals.
+smallest joint distance among equals. A set is compatible when its own joint distance passes
+its gate; unlike the textbook search it is not also held to the smaller gates of its prefixes
+in line order, so which sets count does not depend on the order of the lines.
 
 Lines shorter than ``min_match_length`` (0.6 m) are not used at all: their angle is too
 uncertain to tell a wall from the parallel back of a door recess 30 cm behind it.
