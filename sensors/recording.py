@@ -23,7 +23,8 @@ HEADER = struct.Struct("<cdI")
 
 
 class RecordingError(LineslamError):
-    """A file that is not a lineslam recording."""
+    """A file that is not a lineslam recording or holds no scan, a malformed mount record, a
+    recording or odometry source that cannot be opened."""
 
 
 class Recorder:
@@ -75,29 +76,34 @@ KINDS = ("T", "O", "M")
 
 def read_recording(path: str | Path) -> tuple[list[Record], str | None]:
     """Every record up to the end of the file or the first damaged one, and None for a file
-    read to its end, else a sentence saying where reading stopped and why: a truncated last
-    record (a session killed mid-write), or a record whose header is not one a recorder
-    writes (an unknown kind or a stamp that is not finite), after which no length can be
-    trusted."""
+    read to its end, else a sentence saying where reading stopped and why: a record that runs
+    past the end of the file (the last one, torn by a session killed mid-write, or one whose
+    length is damaged), or a record whose header is not one a recorder writes (an unknown kind
+    or a stamp that is not finite), after which no length can be trusted."""
     data = Path(path).read_bytes()
     if not data.startswith(MAGIC):
         raise RecordingError(f"{path} is not a lineslam recording (no {MAGIC.decode()} header)")
     records, i = [], len(MAGIC)
-    while i + HEADER.size <= len(data):
+    stopped = None
+    while i < len(data):
+        if i + HEADER.size > len(data):
+            stopped = "runs past the end of the file (torn, or its length damaged)"
+            break
         kind, stamp, length = HEADER.unpack_from(data, i)
         if kind.decode("latin-1") not in KINDS or not math.isfinite(stamp):
-            return records, (
-                f"a damaged record at byte {i} (kind {kind!r}, stamp {stamp!r}): "
-                f"read up to it ({len(records)} records)"
-            )
+            stopped = f"is damaged (kind {kind!r}, stamp {stamp!r})"
+            break
         if i + HEADER.size + length > len(data):
-            return records, f"the last record is truncated: read up to it ({len(records)} records)"
-        payload = data[i + HEADER.size : i + HEADER.size + length]
-        records.append(Record(kind.decode(), stamp, payload))
+            stopped = "runs past the end of the file (torn, or its length damaged)"
+            break
+        records.append(
+            Record(kind.decode(), stamp, data[i + HEADER.size : i + HEADER.size + length])
+        )
         i += HEADER.size + length
-    if i != len(data):
-        return records, f"the last record is truncated: read up to it ({len(records)} records)"
-    return records, None
+    if stopped is None:
+        return records, None
+    n = len(records)
+    return records, f"the record at byte {i} {stopped}: read up to it ({n} record{'s' * (n != 1)})"
 
 
 def is_recording(path: str | Path) -> bool:

@@ -11,9 +11,9 @@ What is read:
   ``[range_min, range_max)`` is "no return" and becomes ``nan``. The beams are put in
   ascending bearing order within ``[-pi, pi)`` (a 360° scanner that reports ``0 .. 2 pi``, or
   one that turns clockwise with a negative increment, gives the same scan as any other). A
-  scan whose ``angle_increment`` is 0 or not finite places no beam: it is dropped and counted
-  in :attr:`CarmenLog.ignored`. A bag with more than one LaserScan topic needs
-  ``scan_topic`` (``--scan-topic``).
+  scan whose bearings cannot be placed (an ``angle_increment`` of 0 or not finite, an
+  ``angle_min`` not finite) is dropped and counted in :attr:`CarmenLog.ignored`. A bag with
+  more than one LaserScan topic needs ``scan_topic`` (``--scan-topic``).
 - Stamps: a message's ``header.stamp`` (``sec + nanosec·1e-9``); a zero header stamp (drivers
   that leave it unset) is replaced by the time the bag recorded the message. The readings are
   in stamp order; the log's clock is ``"bag"``.
@@ -117,7 +117,8 @@ class _Raw:
     odometry: list[tuple[float, str, Pose2]]  # (stamp, child frame, pose)
     static: list[_Transform]
     messages: int
-    #: scans whose bearings cannot be placed (an angle_increment of 0 or not finite)
+    #: scans whose bearings cannot be placed (an angle_increment of 0 or not finite, an
+    #: angle_min not finite)
     unplaced: int = 0
 
 
@@ -405,7 +406,7 @@ def _assemble(path: str, raw: _Raw) -> CarmenLog:
     stamps = np.array([s[2].stamp for s in scans])
     ignored: dict[str, int] = {}
     if raw.unplaced:
-        ignored["scan whose angle_increment is 0 or not finite"] = raw.unplaced
+        ignored["scan whose bearings cannot be placed"] = raw.unplaced
     if raw.odometry:
         odom = sorted(raw.odometry, key=lambda o: o[0])
         odom_stamps = np.array([o[0] for o in odom])

@@ -220,7 +220,8 @@ def recording_scans(path) -> tuple[list[Scan], list[str]]:
             damaged.append(str(exc))
     notes = [] if stopped is None else [stopped]
     if damaged:
-        notes.append(f"{len(damaged)} damaged telegrams skipped (the first: {damaged[0]})")
+        n = len(damaged)
+        notes.append(f"{n} damaged telegram{'s' * (n != 1)} skipped (the first: {damaged[0]})")
     if not scans:
         raise RecordingError(f"{path} holds no scan" + "".join(f"; {n}" for n in notes))
     return scans, notes

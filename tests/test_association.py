@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from features import Pose2
 from features.extraction import LineFeature
@@ -178,7 +179,60 @@ def test_a_lines_wall_is_the_one_most_of_its_beams_hit():
     assert most_hit_walls([], wall_ids).size == 0
 
 
-def test_jcbb_finds_the_exhaustive_searchs_best_set():
+@pytest.mark.parametrize("whole", [True, False])
+def test_the_compiled_jcbb_search_is_the_exhaustive_one_on_random_innovations(whole):
+    """The kernel itself against brute force on random SPD innovation covariances with low
+    gates (so that sets fail as a whole and prefixes fail while sets pass): the largest set
+    compatible by the rule, the least distance among equals; a budget of 0 tests stops it."""
+    import itertools
+
+    from slam.core.kernels import jcbb_search
+
+    rng = np.random.default_rng(11)
+    differs = 0
+    for trial in range(150):
+        m = int(rng.integers(1, 5))
+        counts = rng.integers(0, 3, m)
+        rows = 2 * int(counts.sum())
+        A = rng.normal(size=(rows, rows))
+        S = A @ A.T / rows + np.eye(rows) * 0.5
+        nu = rng.normal(0, 1.0, rows)
+        cand_rows = np.full((m, max(1, int(counts.max()))), -1, dtype=np.int64)
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+        for i in range(m):
+            cand_rows[i, : counts[i]] = 2 * (starts[i] + np.arange(counts[i]))
+        thresholds = np.concatenate(([0.0], np.sort(rng.uniform(0.5, 6.0, m)) + np.arange(m)))
+        got, complete = jcbb_search(S, nu, cand_rows, counts.astype(np.int64), thresholds, whole)
+        assert complete
+        best = (0, np.inf, [-1] * m)
+        for combo in itertools.product(*[[*range(c), -1] for c in counts]):
+            rows_of = [
+                r
+                for i, c in enumerate(combo)
+                if c >= 0
+                for r in (cand_rows[i, c], cand_rows[i, c] + 1)
+            ]
+            values = []
+            for n in range(1, len(rows_of) // 2 + 1):
+                sub = rows_of[: 2 * n]
+                values.append(float(nu[sub] @ np.linalg.solve(S[np.ix_(sub, sub)], nu[sub])))
+            p = len(values)
+            value = values[-1] if values else 0.0
+            ok = (
+                value <= thresholds[p]
+                if whole
+                else all(v <= thresholds[n + 1] for n, v in enumerate(values))
+            )
+            if ok and (p > best[0] or (p == best[0] and value < best[1] - 1e-12)):
+                best = (p, value, list(combo))
+        assert list(got) == best[2], trial
+        differs += best[0] > 1
+    assert differs >= 10  # sets of two and more were chosen, not only single pairings
+    _, complete = jcbb_search(S, nu, cand_rows, counts.astype(np.int64), thresholds, whole, 0)
+    assert complete == (counts.sum() == 0)
+
+
+def test_jcbb_finds_the_exhaustive_searchs_best_set(monkeypatch):
     """On random scans of a random map, JCBB (one linearisation per scan, sets as slices)
     returns the largest jointly compatible set with the smallest joint distance, as an
     exhaustive search does that linearises every set from scratch (compatible: the set's
@@ -188,6 +242,7 @@ def test_jcbb_finds_the_exhaustive_searchs_best_set():
     import itertools
 
     from slam.core.statistics import chi2_quantile
+    from slam.frontend import association
     from slam.frontend.association import _jcbb
 
     rng = np.random.default_rng(7)
@@ -246,6 +301,14 @@ def test_jcbb_finds_the_exhaustive_searchs_best_set():
                 best_by_prefixes = (p, value, combo)
         expected = [SKIP if j is None else j for j in best[2]] if best[2] else [SKIP] * m
         assert list(got) == expected, trial
+        # past its budget of joint tests the scan is searched as the textbook JCBB does
+        monkeypatch.setattr(association, "JCBB_BUDGET", 0)
+        by_prefixes = _jcbb(view, z, R, d2, gate, AssociationConfig())
+        monkeypatch.undo()
+        p_best = best_by_prefixes[2]
+        assert list(by_prefixes) == (
+            [SKIP if j is None else j for j in p_best] if p_best else [SKIP] * m
+        )
         beyond_prefixes += best[2] != best_by_prefixes[2]
         sizes.append(sum(a >= 0 for a in got))
     assert max(sizes) >= 3 and min(sizes) < max(sizes)  # the trials are not all alike

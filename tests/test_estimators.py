@@ -168,3 +168,44 @@ def test_a_stop_inside_a_step_ends_the_session_after_that_step(name, sig):
         signal.signal(signum, before)
     assert stats["interrupted"] and stats["scans_received"] == 13
     assert np.all(np.isfinite(np.array(stats["map_covs"]))) and stats["landmarks"] >= 1
+
+
+GOOD_R = np.array([[1e-4, 1e-6], [1e-6, 2e-4]])
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"z": np.array([0.1, np.nan])}, "observation 1 has a non-finite line or covariance"),
+        (
+            {"R": np.array([[1e-4, 2e-6], [1e-6, 2e-4]])},
+            "observation 1's covariance is not symmetric",
+        ),
+        (
+            {"R": np.array([[1e-4, 0.0], [0.0, -1e-4]])},
+            "observation 1's covariance is not symmetric",
+        ),
+        (
+            {"landmark": 7},
+            r"observation 1 refers to landmark 7, which does not exist \(3 landmarks\)",
+        ),
+        ({"landmark": -1}, "observation 1 refers to landmark -1, which does not exist"),
+        ({"z": np.zeros(3)}, r"observation 1 needs a \(2,\) line and a \(2, 2\) covariance"),
+        ({"sensitivity": np.zeros((2, 1))}, r"observation 1 needs a \(2, 2\) sensitivity"),
+        # two faults: the one named first in the rules' order is said
+        ({"z": np.array([np.inf, 1.0]), "landmark": 9}, "observation 1 has a non-finite line"),
+        ({"R": -GOOD_R, "landmark": 9}, "observation 1's covariance is not symmetric"),
+    ],
+)
+def test_an_impossible_observation_is_refused_by_its_first_fault(change, message):
+    from dataclasses import replace
+
+    from slam.core.estimator import check_observations
+
+    def good(j):
+        return Observation(np.array([0.1, 2.0]), GOOD_R, np.zeros((2, 2)), j)
+
+    observations = [good(0), replace(good(None), **change), good(2)]
+    check_observations([good(0), good(None), good(2)], 3, 2)  # the same, without the fault
+    with pytest.raises(EstimatorError, match=message):
+        check_observations(observations, 3, 2)

@@ -239,7 +239,7 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path):
     proc.wait(5)
     records, stopped = read_recording(path)
     assert len(records) >= 20 and all(len(r.payload) == 732 for r in records)
-    assert stopped is None or stopped.startswith("the last record is truncated")  # in flight
+    assert stopped is None or "runs past the end of the file" in stopped  # the one in flight
 
 
 def test_baud_change_and_recovery_after_a_reset():
@@ -692,7 +692,8 @@ def test_a_damaged_record_ends_the_reading_and_keeps_the_records_before_it(tmp_p
     data[offset] = 0xFF
     path.write_bytes(bytes(data))
     records, stopped = read_recording(path)
-    assert len(records) == 4 and stopped.startswith(f"a damaged record at byte {offset}")
+    assert len(records) == 4
+    assert stopped.startswith(f"the record at byte {offset} is damaged (kind b'\\xff'")
     scans, notes = recording_scans(path)
     assert len(scans) == 3 and notes == [stopped]
 
@@ -709,7 +710,8 @@ def test_a_telegram_with_a_bad_crc_is_skipped_and_counted(tmp_path):
     path.write_bytes(bytes(data))
     scans, notes = recording_scans(path)
     assert len(scans) == 4
-    assert len(notes) == 1 and notes[0].startswith("1 damaged telegrams skipped")
+    assert len(notes) == 1 and notes[0].startswith("1 damaged telegram skipped")
+    assert "bad CRC" in notes[0]
 
 
 def test_a_recording_without_a_scan_is_refused_in_one_line(tmp_path):

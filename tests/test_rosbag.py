@@ -544,18 +544,21 @@ def test_a_bag_rosbags_cannot_read_gets_a_one_line_error_that_says_what_it_is(tm
 
 
 def test_a_scan_whose_bearings_cannot_be_placed_is_skipped_and_counted(tmp_path):
-    """An angle_increment of 0 (or not finite) places no beam: that scan is skipped and
-    counted in ``ignored`` (and noted by replay), and a bag of nothing else is refused."""
+    """An angle_increment of 0 or an angle_min that is not finite places no beam: that scan
+    is skipped and counted in ``ignored`` (and noted by replay), the others keep their index
+    on the topic, and a bag of nothing else is refused."""
     from slam.io.report import read_notes
 
     mixed = bag_path(tmp_path, "ros1", "mixed")
     with BagWriter(mixed, "ros1") as bag:
         for k in range(4):
             bag.scan("/scan", 1.0 + k, [1.0] * 5, -0.5, 0.0 if k == 2 else 0.25)
+        bag.scan("/scan", 5.0, [1.0] * 5, float("nan"), 0.25)  # nor can a NaN angle_min
     log = read_bag(mixed)
     assert len(log) == 3 and [r.scan.stamp for r in log.readings] == [1.0, 2.0, 4.0]
-    assert log.ignored == {"scan whose angle_increment is 0 or not finite": 1}
-    assert read_notes(log) == ["1 scan dropped: scan whose angle_increment is 0 or not finite"]
+    assert [r.line_no for r in log.readings] == [0, 1, 3]  # each scan's index on its topic
+    assert log.ignored == {"scan whose bearings cannot be placed": 2}
+    assert read_notes(log) == ["2 scans dropped: scan whose bearings cannot be placed"]
     flat = bag_path(tmp_path, "ros1", "flat")
     with BagWriter(flat, "ros1") as bag:
         bag.scan("/scan", 1.0, [1.0] * 5, -0.5, 0.0)

@@ -287,22 +287,24 @@ def _extend_joint(S_all, nu_all, idx, L, w, first, row, total):
 
 
 @njit(cache=True)
-def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
+def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds, whole=True, budget=-1):
     """Joint compatibility branch and bound over m lines: line i may pair with its candidates
     ``0 .. n_cand[i] - 1``, whose rows in the stacked ``nu_all`` / ``S_all`` start at
-    ``cand_rows[i, c]``, or stay unpaired. A set of p pairings is jointly compatible when its
-    distance ``nuᵀ S⁻¹ nu`` over their block is at most ``thresholds[p]`` (increasing in p),
-    whatever the distances of its subsets: a set is not held to the smaller gates of its
-    prefixes, so which sets count does not depend on the order of the lines. Returns (m,) the
-    chosen candidate of each line (-1: unpaired) of the largest compatible set, the smallest
-    distance among equals, the first found in the order candidates first (as given), unpaired
-    last.
+    ``cand_rows[i, c]``, or stay unpaired. ``thresholds`` (m + 1,), non-decreasing: the gate of
+    a set of p pairings on its distance ``nuᵀ S⁻¹ nu`` over their block. ``whole``: a set is
+    jointly compatible when its own distance passes its gate, whatever the distances of its
+    subsets (which sets count does not depend on the order of the lines); otherwise, as the
+    textbook search, when it and every prefix in line order pass theirs. Returns ``(chosen,
+    complete)``: (m,) the chosen candidate of each line (-1: unpaired) of the largest compatible
+    set, the smallest distance among equals, the first found in the order candidates first (as
+    given), unpaired last; and False where the search stopped after ``budget`` joint tests
+    (-1: no limit) with ``chosen`` the best set found so far.
 
     Depth first with an explicit stack; a branch ends where its distance exceeds the gate of
-    the largest set it can still reach (the distance only grows as pairings are added) or it
-    cannot beat the best set. The set's Cholesky factor grows by two rows per pairing, so each
-    test costs the new rows only, with the arithmetic of a factorisation from scratch (the
-    same bits)."""
+    the largest set it can still reach (with ``whole``; the distance only grows as pairings
+    are added) or of its own size (without), or where it cannot beat the best set. The set's
+    Cholesky factor grows by two rows per pairing, so each test costs the new rows only, with
+    the arithmetic of a factorisation from scratch (the same bits)."""
     m = n_cand.size
     k = 2 * m
     L = np.zeros((k, k))
@@ -317,6 +319,7 @@ def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
     d2_at = np.zeros(m + 1)  # and their joint distance
     i = 0
     entering = True
+    tests = 0
     while i >= 0:
         p = n_at[i]
         d2 = d2_at[i]
@@ -340,10 +343,13 @@ def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
         c = option[i]
         option[i] = c + 1
         if c < n_cand[i]:
+            tests += 1
+            if budget >= 0 and tests > budget:
+                return best, False
             value = _extend_joint(S_all, nu_all, idx, L, w, 2 * p, cand_rows[i, c], d2)
-            # a set reached from here has at most p + 1 + (m - i - 1) pairings and a joint
-            # distance of at least this one
-            if value <= thresholds[p + (m - i)]:
+            # with whole: a set reached from here has at most p + 1 + (m - i - 1) pairings and
+            # a joint distance of at least this one
+            if value <= thresholds[p + (m - i) if whole else p + 1]:
                 chosen[i] = c
                 n_at[i + 1] = p + 1
                 d2_at[i + 1] = value
@@ -358,7 +364,7 @@ def jcbb_search(S_all, nu_all, cand_rows, n_cand, thresholds):
                 entering = True
         else:
             i -= 1
-    return best
+    return best, True
 
 
 @njit(cache=True)

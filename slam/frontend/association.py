@@ -47,6 +47,13 @@ SKIP = -2  # ambiguous or too weak: not used
 #: nearest neighbour with an ambiguity test, or joint compatibility branch and bound
 ASSOCIATION_METHODS = ("nn", "jcbb")
 
+#: How many joint tests JCBB's search of sets tested whole may make for one scan before the
+#: scan is searched as the textbook JCBB does (every prefix held to its own gate, a far
+#: smaller tree). On the shared raw logs (ACES, FR079, Intel) a scan needed at most 1,000, 99 %
+#: of them at most 100; the search of sets tested whole grows exponentially with the lines
+#: that have two candidates each (26 such lines: seconds), the budget's 20,000 take some 30 ms.
+JCBB_BUDGET = 20000
+
 
 @dataclass(frozen=True)
 class AssociationConfig:
@@ -226,15 +233,18 @@ def _jcbb(view, z, R, d2, gate, config, J_b=None, roots=None, geometries=None) -
         None if geometries is None else geometries[flat_lines],
     )
     thresholds = np.array(
-        [np.inf] + [chi2_quantile(config.gate_probability, 2 * p) for p in range(1, m + 1)]
+        [0.0] + [chi2_quantile(config.gate_probability, 2 * p) for p in range(1, m + 1)]
     )
-    chosen = _kernels.jcbb_search(
+    search = (
         np.ascontiguousarray(S_all, dtype=float),
         np.ascontiguousarray(nu_all, dtype=float),
         cand_rows,
         counts.astype(np.int64),
         thresholds,
     )
+    chosen, complete = _kernels.jcbb_search(*search, True, JCBB_BUDGET)
+    if not complete:  # too many sets to test whole: the textbook search, prefixes held too
+        chosen, _ = _kernels.jcbb_search(*search, False, -1)
     assignment = np.full(m, SKIP)
     paired = chosen >= 0
     assignment[paired] = order[np.flatnonzero(paired), chosen[paired]]
