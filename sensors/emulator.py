@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from features import LineslamError
 from sensors import pls
 
 BITS_PER_BYTE = {"pls": 11, "lms": 10}  # 8E1 = start + 8 + parity + stop; 8N1 = 10
@@ -43,6 +44,10 @@ def scan_telegram(ranges_m: np.ndarray, status: int = 0x10) -> bytes:
     words = np.clip(cm, 0, 0x1FFF).astype("<u2")
     count = len(words) & 0x3FF  # unit bits 00: cm
     return pls.frame(0xB0, count.to_bytes(2, "little") + words.tobytes(), 0x80, status)
+
+
+class EmulatorError(LineslamError):
+    """An emulator that cannot be served as asked."""
 
 
 @dataclass
@@ -229,8 +234,9 @@ class Emulator:
 def serve_until_stopped(emulator: Emulator, link: str | None = None, ready=None) -> None:
     """Serve ``emulator`` until Ctrl-C or SIGTERM, with ``link`` (if given) a symlink to its
     pty for that long; ``ready()`` is called once the link exists, before serving. The pty is
-    closed and the link removed however it ends. An existing file at ``link`` is replaced; a
-    link that cannot be made raises OSError."""
+    closed and the link removed however it ends. An existing symlink at ``link`` (an earlier
+    emulator's) is replaced; any other file there is left as it is (an :class:`EmulatorError`);
+    a link that cannot be made raises OSError."""
     import signal
 
     def interrupted(signum, frame):
@@ -239,7 +245,9 @@ def serve_until_stopped(emulator: Emulator, link: str | None = None, ready=None)
     signal.signal(signal.SIGTERM, interrupted)  # stop cleanly on Ctrl-C and on kill
     try:
         if link:
-            if os.path.lexists(link):
+            if os.path.lexists(link) and not os.path.islink(link):
+                raise EmulatorError(f"{link} exists and is not a link: choose another --link")
+            if os.path.islink(link):
                 os.remove(link)
             os.symlink(emulator.path, link)
         if ready is not None:

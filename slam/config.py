@@ -463,7 +463,7 @@ def read_config(path: str | Path) -> dict:
             values = tomllib.load(handle)
     except OSError as exc:
         raise ConfigError(f"cannot read configuration {path}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"configuration {path} is not TOML: {exc}") from None
     checked = config_dict(command_defaults("run"))  # a partial table checks against these
     _merge(checked, values, set())

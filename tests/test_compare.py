@@ -268,3 +268,13 @@ def test_compare_names_its_scanner_in_its_files(tmp_path, capsys):
     assert main(["compare", "--scanner", "perfect", "--out", str(tmp_path / "no")]) == 2
     assert "invalid choice: 'perfect'" in capsys.readouterr().err
     assert not (tmp_path / "no").exists()
+
+
+def test_a_scheduler_address_dask_cannot_read_is_one_line(capsys):
+    pytest.importorskip("dask.distributed")
+    from slam.cli import main
+
+    argv = ["compare", "--scenario", "corridor", "--runs", "2", "--steps", "10"]
+    assert main([*argv, "--backends", "ekf", "--noise", "naive", "--scheduler", "garbage"]) == 1
+    err = capsys.readouterr().err
+    assert "cannot reach the Dask scheduler" in err and err.count("\n") == 1

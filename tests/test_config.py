@@ -247,3 +247,11 @@ def test_a_live_scanner_keeps_lines_at_any_incidence_and_a_simulated_one_does_no
     simulated = build_line_slam(resolve("run"), np.zeros(3), Pose2(0.0, 0.0, 0.0))
     assert live.extraction.max_incidence == math.pi / 2
     assert simulated.extraction.max_incidence == CALIBRATED_INCIDENCE
+
+
+def test_a_configuration_that_is_not_text_is_one_line(tmp_path, capsys):
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"\xff\xfe\x00[graph]")
+    assert main(["config", "--config", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert "is not TOML" in err and err.count("\n") == 1 and "Traceback" not in err

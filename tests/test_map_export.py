@@ -176,3 +176,25 @@ def test_map_json_holds_each_landmarks_walls_and_local_form(room_run):
         assert len(lm["segments"]) == 1
         for x, y in lm["segments"][0]:
             assert np.array([x, y]) @ n == pytest.approx(d, abs=1e-9)
+
+
+def test_a_disk_that_fills_at_the_map_files_leaves_the_estimate_and_summary_whole(
+    room_run, tmp_path, monkeypatch
+):
+    """The larger map files are written after the trajectory, map.json and summary.json: when
+    writing the grid fails (a full disk), those are already written, and whole."""
+    import json
+
+    from slam.io import map_export
+
+    result, keeper, source, _, _ = room_run
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(map_export, "write_occupancy", full)
+    with pytest.raises(OSError, match="No space left"):
+        write_run_outputs(result, {"k": 1}, tmp_path, keeper.scans, source.T_robot_laser)
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"k": 1}
+    assert len((tmp_path / "trajectory.tum").read_text().splitlines()) == len(result.stamps)
+    assert (tmp_path / "map.json").exists() and not (tmp_path / "map.png").exists()

@@ -732,3 +732,16 @@ def test_a_recording_without_a_scan_is_refused_in_one_line(tmp_path):
     )
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert "holds no scan" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_emulate_leaves_a_file_that_is_not_a_link_alone(tmp_path, capsys):
+    """--link at a user's file is refused in one line and the file is kept (a symlink of an
+    earlier emulator is replaced, as the serve-through-its-link test shows)."""
+    from slam.cli import main
+
+    precious = tmp_path / "notes.txt"
+    precious.write_text("mine\n")
+    assert main(["emulate", "--link", str(precious)]) == 1
+    err = capsys.readouterr().err
+    assert "exists and is not a link" in err and err.count("\n") == 1
+    assert precious.read_text() == "mine\n" and not precious.is_symlink()

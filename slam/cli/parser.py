@@ -434,7 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
         "online",
         parents=[P["config"], P["noise"], P["front-live"], P["engine"], P["viewer"], P["output"]],
         help="map live from a PLS/LMS on a serial port (or an emulator's pty)",
-        description="Map live (by default iSAM2 with the ICP front end, keyframes and loop "
+        description="Map live (by default the batch back end: iSAM2 as the scans come and the "
+        "whole graph re-solved when the session ends; the ICP front end, keyframes and loop "
         "closure); without odometry the scan matching stands in for it, and where a match "
         "fails the motion model is a random walk. --record keeps every telegram for lineslam "
         "replay.",

@@ -65,34 +65,15 @@ def write_run_outputs(
     laser at ``T_robot_laser``, whose walls are occupied where ``returns`` (N, 2, world; default
     those of the kept ``scans``) back them; map.geojson) and map.png (the walls with their ±2σ bands
     and the trajectory) under ``out``; with ``per_relation`` (the relations metric's per-relation
-    arrays) relations.csv and, with their NEES, relations_nees.png. Returns the file names."""
+    arrays) relations.csv and, with their NEES, relations_nees.png. The estimate, map.json and
+    summary.json are written before the larger map files, so that a disk that fills leaves them
+    whole. Returns the file names."""
     from slam.io.map_export import MapExportError, map_geojson, occupancy_grid, write_occupancy
     from viz.slam_figures import write_map_figure
 
     out = Path(out)
     mount = Pose2(0.0, 0.0, 0.0) if T_robot_laser is None else T_robot_laser
     files = ["summary.json", "trajectory.tum", "odometry.tum", "map.json"]
-    try:
-        grid = occupancy_grid(result.walls, result.estimate, list(scans), mount, returns=returns)
-        files += write_occupancy(out, grid)
-    except MapExportError as exc:  # the other files are still written; the summary says why
-        summary["occupancy_grid_error"] = str(exc)
-    owner = result.wall_owner
-    write_json(
-        out / "map.geojson",
-        map_geojson(
-            result.landmarks, result.landmark_covs, result.walls, owner, result.wall_intervals
-        ),
-        indent=1,
-    )
-    write_map_figure(
-        out / "map.png",
-        result.landmarks[owner],
-        result.landmark_covs[owner],
-        result.wall_intervals,
-        result.estimate,
-    )
-    files += ["map.geojson", "map.png"]
     write_tum(out / "trajectory.tum", result.stamps, result.estimate)
     if result.estimate_as_it_was is not None:  # a smoother's: each pose as it stood at its step
         write_tum(out / "trajectory_as_it_was.tum", result.stamps, result.estimate_as_it_was)
@@ -116,9 +97,38 @@ def write_run_outputs(
         for j in range(result.landmarks.shape[0])
     ]
     (out / "map.json").write_text(json.dumps({"frame": "world", "landmarks": landmarks}, indent=1))
+    relation_files = []
     if per_relation is not None:
-        files += write_relations(out, per_relation, (summary.get("relations") or {}).get("nees"))
+        relation_files = write_relations(
+            out, per_relation, (summary.get("relations") or {}).get("nees")
+        )
+    # the estimate and the summary first: a disk that fills while the larger map files are
+    # written leaves them whole
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    try:
+        grid = occupancy_grid(result.walls, result.estimate, list(scans), mount, returns=returns)
+        files += write_occupancy(out, grid)
+    except MapExportError as exc:  # the other files are still written; the summary says why
+        summary["occupancy_grid_error"] = str(exc)
+    owner = result.wall_owner
+    write_json(
+        out / "map.geojson",
+        map_geojson(
+            result.landmarks, result.landmark_covs, result.walls, owner, result.wall_intervals
+        ),
+        indent=1,
+    )
+    write_map_figure(
+        out / "map.png",
+        result.landmarks[owner],
+        result.landmark_covs[owner],
+        result.wall_intervals,
+        result.estimate,
+    )
+    files += ["map.geojson", "map.png"]
+    files += relation_files
+    if "occupancy_grid_error" in summary:  # the summary says why the grid is missing
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return files
 
 

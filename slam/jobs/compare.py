@@ -272,7 +272,7 @@ def make_executor(workers: int = 1, scheduler: str | None = None, dask_local: in
                     dashboard_address=None,
                 )
                 client = Client(cluster)
-        except (OSError, TimeoutError) as exc:
+        except (OSError, TimeoutError, ValueError) as exc:  # ValueError: an address it cannot read
             raise LineslamError(f"cannot reach the Dask scheduler: {exc}") from None
 
         def close():
