@@ -456,3 +456,30 @@ def test_a_map_is_checked_against_its_own_log_and_refused_against_another(tmp_pa
     assert main(["eval", "--map", str(out), "--log", str(other)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no scan of" in err[0] and "Traceback" not in err[0]
+
+
+def test_a_replay_interrupted_by_ctrl_c_writes_what_it_mapped(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C in the middle of a replay (here a KeyboardInterrupt from the source at its 40th
+    scan, as a SIGINT arrives) ends it between scans: the scans mapped so far are finished and
+    written, the summary says it was interrupted, one line says so, and the exit is 130."""
+    import slam.jobs.replay as replay_job
+
+    log = tmp_path / "sim.log"
+    write_simulated_log(log, "truth", steps=STEPS)
+    whole = replay_job.LogSource.__iter__
+
+    def cut_short(self):
+        for k, step in enumerate(whole(self)):
+            if k == 40:
+                raise KeyboardInterrupt
+            yield step
+
+    monkeypatch.setattr(replay_job.LogSource, "__iter__", cut_short)
+    out = tmp_path / "out"
+    argv = ["replay", str(log), "--odometry", "synthetic", "--out", str(out), "--quiet"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "lineslam: interrupted after 40 steps; written"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["steps"] == 40
+    assert len((out / "trajectory.tum").read_text().splitlines()) == 40

@@ -67,9 +67,9 @@ def _write(out, write) -> None:
 def _report_run(
     args, result, summary: dict, out, describe, keeper=None, mount=None, per_relation=None
 ) -> int:
-    """Write summary.json, the TUM files and the maps under --out (the occupancy grid's free
-    space from the scans ``keeper`` kept; the relations' table and NEES figure with
-    ``per_relation``); print JSON or ``describe``."""
+    """Write summary.json, the TUM files and the maps under --out (the grid's free space from
+    the scans ``keeper`` kept; the relations' table and figure with ``per_relation``); print
+    JSON or ``describe``; exit 130 after a Ctrl-C, which ended the mapping."""
     from slam.io.outputs import write_run_outputs
 
     if out is not None:
@@ -84,7 +84,9 @@ def _report_run(
             ),
         )
     print(json.dumps(summary, indent=2) if args.json else describe(summary, out))
-    return 0
+    if result.interrupted:
+        print(f"lineslam: interrupted after {len(result.stamps)} steps; written", file=sys.stderr)
+    return 130 if result.interrupted else 0
 
 
 # --- commands ----------------------------------------------------------------------------------
@@ -174,9 +176,7 @@ def _cmd_run(args) -> int:
     from slam.pipeline import Observers, ProgressObserver, run
     from slam.sources import SimulatedSource
 
-    out = _outputs(args)
-    config = _config(args)
-    scenario = build_scenario(args.scenario)
+    out, config, scenario = _outputs(args), _config(args), build_scenario(args.scenario)
     source = SimulatedSource(scenario, seed=args.seed, steps=args.steps)
     slam = build_line_slam(config, source.pose0, source.T_robot_laser)
     bias = config.noise == "bias-state"
@@ -184,7 +184,7 @@ def _cmd_run(args) -> int:
     progress = ProgressObserver(len(source), scenario.name, quiet=args.quiet or args.json)
     keeper = ScanKeeper()  # the returns that back the map's walls
     with closed_if_failed(view):
-        result = run(source, slam, Observers(progress, view and view.observer, keeper))
+        result = run(source, slam, Observers(progress, view and view.observer, keeper), True)
     meta = {
         "scenario": scenario.name,
         **slam.config.summary(),
@@ -507,10 +507,9 @@ def _replay_log(path: Path, args, bag: bool) -> int:
             relations=relations,
             tolerance=DEFAULT_TOLERANCE if args.tolerance is None else args.tolerance,
             keeper=keeper,
+            interruptible=True,
         )
-    per_relation = None
-    if relations is not None:
-        per_relation = summary["relations"].pop("per_relation", None)
+    per_relation = summary.get("relations", {}).pop("per_relation", None)
     if view is not None:
         view.close(result)
     return _report_run(

@@ -192,6 +192,8 @@ def summarize(
     2) of the run, and against the world's ``true_walls`` (W, 2, 2) in simulation."""
     out = dict(meta)
     steps = len(result.stamps)
+    if result.interrupted:  # a Ctrl-C ended the mapping after these steps
+        out["interrupted"] = True
     out.update(
         steps=steps,
         landmarks=int(result.landmarks.shape[0]),

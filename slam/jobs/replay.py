@@ -194,6 +194,7 @@ def replay_log(
     relations: Relations | None = None,
     tolerance: float = DEFAULT_TOLERANCE,
     keeper: ScanKeeper | None = None,
+    interruptible: bool = False,
 ) -> tuple[RunResult, dict, LogSource, LineSlam]:
     """Map ``log`` (its first ``steps`` scans) with ``config``; returns the result, its
     summary (provenance, the reader's report, the log's duration and the real-time factor), the
@@ -205,7 +206,9 @@ def replay_log(
     clones (:class:`slam.evaluation.relations.FilterRelations`, tracked during the run). The
     summary's ``map`` is the support of the drawn walls by the log's returns
     (:func:`slam.evaluation.map_quality.wall_support`), from the scans ``keeper`` keeps (one is
-    made when none is given)."""
+    made when none is given). With ``interruptible`` a Ctrl-C ends the replay between scans
+    and what was mapped is finished (:func:`slam.pipeline.run`); the relations are then not
+    scored (the log was not mapped to its end)."""
     model = REPLAY_ODOMETRY if model is None else model
     if odometry == "none" and config.front_end.engine != "icp":
         raise ReplayError("laser-only mapping (--odometry none) needs the icp front end")
@@ -223,7 +226,7 @@ def replay_log(
     if keeper is None:
         keeper = ScanKeeper()
     observer = keeper if observer is None else Observers(observer, keeper)
-    result = run(source, slam, observer)
+    result = run(source, slam, observer, interruptible=interruptible)
     duration = log.duration_s
     if duration is not None and steps is not None:
         duration = float(source.stamps.max() - source.stamps.min())  # a clock may step back
@@ -241,7 +244,7 @@ def replay_log(
     }
     returns = keeper.returns(result.estimate, source.T_robot_laser)
     summary = summarize(result, meta, returns=returns)
-    if relations is not None:
+    if relations is not None and not result.interrupted:
         summary["relations"] = _relations(result, slam, tracker, relations, tolerance, config)
     summary["log_duration_s"] = duration
     summary["real_time_factor"] = (
