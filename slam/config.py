@@ -491,25 +491,48 @@ def _known(table: dict, keys, where: str) -> None:
 
 
 def _as_field_type(kind, name: str, value):
-    """``value`` as ``kind``'s field ``name`` holds it: a list as a tuple, a number as the
-    default's kind (an int where the default is an int, a float where it is a float)."""
+    """``value`` as ``kind``'s field ``name`` holds it, or a :class:`ConfigError` saying what
+    the field takes: a list as a tuple (of as many values as a fixed-length default holds, each
+    as its default's kind), a number as the default's kind (an int where the default is an
+    int, a float where it is a float; never NaN), true or false where the default is one, a
+    string where it is one."""
     default = {f.name: f for f in fields(kind)}[name]
     sample = default.default if default.default is not dataclasses.MISSING else None
     if default.default_factory is not dataclasses.MISSING:
         sample = default.default_factory()
-    if isinstance(value, list):
+    if isinstance(sample, tuple | list):
+        fixed = "..." not in str(default.type)
+        if not isinstance(value, list | tuple) or (fixed and len(value) != len(sample)):
+            size = f"{len(sample)} values" if fixed else "values"
+            raise ConfigError(f"{name} must be a list of {size}, like {list(sample)}")
+        samples = sample if fixed else [sample[0] if sample else 0.0] * len(value)
+        return tuple(_as_kind(name, d, v) for d, v in zip(samples, value, strict=True))
+    if isinstance(value, list | tuple):
+        if sample is not None:
+            raise ConfigError(f"{name} must be a single value, like {sample!r}, not a list")
         return tuple(value)
+    return _as_kind(name, sample, value)
+
+
+def _as_kind(name: str, sample, value):
+    """``value`` as the kind of ``sample`` (see :func:`_as_field_type`; None: any)."""
     if isinstance(sample, bool) or isinstance(value, bool):
-        if not isinstance(value, bool) or not isinstance(sample, bool):
+        if sample is not None and (not isinstance(value, bool) or not isinstance(sample, bool)):
             wanted = "true or false" if isinstance(sample, bool) else "a number"
             raise ConfigError(f"{name} must be {wanted}")
         return value
-    if isinstance(sample, float) and isinstance(value, int):
-        return float(value)
-    if isinstance(sample, int) and isinstance(value, float):
-        if not value.is_integer():
-            raise ConfigError(f"{name} must be a whole number, got {value}")
-        return int(value)
+    if isinstance(sample, int | float):
+        if not isinstance(value, int | float) or (isinstance(value, float) and math.isnan(value)):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        if isinstance(sample, float) and isinstance(value, int):
+            return float(value)
+        if isinstance(sample, int) and isinstance(value, float):
+            if not value.is_integer():
+                raise ConfigError(f"{name} must be a whole number, got {value}")
+            return int(value)
+        return value
+    if isinstance(sample, str) and not isinstance(value, str):
+        raise ConfigError(f"{name} must be a string, like {sample!r}, got {value!r}")
     return value
 
 

@@ -193,6 +193,12 @@ def test_a_changed_value_in_the_file_changes_the_run(tmp_path, capsys):
         ("[association\n", "is not TOML"),
         ("[keyframes]\nenabled = 'yes'\n", "true or false"),
         ("[graph]\nmarginal_every = 2.5\n", "whole number"),
+        ("[front_end.matching]\nmax_sd = 'x'\n", "max_sd must be a list of 2 values"),
+        ("[front_end.matching]\nfloor_sd = [0.1]\n", "floor_sd must be a list of 3 values"),
+        ("[front_end.matching]\nfloor_sd = [0.1, 0.1, nan]\n", "floor_sd must be a number"),
+        ("[front_end.matching]\ngate_probability = 'high'\n", "must be a number"),
+        ("[loop_closure]\ndrift = 'x'\n", "drift must be a list of 2 values"),
+        ("[graph]\nrelinearize_beyond = [nan, 0, 0]\n", "must be a number, got nan"),
     ],
 )
 def test_a_bad_configuration_is_one_line_and_exit_1(tmp_path, capsys, text, message):
@@ -255,3 +261,13 @@ def test_a_configuration_that_is_not_text_is_one_line(tmp_path, capsys):
     assert main(["config", "--config", str(path)]) == 1
     err = capsys.readouterr().err
     assert "is not TOML" in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_lists_of_any_length_and_of_the_defaults_length_are_taken(tmp_path, capsys):
+    path = tmp_path / "lists.toml"
+    path.write_text(
+        "[front_end.matching]\nseed_turns = [0.1, 0.2, 0.3]\nfloor_sd = [0.02, 0.02, 0.01]\n"
+    )
+    assert main(["config", "replay", "--config", str(path)]) == 0
+    matching = tomllib.loads(capsys.readouterr().out)["front_end"]["matching"]
+    assert matching["seed_turns"] == [0.1, 0.2, 0.3] and matching["floor_sd"] == [0.02, 0.02, 0.01]
