@@ -85,16 +85,17 @@ def read_recording(path: str | Path) -> tuple[list[Record], str | None]:
         raise RecordingError(f"{path} is not a lineslam recording (no {MAGIC.decode()} header)")
     records, i = [], len(MAGIC)
     stopped = None
+    past_end = "runs past the end of the file (torn, or its length damaged)"
     while i < len(data):
         if i + HEADER.size > len(data):
-            stopped = "runs past the end of the file (torn, or its length damaged)"
+            stopped = past_end
             break
         kind, stamp, length = HEADER.unpack_from(data, i)
         if kind.decode("latin-1") not in KINDS or not math.isfinite(stamp):
             stopped = f"is damaged (kind {kind!r}, stamp {stamp!r})"
             break
         if i + HEADER.size + length > len(data):
-            stopped = "runs past the end of the file (torn, or its length damaged)"
+            stopped = past_end
             break
         records.append(
             Record(kind.decode(), stamp, data[i + HEADER.size : i + HEADER.size + length])

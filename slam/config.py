@@ -518,8 +518,8 @@ def _as_kind(name: str, sample, value):
     """``value`` as the kind of ``sample`` (see :func:`_as_field_type`; None: any)."""
     if isinstance(sample, bool) or isinstance(value, bool):
         if sample is not None and (not isinstance(value, bool) or not isinstance(sample, bool)):
-            wanted = "true or false" if isinstance(sample, bool) else "a number"
-            raise ConfigError(f"{name} must be {wanted}")
+            wanted = {bool: "true or false", str: f"a string, like {sample!r}"}
+            raise ConfigError(f"{name} must be {wanted.get(type(sample), 'a number')}")
         return value
     if isinstance(sample, int | float):
         if not isinstance(value, int | float) or (isinstance(value, float) and math.isnan(value)):

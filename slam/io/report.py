@@ -388,13 +388,12 @@ def read_notes(log) -> list[str]:
     are counted in ``ignored_lines`` without a note."""
     report = log.report()
     notes = []
-    for reason, n in report.get("ignored_lines", {}).items():
+    ignored = report.get("ignored_lines", {})
+    for reason, n in ignored.items():
         if " " in reason:  # a reason, not a line kind
             notes.append(f"{n} {'scans' if n > 1 else 'scan'} dropped: {reason}")
     unknown = {
-        k: n
-        for k, n in report.get("ignored_lines", {}).items()
-        if " " not in k and not re.fullmatch(r"[A-Z][A-Z0-9_]*", k)
+        k: n for k, n in ignored.items() if " " not in k and not re.fullmatch(r"[A-Z][A-Z0-9_]*", k)
     }
     if unknown:
         first, n = next(iter(unknown)), sum(unknown.values())
