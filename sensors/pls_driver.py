@@ -21,6 +21,9 @@ def frame_reset() -> bytes:
     return pls.frame(0x10)
 
 
+#: seconds of waiting without a valid scan after which :meth:`PLSDriver.scans` ends its stream
+STREAM_TIMEOUT_S = 5.0
+
 PROFILES = {  # model: (parity, distance bits)
     "pls": ("E", 13),
     "lms": ("N", 13),
@@ -233,7 +236,11 @@ class PLSDriver:
         return True
 
     def scans(
-        self, count: int, timeout: float = 5.0, on_telegram=None, stall: float = 0.5
+        self,
+        count: int,
+        timeout: float = STREAM_TIMEOUT_S,
+        on_telegram=None,
+        stall: float = 0.5,
     ) -> Iterator[Scan]:
         """Up to ``count`` scans with host timestamps (the arrival of the telegram's last byte
         minus its transmission time); stops after ``timeout`` s of waiting without a valid

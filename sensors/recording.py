@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import os
 import struct
+from contextlib import suppress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,39 +29,67 @@ class RecordingError(LineslamError):
 
 
 class Recorder:
-    """Appends records to ``path`` (created with the magic if new)."""
+    """Appends records to ``path`` (created with the magic if new), each flushed to the disk
+    as it is written. A write that fails (a disk that fills, a drive that goes away) ends the
+    recording, not the session: the file keeps every record before it (a torn last one is
+    read up to, :func:`read_recording`), later records are not written, and :attr:`error`
+    says what failed after how many records (None while recording)."""
 
     def __init__(self, path: str | Path):
         path = Path(path)
         new = not path.exists() or path.stat().st_size == 0
+        self.path = path
+        self.records = 0
+        self.error: str | None = None
         try:
             self.file = open(path, "ab")
         except OSError as exc:
             raise RecordingError(f"cannot open {path} for recording: {exc.strerror}") from None
         if new:
-            self.file.write(MAGIC)
-            self._flush()
+            try:
+                self.file.write(MAGIC)
+                self._flush()
+            except OSError as exc:
+                self.file.close()
+                raise RecordingError(f"cannot write to {path}: {exc.strerror}") from None
 
     def _flush(self) -> None:
         self.file.flush()
         os.fsync(self.file.fileno())
 
+    def _write(self, kind: bytes, stamp: float, payload: bytes) -> None:
+        if self.error is not None:
+            return
+        try:
+            self.file.write(HEADER.pack(kind, stamp, len(payload)) + payload)
+            self._flush()
+        except OSError as exc:
+            reason = exc.strerror or type(exc).__name__
+            self.error = f"recording to {self.path} stopped after {self.records} records: {reason}"
+            with suppress(OSError):
+                self.file.close()
+            return
+        self.records += 1
+
     def telegram(self, raw: bytes, stamp: float) -> None:
-        self.file.write(HEADER.pack(b"T", stamp, len(raw)) + raw)
-        self._flush()
+        self._write(b"T", stamp, raw)
 
     def mount(self, mount, stamp: float) -> None:
-        data = " ".join(repr(float(v)) for v in mount).encode()
-        self.file.write(HEADER.pack(b"M", stamp, len(data)) + data)
-        self._flush()
+        self._write(b"M", stamp, " ".join(repr(float(v)) for v in mount).encode())
 
     def odometry(self, line: str, stamp: float) -> None:
-        data = line.encode()
-        self.file.write(HEADER.pack(b"O", stamp, len(data)) + data)
-        self._flush()
+        self._write(b"O", stamp, line.encode())
 
     def close(self) -> None:
-        self.file.close()
+        """Close the file; a close that fails (its last buffer) is kept in :attr:`error`."""
+        if self.file.closed:
+            return
+        try:
+            self.file.close()
+        except OSError as exc:
+            if self.error is None:
+                reason = exc.strerror or type(exc).__name__
+                self.error = f"recording to {self.path} failed at its close: {reason}"
 
 
 @dataclass(frozen=True)

@@ -745,3 +745,129 @@ def test_emulate_leaves_a_file_that_is_not_a_link_alone(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "exists and is not a link" in err and err.count("\n") == 1
     assert precious.read_text() == "mine\n" and not precious.is_symlink()
+
+
+def test_a_scanner_that_falls_silent_before_the_count_is_a_link_failure():
+    """A stream that ends quietly (the driver waited its timeout for a scan) before the count
+    is a failure of the link, said as such, and tried again with ``reconnect_s``; a stream
+    that reaches its count ends without one."""
+    from slam.jobs.online import LinkLost, ScannerLink
+
+    class Driver:
+        def __init__(self, scans=3):
+            self.parser = type("Parser", (), {"dropped": {}})()
+            self.dropped, self.telegrams_lost, self.n = {}, 0, scans
+
+        def start(self):
+            pass
+
+        def scans(self, count, on_telegram=None):
+            yield from ["scan"] * min(count, self.n)
+
+        def close(self):
+            pass
+
+    got = []
+    with pytest.raises(LinkLost, match="the scanner sent no scan for 5 s"):
+        for scan in ScannerLink(Driver).scans(10):
+            got.append(scan)
+    assert got == ["scan"] * 3
+    assert list(ScannerLink(Driver).scans(3)) == ["scan"] * 3
+    # with reconnection a silent scanner is reopened and streams on to the count
+    link = ScannerLink(Driver, reconnect_s=1.0, retry_s=0.01)
+    assert list(link.scans(7)) == ["scan"] * 7 and link.reconnects == 2
+
+
+def _office_emulator(n_scans):
+    import itertools
+    import threading
+
+    from scenarios.library import build_scenario
+    from slam.jobs.emulate import emulated_scans
+
+    scans = itertools.islice(emulated_scans(build_scenario("corridor"), 3), n_scans)
+    emulator = Emulator(scans, baud=500000, scan_period=0.005)
+    threading.Thread(target=emulator.serve, daemon=True).start()
+    return emulator
+
+
+@pytest.mark.slow
+def test_a_silent_scanner_ends_the_session_with_its_results(tmp_path, capsys):
+    """The emulator sends 30 scans and then nothing (its scanner answering no more): online
+    asked for 100 ends 5 s later with the 30 mapped and written, one line naming the silence,
+    exit 1."""
+    import json
+
+    from slam.cli import main
+
+    emulator = _office_emulator(30)
+    out = tmp_path / "out"
+    argv = ["online", "--port", emulator.path, "--baud", "500000", "--scans", "100"]
+    argv += ["--backend", "ekf", "--out", str(out), "--quiet", "--json"]
+    try:
+        assert main(argv) == 1
+    finally:
+        emulator.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "lineslam online: error: the scanner's link failed after 30 scans: the scanner sent no "
+        "scan for 5 s"
+    ]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scans_received"] == 30 and "sent no scan" in summary["link_error"]
+    assert (out / "trajectory.tum").is_file() and (out / "map.json").is_file()
+
+
+@pytest.mark.slow
+def test_a_stop_the_scanner_does_not_answer_and_a_full_disk_lose_nothing_mapped(
+    tmp_path, capsys, monkeypatch
+):
+    """After 40 scans the scanner does not answer the stop command, and the recording's disk
+    filled at its 21st telegram: the session still writes its 40 scans' results, exits 0, and
+    says each in a line; the recording holds the records written before the disk filled and
+    replays to their scans."""
+    import errno
+    import json
+    import os
+
+    import sensors.recording
+    from sensors.pls_driver import PLSDriver
+    from slam.cli import main
+
+    def no_reply(self):
+        raise DriverError("no 0xa0 reply after 6 tries")
+
+    real_fsync, calls = os.fsync, []
+
+    def fsync(fd):
+        calls.append(fd)
+        if len(calls) > 22:  # the magic, the mount and 20 telegrams reach the disk
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_fsync(fd)
+
+    monkeypatch.setattr(PLSDriver, "stop", no_reply)
+    monkeypatch.setattr(sensors.recording.os, "fsync", fsync)
+    emulator = _office_emulator(60)
+    out, record = tmp_path / "out", tmp_path / "session.rec"
+    argv = ["online", "--port", emulator.path, "--baud", "500000", "--scans", "40"]
+    argv += ["--backend", "ekf", "--out", str(out), "--record", str(record), "--quiet", "--json"]
+    try:
+        assert main(argv) == 0
+    finally:
+        emulator.close()
+    captured = capsys.readouterr()
+    assert captured.err.strip().splitlines() == [
+        "lineslam online: warning: the scanner's output could not be stopped: no 0xa0 reply "
+        "after 6 tries",
+        f"lineslam online: warning: recording to {record} stopped after 21 records: "
+        "No space left on device",
+    ]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scans_received"] == 40 and summary["link_error"] is None
+    assert "could not be stopped" in summary["stop_error"]
+    assert "No space left" in summary["recording_error"]
+    monkeypatch.setattr(sensors.recording.os, "fsync", real_fsync)
+    assert main(["replay", str(record), "--backend", "ekf", "--json", "--quiet"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    # the 21st telegram's bytes reached the file before its fsync failed: 21 scans
+    assert replayed["scans_received"] == 21

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from contextlib import suppress
 from dataclasses import replace
 from pathlib import Path
 
@@ -354,7 +353,7 @@ def _cmd_online(args) -> int:
     from sensors.recording import OdometryFollower, Recorder
     from slam.io.map_export import ScanKeeper
     from slam.jobs.live_view import closed_if_failed, open_live_view
-    from slam.jobs.online import ScannerLink, StatusObserver, map_live
+    from slam.jobs.online import SESSION_WARNINGS, ScannerLink, StatusObserver, map_session
     from slam.pipeline import Observers
 
     follower = None
@@ -379,25 +378,18 @@ def _cmd_online(args) -> int:
     status = None
     if not args.quiet:
         status = StatusObserver(write, lambda: f", dropped {sum(link.dropped.values())}")
-    try:
-        view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
-        with closed_if_failed(view):
-            # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped;
-            # a failing link ends it too (map_live's LinkGuard)
-            result, stats = map_live(
-                link.scans(args.scans, recorder.telegram if recorder else None),
-                slam,
-                follower=follower,
-                observer=Observers(view and view.observer, status, keeper),
-                arrival=lambda: link.last_arrival,
-            )
-            if not stats["interrupted"] and stats["link_error"] is None:
-                link.driver.stop()
-    finally:
-        with suppress(OSError):  # a device that is gone cannot be closed cleanly: nothing is lost
-            link.driver.close()
-        if recorder is not None:
-            recorder.close()
+    view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
+    with closed_if_failed(view):
+        # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped; a
+        # failing link ends it too, a failing stop or recording is said (map_session)
+        result, stats = map_session(
+            link,
+            slam,
+            args.scans,
+            recorder,
+            follower=follower,
+            observer=Observers(view and view.observer, status, keeper),
+        )
     extra = {
         **link.report(),
         "port": args.port,
@@ -405,6 +397,9 @@ def _cmd_online(args) -> int:
         **slam.config.summary(),
     }
     code = _finish_session(stats, extra, args, result, view, keeper, slam)
+    for key in SESSION_WARNINGS:  # after the results are written: a line each
+        if key in stats:
+            print(f"lineslam online: warning: {stats[key]}", file=sys.stderr)
     if stats["link_error"] is not None:  # after the results are written: one line, exit 1
         print(f"lineslam online: error: {stats['link_error']}", file=sys.stderr)
         return 1

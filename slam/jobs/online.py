@@ -15,6 +15,7 @@ from contextlib import suppress
 import numpy as np
 
 from features import ExtractionConfig, LineslamError, Scan, extract_lines
+from sensors.pls_driver import STREAM_TIMEOUT_S
 from slam.core.result import RunResult
 from slam.line_slam import LineSlam
 from slam.pipeline import Observers, run
@@ -79,16 +80,56 @@ def map_live(
     return result, stats
 
 
+#: the keys of a session's statistics that say what failed after the mapping, each only when
+#: it did: the scanner's output that could not be stopped, a recording that stopped
+SESSION_WARNINGS = ("stop_error", "recording_error")
+
+
+def map_session(
+    link: ScannerLink, slam: LineSlam, count: int, recorder=None, follower=None, observer=None
+) -> tuple[RunResult, dict]:
+    """A live session: up to ``count`` scans of ``link`` mapped by :func:`map_live` (every
+    telegram to ``recorder``'s file when one is given), then the scanner's output stopped
+    (after a session that was not interrupted and whose link did not fail) and the link and
+    the recording closed. What fails after the mapping does not lose it: a stop the scanner
+    does not answer and a recording that stopped (:class:`~sensors.recording.Recorder`) are
+    sentences under :data:`SESSION_WARNINGS` in the statistics."""
+    try:
+        result, stats = map_live(
+            link.scans(count, recorder.telegram if recorder is not None else None),
+            slam,
+            follower=follower,
+            observer=observer,
+            arrival=lambda: link.last_arrival,
+        )
+        if not stats["interrupted"] and stats["link_error"] is None:
+            try:  # a scanner that does not answer now still leaves the session mapped
+                link.driver.stop()
+            except (OSError, LineslamError) as exc:
+                reason = " ".join(str(exc).split()) or type(exc).__name__
+                stats["stop_error"] = f"the scanner's output could not be stopped: {reason}"
+    finally:
+        with suppress(OSError):  # a device that is gone cannot be closed cleanly: nothing is lost
+            link.driver.close()
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None and recorder.error is not None:
+        stats["recording_error"] = recorder.error
+    return result, stats
+
+
 class ScannerLink:
     """A live session's scanner: the driver ``open_driver()`` gives (opened now: a port that
     cannot be opened is an error before the session), its handshake and its scans. When the
     link fails (a read error, a lost device: ``OSError`` or a driver's
-    :class:`~features.LineslamError`) and ``reconnect_s`` > 0, the port is opened again every
-    ``retry_s`` seconds for up to ``reconnect_s`` seconds (a USB adapter that re-enumerates
-    comes back under the same name, a ``/dev/serial/by-id`` link), the handshake is done again,
-    and the scans go on; otherwise, or when no scanner answers in that time, the failure
-    stands. :attr:`reconnects` counts the links reopened; :attr:`dropped` and
-    :attr:`telegrams_lost` add up every driver's counters."""
+    :class:`~features.LineslamError`; or a scanner that falls silent, no scan for
+    :data:`~sensors.pls_driver.STREAM_TIMEOUT_S` before the count is reached) and
+    ``reconnect_s`` > 0, the port is opened again every ``retry_s`` seconds for up to
+    ``reconnect_s`` seconds (a USB adapter that re-enumerates comes back under the same name,
+    a ``/dev/serial/by-id`` link), the handshake is done again, and the scans go on;
+    otherwise, or when no scanner answers in that time, the failure stands.
+    :attr:`reconnects` counts the links reopened; :attr:`dropped` and :attr:`telegrams_lost`
+    add up every driver's counters."""
 
     def __init__(self, open_driver, reconnect_s: float = 0.0, retry_s: float = 0.5):
         if not (reconnect_s >= 0.0 and retry_s > 0.0):
@@ -109,7 +150,11 @@ class ScannerLink:
                 for scan in self.driver.scans(count - produced, on_telegram=on_telegram):
                     produced += 1
                     yield scan
-                return
+                if produced >= count:
+                    return
+                # the stream ended before its count: the scanner went silent (its power, its
+                # cable, a scanner that stopped sending), a failure of the link like any other
+                raise LinkLost(f"the scanner sent no scan for {STREAM_TIMEOUT_S:g} s")
             except (OSError, LineslamError) as exc:
                 if self.reconnect_s <= 0.0:
                     raise
