@@ -278,3 +278,64 @@ def test_a_scheduler_address_dask_cannot_read_is_one_line(capsys):
     assert main([*argv, "--backends", "ekf", "--noise", "naive", "--scheduler", "garbage"]) == 1
     err = capsys.readouterr().err
     assert "cannot reach the Dask scheduler" in err and err.count("\n") == 1
+
+
+def test_a_ctrl_c_ends_a_sweep_with_the_runs_finished_by_then(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C during the third of four runs: compare writes the two finished runs' summary,
+    report and figures, says so in one line and exits 130; before any run finished it writes
+    nothing and says it was interrupted."""
+    import slam.jobs.compare
+
+    real, calls = slam.jobs.compare.run_task, []
+
+    def interrupted_at_third(task):
+        calls.append(task.seed)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(slam.jobs.compare, "run_task", interrupted_at_third)
+    out = tmp_path / "cmp"
+    argv = ["compare", "--scenario", "corridor", "--runs", "4", "--steps", "12", "--workers"]
+    argv += ["1", "--noise", "inflated", "--out", str(out), "--quiet"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["lineslam compare: interrupted after 2 runs; written"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"] == 2 and summary["interrupted"] is True
+    assert summary["pairs"][0]["runs_ok"] == 2 and (out / "report.md").is_file()
+    calls.clear()
+    calls.extend([0, 0])  # the next run is the third: interrupted before any finished
+    empty = tmp_path / "none"
+    assert main([*argv[:-3], "--out", str(empty), "--quiet"]) == 130
+    assert capsys.readouterr().err.strip() == "lineslam compare: interrupted"
+    assert not (empty / "summary.json").exists()
+
+
+def test_an_interrupted_sweep_on_an_executor_cancels_the_runs_not_finished():
+    """On an executor the interrupt arrives as a run's result; the runs not finished are
+    cancelled, the finished ones returned in seed order; without ``interruptible`` the
+    interrupt goes on."""
+    from concurrent.futures import Future
+
+    class Stopped:
+        def __init__(self):
+            self.futures = []
+
+        def submit(self, fn, task):
+            future = Future()
+            if task.seed <= 2:
+                future.set_result({"seed": task.seed, "pairs": {}})
+            elif task.seed == 3:
+                future.set_exception(KeyboardInterrupt())
+            self.futures.append(future)  # seed 4 never finishes
+            return future
+
+    tasks = [RunTask("corridor", s, (), steps=2) for s in (1, 2, 3, 4)]
+    executor = Stopped()
+    out = run_sweep(tasks, executor, interruptible=True)
+    seeds = [r["seed"] for r in out]
+    assert seeds == sorted(seeds) and set(seeds) <= {1, 2}
+    assert executor.futures[3].cancelled()
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(tasks, Stopped())

@@ -199,7 +199,6 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-
     from tqdm import tqdm
 
     from scenarios.library import build_scenario
@@ -219,22 +218,20 @@ def _cmd_compare(args) -> int:
         RunTask(args.scenario, args.seed + i, pairs, args.steps, engine, config, args.scanner)
         for i in range(args.runs)
     ]
-    bar = tqdm(  # off with --quiet or --json, and when stderr is not a terminal
-        total=args.runs,
-        desc="runs",
-        unit="run",
-        disable=True if args.quiet or args.json else None,
-        file=sys.stderr,
-    )
+    quiet = True if args.quiet or args.json else None  # also off when stderr is no terminal
+    bar = tqdm(total=args.runs, desc="runs", unit="run", disable=quiet, file=sys.stderr)
     executor, close = make_executor(workers, args.scheduler, args.dask_local)
     start = time.perf_counter()
-    try:
-        results = run_sweep(tasks, executor, progress=lambda: bar.update(1))
+    try:  # a Ctrl-C ends the sweep with the runs finished by then
+        results = run_sweep(tasks, executor, progress=lambda: bar.update(1), interruptible=True)
     finally:
         close()
         bar.close()
     elapsed = time.perf_counter() - start
+    if not results:
+        raise KeyboardInterrupt  # interrupted before any run finished: nothing to write
     summary = aggregate(results, pairs)
+    summary["interrupted"] = len(results) < len(tasks)
     meta = {
         "scenario": args.scenario,
         "seed": args.seed,
@@ -257,7 +254,10 @@ def _cmd_compare(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=1))
     else:
-        print(describe_compare(summary, args.runs, args.scenario, elapsed, meta["engine"], out))
+        print(describe_compare(summary, len(results), args.scenario, elapsed, meta["engine"], out))
+    if summary["interrupted"]:
+        print(f"lineslam compare: interrupted after {len(results)} runs; written", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -588,6 +588,9 @@ def main(argv: list[str] | None = None) -> int:
     except LineslamError as exc:
         print(f"lineslam {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # a Ctrl-C before anything was mapped, or while it is written
+        print(f"lineslam {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

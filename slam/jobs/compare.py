@@ -119,35 +119,52 @@ def _run_task(task: RunTask) -> dict:
     return out
 
 
-def run_sweep(tasks: list[RunTask], executor=None, progress=None, retries: int = 2) -> list[dict]:
+def run_sweep(
+    tasks: list[RunTask], executor=None, progress=None, retries: int = 2, interruptible=False
+) -> list[dict]:
     """Run the tasks (on ``executor`` if given, else here), in seed order; a task whose worker
-    died is resubmitted up to ``retries`` times."""
-    if executor is None:
-        results = []
-        for task in tasks:
-            results.append(run_task(task))
-            if progress is not None:
-                progress()
-        return results
-    pending = {executor.submit(run_task, t): (t, 0) for t in tasks}
+    died is resubmitted up to ``retries`` times. With ``interruptible`` a Ctrl-C ends the
+    sweep: the runs finished by then are returned, in seed order, and the others are
+    cancelled (fewer results than tasks says so)."""
     done: dict[int, dict] = {}
-    while pending:
-        from concurrent.futures import FIRST_COMPLETED, wait
-
-        finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-        for future in finished:
-            task, tries = pending.pop(future)
-            try:
-                done[task.seed] = future.result()
+    try:
+        if executor is None:
+            for task in tasks:
+                done[task.seed] = run_task(task)
                 if progress is not None:
                     progress()
-            except Exception as exc:  # the worker, not the run, failed: retry
-                if tries >= retries:
-                    raise LineslamError(
-                        f"run with seed {task.seed} failed {tries + 1} times: {exc}"
-                    ) from None
-                pending[executor.submit(run_task, task)] = (task, tries + 1)
-    return [done[t.seed] for t in tasks]
+        else:
+            _run_on(executor, tasks, done, progress, retries)
+    except KeyboardInterrupt:
+        if not interruptible:
+            raise
+    return [done[t.seed] for t in tasks if t.seed in done]
+
+
+def _run_on(executor, tasks, done: dict, progress, retries: int) -> None:
+    """:func:`run_sweep` on ``executor``: each result into ``done`` by seed as it arrives;
+    the runs not yet finished are cancelled when this ends by an exception (a Ctrl-C)."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    pending = {executor.submit(run_task, t): (t, 0) for t in tasks}
+    try:
+        while pending:
+            finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for future in finished:
+                task, tries = pending.pop(future)
+                try:
+                    done[task.seed] = future.result()
+                    if progress is not None:
+                        progress()
+                except Exception as exc:  # the worker, not the run, failed: retry
+                    if tries >= retries:
+                        raise LineslamError(
+                            f"run with seed {task.seed} failed {tries + 1} times: {exc}"
+                        ) from None
+                    pending[executor.submit(run_task, task)] = (task, tries + 1)
+    finally:
+        for future in pending:
+            future.cancel()
 
 
 def verdict(anees_mean: float, band) -> str:
