@@ -215,3 +215,31 @@ def test_the_nees_by_the_time_a_relation_spans():
     json.dumps(bins, allow_nan=False)
     with pytest.raises(RelationsError):
         nees_by_span([1.0, 2.0], [1.0])
+
+
+def test_a_tum_file_of_a_tilted_3d_trajectory_reads_its_heading(tmp_path):
+    """A 3-D tool's TUM file (orientations with roll and pitch, quaternions not of unit
+    length) reads as the heading of each rotation (scipy's z-y-x yaw); a zero quaternion is
+    a one-line error naming its pose."""
+    from scipy.spatial.transform import Rotation
+
+    from slam.io.outputs import TrajectoryError
+
+    rng = np.random.default_rng(4)
+    euler_zyx = np.column_stack(
+        (rng.uniform(-np.pi, np.pi, 20), rng.uniform(-0.3, 0.3, 20), rng.uniform(-0.3, 0.3, 20))
+    )
+    q = Rotation.from_euler("ZYX", euler_zyx).as_quat() * rng.uniform(0.5, 2.0, (20, 1))
+    rows = np.column_stack((np.arange(20.0), rng.normal(size=(20, 3)), q))
+    path = tmp_path / "tilted.tum"
+    np.savetxt(path, rows)
+    stamps, poses = read_tum(path)
+    np.testing.assert_allclose(stamps, np.arange(20.0))
+    np.testing.assert_allclose(poses[:, :2], rows[:, 1:3])
+    # the same angle: compared through its sine and cosine (wrapping at ±pi)
+    np.testing.assert_allclose(np.cos(poses[:, 2]), np.cos(euler_zyx[:, 0]), atol=1e-12)
+    np.testing.assert_allclose(np.sin(poses[:, 2]), np.sin(euler_zyx[:, 0]), atol=1e-12)
+    rows[3, 4:8] = 0.0
+    np.savetxt(path, rows)
+    with pytest.raises(TrajectoryError, match=r"pose 4 \(t = 3\) has a zero quaternion"):
+        read_tum(path)

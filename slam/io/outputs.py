@@ -29,7 +29,9 @@ class TrajectoryError(LineslamError):
 
 
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a (2-D) TUM trajectory: stamps (N,) and poses (N, 3); ``#`` lines are comments."""
+    """Read a TUM trajectory as a 2-D one: stamps (N,) and poses (N, 3), x, y and the heading
+    (the yaw of each orientation); ``#`` lines are comments. A quaternion of zero length is a
+    :class:`TrajectoryError`."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an empty file is reported below, not warned
@@ -45,7 +47,17 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
             f"{path} is not a TUM trajectory: need 8 finite numbers per line (t x y z qx qy qz "
             f"qw), got {data.shape[1] if data.size else 0} columns in {data.shape[0]} lines"
         )
-    yaw = 2.0 * np.arctan2(data[:, 6], data[:, 7])
+    qx, qy, qz, qw = data[:, 4:8].T
+    norm = np.sqrt(qx**2 + qy**2 + qz**2 + qw**2)
+    if np.any(norm < 1e-9):
+        k = int(np.argmax(norm < 1e-9))
+        raise TrajectoryError(
+            f"{path} is not a TUM trajectory: pose {k + 1} (t = {data[k, 0]:g}) has a zero "
+            "quaternion, which is no orientation"
+        )
+    # the heading of the quaternion's rotation (its z-y-x yaw): a 3-D trajectory's, tilted or
+    # not, and any scale of the quaternion
+    yaw = np.arctan2(2.0 * (qw * qz + qx * qy), qw**2 + qx**2 - qy**2 - qz**2)
     return data[:, 0], np.column_stack((data[:, 1], data[:, 2], wrap_angle(yaw)))
 
 
