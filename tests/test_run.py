@@ -94,6 +94,7 @@ def test_bad_run_arguments_are_one_line_errors(capsys):
         (["run", "--seed", "-1"], "--seed: must be at least 0, got -1"),
         (["run", "--backend", "kalman"], "--backend: invalid choice"),
         (["demo", "--backends", "foo"], "--backends: unknown: foo"),
+        (["compare", "--noise", "naive,inflated,naive"], "--noise: given more than once: naive"),
     ):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err

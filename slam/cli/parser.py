@@ -99,7 +99,7 @@ def mount_pose(text: str) -> tuple[float, float, float]:
 
 
 def choice_list(choices):
-    """A comma-separated list of some of ``choices``."""
+    """A comma-separated list of some of ``choices``, each at most once."""
 
     def parse(text: str) -> tuple[str, ...]:
         items = tuple(s.strip() for s in text.split(",") if s.strip())
@@ -108,6 +108,9 @@ def choice_list(choices):
             raise argparse.ArgumentTypeError(
                 f"unknown: {', '.join(bad) or 'nothing given'}; choose from {', '.join(choices)}"
             )
+        twice = sorted({item for item in items if items.count(item) > 1})
+        if twice:
+            raise argparse.ArgumentTypeError(f"given more than once: {', '.join(twice)}")
         return items
 
     return parse
