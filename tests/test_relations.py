@@ -93,6 +93,10 @@ def test_stamps_match_within_the_tolerance_and_too_few_matches_are_refused():
     gap = np.r_[0:30, 60:100]
     with pytest.raises(RelationsError, match="at least 90%"):
         evaluate_relations(stamps[gap], poses[gap], rel)
+    # an endless tolerance would match the relations beyond a cut log to its last pose
+    for tolerance in (np.inf, -0.01, np.nan):
+        with pytest.raises(RelationsError, match="must be finite and >= 0 s"):
+            evaluate_relations(stamps[:80], poses[:80], rel, tolerance=tolerance)
 
 
 def test_malformed_relations_files_name_the_line(tmp_path):

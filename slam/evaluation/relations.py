@@ -123,8 +123,8 @@ def matched_pairs(
     with a stamp outside the span (a log cut short, or mapped for its first steps only) is
     not scored (:func:`outside_span` counts them)."""
     stamps = np.asarray(stamps, dtype=float)
-    if not tolerance >= 0.0:
-        raise RelationsError(f"the stamp tolerance must be non-negative, got {tolerance}")
+    if not 0.0 <= tolerance < np.inf:  # an endless one matches a relation to any pose
+        raise RelationsError(f"the stamp tolerance must be finite and >= 0 s, got {tolerance}")
     i = match_stamps(stamps, relations.t1, tolerance)
     j = match_stamps(stamps, relations.t2, tolerance)
     ok = (i >= 0) & (j >= 0)
