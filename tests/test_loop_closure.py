@@ -114,25 +114,67 @@ def test_the_gate_allows_for_the_drift_of_the_travel_between_the_scans():
 
 
 def test_a_match_that_needs_the_drift_allowance_waits_for_a_second_one_that_agrees():
-    """Two scans' matches that imply the same correction of the map are accepted together; a
-    lone one, or one that implies another correction, is not."""
+    """Two scans' matches that agree around their loop (the map off by the same 0.6 m for
+    both) are accepted together, though 2 m of travel apart; a lone one, or one that puts the
+    robot elsewhere, is not."""
+    from slam.core.se2 import relative_poses
     from slam.frontend.loop_closure import LoopCloser
 
-    class Estimate:  # keyframe 0 at the origin; the current poses as given
-        def pose_at(self, k):
-            return np.zeros(3)
+    # the estimate: old keyframes 0 and 1, the current scans 10, 20 and 30, each sure to 1 cm
+    world = {0: (0.0, 0.0, 0.0), 1: (1.0, 0.0, 0.0), 10: (2.0, 0.0, 0.0)}
+    world.update({20: (3.0, 0.0, 0.0), 30: (4.0, 0.0, 0.0)})
+
+    class Estimate:
+        def relative_pose(self, k_from, k_to):
+            a, b = (np.array([world[k]]) for k in (k_from, k_to))
+            return relative_poses(a, b)[0], np.diag([1e-4, 1e-4, 1e-6])
 
     closer = LoopCloser(Pose2(0.0, 0.0, 0.0))
+    closer._travel_at = {0: 0.0, 1: 1.0}
     cov = np.diag([1e-4, 1e-4, 1e-5])
     # the map is off by 0.6 m in x: each match puts the robot 0.6 m behind its estimate
+    closer.travel = 100.0
     first = LoopConstraint(0, 10, np.array([1.4, 0.0, 0.0]), cov, 0.0)
-    assert closer._confirmed(first, Estimate(), np.array([2.0, 0.0, 0.0])) == []
-    closer.searches += 1
-    other = LoopConstraint(0, 20, np.array([2.0, 1.0, 0.0]), cov, 0.0)  # another correction
-    assert closer._confirmed(other, Estimate(), np.array([3.0, 0.0, 0.0])) == []
-    closer.searches += 1
-    second = LoopConstraint(0, 30, np.array([3.4, 0.0, 0.0]), cov, 0.0)
-    assert closer._confirmed(second, Estimate(), np.array([4.0, 0.0, 0.0])) == [first, second]
+    assert closer._confirmed(first, Estimate()) == []
+    closer.searches, closer.travel = 1, 101.0
+    other = LoopConstraint(0, 20, np.array([2.0, 1.0, 0.0]), cov, 0.0)  # 1 m to the left
+    assert closer._confirmed(other, Estimate()) == []
+    closer.searches, closer.travel = 2, 102.0
+    second = LoopConstraint(1, 30, np.array([2.4, 0.0, 0.0]), cov, 0.0)  # from keyframe 1
+    assert closer._confirmed(second, Estimate()) == [first, second]
+
+
+def test_the_loop_discrepancy_is_zero_around_a_true_loop_and_its_covariance_first_order():
+    """Two matches of the same revisit measured exactly: no discrepancy. Its covariance is
+    the inputs' carried by the Jacobians, against central differences (step 1e-6, agreement
+    to 1e-6 relative: the function is smooth)."""
+    from slam.core.se2 import loop_discrepancy, relative_poses
+
+    rng = np.random.default_rng(12)
+    a0, a1, b0, b1 = (np.array([*rng.uniform(-5, 5, 2), rng.uniform(-3, 3)]) for _ in range(4))
+
+    def rel(p, q):
+        return relative_poses(p[None], q[None])[0]
+
+    u, r, v, g = rel(a0, a1), rel(a0, b0), rel(b0, b1), rel(a1, b1)
+    covs = [np.diag(rng.uniform(1e-4, 1e-2, 3)) for _ in range(4)]
+    e, cov = loop_discrepancy(u, covs[0], r, covs[1], v, covs[2], g, covs[3])
+    np.testing.assert_allclose(e, 0.0, atol=1e-12)
+    inputs = [u, r, v]
+    expected = covs[3].copy()
+    for i, C in enumerate(covs[:3]):
+        J = np.empty((3, 3))
+        for j in range(3):
+            step = np.zeros(3)
+            step[j] = 1e-6
+            plus = [x + step if n == i else x for n, x in enumerate(inputs)]
+            minus = [x - step if n == i else x for n, x in enumerate(inputs)]
+            zero = np.zeros((3, 3))
+            e_plus = loop_discrepancy(plus[0], zero, plus[1], zero, plus[2], zero, g, zero)[0]
+            e_minus = loop_discrepancy(minus[0], zero, minus[1], zero, minus[2], zero, g, zero)[0]
+            J[:, j] = (e_plus - e_minus) / 2e-6
+        expected += J @ C @ J.T
+    np.testing.assert_allclose(cov, expected, rtol=1e-6, atol=1e-12)
 
 
 def test_an_uncertain_estimate_tries_the_keyframes_beyond_the_nearest_in_turn():

@@ -31,6 +31,7 @@ import numpy as np
 from features import LineslamError, Pose2, Scan
 from sensors.odometry import relative_pose
 from slam.core.motion_filter import MotionFilter
+from slam.core.se2 import loop_discrepancy
 from slam.frontend.scan_matching import ScanMatchConfig, conjugate, laser_points
 from slam.frontend.submaps import Cloud, fuse, match_cloud, point_normals
 
@@ -71,10 +72,10 @@ class LoopClosureConfig:
     #: relative covariance over a long loop is optimistic (on the raw logs its difference from
     #: true revisits was 0.3-1.3 m where it claimed 3-10 cm)
     drift: tuple[float, float] = (0.02, math.radians(0.1))
-    #: ... and a match that needs it is accepted once a match within the next
-    #: ``confirm_searches`` searches implies the same correction within ``confirm`` (m, rad)
+    #: ... and a match that needs it is accepted once a match of a later scan, within the next
+    #: ``confirm_searches`` searches, agrees with it around their loop (:meth:`LoopCloser.
+    #: _consistent`)
     confirm_searches: int = 3
-    confirm: tuple[float, float] = (0.1, math.radians(1.0))
     #: how a closing match is made and judged: a wider pairing distance and more pairs than
     #: the front end's; ``max_sd`` (position) refuses a match not constrained in every
     #: direction; ``gate_probability`` is the gate against the estimated relative pose; and the
@@ -129,9 +130,11 @@ class LoopCloser:
         self.attempts = 0
         self.calls = 0
         self.searches = 0
-        #: matches that need the drift allowance, held for confirmation: (search, correction,
-        #: constraint)
-        self._held: list[tuple[int, Pose2, LoopConstraint]] = []
+        #: matches that need the drift allowance, held for confirmation: (search, the travel
+        #: then, constraint)
+        self._held: list[tuple[int, float, LoopConstraint]] = []
+        #: the travel at each keyframe's step
+        self._travel_at: dict[int, float] = {}
         #: the search at which each keyframe (by index) was last matched against
         self._tried: dict[int, int] = {}
         self.accepted = 0
@@ -157,6 +160,7 @@ class LoopCloser:
         if self._places.due(pose):
             normals = point_normals(points, self.match.max_gap)
             self.keyframes.append((k, self.travel, points, normals))
+            self._travel_at[k] = self.travel
             self._places.accept(pose)
         return found
 
@@ -192,52 +196,72 @@ class LoopCloser:
             if self._distance(c, estimator, 0.0) <= self._gate:
                 found.append(c)  # explained by the estimate's own uncertainty
             elif self._distance(c, estimator, travel) <= self._gate:
-                found.extend(self._confirmed(c, estimator, pose))  # needs the drift allowance
+                found.extend(self._confirmed(c, estimator))  # needs the drift allowance
         self.searches += 1
         self.accepted += len(found)
         self.constraints.extend(found)
         return found
 
-    def _confirmed(self, c: LoopConstraint, estimator, pose) -> list[LoopConstraint]:
+    def _confirmed(self, c: LoopConstraint, estimator) -> list[LoopConstraint]:
         """A match that only the drift allowance explains is held until a match of a later
-        scan (within ``confirm_searches`` searches) implies the same correction of the map:
-        the rigid motion that takes the estimated current pose to where the match puts it,
-        compared at the current pose within ``confirm`` (m, rad). Returns the pair when
-        confirmed (each once), else nothing. Aliasing (the next door) rarely repeats with
-        the same correction from another viewpoint; true drift does."""
-        cfg = self.config
-        corrected = Pose2(*estimator.pose_at(c.k_from)).compose(Pose2(*c.delta))
-        correction = corrected.compose(Pose2(*pose).inverse())  # world: estimate -> match
+        scan (within ``confirm_searches`` searches) agrees with it around their loop
+        (:meth:`_consistent`). Returns the pair when confirmed (each once), else nothing.
+        Aliasing (the next door) rarely repeats consistently from another viewpoint; true
+        drift does."""
         out = []
         keep = []
-        for searched, other, used in self._held:
-            if self.searches - searched > cfg.confirm_searches:
+        for searched, travel, used in self._held:
+            if self.searches - searched > self.config.confirm_searches:
                 continue
-            keep.append((searched, other, used))
+            keep.append((searched, travel, used))
             if searched == self.searches:
                 continue  # another keyframe matched by the same scan: not independent
-            a, b = correction.compose(Pose2(*pose)), other.compose(Pose2(*pose))
-            if (
-                math.hypot(a.x - b.x, a.y - b.y) <= cfg.confirm[0]
-                and abs(math.remainder(a.theta - b.theta, 2 * math.pi)) <= cfg.confirm[1]
-            ):
+            if self._consistent(used, c, estimator, self.travel - travel):
                 out.extend(x for x in (used, c) if x not in out)
         self._held = [h for h in keep if h[2] not in out]
         if not out:
-            self._held.append((self.searches, correction, c))
+            self._held.append((self.searches, self.travel, c))
         return out
+
+    def _consistent(self, a: LoopConstraint, b: LoopConstraint, estimator, travel: float):
+        """Whether two matches of a revisit, ``a`` (a₁ seen from the keyframe a₀) and the later
+        ``b`` (b₁ from b₀), agree around the loop a₁ → a₀ → b₀ → b₁ within the chi-square gate
+        (:func:`slam.core.se2.loop_discrepancy`): the two old keyframes' relative pose and the
+        two current scans' are the estimate's, with their joint-marginal covariance and the
+        drift allowance for the travel between each pair (``travel`` between the current
+        ones). Unlike the matches' own gate, this does not ask how far the map has drifted
+        (both matches say it has, by the same amount if both are true), only that the drift
+        between the two current scans, and between the two keyframes, is what the estimate
+        allows."""
+        if a.k_from == b.k_from:
+            r, C_r = np.zeros(3), np.zeros((3, 3))
+        else:
+            r, C_r = estimator.relative_pose(a.k_from, b.k_from)
+            old = abs(self._travel_at.get(b.k_from, 0.0) - self._travel_at.get(a.k_from, 0.0))
+            C_r = C_r + self._allowance(old)
+        g, C_g = estimator.relative_pose(a.k_to, b.k_to)
+        e, S = loop_discrepancy(
+            a.delta, a.cov, r, C_r, b.delta, b.cov, g, C_g + self._allowance(travel)
+        )
+        try:
+            return float(e @ np.linalg.solve(S, e)) <= self._gate
+        except np.linalg.LinAlgError:
+            return False
+
+    def _allowance(self, travel: float) -> np.ndarray:
+        """The drift allowance's (3, 3) covariance for ``travel`` (m) of the robot."""
+        sd_xy, sd_theta = self.config.drift[0] * travel, self.config.drift[1] * travel
+        return np.diag([sd_xy**2, sd_xy**2, sd_theta**2])
 
     def _distance(self, c: LoopConstraint, estimator, travel: float) -> float:
         """The chi-square distance of the match from the estimate of the same relative pose,
         the estimate's own (joint-marginal) uncertainty and the drift allowance for the
         ``travel`` between them included (inf where the sum is singular)."""
         estimate, cov = estimator.relative_pose(c.k_from, c.k_to)
-        sd_xy, sd_theta = self.config.drift[0] * travel, self.config.drift[1] * travel
-        cov = cov + np.diag([sd_xy**2, sd_xy**2, sd_theta**2])
         e = c.delta - estimate
         e[2] = math.remainder(e[2], 2 * math.pi)
         try:
-            return float(e @ np.linalg.solve(cov + c.cov, e))
+            return float(e @ np.linalg.solve(cov + self._allowance(travel) + c.cov, e))
         except np.linalg.LinAlgError:
             return math.inf
 
