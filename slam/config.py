@@ -42,7 +42,7 @@ from slam.backends.options import EKFConfig, GraphConfig
 from slam.backends.registry import estimator_spec
 from slam.frontend.association import AssociationConfig
 from slam.frontend.loop_closure import LoopClosureConfig
-from slam.frontend.scan_matching import ScanMatchConfig
+from slam.frontend.scan_matching import ScanMatchConfig, ScanMatchError
 
 #: the front ends: none (the odometry as it is) or point-to-line ICP fused with the odometry
 FRONT_ENDS = ("none", "icp")
@@ -99,6 +99,10 @@ class ExtractionSection:
             )
         _known(self.values, _EXTRACTION_KEYS, "extraction")
         _known(self.systematic, _SYSTEMATIC_KEYS, "extraction.systematic")
+        try:  # values no scanner's profile can take are refused now, not when a run starts
+            self.apply(ExtractionConfig())
+        except LineslamError as exc:
+            raise ConfigError(f"[extraction]: {exc}") from None
 
     def apply(self, profile: ExtractionConfig) -> ExtractionConfig:
         """``profile`` with this section's overrides."""
@@ -133,6 +137,10 @@ class FrontEndSection:
                 f"unknown front end {self.engine!r}; choose one of {', '.join(FRONT_ENDS)}"
             )
         _known(self.matching, _MATCHING_KEYS, "front_end.matching")
+        try:  # values no scanner's matcher can take are refused now, not when a run starts
+            self.matcher(0.01)
+        except ScanMatchError as exc:
+            raise ConfigError(f"[front_end.matching]: {exc}") from None
 
     def laser_only(self) -> FrontEndSection:
         """The section for mapping without odometry: the reference scan kept while the
@@ -424,7 +432,12 @@ def config_from_dict(values: dict) -> SlamConfig:
                 _known(table, ("scanner", "systematic", *_EXTRACTION_KEYS), "extraction")
                 scanner = table.pop("scanner", "auto")
                 systematic = table.pop("systematic", {})
-                values_ = {k: _as_field_type(ExtractionConfig, k, v) for k, v in table.items()}
+                values_ = {  # sigma_r takes "estimate" (per segment) as well as a number
+                    k: v
+                    if (k, v) == ("sigma_r", ESTIMATE)
+                    else _as_field_type(ExtractionConfig, k, v)
+                    for k, v in table.items()
+                }
                 systematic = {
                     k: _as_field_type(SystematicParams, k, v) for k, v in systematic.items()
                 }
@@ -494,8 +507,8 @@ def _as_field_type(kind, name: str, value):
     """``value`` as ``kind``'s field ``name`` holds it, or a :class:`ConfigError` saying what
     the field takes: a list as a tuple (of as many values as a fixed-length default holds, each
     as its default's kind), a number as the default's kind (an int where the default is an
-    int, a float where it is a float; never NaN), true or false where the default is one, a
-    string where it is one."""
+    int, a float where it is a float; never NaN; not negative where the default is not), true
+    or false where the default is one, a string where it is one."""
     default = {f.name: f for f in fields(kind)}[name]
     sample = default.default if default.default is not dataclasses.MISSING else None
     if default.default_factory is not dataclasses.MISSING:
@@ -514,8 +527,15 @@ def _as_field_type(kind, name: str, value):
     return _as_kind(name, sample, value)
 
 
+#: the numbers of a configuration that take a sign: the laser plane's tilt (pitched up or down).
+#: Every other is a distance, a count, a probability, a standard deviation or a bound, and
+#: where its default is not negative, neither may it be.
+SIGNED_FIELDS = frozenset({"tilt"})
+
+
 def _as_kind(name: str, sample, value):
-    """``value`` as the kind of ``sample`` (see :func:`_as_field_type`; None: any)."""
+    """``value`` as the kind of ``sample`` (see :func:`_as_field_type`; None: any); a number
+    whose default is not negative is not negative either (but :data:`SIGNED_FIELDS`)."""
     if isinstance(sample, bool) or isinstance(value, bool):
         if sample is not None and (not isinstance(value, bool) or not isinstance(sample, bool)):
             wanted = {bool: "true or false", str: f"a string, like {sample!r}"}
@@ -524,6 +544,8 @@ def _as_kind(name: str, sample, value):
     if isinstance(sample, int | float):
         if not isinstance(value, int | float) or (isinstance(value, float) and math.isnan(value)):
             raise ConfigError(f"{name} must be a number, got {value!r}")
+        if sample >= 0 and value < 0 and name not in SIGNED_FIELDS:
+            raise ConfigError(f"{name} must be >= 0, got {value}")
         if isinstance(sample, float) and isinstance(value, int):
             return float(value)
         if isinstance(sample, int) and isinstance(value, float):

@@ -199,6 +199,15 @@ def test_a_changed_value_in_the_file_changes_the_run(tmp_path, capsys):
         ("[front_end.matching]\ngate_probability = 'high'\n", "must be a number"),
         ("[loop_closure]\ndrift = 'x'\n", "drift must be a list of 2 values"),
         ("[graph]\nrelinearize_beyond = [nan, 0, 0]\n", "must be a number, got nan"),
+        # a negative number where no sign means anything; values no run could take
+        ("[loop_closure]\nsubmap_neighbours = -1\n", "submap_neighbours must be >= 0, got -1"),
+        ("[association]\nmax_gap = -1\n", "max_gap must be >= 0"),
+        ("[graph]\nmerge_sd = [-1, 0.1]\n", "merge_sd must be >= 0"),
+        ("[loop_closure.match]\nmax_iterations = 0\n", "max_iterations >= 1"),
+        ("[front_end.matching]\nodometry_floor_sd = [0, 0, 0]\n", "positive max_sd and odometry"),
+        ("[association]\noffset_sigmas = 0\n", "offset_sigmas > 0"),
+        ("[extraction]\nmin_points = 1\n", "[extraction]: min_points must be an integer >= 3"),
+        ("[extraction]\nsigma_r = 'guess'\n", "sigma_r must be a number, got 'guess'"),
     ],
 )
 def test_a_bad_configuration_is_one_line_and_exit_1(tmp_path, capsys, text, message):
@@ -271,3 +280,19 @@ def test_lists_of_any_length_and_of_the_defaults_length_are_taken(tmp_path, caps
     assert main(["config", "replay", "--config", str(path)]) == 0
     matching = tomllib.loads(capsys.readouterr().out)["front_end"]["matching"]
     assert matching["seed_turns"] == [0.1, 0.2, 0.3] and matching["floor_sd"] == [0.02, 0.02, 0.01]
+
+
+def test_config_checks_a_file_as_the_run_would_and_takes_its_signed_and_named_values(
+    tmp_path, capsys
+):
+    """``lineslam config`` refuses what the run would (an extraction value no profile takes);
+    a tilted laser plane takes a sign, and sigma_r takes "estimate" (per segment)."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[extraction]\nsigma_r = -0.01\n")
+    assert main(["config", "run", "--config", str(bad)]) == 1
+    assert "sigma_r must be >= 0, got -0.01" in capsys.readouterr().err
+    good = tmp_path / "good.toml"
+    good.write_text("[extraction]\nsigma_r = 'estimate'\n[extraction.systematic]\ntilt = -0.01\n")
+    assert main(["config", "replay", "--config", str(good)]) == 0
+    printed = capsys.readouterr().out
+    assert 'sigma_r = "estimate"' in printed and "tilt = -0.01" in printed

@@ -84,6 +84,10 @@ class AssociationConfig:
         for p in (self.gate_probability, self.novelty_probability):
             if not 0.0 < p < 1.0:
                 raise FeatureError("association probabilities must be in (0, 1)")
+        if not (self.max_offset > 0 and self.offset_sigmas > 0 and self.max_gap >= 0):
+            raise FeatureError(
+                "association needs max_offset > 0, offset_sigmas > 0 and max_gap >= 0"
+            )
 
     @property
     def gate(self) -> float:

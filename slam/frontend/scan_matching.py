@@ -328,6 +328,12 @@ class ScanMatchConfig:
             raise ScanMatchError("scan matching needs a gate in (0, 1) and a positive floor")
         if not self.rescue_interval >= 0:
             raise ScanMatchError("the rescue interval must be >= 0 s")
+        if self.max_iterations < 1 or self.min_pairs < 1 or not self.max_score > 0:
+            raise ScanMatchError(
+                "scan matching needs max_iterations >= 1, min_pairs >= 1 and max_score > 0"
+            )
+        if min(self.max_sd) <= 0 or min(self.odometry_floor_sd) <= 0:
+            raise ScanMatchError("scan matching needs a positive max_sd and odometry floor")
         if not (self.reference_distance >= 0 and self.reference_turn >= 0):
             raise ScanMatchError("the reference scan's distance and turn must be >= 0")
 
