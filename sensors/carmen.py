@@ -185,6 +185,14 @@ def _check_pose(values, what: str) -> np.ndarray:
     return pose
 
 
+def _check_stamps(what: str, **stamps: float) -> None:
+    """A line's stamps must be finite: a line with one that is not is refused, so that it does
+    not cost the whole log its clock (:func:`choose_clock`)."""
+    bad = [f"{name} {value}" for name, value in stamps.items() if not math.isfinite(value)]
+    if bad:
+        raise _Malformed(f"{what}: a timestamp is not finite ({', '.join(bad)})")
+
+
 def _parse_flaser(fields: list[str]):
     n = _count(fields, 1, "FLASER beam count")
     ranges = np.array(_floats(fields, 2, n, "FLASER ranges"))
@@ -192,6 +200,7 @@ def _parse_flaser(fields: list[str]):
     logger = _floats(fields, 2 + n + 8, 1, "FLASER logger timestamp")[0]
     laser = _check_pose(tail[0:3], "FLASER laser pose")
     robot = _check_pose(tail[3:6], "FLASER robot pose")
+    _check_stamps("FLASER", ipc=tail[6], logger=logger)
     return flaser_bearings(n), ranges, None, laser, robot, tail[6], logger, None
 
 
@@ -210,6 +219,7 @@ def _parse_robotlaser(fields: list[str]):
         raise _Malformed(f"ROBOTLASER1: {n} beams of {resolution} rad span a full turn or more")
     laser = _check_pose(tail[0:3], "ROBOTLASER1 laser pose")
     robot = _check_pose(tail[3:6], "ROBOTLASER1 robot pose")
+    _check_stamps("ROBOTLASER1", ipc=tail[11], logger=logger)
     mount = Pose2(*robot).inverse().compose(Pose2(*laser)).as_array()
     bearings = start_angle + resolution * np.arange(n)
     return bearings, ranges, max_range, laser, robot, tail[11], logger, mount
@@ -301,6 +311,7 @@ def _read_line(line_no, line, params, raw, odom, malformed, ignored) -> None:
             params[fields[1]] = fields[2]
         elif kind == "ODOM":
             v = _floats(fields, 1, 7, "ODOM")
+            _check_stamps("ODOM", ipc=v[6])
             odom.append((v[6], *_check_pose(v[0:3], "ODOM pose")))
         elif kind == "FLASER":
             raw.append((line_no, kind, *_parse_flaser(fields)))

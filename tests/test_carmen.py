@@ -374,3 +374,20 @@ def test_lines_of_no_known_kind_and_dropped_scans_are_noted_but_other_messages_a
         }
     )
     assert read_notes(dropped) == ["1490 scans dropped: scan after the last odometry"]
+
+
+def test_a_line_with_a_stamp_that_is_not_finite_is_refused_and_the_clock_kept(tmp_path):
+    """One laser line stamped nan (or inf) among good ones is a malformed line; the others
+    keep their ipc clock (they lost it to line order, one second a scan, before)."""
+    lines = [flaser([1.0 + k] * 4, t=10.0 + 0.2 * k) for k in range(6)]
+    lines[2] = lines[2].replace("10.400000 host", "nan host")
+    lines[4] = lines[4].replace("host 10.800000", "host inf")
+    path = tmp_path / "stamps.log"
+    path.write_text("".join(lines) + "ODOM 0 0 0 0 0 0 inf h 1\n")
+    log = read_carmen(path)
+    assert log.clock == "ipc" and len(log) == 4
+    np.testing.assert_allclose([r.scan.stamp for r in log.readings], [10.0, 10.2, 10.6, 11.0])
+    reasons = dict(log.malformed)
+    assert sorted(reasons) == [3, 5, 7]
+    assert "a timestamp is not finite (ipc nan)" in reasons[3]
+    assert "(logger inf)" in reasons[5] and "ODOM" in reasons[7]
