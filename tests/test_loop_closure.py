@@ -207,3 +207,43 @@ def test_an_uncertain_estimate_tries_the_keyframes_beyond_the_nearest_in_turn():
 def test_a_negative_number_of_explored_keyframes_is_refused():
     with pytest.raises(LoopClosureError):
         LoopClosureConfig(explore=-1)
+
+
+def test_a_closure_kernel_as_wide_as_its_verified_distance_closes_the_loop():
+    """The map drifted 0.5 m, five of its odometry's sd of 10 cm (a loop's drift the gate's
+    allowance admits); a verified closure of sd 3 cm says so. Under a Cauchy kernel of 1 the
+    solve takes the closure for an outlier and stays within 5 cm of the drifted pose; with
+    the kernel as wide as the closure's whitened distance when it was accepted
+    (:meth:`LoopCloser._kernel`: 16.7) it closes the loop to within 1 cm of the
+    information-weighted optimum, 0.459 m."""
+    import gtsam
+
+    from slam.backends.graph_factors import Pose2_, loop_factor
+    from slam.frontend.loop_closure import LoopCloser
+
+    delta, cov = np.array([10.5, 0.0, 0.0]), np.diag([0.03**2, 0.03**2, 1e-6])
+
+    class Estimate:
+        def relative_pose(self, k_from, k_to):
+            return np.array([10.0, 0.0, 0.0]), np.diag([0.1**2, 0.1**2, 1e-4])
+
+    closer = LoopCloser(Pose2(0.0, 0.0, 0.0))
+    kernel = closer._kernel(LoopConstraint(0, 1, delta, cov, 0.0), Estimate()).kernel
+    assert kernel == pytest.approx(0.5 / 0.03)
+    solved = {}
+    for width in (1.0, kernel):
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(
+            gtsam.PriorFactorPose2(
+                0, gtsam.Pose2(0, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)
+            )
+        )
+        odometry = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.1, 0.01]))
+        graph.add(gtsam.BetweenFactorPose2(0, 1, Pose2_((10.0, 0.0, 0.0)), odometry))
+        graph.add(loop_factor(0, 1, delta, cov, width))
+        values = gtsam.Values()
+        values.insert(0, gtsam.Pose2(0, 0, 0))
+        values.insert(1, gtsam.Pose2(10.0, 0, 0))
+        solved[width] = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize().atPose2(1).x()
+    assert abs(solved[1.0] - 10.0) < 0.05
+    assert abs(solved[kernel] - 10.459) < 0.01

@@ -187,8 +187,9 @@ class GraphEstimator(PoseGraph):
 
     def add_constraints(self, constraints) -> None:
         """Add loop constraints (:class:`~slam.frontend.loop_closure.LoopConstraint`: the pose
-        of step ``k_to`` seen from ``k_from``) as between factors under a Cauchy kernel (k = 1
-        on the whitened error, :func:`~slam.backends.graph_factors.loop_factor`), and update;
+        of step ``k_to`` seen from ``k_from``) as between factors under a Cauchy kernel (each
+        constraint's ``kernel`` on the whitened error, :func:`~slam.backends.graph_factors.
+        loop_factor`), and update;
         where a constraint moves the graph by more than ``relinearize_beyond`` (m, rad) every
         variable that moved is relinearised at once."""
         X = self.X
@@ -207,7 +208,7 @@ class GraphEstimator(PoseGraph):
             error = np.abs(np.asarray(c.delta) - [rel.x(), rel.y(), rel.theta()])
             error[2] = abs(wrap_angle(error[2]))
             large |= bool(np.any(error > self.options.relinearize_beyond))
-            self._new_graph.add(loop_factor(X(c.k_from), X(c.k_to), c.delta, c.cov))
+            self._new_graph.add(loop_factor(X(c.k_from), X(c.k_to), c.delta, c.cov, c.kernel))
         self.closures += len(constraints)
         self._update(observed=[], relinearize=large)
         self.merge_same_walls()

@@ -226,15 +226,15 @@ def isam2_params(correlated, bias_prior):
     return params
 
 
-def loop_factor(key_from, key_to, delta, cov):
+def loop_factor(key_from, key_to, delta, cov, kernel: float = 1.0):
     """A loop constraint (the pose of ``key_to`` seen from ``key_from``: ``delta`` (3,) with
-    its (x, y, theta) covariance ``cov``) as a between factor under a Cauchy kernel (k = 1 on
-    the whitened error)."""
+    its (x, y, theta) covariance ``cov``) as a between factor under a Cauchy kernel of width
+    ``kernel`` on the whitened error."""
     import gtsam
 
     G = body_jacobian(float(delta[2]))  # (x, y, theta) -> the delta's own tangent
     noise = gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Cauchy.Create(1.0),
+        gtsam.noiseModel.mEstimator.Cauchy.Create(float(kernel)),
         gtsam.noiseModel.Gaussian.Covariance(G.T @ np.asarray(cov, dtype=float) @ G),
     )
     return gtsam.BetweenFactorPose2(key_from, key_to, Pose2_(delta), noise)

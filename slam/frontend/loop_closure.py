@@ -24,7 +24,7 @@ allowance explains waits for a match of a later scan that implies the same corre
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -100,6 +100,11 @@ class LoopClosureConfig:
             raise LoopClosureError("loop closure needs positive distances and every >= 1")
         if self.candidates < 1 or self.explore < 0:
             raise LoopClosureError("loop closure needs candidates >= 1 and explore >= 0")
+        if self.submap_neighbours < 0 or self.confirm_searches < 0 or min(self.drift) < 0:
+            raise LoopClosureError(
+                "loop closure needs submap_neighbours >= 0, confirm_searches >= 0 and a drift "
+                "allowance >= 0"
+            )
 
 
 @dataclass(frozen=True)
@@ -111,6 +116,10 @@ class LoopConstraint:
     delta: np.ndarray
     cov: np.ndarray
     score: float
+    #: the width of the robust kernel on the whitened error (:func:`slam.backends.
+    #: graph_factors.loop_factor`): the whitened distance of the match from the estimate when
+    #: it was accepted, at least 1 (:meth:`LoopCloser._kernel`)
+    kernel: float = 1.0
 
 
 class LoopCloser:
@@ -198,6 +207,7 @@ class LoopCloser:
             elif self._distance(c, estimator, travel) <= self._gate:
                 found.extend(self._confirmed(c, estimator))  # needs the drift allowance
         self.searches += 1
+        found = [self._kernel(c, estimator) for c in found]
         self.accepted += len(found)
         self.constraints.extend(found)
         return found
@@ -247,6 +257,22 @@ class LoopCloser:
             return float(e @ np.linalg.solve(S, e)) <= self._gate
         except np.linalg.LinAlgError:
             return False
+
+    def _kernel(self, c: LoopConstraint, estimator) -> LoopConstraint:
+        """``c`` with its kernel as wide as its whitened distance from the estimate now, the
+        residual it was verified with (at least 1). A closure that the drift allowance let in
+        is many of its own standard deviations from the estimate by design (the estimate
+        drifted); under a kernel of 1 the graph would take it for an outlier and keep the
+        loop open. The kernel still guards against what it is for: a closure that the rest
+        of the map, corrected by the others, later finds further off than when it came."""
+        estimate, _ = estimator.relative_pose(c.k_from, c.k_to)
+        e = c.delta - estimate
+        e[2] = math.remainder(e[2], 2 * math.pi)
+        try:
+            distance = math.sqrt(max(float(e @ np.linalg.solve(c.cov, e)), 0.0))
+        except np.linalg.LinAlgError:
+            distance = 1.0
+        return replace(c, kernel=max(1.0, distance))
 
     def _allowance(self, travel: float) -> np.ndarray:
         """The drift allowance's (3, 3) covariance for ``travel`` (m) of the robot."""
