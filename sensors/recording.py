@@ -2,10 +2,12 @@
 
 Format (little-endian): the 8-byte magic ``LSLREC01``, then records of
 ``kind (1 byte) | host time (float64) | length (uint32) | payload``, kind ``T`` for a raw
-telegram, ``O`` for an odometry line (UTF-8) and ``M`` for the laser's mount on the robot
-(UTF-8 ``x y theta``, metres and radians, before the session's first telegram). The file is
-flushed after every record, so a ``kill -9`` loses at most the record being written; the
-reader stops cleanly at a truncated last record and reports it.
+telegram, ``O`` for the odometry pose given to the scan of the same host time (UTF-8
+``x y theta``, after that scan's telegram) and ``M`` for the laser's mount on the robot (UTF-8
+``x y theta``, metres and radians), which begins each session: a file recorded into again holds
+one session after another. The file is flushed after every record, so a ``kill -9`` loses at
+most the record being written; the reader stops cleanly at a truncated last record and
+reports it.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from pathlib import Path
 from features import LineslamError
 
 MAGIC = b"LSLREC01"
+#: the oldest an odometry reading may be, in seconds before a scan, to give the scan's pose
+ODOMETRY_MAX_AGE_S = 1.0
 HEADER = struct.Struct("<cdI")
 
 
@@ -77,8 +81,9 @@ class Recorder:
     def mount(self, mount, stamp: float) -> None:
         self._write(b"M", stamp, " ".join(repr(float(v)) for v in mount).encode())
 
-    def odometry(self, line: str, stamp: float) -> None:
-        self._write(b"O", stamp, line.encode())
+    def odometry(self, pose, stamp: float) -> None:
+        """The odometry pose (x, y, theta) given to the scan stamped ``stamp``."""
+        self._write(b"O", stamp, " ".join(repr(float(v)) for v in pose).encode())
 
     def close(self) -> None:
         """Close the file; a close that fails (its last buffer) is kept in :attr:`error`."""
@@ -169,27 +174,29 @@ class OdometryFollower:
             except (ValueError, IndexError):
                 self.malformed += 1
 
-    def pose_at(self, stamp: float, slack: float = 0.05):
-        """The latest pose logged no later than ``stamp + slack`` (None if none yet)."""
+    def pose_at(self, stamp: float, slack: float = 0.05, max_age: float = ODOMETRY_MAX_AGE_S):
+        """The latest pose logged no later than ``stamp + slack``; None if there is none yet,
+        or if it is more than ``max_age`` seconds older than ``stamp`` (a source that stopped,
+        or one from another session: its last pose would say the robot stood still)."""
         self.poll()
         best = None
         for t, pose in self.poses:
             if t <= stamp + slack:
-                best = pose
+                best = (t, pose)
             else:
                 break
-        return best
+        if best is None or best[0] < stamp - max_age:
+            return None
+        return best[1]
 
 
-def recording_mount(path: str | Path) -> tuple[float, float, float] | None:
-    """The laser's mount recorded by the (last) session of a recording, or None (recordings
-    made before mounts were recorded: the laser at the robot's origin)."""
-    records, _ = read_recording(path)
-    mounts = [r for r in records if r.kind == "M"]
-    if not mounts:
-        return None
+def parse_pose(payload: bytes, what: str) -> tuple[float, float, float]:
+    """The ``x y theta`` of a mount or odometry record; a :class:`RecordingError` if it is not
+    three finite numbers."""
     try:
-        x, y, theta = (float(v) for v in mounts[-1].payload.decode().split())
+        x, y, theta = (float(v) for v in payload.decode().split())
     except (UnicodeDecodeError, ValueError):
-        raise RecordingError(f"{path}: a malformed mount record") from None
+        raise RecordingError(f"a malformed {what} record") from None
+    if not all(math.isfinite(v) for v in (x, y, theta)):
+        raise RecordingError(f"a malformed {what} record (not finite)")
     return x, y, theta

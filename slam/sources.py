@@ -199,32 +199,72 @@ class LogSource:
             )
 
 
-def recording_scans(path) -> tuple[list[Scan], list[str]]:
-    """The scans of a ``lineslam online`` recording (its PLS telegrams decoded, 361 beams over
-    180°), and notes on what could not be read: where reading stopped before the end of the
-    file (:func:`sensors.recording.read_recording`), and how many telegrams were damaged (a
-    bad CRC, a short frame, a count of values other than 361: skipped, since they hold no
-    scan). A recording without a scan is a :class:`sensors.recording.RecordingError`."""
+@dataclass
+class RecordedSession:
+    """The last session of a ``lineslam online`` recording: its scans (PLS telegrams decoded,
+    361 beams over 180°), the odometry poses its scans were given (by stamp; empty for a
+    session without odometry), the laser's mount (None for recordings made before mounts were
+    recorded: the laser at the robot's origin), and notes on what was not mapped."""
+
+    scans: list[Scan]
+    poses: dict[float, tuple[float, float, float]]
+    mount: tuple[float, float, float] | None
+    notes: list[str]
+
+    #: a follower's count of lines it could not read: a recording's poses are all read
+    malformed = 0
+
+    def pose_at(self, stamp: float):
+        """The odometry pose the live session gave its scan of ``stamp`` (None if it had none):
+        a follower that replays the session's odometry exactly."""
+        return self.poses.get(stamp)
+
+
+def recorded_session(path) -> RecordedSession:
+    """The last session of the recording ``path`` (a file recorded into again holds one
+    session after another, each begun by its mount record), with notes on what could not be
+    read or is not mapped: where reading stopped before the end of the file
+    (:func:`sensors.recording.read_recording`), how many telegrams were damaged (a bad CRC, a
+    short frame, a count of values other than 361: skipped, since they hold no scan), and the
+    earlier sessions left out. A session without a scan is a
+    :class:`sensors.recording.RecordingError`."""
     from sensors import pls
-    from sensors.recording import RecordingError, read_recording
+    from sensors.recording import RecordingError, parse_pose, read_recording
 
     records, stopped = read_recording(path)
+    starts = sorted({0, *(i for i, r in enumerate(records) if r.kind == "M" and i)})
+    ends = [*starts[1:], len(records)]
+    sessions = [records[a:b] for a, b in zip(starts, ends, strict=True)]
+    counts = [sum(r.kind == "T" for r in part) for part in sessions]
+    last = max((i for i, n in enumerate(counts) if n), default=len(sessions) - 1)
+    session, earlier = sessions[last], [n for n in counts[:last] if n]
     bearings = np.linspace(-np.pi / 2, np.pi / 2, 361)
-    scans, damaged = [], []
-    for r in records:
-        if r.kind != "T":
-            continue
+    scans, damaged, poses, mount = [], [], {}, None
+    for r in session:
         try:
-            scans.append(Scan(bearings, pls.decode_measured_values(r.payload).ranges, r.stamp))
+            if r.kind == "T":
+                scans.append(Scan(bearings, pls.decode_measured_values(r.payload).ranges, r.stamp))
+            elif r.kind == "O":
+                poses[r.stamp] = parse_pose(r.payload, "odometry")
+            elif r.kind == "M":
+                mount = parse_pose(r.payload, "mount")
         except (pls.ProtocolError, FeatureError) as exc:
             damaged.append(str(exc))
+        except RecordingError as exc:
+            raise RecordingError(f"{path}: {exc}") from None
     notes = [] if stopped is None else [stopped]
     if damaged:
         n = len(damaged)
         notes.append(f"{n} damaged telegram{'s' * (n != 1)} skipped (the first: {damaged[0]})")
+    if earlier:
+        counts = ", ".join(str(n) for n in earlier)
+        notes.append(
+            f"holds {len(earlier) + 1} sessions: mapping the last; the earlier ones "
+            f"({counts} scans) are not mapped"
+        )
     if not scans:
         raise RecordingError(f"{path} holds no scan" + "".join(f"; {n}" for n in notes))
-    return scans, notes
+    return RecordedSession(scans, poses, mount, notes)
 
 
 class LiveSource:
@@ -232,7 +272,8 @@ class LiveSource:
     between the follower's poses at this scan and the last one that had a pose (covariance from
     ``model``); without a follower, or before its first pose, a zero increment with the
     :data:`RANDOM_WALK` process noise (line-only SLAM). The pose frame is the scanner's: it
-    sits at the robot's origin. ``odometry`` lists the increments handed out so far."""
+    sits at the robot's origin. ``odometry`` lists the increments handed out so far,
+    ``followed`` counts those the follower gave."""
 
     def __init__(self, scans: Iterable[Scan], follower=None, model: OdometryModel | None = None):
         self.scans, self.follower = scans, follower
@@ -244,6 +285,7 @@ class LiveSource:
         self.true_walls = None
         self.bias_truth = None
         self.odometry: list[Odometry] = []
+        self.followed = 0
 
     def __iter__(self) -> Iterator[StepInput]:
         previous = None
@@ -253,6 +295,7 @@ class LiveSource:
             if k and pose is not None and previous is not None:
                 delta = relative_pose(Pose2(*previous), Pose2(*pose))
                 odometry = Odometry(scan.stamp, delta, self.model.increment_covariance(delta))
+                self.followed += 1
             elif k:
                 odometry = Odometry(scan.stamp, np.zeros(3), RANDOM_WALK)
             if pose is not None:

@@ -344,6 +344,8 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
                         "80",
                         "--odometry",
                         f"carmen:{odom_path}",
+                        "--record",
+                        str(tmp_path / "odom.rec"),
                         "--quiet",
                         "--json",
                     ]
@@ -353,11 +355,51 @@ def test_online_with_carmen_odometry_from_the_emulator(tmp_path, capsys):
         finally:
             emulator.close()
     summary = json.loads(capsys.readouterr().out)
-    assert summary["scans_received"] == 80
+    assert summary["scans_received"] == 80 and summary["odometry_increments"] >= 75
     travelled = relative_pose(poses[0], poses[79])
     estimate = np.array(summary["pose"])
     assert np.hypot(*(estimate[:2] - travelled[:2])) < 0.3
     assert travelled[0] > 7.0  # the robot did move: 80 x 0.1 m
+    # the recording keeps the odometry each scan was given: its replay is the session's map
+    assert main(["replay", str(tmp_path / "odom.rec"), "--json", "--quiet"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert replayed["pose"] == summary["pose"] and replayed["map"] == summary["map"]
+    assert replayed["odometry_increments"] == summary["odometry_increments"]
+
+
+def test_odometry_older_than_a_second_is_no_odometry(tmp_path):
+    """A follower whose last reading is more than ODOMETRY_MAX_AGE_S before a scan (a source
+    that stopped, a file of another session) gives no pose: the scan gets the random walk's
+    honest uncertainty, not "no motion"."""
+    from sensors.recording import ODOMETRY_MAX_AGE_S, OdometryFollower
+
+    path = tmp_path / "odom.log"
+    path.write_text("".join(f"ODOM {0.1 * k} 0 0 0 0 0 {10 + 0.1 * k} h 0\n" for k in range(10)))
+    follower = OdometryFollower(path)
+    assert follower.pose_at(10.42) == (0.4, 0.0, 0.0)
+    assert follower.pose_at(10.9 + ODOMETRY_MAX_AGE_S - 0.01) == (0.9, 0.0, 0.0)
+    assert follower.pose_at(10.9 + ODOMETRY_MAX_AGE_S + 0.01) is None
+    assert follower.pose_at(5.0) is None  # none yet
+
+
+def test_a_recording_of_two_sessions_replays_its_last_and_says_so(tmp_path):
+    """A file recorded into twice holds two sessions, each begun by its mount: the last is
+    read (its scans, its mount, the odometry poses its scans were given), and a note says the
+    earlier one is not mapped."""
+    from sensors.recording import Recorder
+    from slam.sources import recorded_session
+
+    path = _recording_of(tmp_path, "twice.rec", n_scans=5)
+    _recording_of(tmp_path, "twice.rec", n_scans=3)  # appended: a second session
+    recorder = Recorder(path)
+    recorder.odometry((1.0, 2.0, 0.5), 0.2)
+    recorder.close()
+    session = recorded_session(path)
+    assert len(session.scans) == 3 and session.mount == (0.1, 0.0, 0.0)
+    assert session.notes == [
+        "holds 2 sessions: mapping the last; the earlier ones (5 scans) are not mapped"
+    ]
+    assert session.pose_at(0.2) == (1.0, 2.0, 0.5) and session.pose_at(0.3) is None
 
 
 @pytest.mark.slow
@@ -681,7 +723,7 @@ def _recording_of(tmp_path, name, n_scans=5):
 
 def test_a_damaged_record_ends_the_reading_and_keeps_the_records_before_it(tmp_path):
     from sensors.recording import HEADER, MAGIC, read_recording
-    from slam.sources import recording_scans
+    from slam.sources import recorded_session
 
     path = _recording_of(tmp_path, "damaged.rec")
     data = bytearray(path.read_bytes())
@@ -694,13 +736,14 @@ def test_a_damaged_record_ends_the_reading_and_keeps_the_records_before_it(tmp_p
     records, stopped = read_recording(path)
     assert len(records) == 4
     assert stopped.startswith(f"the record at byte {offset} is damaged (kind b'\\xff'")
-    scans, notes = recording_scans(path)
+    session = recorded_session(path)
+    scans, notes = session.scans, session.notes
     assert len(scans) == 3 and notes == [stopped]
 
 
 def test_a_telegram_with_a_bad_crc_is_skipped_and_counted(tmp_path):
     from sensors.recording import HEADER, MAGIC, read_recording
-    from slam.sources import recording_scans
+    from slam.sources import recorded_session
 
     path = _recording_of(tmp_path, "crc.rec")
     records, _ = read_recording(path)
@@ -708,7 +751,8 @@ def test_a_telegram_with_a_bad_crc_is_skipped_and_counted(tmp_path):
     offset = len(MAGIC) + sum(HEADER.size + len(r.payload) for r in records[:2]) + HEADER.size
     data[offset + 10] ^= 0x01  # a range bit of the second telegram: its CRC no longer holds
     path.write_bytes(bytes(data))
-    scans, notes = recording_scans(path)
+    session = recorded_session(path)
+    scans, notes = session.scans, session.notes
     assert len(scans) == 4
     assert len(notes) == 1 and notes[0].startswith("1 damaged telegram skipped")
     assert "bad CRC" in notes[0]
@@ -719,12 +763,12 @@ def test_a_recording_without_a_scan_is_refused_in_one_line(tmp_path):
     import sys
 
     from sensors.recording import Recorder, RecordingError
-    from slam.sources import recording_scans
+    from slam.sources import recorded_session
 
     path = tmp_path / "empty.rec"
     Recorder(path).close()
     with pytest.raises(RecordingError, match="holds no scan"):
-        recording_scans(path)
+        recorded_session(path)
     out = subprocess.run(
         [sys.executable, "-m", "slam.cli", "replay", str(path), "--out", str(tmp_path / "o")],
         capture_output=True,
@@ -871,3 +915,32 @@ def test_a_stop_the_scanner_does_not_answer_and_a_full_disk_lose_nothing_mapped(
     replayed = json.loads(capsys.readouterr().out)
     # the 21st telegram's bytes reached the file before its fsync failed: 21 scans
     assert replayed["scans_received"] == 21
+
+
+@pytest.mark.slow
+def test_an_odometry_source_none_of_whose_readings_fit_the_scans_is_said(tmp_path, capsys):
+    """online --odometry carmen:FILE where the file holds only another session's readings
+    (stamped hours before the scans): the session maps as without odometry and says so in a
+    line and in summary.json's odometry_error (it mapped silently before, a stale pose read
+    as "no motion")."""
+    import json
+
+    from slam.cli import main
+
+    stale = tmp_path / "old.log"
+    stale.write_text("".join(f"ODOM {0.1 * k} 0 0 0 0 0 {100 + 0.1 * k} h 0\n" for k in range(50)))
+    emulator = _office_emulator(30)
+    out = tmp_path / "out"
+    argv = ["online", "--port", emulator.path, "--baud", "500000", "--scans", "20"]
+    argv += ["--odometry", f"carmen:{stale}", "--backend", "ekf", "--out", str(out), "--quiet"]
+    try:
+        assert main([*argv, "--json"]) == 0
+    finally:
+        emulator.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "lineslam online: warning: no odometry reading matched the scans' times within 1 s "
+        "(50 read, 0 malformed): mapped without odometry"
+    ]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["odometry_increments"] == 0 and "mapped without" in summary["odometry_error"]

@@ -352,8 +352,8 @@ def _cmd_online(args) -> int:
     from sensors.pls_driver import PLSDriver
     from sensors.recording import OdometryFollower, Recorder
     from slam.io.map_export import ScanKeeper
+    from slam.jobs import online
     from slam.jobs.live_view import closed_if_failed, open_live_view
-    from slam.jobs.online import SESSION_WARNINGS, ScannerLink, StatusObserver, map_session
     from slam.pipeline import Observers
 
     follower = None
@@ -366,7 +366,9 @@ def _cmd_online(args) -> int:
     recorder = Recorder(args.record) if args.record else None
     if recorder is not None:
         recorder.mount(args.mount, time.time())
-    link = ScannerLink(
+        if follower is not None:  # the poses the scans are given, for the replay
+            follower = online.RecordingFollower(follower, recorder)
+    link = online.ScannerLink(
         lambda: PLSDriver(args.port, model=args.model, baud=args.baud), args.reconnect
     )
     slam = _live_slam(config, args.mount)
@@ -377,12 +379,12 @@ def _cmd_online(args) -> int:
 
     status = None
     if not args.quiet:
-        status = StatusObserver(write, lambda: f", dropped {sum(link.dropped.values())}")
+        status = online.StatusObserver(write, lambda: f", dropped {sum(link.dropped.values())}")
     view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
     with closed_if_failed(view):
         # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped; a
         # failing link ends it too, a failing stop or recording is said (map_session)
-        result, stats = map_session(
+        result, stats = online.map_session(
             link,
             slam,
             args.scans,
@@ -397,7 +399,7 @@ def _cmd_online(args) -> int:
         **slam.config.summary(),
     }
     code = _finish_session(stats, extra, args, result, view, keeper, slam)
-    for key in SESSION_WARNINGS:  # after the results are written: a line each
+    for key in online.SESSION_WARNINGS:  # after the results are written: a line each
         if key in stats:
             print(f"lineslam online: warning: {stats[key]}", file=sys.stderr)
     if stats["link_error"] is not None:  # after the results are written: one line, exit 1
@@ -425,11 +427,10 @@ def _cmd_replay(args) -> int:
 def _replay_recording(path: Path, args) -> int:
     """A recording of ``lineslam online``: mapped by the same pipeline, so bit for bit the
     same map."""
-    from sensors.recording import recording_mount
     from slam.io.map_export import ScanKeeper
     from slam.jobs.online import map_live
     from slam.pipeline import Observers
-    from slam.sources import recording_scans
+    from slam.sources import recorded_session
 
     for option in ("odometry", "relations", "odometry_noise", "tolerance"):
         if vars(args)[option] is not None:
@@ -444,19 +445,20 @@ def _replay_recording(path: Path, args) -> int:
     from slam.jobs.live_view import closed_if_failed, open_live_view
 
     _outputs(args)
-    scans, notes = recording_scans(path)
+    session = recorded_session(path)
+    scans, notes = session.scans, session.notes
     for note in notes:
         print(f"lineslam replay: note: {note}", file=sys.stderr)
     if args.steps is not None:
         scans = scans[: args.steps]
-    mount = recording_mount(path) or (0.0, 0.0, 0.0)
+    mount = session.mount or (0.0, 0.0, 0.0)
     slam = _live_slam(config, mount)
     keeper = ScanKeeper() if args.out else None
     view = open_live_view(_viewer(args), "live", config.noise == "bias-state")
     with closed_if_failed(view):
-        result, stats = map_live(
-            iter(scans), slam, observer=Observers(view and view.observer, keeper)
-        )
+        follower = session if session.poses else None  # the session's odometry, as it was
+        observer = Observers(view and view.observer, keeper)
+        result, stats = map_live(iter(scans), slam, follower, observer=observer)
     extra = {
         "log": str(path),
         "read_notes": notes,

@@ -16,6 +16,7 @@ import numpy as np
 
 from features import ExtractionConfig, LineslamError, Scan, extract_lines
 from sensors.pls_driver import STREAM_TIMEOUT_S
+from sensors.recording import ODOMETRY_MAX_AGE_S
 from slam.core.result import RunResult
 from slam.line_slam import LineSlam
 from slam.pipeline import Observers, run
@@ -77,12 +78,45 @@ def map_live(
     result = run(source, slam, Observers(latency, observer), interruptible=True)
     stats = session_statistics(result, latency)
     stats["link_error"] = link.error
+    if follower is not None:
+        steps = max(len(result.stamps) - 1, 0)
+        stats["odometry_increments"] = source.followed
+        if steps and not source.followed:
+            stats["odometry_error"] = (
+                f"no odometry reading matched the scans' times within "
+                f"{ODOMETRY_MAX_AGE_S:g} s ({len(follower.poses)} read, {follower.malformed} "
+                "malformed): mapped without odometry"
+            )
     return result, stats
 
 
-#: the keys of a session's statistics that say what failed after the mapping, each only when
-#: it did: the scanner's output that could not be stopped, a recording that stopped
-SESSION_WARNINGS = ("stop_error", "recording_error")
+class RecordingFollower:
+    """``follower`` (an :class:`~sensors.recording.OdometryFollower`) whose every pose given to
+    a scan is recorded by ``recorder`` at the scan's stamp, so that the recording replays with
+    the odometry the session mapped with (:class:`slam.sources.RecordedSession`)."""
+
+    def __init__(self, follower, recorder):
+        self.follower, self.recorder = follower, recorder
+
+    @property
+    def poses(self):
+        return self.follower.poses
+
+    @property
+    def malformed(self) -> int:
+        return self.follower.malformed
+
+    def pose_at(self, stamp: float):
+        pose = self.follower.pose_at(stamp)
+        if pose is not None:
+            self.recorder.odometry(pose, stamp)
+        return pose
+
+
+#: the keys of a session's statistics that say what failed, each only when it did: the
+#: scanner's output that could not be stopped, a recording that stopped, an odometry source
+#: none of whose readings was used
+SESSION_WARNINGS = ("stop_error", "recording_error", "odometry_error")
 
 
 def map_session(
