@@ -45,6 +45,7 @@ does.
 from __future__ import annotations
 
 import bz2
+import dataclasses
 import gzip
 import lzma
 import math
@@ -54,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from features import LineslamError, Pose2, Scan
+from features import LineslamError, Pose2, Scan, wrap_angle
 
 #: "no return" threshold (m) when neither the line nor a PARAM gives the scanner's maximum
 DEFAULT_MAX_RANGE = 50.0
@@ -101,6 +102,9 @@ class CarmenLog:
     has_odometry: bool = True
     #: the file's format: ``"carmen"``, or ``"ros-bag"`` for a bag read into a log
     format: str = "carmen"
+    #: where the robot's poses come from: ``"laser lines"``, or ``"ODOM lines"`` where the
+    #: laser lines' poses never move and the ODOM lines' do (:func:`odometry_from_odom_lines`)
+    odometry_source: str = "laser lines"
 
     def __len__(self) -> int:
         return len(self.readings)
@@ -138,6 +142,7 @@ class CarmenLog:
             "format": self.format,
             "odom_lines": int(self.odometry.shape[0]),
             "has_odometry": self.has_odometry,
+            "odometry_source": self.odometry_source if self.has_odometry else None,
             "params": len(self.params),
             "malformed_lines": len(self.malformed),
             "malformed_examples": [f"line {n}: {why}" for n, why in self.malformed[:5]],
@@ -351,9 +356,41 @@ def _assemble(path, params, raw, odom, malformed, ignored, n_lines) -> CarmenLog
             )
         )
     odometry = np.array(odom, dtype=float).reshape(-1, 4)
-    return CarmenLog(
+    log = CarmenLog(
         str(path), readings, odometry, params, malformed, clock, steps_back, n_lines, ignored
     )
+    return odometry_from_odom_lines(log)
+
+
+def odometry_from_odom_lines(log: CarmenLog) -> CarmenLog:
+    """``log`` with the robot's poses of its ODOM lines where its laser lines' poses never
+    move (some loggers write zeros there) and the ODOM lines' do: each laser line's robot and
+    laser poses are the ODOM pose at its ipc stamp (interpolated linearly between the two
+    ODOM lines around it, the heading unwrapped; the first or last beyond them), the laser at
+    the same mount on the robot as the line logged. A log whose laser lines' poses never move
+    and that has no moving ODOM lines has no odometry (:attr:`CarmenLog.has_odometry`): its
+    constant pose says nothing of the robot's motion."""
+    robot = np.array([r.T_world_robot for r in log.readings])
+    if len(robot) < 2 or np.any(np.ptp(robot, axis=0) > 0):
+        return log
+    odom = log.odometry[np.argsort(log.odometry[:, 0], kind="stable")]
+    if len(odom) < 2 or not np.any(np.ptp(odom[:, 1:], axis=0) > 0):
+        return dataclasses.replace(log, has_odometry=False)
+    t = np.array([r.ipc_stamp for r in log.readings])
+    heading = np.unwrap(odom[:, 3])
+    poses = np.column_stack(
+        (
+            np.interp(t, odom[:, 0], odom[:, 1]),
+            np.interp(t, odom[:, 0], odom[:, 2]),
+            wrap_angle(np.interp(t, odom[:, 0], heading)),
+        )
+    )
+    readings = []
+    for r, pose in zip(log.readings, poses, strict=True):
+        mount = Pose2(*r.T_world_robot).inverse().compose(Pose2(*r.T_world_laser))
+        laser = Pose2(*pose).compose(mount).as_array()
+        readings.append(dataclasses.replace(r, T_world_robot=pose, T_world_laser=laser))
+    return dataclasses.replace(log, readings=readings, odometry_source="ODOM lines")
 
 
 def choose_clock(ipc: np.ndarray, logger: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, int]:

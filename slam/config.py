@@ -527,10 +527,11 @@ def _as_field_type(kind, name: str, value):
     return _as_kind(name, sample, value)
 
 
-#: the numbers of a configuration that take a sign: the laser plane's tilt (pitched up or down).
-#: Every other is a distance, a count, a probability, a standard deviation or a bound, and
-#: where its default is not negative, neither may it be.
-SIGNED_FIELDS = frozenset({"tilt"})
+#: the numbers of a configuration that take a sign: the laser plane's tilt (pitched up or
+#: down) and the scan matcher's turned seeds (either way). Every other is a distance, a count,
+#: a probability, a standard deviation or a bound, and where its default is not negative,
+#: neither may it be.
+SIGNED_FIELDS = frozenset({"tilt", "seed_turns", "rescue_turns"})
 
 
 def _as_kind(name: str, sample, value):

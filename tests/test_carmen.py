@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from features import Pose2
+from features import Pose2, wrap_angle
 from sensors.carmen import (
     CarmenError,
     choose_clock,
@@ -391,3 +391,31 @@ def test_a_line_with_a_stamp_that_is_not_finite_is_refused_and_the_clock_kept(tm
     assert sorted(reasons) == [3, 5, 7]
     assert "a timestamp is not finite (ipc nan)" in reasons[3]
     assert "(logger inf)" in reasons[5] and "ODOM" in reasons[7]
+
+
+def test_laser_lines_that_never_move_take_the_odom_lines_poses(tmp_path):
+    """Laser lines whose six pose fields are all zero and ODOM lines that move: each scan's
+    robot pose is the ODOM pose at its ipc stamp (interpolated, the heading across ±pi
+    unwrapped) and the log says where its odometry came from; without moving ODOM lines the
+    log has no odometry at all (its constant pose is no motion it measured)."""
+    from slam.io.report import read_notes
+
+    odom = [(10.0, 0.0, 0.0, 3.0), (11.0, 1.0, 0.5, -3.0), (12.0, 3.0, 1.5, -2.9)]
+    lines = "".join(f"ODOM {x} {y} {th} 0 0 0 {t} h {t}\n" for t, x, y, th in odom)
+    lines += "".join(flaser([1.0 + k] * 4, t=t) for k, t in enumerate((9.5, 10.5, 11.25, 12.5)))
+    path = tmp_path / "zeros.log"
+    path.write_text(lines)
+    log = read_carmen(path)
+    assert log.has_odometry and log.odometry_source == "ODOM lines"
+    robot = np.array([r.T_world_robot for r in log.readings])
+    np.testing.assert_allclose(robot[:, :2], [[0, 0], [0.5, 0.25], [1.5, 0.75], [3.0, 1.5]])
+    # 3.0 to -3.0 rad is a turn of 2π - 6 through ±π: halfway is π
+    turn = 2 * np.pi - 6.0
+    expected = wrap_angle(np.array([3.0, 3.0 + turn / 2, 3.0 + turn + 0.025, -2.9]))
+    np.testing.assert_allclose(np.cos(robot[:, 2]), np.cos(expected), atol=1e-12)
+    np.testing.assert_allclose(np.sin(robot[:, 2]), np.sin(expected), atol=1e-12)
+    assert any("interpolated from the log's 3 ODOM lines" in n for n in read_notes(log))
+    still = tmp_path / "still.log"
+    still.write_text("".join(flaser([1.0 + k] * 4, t=10.0 + k) for k in range(4)))
+    log = read_carmen(still)
+    assert not log.has_odometry and log.report()["odometry_source"] is None

@@ -382,7 +382,8 @@ def describe_scenarios(rows: list[dict]) -> str:
 def read_notes(log) -> list[str]:
     """One line each for what a reader could not read of a log: that it ended early (where
     and why), that more than 1 % of its laser lines were refused (the commonest reason),
-    scans a reader dropped (a bag's scans outside its odometry), and lines of no kind a CARMEN
+    scans a reader dropped (a bag's scans outside its odometry), odometry taken from a log's
+    ODOM lines (its laser lines' poses never move), and lines of no kind a CARMEN
     log names (a kind that is not upper-case letters, digits and underscores: text glued to
     garbage, say). The CARMEN messages lineslam does not read (``TRUEPOS``, ``RAWLASER1``, ...)
     are counted in ``ignored_lines`` without a note."""
@@ -400,6 +401,11 @@ def read_notes(log) -> list[str]:
         notes.append(
             f"{n} {'lines' if n > 1 else 'line'} of no known kind skipped "
             f"(the first: {first[:20]!r})"
+        )
+    if report.get("odometry_source") == "ODOM lines":
+        notes.append(
+            f"the laser lines' robot poses never move: the robot's odometry is interpolated "
+            f"from the log's {report['odom_lines']} ODOM lines"
         )
     if report.get("ended_early"):
         notes.append(
