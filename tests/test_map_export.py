@@ -198,3 +198,25 @@ def test_a_disk_that_fills_at_the_map_files_leaves_the_estimate_and_summary_whol
     assert json.loads((tmp_path / "summary.json").read_text()) == {"k": 1}
     assert len((tmp_path / "trajectory.tum").read_text().splitlines()) == len(result.stamps)
     assert (tmp_path / "map.json").exists() and not (tmp_path / "map.png").exists()
+
+
+def test_a_grid_that_cannot_be_made_is_a_note_and_the_other_files_are_written(
+    tmp_path, capsys, monkeypatch
+):
+    """A map whose grid cannot be made (walls a phantom mount put a million metres out): the
+    run writes every other file, summary.json says why, and a note line says so."""
+    import slam.io.map_export
+    from slam.cli import main
+    from slam.io.map_export import MapExportError
+
+    def refuse(*args, **kwargs):
+        raise MapExportError("the grid would be 27982274 x 19977116 cells")
+
+    monkeypatch.setattr(slam.io.map_export, "occupancy_grid", refuse)
+    out = tmp_path / "out"
+    assert main(["run", "--steps", "5", "--out", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["lineslam: note: no map.pgm: the grid would be 27982274 x 19977116 cells"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert "27982274" in summary["occupancy_grid_error"] and not (out / "map.pgm").exists()
+    assert all((out / f).is_file() for f in ("trajectory.tum", "map.json", "map.geojson"))

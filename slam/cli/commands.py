@@ -68,7 +68,7 @@ def _report_run(
 ) -> int:
     """Write summary.json, the TUM files and the maps under --out (the grid's free space from
     the scans ``keeper`` kept; the relations' table and figure with ``per_relation``); print
-    JSON or ``describe``; exit 130 after a Ctrl-C, which ended the mapping."""
+    JSON or ``describe`` and a note for a grid not written; exit 130 after a Ctrl-C."""
     from slam.io.outputs import write_run_outputs
 
     if out is not None:
@@ -83,6 +83,8 @@ def _report_run(
             ),
         )
     print(json.dumps(summary, indent=2) if args.json else describe(summary, out))
+    if (why := summary.get("occupancy_grid_error")) is not None:  # the others are written
+        print(f"lineslam: note: no map.pgm: {why}", file=sys.stderr)
     if result.interrupted:
         print(f"lineslam: interrupted after {len(result.stamps)} steps; written", file=sys.stderr)
     return 130 if result.interrupted else 0
@@ -384,14 +386,8 @@ def _cmd_online(args) -> int:
     with closed_if_failed(view):
         # Ctrl-C (SIGINT) ends the session inside the pipeline, which keeps what was mapped; a
         # failing link ends it too, a failing stop or recording is said (map_session)
-        result, stats = online.map_session(
-            link,
-            slam,
-            args.scans,
-            recorder,
-            follower=follower,
-            observer=Observers(view and view.observer, status, keeper),
-        )
+        observer = Observers(view and view.observer, status, keeper)
+        result, stats = online.map_session(link, slam, args.scans, recorder, follower, observer)
     extra = {
         **link.report(),
         "port": args.port,
