@@ -257,6 +257,11 @@ def test_a_log_that_does_not_name_its_scanner_gets_the_quantum_its_ranges_show(
 def test_replay_errors_are_one_line(tmp_path, capsys):
     garbage = tmp_path / "garbage.log"
     garbage.write_bytes(b"\x00\x01 not a log at all\n" * 20)
+    good = tmp_path / "good.log"
+    ranges = " ".join(["2.0"] * 181)
+    good.write_text(
+        "".join(f"FLASER 181 {ranges} 0 0 0 0 0 0 {t}.0 h {t}.0\n" for t in range(1, 6))
+    )
     # errors the library raises: exit code 1; a malformed argument (argparse): exit code 2
     cases = [
         (["replay", str(tmp_path / "missing.log")], 1, "no such file"),
@@ -264,6 +269,13 @@ def test_replay_errors_are_one_line(tmp_path, capsys):
         (["replay", str(garbage), "--odometry-noise", "alpha1=x"], 1, "not a number"),
         (["replay", str(garbage), "--relations", str(tmp_path / "none")], 1, "cannot read"),
         (["replay", str(garbage), "--seed", "-1"], 2, "--seed: must be at least 0"),
+        (["replay", str(garbage), "--tolerance", "0.1"], 1, "--tolerance applies to --relations"),
+        (["replay", str(good), "--odometry-noise", "alpha1=1,alpha1=2"], 1, "more than once"),
+        (
+            ["replay", str(good), "--odometry", "none", "--odometry-noise", "alpha1=0.5"],
+            1,
+            "--odometry-noise applies to the log's odometry",
+        ),
     ]
     for argv, code, message in cases:
         assert main(argv) == code, argv

@@ -476,6 +476,8 @@ def _replay_log(path: Path, args, bag: bool) -> int:
     from slam.pipeline import Observers, ProgressObserver
 
     out = _outputs(args)
+    if args.tolerance is not None and not args.relations:
+        raise LineslamError("--tolerance applies to --relations, which is not given")
     relations = read_relations(args.relations) if args.relations else None
     model = parse_odometry_noise(args.odometry_noise)
     log = read_bag(path, args.scan_topic, args.odom_topic) if bag else read_carmen(path)

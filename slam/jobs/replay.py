@@ -172,6 +172,8 @@ def parse_odometry_noise(text: str | None) -> OdometryModel:
                 f"--odometry-noise: {item.strip()!r} is not NAME=VALUE with NAME one of "
                 + ", ".join(sorted(names))
             )
+        if name in values:
+            raise ReplayError(f"--odometry-noise: {name} is given more than once")
         try:
             values[name] = float(value)
         except ValueError:
@@ -209,6 +211,8 @@ def replay_log(
     made when none is given). With ``interruptible`` a Ctrl-C ends the replay between scans
     and what was mapped is finished (:func:`slam.pipeline.run`); the relations are then not
     scored (the log was not mapped to its end)."""
+    if odometry == "none" and model is not None and model != REPLAY_ODOMETRY:
+        raise ReplayError("--odometry-noise applies to the log's odometry, not to --odometry none")
     model = REPLAY_ODOMETRY if model is None else model
     if odometry == "none" and config.front_end.engine != "icp":
         raise ReplayError("laser-only mapping (--odometry none) needs the icp front end")
