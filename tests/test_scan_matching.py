@@ -310,3 +310,26 @@ def test_travel_the_wheels_counted_forward_while_reversing_is_rescued():
     assert front.rescued == 1
     np.testing.assert_allclose(out.delta[:2], step[:2], atol=0.02)
     assert abs(out.delta[2] - step[2]) < math.radians(0.2)
+
+
+def test_wheels_that_have_not_turned_for_two_scans_hold_a_standing_robot_still():
+    """Three noisy scans of a room from one pose and odometry of exactly no motion: after the
+    first still increment (a stall, perhaps: the match leads as before) the robot stands, the
+    fusion takes the odometry's standing floor (2 mm, 0.11°), and the increment is within a
+    millimetre and 0.05° of no motion with a covariance at most the floor's; wheels that turn
+    again end it (the next increment fuses with the moving floor)."""
+    rng = np.random.default_rng(9)
+    scanner = build_scenario("office").scanner
+    T = Pose2(2.0, 1.0, 0.3).compose(MOUNT)
+    scans = [scans_of_a_room(scanner, T, T, rng)[0] for _ in range(4)]
+    still, cov = np.zeros(3), np.diag([1e-12, 1e-12, 1e-12])
+    front = ScanMatcher(MOUNT)
+    front.increment(None, scans[0])
+    first = front.increment(Odometry(1.0, still, cov), scans[1])
+    second = front.increment(Odometry(2.0, still, cov), scans[2])
+    assert np.sqrt(first.cov[0, 0]) > 0.005  # the match's own uncertainty, not the floor's
+    # the heading's floor, 0.11°, is near the match's 0.25°: the match keeps a fifth of its say
+    assert np.max(np.abs(second.delta[:2])) < 1e-3 and abs(second.delta[2]) < math.radians(0.05)
+    assert np.all(np.sqrt(np.diag(second.cov)) <= 0.002 + 1e-9)
+    moving = front.increment(Odometry(3.0, np.array([0.001, 0.0, 0.0]), cov), scans[3])
+    assert np.sqrt(moving.cov[0, 0]) > 0.005

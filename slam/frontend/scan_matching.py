@@ -238,6 +238,9 @@ class ScanMatchConfig:
     max_sd: tuple[float, float] = (math.hypot(0.01, MAX_GEOMETRIC_SD), math.radians(1.0))
     #: added to the odometry's covariance in the fusion (x, y in m, theta in rad)
     odometry_floor_sd: tuple[float, float, float] = (0.02, 0.02, 0.02)
+    #: ... and in its place where the wheels have not turned since the scan before the last
+    #: (two increments of exactly no motion in a row): a robot standing still
+    standing_floor_sd: tuple[float, float, float] = (0.002, 0.002, 0.002)
     min_range: float = 0.05
     #: the reference scan is kept while the scans lie closer than this (m) and turned less
     #: than this (rad) from it; 0 (the default): every scan is the next one's reference
@@ -332,7 +335,7 @@ class ScanMatchConfig:
             raise ScanMatchError(
                 "scan matching needs max_iterations >= 1, min_pairs >= 1 and max_score > 0"
             )
-        if min(self.max_sd) <= 0 or min(self.odometry_floor_sd) <= 0:
+        if min(self.max_sd) <= 0 or min(*self.odometry_floor_sd, *self.standing_floor_sd) <= 0:
             raise ScanMatchError("scan matching needs a positive max_sd and odometry floor")
         if not (self.reference_distance >= 0 and self.reference_turn >= 0):
             raise ScanMatchError("the reference scan's distance and turn must be >= 0")
@@ -378,6 +381,8 @@ class ScanMatcher:
         self.rescued = 0  # matches found only from the rescue's seeds (turned, reversed)
         self._stamp: float | None = None  # the last scan's stamp
         self._fresh = True
+        self._still = False  # the last increment of the odometry was exactly no motion
+        self._standing = False  # ... and the one before it: the robot stands still
         self.seconds = 0.0
         from scipy.stats import chi2
 
@@ -398,6 +403,8 @@ class ScanMatcher:
         self, odometry: Odometry | None, points: np.ndarray, interval: float
     ) -> Odometry | None:
         cfg = self.config
+        still = odometry is not None and not cfg.constant_velocity and not np.any(odometry.delta)
+        self._standing, self._still = still and self._still, still
         if self.reference is None or odometry is None:
             self._take_reference(points)
             return odometry
@@ -483,15 +490,24 @@ class ScanMatcher:
         self.references += 1
 
     def _fuse(self, z, C, odometry: Odometry):
-        """The match fused with the odometry if they agree (chi-square gate), else alone."""
-        Q = odometry.cov + np.diag(np.square(self.config.odometry_floor_sd))
+        """The match fused with the odometry if they agree (chi-square gate), else alone. A
+        robot whose wheels have not turned for two increments stands still if the match
+        agrees with that at the standing floor; else the wheels stalled as it moved, and the
+        odometry's usual floor holds."""
+        floors = [self.config.odometry_floor_sd]
+        if self._standing:
+            floors.insert(0, self.config.standing_floor_sd)
         diff = z - odometry.delta
         diff[2] = wrap_angle(diff[2])
-        try:
-            d2 = float(diff @ np.linalg.solve(C + Q, diff))
-            Ci, Qi = np.linalg.inv(C), np.linalg.inv(Q)
-        except np.linalg.LinAlgError:
-            d2 = np.inf
+        for floor in floors:
+            Q = odometry.cov + np.diag(np.square(floor))
+            try:
+                d2 = float(diff @ np.linalg.solve(C + Q, diff))
+                Ci, Qi = np.linalg.inv(C), np.linalg.inv(Q)
+            except np.linalg.LinAlgError:
+                d2 = np.inf
+            if d2 <= self._gate:
+                break
         if not d2 <= self._gate:  # they disagree: the match, if it is sure in every direction
             sd_xy = math.sqrt(float(np.max(np.linalg.eigvalsh(C[:2, :2]))))
             if sd_xy <= self.config.max_sd[0] and math.sqrt(C[2, 2]) <= self.config.max_sd[1]:
