@@ -215,6 +215,13 @@ def in_view_score(src, ref, x, max_distance, max_gap, score_clip):
     return _score(src, bearings, x, residual, score_clip, True)
 
 
+#: an odometry increment no larger than this in each component (m, rad) is no motion: logs
+#: print their poses to a micrometre, and a pose logged again can differ in its last digit,
+#: the more so after the log is carried into another world frame (on ACES 272 increments are
+#: exactly zero and 2,336 within 1e-6, none between 1e-6 and 1e-5)
+NO_MOTION = 1e-5
+
+
 @dataclass(frozen=True)
 class ScanMatchConfig:
     """Parameters of the front end (SI units). The covariance floor ``floor_sd`` (x, y in m,
@@ -239,7 +246,7 @@ class ScanMatchConfig:
     #: added to the odometry's covariance in the fusion (x, y in m, theta in rad)
     odometry_floor_sd: tuple[float, float, float] = (0.02, 0.02, 0.02)
     #: ... and in its place where the wheels have not turned since the scan before the last
-    #: (two increments of exactly no motion in a row): a robot standing still
+    #: (two increments of no motion, :data:`NO_MOTION`, in a row): a robot standing still
     standing_floor_sd: tuple[float, float, float] = (0.002, 0.002, 0.002)
     min_range: float = 0.05
     #: the reference scan is kept while the scans lie closer than this (m) and turned less
@@ -403,7 +410,11 @@ class ScanMatcher:
         self, odometry: Odometry | None, points: np.ndarray, interval: float
     ) -> Odometry | None:
         cfg = self.config
-        still = odometry is not None and not cfg.constant_velocity and not np.any(odometry.delta)
+        still = (
+            odometry is not None
+            and not cfg.constant_velocity
+            and float(np.max(np.abs(odometry.delta))) <= NO_MOTION
+        )
         self._standing, self._still = still and self._still, still
         if self.reference is None or odometry is None:
             self._take_reference(points)
