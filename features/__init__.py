@@ -4,7 +4,7 @@ Pure numpy (plus compiled kernels, imported on first use); no I/O. Implements Di
 "Uncertainty of Line Segments Extracted from Static SICK PLS Laser Scans", ACRA 2003.
 """
 
-from features.errors import FeatureError, LineslamError
+from features.errors import FeatureError, LineslamError, one_line
 from features.extraction import ExtractionConfig, LineFeature, extract_lines
 from features.geometry import (
     Pose2,
@@ -38,6 +38,7 @@ __all__ = [
     "LineFit",
     "LineslamError",
     "NoisePolicy",
+    "one_line",
     "Pose2",
     "Scan",
     "SystematicBound",

@@ -14,3 +14,8 @@ class LineslamError(Exception):
 
 class FeatureError(LineslamError, ValueError):
     """Bad input to, or an impossible geometry in, the ``features`` package."""
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (its type's name where it has none)."""
+    return " ".join(str(exc).split()) or type(exc).__name__

@@ -257,10 +257,9 @@ def recorded_session(path) -> RecordedSession:
         n = len(damaged)
         notes.append(f"{n} damaged telegram{'s' * (n != 1)} skipped (the first: {damaged[0]})")
     if earlier:
-        counts = ", ".join(str(n) for n in earlier)
         notes.append(
             f"holds {len(earlier) + 1} sessions: mapping the last; the earlier ones "
-            f"({counts} scans) are not mapped"
+            f"({', '.join(str(n) for n in earlier)} scans) are not mapped"
         )
     if not scans:
         raise RecordingError(f"{path} holds no scan" + "".join(f"; {n}" for n in notes))

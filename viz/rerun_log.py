@@ -29,14 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+from features.errors import one_line
 from features.geometry import line_segments
 
 MATCHED, NEW, UNUSED = 0, 1, 2
-
-
-def one_line(exc: BaseException) -> str:
-    """An exception's message on one line."""
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 LINE_COLOURS = np.array([[40, 200, 60], [250, 170, 20], [150, 150, 150]], dtype=np.uint8)

@@ -265,14 +265,21 @@ class LoopCloser:
         drifted); under a kernel of 1 the graph would take it for an outlier and keep the
         loop open. The kernel still guards against what it is for: a closure that the rest
         of the map, corrected by the others, later finds further off than when it came."""
-        estimate, _ = estimator.relative_pose(c.k_from, c.k_to)
-        e = c.delta - estimate
-        e[2] = math.remainder(e[2], 2 * math.pi)
+        e, _ = self._residual(c, estimator)
         try:
             distance = math.sqrt(max(float(e @ np.linalg.solve(c.cov, e)), 0.0))
         except np.linalg.LinAlgError:
             distance = 1.0
         return replace(c, kernel=max(1.0, distance))
+
+    @staticmethod
+    def _residual(c: LoopConstraint, estimator) -> tuple[np.ndarray, np.ndarray]:
+        """The match minus the estimate of the same relative pose (the angle wrapped), and the
+        estimate's (joint-marginal) covariance of it."""
+        estimate, cov = estimator.relative_pose(c.k_from, c.k_to)
+        e = c.delta - estimate
+        e[2] = math.remainder(e[2], 2 * math.pi)
+        return e, cov
 
     def _allowance(self, travel: float) -> np.ndarray:
         """The drift allowance's (3, 3) covariance for ``travel`` (m) of the robot."""
@@ -283,9 +290,7 @@ class LoopCloser:
         """The chi-square distance of the match from the estimate of the same relative pose,
         the estimate's own (joint-marginal) uncertainty and the drift allowance for the
         ``travel`` between them included (inf where the sum is singular)."""
-        estimate, cov = estimator.relative_pose(c.k_from, c.k_to)
-        e = c.delta - estimate
-        e[2] = math.remainder(e[2], 2 * math.pi)
+        e, cov = self._residual(c, estimator)
         try:
             return float(e @ np.linalg.solve(cov + self._allowance(travel) + c.cov, e))
         except np.linalg.LinAlgError:

@@ -388,7 +388,7 @@ class ScanMatcher:
         self.rescued = 0  # matches found only from the rescue's seeds (turned, reversed)
         self._stamp: float | None = None  # the last scan's stamp
         self._fresh = True
-        self._still = False  # the last increment of the odometry was exactly no motion
+        self._still = False  # the last increment of the odometry was no motion (NO_MOTION)
         self._standing = False  # ... and the one before it: the robot stands still
         self.seconds = 0.0
         from scipy.stats import chi2

@@ -14,7 +14,7 @@ from contextlib import suppress
 
 import numpy as np
 
-from features import ExtractionConfig, LineslamError, Scan, extract_lines
+from features import ExtractionConfig, LineslamError, Scan, extract_lines, one_line
 from sensors.pls_driver import STREAM_TIMEOUT_S
 from sensors.recording import ODOMETRY_MAX_AGE_S
 from slam.core.result import RunResult
@@ -140,8 +140,7 @@ def map_session(
             try:  # a scanner that does not answer now still leaves the session mapped
                 link.driver.stop()
             except (OSError, LineslamError) as exc:
-                reason = " ".join(str(exc).split()) or type(exc).__name__
-                stats["stop_error"] = f"the scanner's output could not be stopped: {reason}"
+                stats["stop_error"] = f"the scanner's output could not be stopped: {one_line(exc)}"
     finally:
         with suppress(OSError):  # a device that is gone cannot be closed cleanly: nothing is lost
             link.driver.close()
@@ -216,7 +215,7 @@ class ScannerLink:
                     self.reconnects += 1
                     return
             if time.monotonic() >= deadline:
-                reason = " ".join(str(failure).split()) or type(failure).__name__
+                reason = one_line(failure)
                 raise LinkLost(f"{reason}; no scanner answered within {self.reconnect_s:g} s")
 
     @property
@@ -273,8 +272,7 @@ class LinkGuard:
             except StopIteration:
                 return
             except (OSError, LineslamError) as exc:
-                reason = " ".join(str(exc).split()) or type(exc).__name__
-                self.error = f"the scanner's link failed after {self.count} scans: {reason}"
+                self.error = f"the scanner's link failed after {self.count} scans: {one_line(exc)}"
                 return
             self.count += 1
             yield scan
